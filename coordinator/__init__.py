@@ -1,0 +1,1 @@
+"""The VOA fleet coordinator: the engine that values assistance and the service that acts on it."""

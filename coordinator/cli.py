@@ -1,0 +1,48 @@
+"""The ``voa`` command: one sub-command per job or process.
+
+Each sub-command lives in its own module exposing ``add_arguments(parser)`` and
+``run(args) -> int``; those modules keep heavy imports inside ``run`` so that
+``voa --help`` and the numeric commands start fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+#: (name, module, one-line help). The module provides add_arguments() and run().
+COMMANDS: list[tuple[str, str, str]] = [
+    ("compute", "coordinator.commands", "VOA for every candidate step of one path"),
+    ("aecd", "coordinator.commands", "Monte Carlo AECD (the ground truth VOA must match)"),
+    ("bench", "coordinator.bench", "benchmark the engine against the direct-summation oracle"),
+]
+
+
+class _Parser(argparse.ArgumentParser):
+    """Bad arguments exit 2 with a one-line reason (argparse's usage dump is noise in scripts)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"voa: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="voa", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for name, module_name, help_text in COMMANDS:
+        module = importlib.import_module(module_name)
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        adder = getattr(module, f"add_{name.replace('-', '_')}_arguments", None)
+        (adder or module.add_arguments)(p)
+        p.set_defaults(_module=module, _name=name)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    runner = getattr(args._module, f"run_{args._name.replace('-', '_')}", None)
+    return int((runner or args._module.run)(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,97 @@
+"""The cost map: a grid of finite values over the plane (spec voa-model.md §1).
+
+Pure data and point lookup; reading and writing map files lives in ``mapfiles.py``,
+generating the paper's maps in ``mapgen.py``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+class MapError(ValueError):
+    """A cost map that cannot be used, with the reason in the message."""
+
+
+@dataclass(frozen=True)
+class CostMap:
+    """Grid ``values[iy, ix]`` (row-major, x fastest), ``resolution`` metres per cell,
+    ``origin`` = world position of the lower-left corner of cell (0, 0), and the constant
+    ``outside_cost`` charged anywhere off the grid."""
+
+    values: FloatArray
+    resolution: float = 1.0
+    origin: tuple[float, float] = (0.0, 0.0)
+    outside_cost: float = 0.0
+    version: str = field(default="", compare=False)
+
+    def __post_init__(self) -> None:
+        values = np.asarray(self.values)
+        if values.ndim != 2:
+            raise MapError(f"cost map must be 2-D, got {values.ndim}-D with shape {values.shape}")
+        if values.size == 0:
+            raise MapError("cost map is empty")
+        if not np.issubdtype(values.dtype, np.number) or np.iscomplexobj(values):
+            raise MapError(f"cost map values must be real numbers, got dtype {values.dtype}")
+        values = values.astype(np.float64)
+        bad = ~np.isfinite(values)
+        if bad.any():
+            iy, ix = np.argwhere(bad)[0]
+            raise MapError(
+                f"cost map has {int(bad.sum())} non-finite value(s) (NaN/inf), "
+                f"first at cell ix={ix}, iy={iy}"
+            )
+        resolution = float(self.resolution)
+        if not np.isfinite(resolution) or resolution <= 0:
+            raise MapError(f"resolution must be a positive finite number, got {self.resolution!r}")
+        ox, oy = (float(v) for v in self.origin)
+        if not (np.isfinite(ox) and np.isfinite(oy)):
+            raise MapError(f"origin must be finite, got {self.origin!r}")
+        outside = float(self.outside_cost)
+        if not np.isfinite(outside):
+            raise MapError(f"outside cost must be finite, got {self.outside_cost!r}")
+        values.setflags(write=False)
+        object.__setattr__(self, "values", values)
+        object.__setattr__(self, "resolution", resolution)
+        object.__setattr__(self, "origin", (ox, oy))
+        object.__setattr__(self, "outside_cost", outside)
+        if not self.version:
+            digest = hashlib.sha256(values.tobytes())
+            digest.update(np.array([resolution, ox, oy, outside]).tobytes())
+            digest.update(str(values.shape).encode())
+            object.__setattr__(self, "version", digest.hexdigest()[:16])
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        ny, nx = self.values.shape
+        return ny, nx
+
+    def x_edges(self) -> FloatArray:
+        """World x of the nx + 1 cell edges."""
+        return self.origin[0] + self.resolution * np.arange(self.shape[1] + 1, dtype=np.float64)
+
+    def y_edges(self) -> FloatArray:
+        """World y of the ny + 1 cell edges."""
+        return self.origin[1] + self.resolution * np.arange(self.shape[0] + 1, dtype=np.float64)
+
+    def cell_index(self, points: ArrayLike) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """(ix, iy) of the cells holding ``points`` (..., 2); may lie outside the grid."""
+        p = np.asarray(points, dtype=np.float64)
+        ix = np.floor((p[..., 0] - self.origin[0]) / self.resolution).astype(np.int64)
+        iy = np.floor((p[..., 1] - self.origin[1]) / self.resolution).astype(np.int64)
+        return ix, iy
+
+    def lookup(self, points: ArrayLike) -> FloatArray:
+        """``M(x)`` for points (..., 2): the value of the containing cell, or the outside cost."""
+        ix, iy = self.cell_index(points)
+        ny, nx = self.shape
+        inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+        out = np.full(ix.shape, self.outside_cost, dtype=np.float64)
+        out[inside] = self.values[iy[inside], ix[inside]]
+        return out
