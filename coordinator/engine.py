@@ -1,0 +1,342 @@
+"""Value of Assistance for one agent on one path (spec voa-model.md §5–6).
+
+Pure functions over numpy arrays: a cost map, a plan, a noise model and the agent's
+belief at its current step ``c`` go in; VOA per candidate step comes out.  Every expected
+cost goes through :func:`coordinator.gaussian_cost.expected_costs`, batched.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from coordinator.costmap import CostMap
+from coordinator.gaussian_cost import expected_costs
+from robots.motion import (
+    MotionNoise,
+    Plan,
+    belief_covariances,
+    check_step,
+    resolve_candidates,
+    step_covariances,
+)
+
+FloatArray = NDArray[np.float64]
+Kind = Literal["relocation", "localization"]
+Method = Literal["exact", "paper"]
+
+#: The exact localization quadrature refines until successive levels agree to this
+#: fraction of the value (spec §6).
+LOCALIZATION_RTOL = 1e-6
+#: Outer integral truncated at this many standard deviations of the belief at l.
+OUTER_SIGMAS = 6.5
+
+
+@dataclass(frozen=True)
+class Belief:
+    """Where the agent is on its plan: current step ``c`` and covariance ``Σ_c``."""
+
+    step: int = 0
+    cov: FloatArray = field(default_factory=lambda: np.zeros((2, 2)))
+
+
+@dataclass(frozen=True)
+class VoaResult:
+    kind: Kind
+    method: Method
+    steps: list[int]
+    tau: FloatArray
+    voa: FloatArray
+    #: Expected unassisted cost of the rest of the plan, ``Σ_{k=c+1..m} E M(N(p_k, Σ_k))``.
+    expected_cost: float
+    #: Quadrature levels used per candidate (exact localization only).
+    levels: list[int] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class _Setup:
+    cmap: CostMap
+    plan: Plan
+    noise: MotionNoise
+    start: int
+    sigma: FloatArray  # Σ_k, (m+1, 2, 2)
+    cumq: FloatArray  # S_k = Σ_{j≤k} Q_j, (m+1, 2, 2); Σ_{l→k} = S_k − S_l
+    unassisted: FloatArray  # E M(N(p_k, Σ_k)) for k = 0…m (0 before c+1)
+
+
+def _setup(
+    cmap: CostMap, plan: Plan, noise: MotionNoise, belief: Belief, candidates: Sequence[int]
+) -> _Setup:
+    start = check_step(plan, belief.step, "current step", lo=0, hi=plan.m)
+    sigma = belief_covariances(plan, noise, start, belief.cov)
+    cumq = np.cumsum(step_covariances(plan, noise), axis=0)
+    unassisted = np.zeros(plan.m + 1)
+    ks = np.arange(start + 1, plan.m + 1)
+    unassisted[ks] = expected_costs(cmap, plan.points[ks], sigma[ks])
+    return _Setup(cmap, plan, noise, start, sigma, cumq, unassisted)
+
+
+def compute_voa(
+    cmap: CostMap,
+    plan: Plan,
+    noise: MotionNoise,
+    kind: Kind,
+    candidates: str | Sequence[int] = "paper",
+    belief: Belief | None = None,
+    method: Method = "exact",
+) -> VoaResult:
+    """VOA of ``kind`` assistance at each candidate step (``"paper"``, ``"all"`` or steps)."""
+    belief = belief or Belief()
+    steps = resolve_candidates(plan, candidates, belief.step)
+    s = _setup(cmap, plan, noise, belief, steps)
+    total = float(s.unassisted.sum())
+    levels: list[int] = []
+    if kind == "relocation":
+        voa = _relocation(s, steps)
+    elif kind == "localization":
+        if method == "exact":
+            voa, levels = _localization_exact(s, steps)
+        elif method == "paper":
+            voa = _localization_paper(s, steps)
+        else:
+            raise ValueError(f"unknown localization method {method!r} (use exact or paper)")
+    else:
+        raise ValueError(f"unknown assistance kind {kind!r} (use relocation or localization)")
+    return VoaResult(kind, method, steps, plan.tau(steps), voa, total, levels)
+
+
+def _relocation(s: _Setup, steps: Sequence[int]) -> FloatArray:
+    """§5: ``VOA_R(l) = Σ_{k=l..m} E M(N(p_k, Σ_k)) − E M(N(p_k, Σ_{l→k}))``."""
+    m = s.plan.m
+    pairs = [(i, l, k) for i, l in enumerate(steps) for k in range(l, m + 1)]
+    idx = np.array([p[0] for p in pairs])
+    ls = np.array([p[1] for p in pairs])
+    ks = np.array([p[2] for p in pairs])
+    assisted = expected_costs(s.cmap, s.plan.points[ks], s.cumq[ks] - s.cumq[ls])
+    gain = s.unassisted[ks] - assisted
+    return np.bincount(idx, weights=gain, minlength=len(steps))
+
+
+def _remaining(s: _Setup, l: int) -> float:
+    """Unassisted expected cost after step l: ``Σ_{k=l+1..m} E M(N(p_k, Σ_k))``."""
+    return float(s.unassisted[l + 1 :].sum())
+
+
+# --- localization, exact -------------------------------------------------------------------
+
+
+@dataclass
+class _Batch:
+    """Gaussians to evaluate, each with a weight and the candidate it belongs to."""
+
+    means: list[FloatArray] = field(default_factory=list)
+    covs: list[FloatArray] = field(default_factory=list)
+    weights: list[FloatArray] = field(default_factory=list)
+    owner: list[NDArray[np.int64]] = field(default_factory=list)
+
+    def add(self, means: FloatArray, covs: FloatArray, weights: FloatArray, owner: int) -> None:
+        self.means.append(means.reshape(-1, 2))
+        self.covs.append(np.broadcast_to(covs, (*means.shape[:-1], 2, 2)).reshape(-1, 2, 2))
+        self.weights.append(weights.reshape(-1))
+        self.owner.append(np.full(weights.size, owner))
+
+    def sums(self, cmap: CostMap, n: int) -> FloatArray:
+        if not self.means:
+            return np.zeros(n)
+        values = expected_costs(cmap, np.concatenate(self.means), np.concatenate(self.covs))
+        w = np.concatenate(self.weights)
+        return np.bincount(np.concatenate(self.owner), weights=w * values, minlength=n)
+
+
+def _smallest_sd(cov: FloatArray) -> float:
+    return float(np.sqrt(max(np.linalg.eigvalsh(cov)[0], 0.0)))
+
+
+def _localization_exact(s: _Setup, steps: Sequence[int]) -> tuple[FloatArray, list[int]]:
+    """§6 with the outer expectation over ``x_l ~ N(p_l, Σ_l)`` by polar quadrature around
+    ``p_l``: Gauss–Legendre in r on each annulus where ``m' = round(r)`` is constant (the
+    integrand jumps only at r = n + ½) and the trapezoid rule in θ (periodic, so spectrally
+    accurate).  Each term of the sum gets the angular resolution its own kernel needs.  The
+    rule is refined (level 0, 1, …) until two levels agree to ``LOCALIZATION_RTOL``."""
+    voa = np.empty(len(steps))
+    levels = []
+    scale = max(float(np.abs(s.cmap.values).max()), abs(s.cmap.outside_cost), 1e-300)
+    for i, l in enumerate(steps):
+        previous = _localization_level(s, l, 0)
+        level = 1
+        while True:
+            current = _localization_level(s, l, level)
+            # The floor keeps a VOA of ~0 from chasing noise-free digits forever.
+            floor = 1e-12 * scale * s.plan.m
+            if abs(current - previous) <= LOCALIZATION_RTOL * max(abs(current), floor) or level >= 5:
+                break
+            previous = current
+            level += 1
+        voa[i] = current
+        levels.append(level)
+    return voa, levels
+
+
+def _localization_level(
+    s: _Setup, l: int, level: int, n_r: int | None = None, beta: float | None = None
+) -> float:
+    """``Σ_{k>l} E M(N(p_k, Σ_k)) − E_{x_l}[G(x_l)]`` with quadrature ``level``."""
+    plan, noise = s.plan, s.noise
+    m = plan.m
+    p_l = plan.points[l]
+    cov_l = s.sigma[l]
+    w, v = np.linalg.eigh(cov_l)
+    w = np.clip(w, 0.0, None)
+    if w[1] <= 0:
+        return 0.0  # x_l = p_l surely: localization changes nothing.
+    n_r = n_r or round(4 * 1.5**level)
+    beta = beta or 3.0 / 1.5**level  # angular spacing, in units of each kernel's smallest s.d.
+    q_sd = _smallest_sd(noise.q) if noise.q.any() else 0.0
+    r_max = OUTER_SIGMAS * np.sqrt(w[1])
+    n_max = int(np.floor(r_max + 0.5))
+    after = s.cumq[l + 1 : m + 1] - s.cumq[l]  # Σ_{l→l+j}, j = 1…m−l
+    shift = plan.points[l + 1 : m + 1] - p_l  # p_{l+j} − p_l
+    gl_x, gl_w = np.polynomial.legendre.leggauss(n_r)
+    batch = _Batch()
+    rank_one = w[0] <= 1e-18 * w[1]
+    for n in range(n_max + 1):
+        lo, hi = (0.0, 0.5) if n == 0 else (n - 0.5, n + 0.5)
+        hi = min(hi, r_max + 0.5)
+        r = lo + (hi - lo) * 0.5 * (gl_x + 1)
+        wr = (hi - lo) * 0.5 * gl_w
+        # Kernels of this annulus: corrective steps j = 1…n, then the resumed plan.
+        kernels: list[tuple[FloatArray | None, float, FloatArray, FloatArray]] = []
+        for j in range(1, n + 1):
+            kernels.append((None, float(j), np.zeros(2), np.zeros((2, 2))))
+        for j in range(m - l):
+            kernels.append((after[j], float(n), shift[j], after[j]))
+        for base_cov, corr_steps, offset, _ in kernels:
+            if rank_one:
+                theta = np.array([np.arctan2(v[1, 1], v[0, 1]), np.arctan2(-v[1, 1], -v[0, 1])])
+                rr, tt = np.meshgrid(r, theta, indexing="ij")
+                ww = np.repeat(wr[:, None], 2, axis=1)
+                dens = np.exp(-0.5 * rr**2 / w[1]) / np.sqrt(2 * np.pi * w[1])
+                weight = ww * dens
+            else:
+                reach = (n - corr_steps + 0.5) if base_cov is None else 0.5
+                kernel_sd = np.sqrt(corr_steps) * q_sd if base_cov is None else np.sqrt(
+                    max(corr_steps * q_sd**2 + _smallest_sd(base_cov) ** 2, 0.0)
+                )
+                n_theta = _angular_nodes(reach, kernel_sd, beta, hi, w, level)
+                theta = (np.arange(n_theta) + 0.5) * (2 * np.pi / n_theta)
+                rr, tt = np.meshgrid(r, theta, indexing="ij")
+                ww = wr[:, None] * (2 * np.pi / n_theta)
+                e = np.stack([np.cos(tt), np.sin(tt)], -1)
+                local = e @ v  # coordinates in Σ_l's eigenbasis
+                quad = rr**2 * (local[..., 0] ** 2 / w[0] + local[..., 1] ** 2 / w[1])
+                dens = np.exp(-0.5 * quad) / (2 * np.pi * np.sqrt(w[0] * w[1]))
+                weight = ww * dens * rr
+            e = np.stack([np.cos(tt), np.sin(tt)], -1)
+            q_u = noise.cov(-e)
+            if base_cov is None:
+                means = p_l + (rr - corr_steps)[..., None] * e
+                covs = corr_steps * q_u
+            else:
+                means = p_l + offset + (rr - n)[..., None] * e
+                covs = n * q_u + base_cov
+            batch.add(means, covs, weight, 0)
+    expected = batch.sums(s.cmap, 1)[0]
+    return _remaining(s, l) - float(expected)
+
+
+def _angular_nodes(
+    reach: float, kernel_sd: float, beta: float, r_hi: float, w: FloatArray, level: int
+) -> int:
+    """Trapezoid nodes in θ: enough for a kernel of s.d. ``kernel_sd`` swept over a circle of
+    radius ``reach``, and for the angular variation of an anisotropic outer density."""
+    base = round(6 * 1.5**level)
+    if kernel_sd > 0:
+        base = max(base, int(np.ceil(2 * np.pi * reach / (beta * kernel_sd))))
+    aniso = r_hi**2 * (1.0 / w[0] - 1.0 / w[1])
+    return int(max(base, np.ceil(2 * 1.5**level * aniso)))
+
+
+# --- localization, the paper's recipe ------------------------------------------------------
+
+
+def _localization_paper(s: _Setup, steps: Sequence[int]) -> FloatArray:
+    """§6 ``paper``: the outer expectation as a sum over grid cells (their centres stand for
+    the agent's position), and the resumed plan as one Gaussian per step whose extra
+    covariance is the mean corrective covariance ``Σ_cells P(cell)·m'(cell)·Q_u``."""
+    plan, noise, cmap = s.plan, s.noise, s.cmap
+    m = plan.m
+    r = cmap.resolution
+    ox, oy = cmap.origin
+    voa = np.empty(len(steps))
+    corr = _Batch()
+    mean_covs = []
+    for i, l in enumerate(steps):
+        p_l = plan.points[l]
+        cov_l = s.sigma[l]
+        sd = np.sqrt(np.clip(np.diag(cov_l), 0.0, None))
+        # Cells of the map lattice (extended beyond the grid) within reach of N(p_l, Σ_l).
+        ix = np.arange(
+            np.floor((p_l[0] - OUTER_SIGMAS * sd[0] - ox) / r),
+            np.floor((p_l[0] + OUTER_SIGMAS * sd[0] - ox) / r) + 1,
+        )
+        iy = np.arange(
+            np.floor((p_l[1] - OUTER_SIGMAS * sd[1] - oy) / r),
+            np.floor((p_l[1] + OUTER_SIGMAS * sd[1] - oy) / r) + 1,
+        )
+        gx, gy = np.meshgrid(ix, iy, indexing="xy")
+        centres = np.stack([ox + (gx.ravel() + 0.5) * r, oy + (gy.ravel() + 0.5) * r], -1)
+        prob = _cell_probabilities(gx.ravel(), gy.ravel(), r, ox, oy, p_l, cov_l)
+        delta = p_l - centres
+        dist = np.linalg.norm(delta, axis=1)
+        m_corr = np.rint(dist).astype(np.int64)
+        u = np.divide(delta, dist[:, None], out=np.zeros_like(delta), where=dist[:, None] > 0)
+        q_u = noise.cov(np.where(dist[:, None] > 0, u, [1.0, 0.0]))
+        mean_covs.append(np.einsum("c,c,cij->ij", prob, m_corr, q_u))
+        for j in range(1, int(m_corr.max(initial=0)) + 1):
+            sel = m_corr >= j
+            corr.add(centres[sel] + j * u[sel], j * q_u[sel], prob[sel], i)
+    corrective = corr.sums(cmap, len(steps))
+    after = _Batch()
+    for i, l in enumerate(steps):
+        ks = np.arange(l + 1, m + 1)
+        covs = mean_covs[i] + (s.cumq[ks] - s.cumq[l])
+        after.add(plan.points[ks], covs, np.ones(len(ks)), i)
+    resumed = after.sums(cmap, len(steps))
+    for i, l in enumerate(steps):
+        voa[i] = _remaining(s, l) - corrective[i] - resumed[i]
+    return voa
+
+
+def _cell_probabilities(
+    gx: NDArray[np.float64],
+    gy: NDArray[np.float64],
+    r: float,
+    ox: float,
+    oy: float,
+    mean: FloatArray,
+    cov: FloatArray,
+) -> FloatArray:
+    """``P(x ∈ cell)`` for lattice cells (gx, gy) under N(mean, cov), by the exact kernel
+    applied to the indicator of each cell (a one-cell map)."""
+    from scipy.special import ndtr
+
+    if cov[0, 1] == 0.0:
+        sx, sy = np.sqrt(cov[0, 0]), np.sqrt(cov[1, 1])
+
+        def axis(lo: FloatArray, mu: float, sd: float) -> FloatArray:
+            if sd == 0:
+                return ((lo <= mu) & (mu < lo + r)).astype(np.float64)
+            return ndtr((lo + r - mu) / sd) - ndtr((lo - mu) / sd)
+
+        return axis(ox + gx * r, mean[0], sx) * axis(oy + gy * r, mean[1], sy)
+    one = np.array([[1.0]])
+    probs = np.empty(len(gx))
+    for c, (cx, cy) in enumerate(zip(gx, gy, strict=True)):
+        cell = CostMap(one, resolution=r, origin=(ox + cx * r, oy + cy * r))
+        probs[c] = expected_costs(cell, mean[None], cov[None])[0]
+    return probs
+

@@ -1,0 +1,207 @@
+"""Exact expected cost of Gaussians over a cost map (spec voa-model.md §7).
+
+``E M(N(μ, Σ))`` is the Gaussian integrated over every cell, plus the mass off the grid
+times the outside cost.  Writing ``M' = M − outside_cost`` it is
+``outside_cost + Σ_cells M'[cell]·P(cell)``, so the mass beyond the grid needs no term.
+
+Methods, chosen per Gaussian:
+
+* **separable** (diagonal Σ, including zero variances): per axis the cell masses are
+  differences of the normal CDF at the cell edges (a zero variance is a step).  Only a
+  window of ±``WINDOW_SIGMAS`` standard deviations is summed; the neglected mass is at most
+  ``4·Φ(−8.5) ≈ 4e-17`` of ``max|M'|``.
+* **conditional** (full-rank correlated Σ): ``P(cell) = ∫ φ_x(x)·[Φ((y₁−m(x))/s) −
+  Φ((y₀−m(x))/s)] dx`` with the conditional mean ``m(x)`` and std ``s``; the x integral
+  is composite Gauss–Legendre on sub-intervals no wider than half the smallest length
+  scale of the integrand, with extra breakpoints graded around every place where the
+  conditional mean crosses a row edge.  Tested against Genz's bivariate-normal algorithm
+  (scipy) to 1e-11 relative; see ``FULL_COV_RTOL``.
+* **line** (rank-one Σ): the Gaussian lives on a line; its mass is split exactly at
+  every crossing of a cell edge.
+* **point** (Σ = 0): a lookup.
+
+No sampling anywhere.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.special import ndtr
+
+from coordinator.costmap import CostMap
+
+FloatArray = NDArray[np.float64]
+
+#: Half-width of the summation window in standard deviations (Φ(−8.5) ≈ 9.5e-18).
+WINDOW_SIGMAS = 8.5
+#: Documented accuracy of the full-covariance method, relative to ``max|M'|``.
+FULL_COV_RTOL = 1e-11
+#: ``|Σxy| ≤ DIAGONAL_RHO·√(Σxx Σyy)`` counts as diagonal (the effect is below 1e-14).
+DIAGONAL_RHO = 1e-14
+#: ``det Σ ≤ RANK_ONE_DET·Σxx Σyy`` counts as rank one (conditional std below 1e-9 σ).
+RANK_ONE_DET = 1e-18
+#: Largest gathered window (elements) per batch, to bound memory.
+_CHUNK_ELEMENTS = 1 << 22
+#: Windows larger than this (cells) use the dense product instead of a gather.
+_GATHER_MAX = 1024
+_GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(12)
+
+
+def expected_costs(cmap: CostMap, means: ArrayLike, covs: ArrayLike) -> FloatArray:
+    """``E M(N(μ_g, Σ_g))`` for means (G, 2) and covariances (G, 2, 2) → (G,)."""
+    mu = np.asarray(means, dtype=np.float64).reshape(-1, 2)
+    cov = np.asarray(covs, dtype=np.float64).reshape(-1, 2, 2)
+    if len(mu) != len(cov):
+        raise ValueError(f"{len(mu)} means but {len(cov)} covariances")
+    out = np.empty(len(mu))
+    a, b, c = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]
+    diag = np.abs(b) <= DIAGONAL_RHO * np.sqrt(a * c)
+    if diag.any():
+        out[diag] = _separable(cmap, mu[diag], np.sqrt(a[diag]), np.sqrt(c[diag]))
+    for g in np.flatnonzero(~diag):
+        det = a[g] * c[g] - b[g] ** 2
+        if det <= RANK_ONE_DET * a[g] * c[g]:
+            out[g] = _line(cmap, mu[g], cov[g])
+        else:
+            out[g] = _conditional(cmap, mu[g], a[g], b[g], c[g])
+    return out
+
+
+def expected_cost(cmap: CostMap, mean: ArrayLike, cov: ArrayLike) -> float:
+    """``E M(N(μ, Σ))`` for one Gaussian."""
+    return float(expected_costs(cmap, np.asarray(mean)[None], np.asarray(cov)[None])[0])
+
+
+def _edge_cdf(edges: FloatArray, mu: FloatArray, sigma: FloatArray) -> FloatArray:
+    """``P(X < edge)`` for X ~ N(mu, sigma²) row-wise; sigma = 0 is a point mass."""
+    mu, sigma = mu[:, None], sigma[:, None]
+    safe = np.where(sigma > 0, sigma, 1.0)
+    return np.where(sigma > 0, ndtr((edges - mu) / safe), (mu < edges).astype(np.float64))
+
+
+def _separable(cmap: CostMap, mu: FloatArray, sx: FloatArray, sy: FloatArray) -> FloatArray:
+    """Diagonal Gaussians: windowed sums of per-axis cell masses against ``M'``."""
+    r = cmap.resolution
+    ny, nx = cmap.shape
+    hx = np.ceil(WINDOW_SIGMAS * sx / r).astype(np.int64) + 1
+    hy = np.ceil(WINDOW_SIGMAS * sy / r).astype(np.int64) + 1
+    # Small windows are gathered (bucketed by power-of-two size so each batch has one
+    # shape); wide ones go through one dense matrix product over the whole grid.
+    wx = _pow2(2 * hx + 1)
+    wy = _pow2(2 * hy + 1)
+    dense = (wx * wy > _GATHER_MAX) | (wx >= nx) | (wy >= ny)
+    result = np.empty(len(mu))
+    if dense.any():
+        result[dense] = _separable_dense(cmap, mu[dense], sx[dense], sy[dense])
+    for key in set(zip(wx[~dense].tolist(), wy[~dense].tolist(), strict=True)):
+        idx = np.flatnonzero((wx == key[0]) & (wy == key[1]) & ~dense)
+        step = max(1, _CHUNK_ELEMENTS // (key[0] * key[1]))
+        for s in range(0, len(idx), step):
+            sel = idx[s : s + step]
+            result[sel] = _separable_window(cmap, mu[sel], sx[sel], sy[sel], *key)
+    return result
+
+
+def _separable_dense(cmap: CostMap, mu: FloatArray, sx: FloatArray, sy: FloatArray) -> FloatArray:
+    ax = np.diff(_edge_cdf(cmap.x_edges(), mu[:, 0], sx), axis=1)
+    ay = np.diff(_edge_cdf(cmap.y_edges(), mu[:, 1], sy), axis=1)
+    mprime = cmap.values - cmap.outside_cost
+    return cmap.outside_cost + np.einsum("gx,gx->g", ay @ mprime, ax)
+
+
+def _pow2(n: NDArray[np.int64]) -> NDArray[np.int64]:
+    return (1 << np.ceil(np.log2(np.maximum(n, 1))).astype(np.int64)).astype(np.int64)
+
+
+def _padded(cmap: CostMap, pad: int) -> FloatArray:
+    """``M' = M − outside`` with a zero border of ``pad`` cells: off-grid cells cost nothing."""
+    cache = cmap.__dict__.setdefault("_padded_cache", {})
+    if pad not in cache:
+        cache[pad] = np.pad(cmap.values - cmap.outside_cost, pad)
+    return cache[pad]  # type: ignore[no-any-return]
+
+
+def _separable_window(
+    cmap: CostMap, mu: FloatArray, sx: FloatArray, sy: FloatArray, wx: int, wy: int
+) -> FloatArray:
+    r = cmap.resolution
+    ny, nx = cmap.shape
+    ox, oy = cmap.origin
+    cx = np.floor((mu[:, 0] - ox) / r).astype(np.int64)
+    cy = np.floor((mu[:, 1] - oy) / r).astype(np.int64)
+    # Window start (in cells), clipped so the window overlaps the zero-padded grid.
+    ix0 = np.clip(cx - wx // 2, -wx, nx)
+    iy0 = np.clip(cy - wy // 2, -wy, ny)
+    xe = ox + r * (ix0[:, None] + np.arange(wx + 1))
+    ye = oy + r * (iy0[:, None] + np.arange(wy + 1))
+    ax = np.diff(_edge_cdf(xe, mu[:, 0], sx), axis=1)
+    ay = np.diff(_edge_cdf(ye, mu[:, 1], sy), axis=1)
+    pad = max(wx, wy)
+    mp = _padded(cmap, pad)
+    rows = (iy0 + pad)[:, None, None] + np.arange(wy)[None, :, None]
+    cols = (ix0 + pad)[:, None, None] + np.arange(wx)[None, None, :]
+    window = mp[rows, cols]
+    return cmap.outside_cost + np.einsum("gyx,gy,gx->g", window, ay, ax, optimize=True)
+
+
+def _line(cmap: CostMap, mu: FloatArray, cov: FloatArray) -> float:
+    """Rank-one Σ = λ v vᵀ: X = μ + t v with t ~ N(0, λ); split t at every cell edge."""
+    w, v = np.linalg.eigh(cov)
+    lam, d = float(w[1]), v[:, 1]
+    sigma = np.sqrt(lam)
+    lo, hi = -WINDOW_SIGMAS * sigma, WINDOW_SIGMAS * sigma
+    cuts = [np.array([lo, hi])]
+    for axis, edges in ((0, cmap.x_edges()), (1, cmap.y_edges())):
+        if abs(d[axis]) > 0:
+            t = (edges - mu[axis]) / d[axis]
+            cuts.append(t[(t > lo) & (t < hi)])
+    t = np.unique(np.concatenate(cuts))
+    mid = 0.5 * (t[:-1] + t[1:])
+    values = cmap.lookup(mu[None, :] + mid[:, None] * d[None, :]) - cmap.outside_cost
+    mass = np.diff(ndtr(t / sigma))
+    return float(cmap.outside_cost + values @ mass)
+
+
+def _conditional(cmap: CostMap, mu: FloatArray, a: float, b: float, c: float) -> float:
+    """Full-rank correlated Σ = [[a, b], [b, c]] by Gauss–Legendre over x of the exact
+    conditional y masses (module docstring)."""
+    sx = np.sqrt(a)
+    slope = b / a
+    s = np.sqrt(c - b * b / a)
+    xe, ye = cmap.x_edges(), cmap.y_edges()
+    lo, hi = mu[0] - WINDOW_SIGMAS * sx, mu[0] + WINDOW_SIGMAS * sx
+    # Length scales of the integrand in x: the x density and each conditional transition.
+    transition = s / abs(slope)
+    h = 0.5 * min(sx, transition)
+    cuts = [xe[(xe > lo) & (xe < hi)], np.linspace(lo, hi, int(np.ceil((hi - lo) / h)) + 1)]
+    if transition < 0.5 * sx:
+        # Where m(x) crosses a row edge the integrand turns fast: grade the mesh there.
+        cross = mu[0] + (ye - mu[1]) / slope
+        cross = cross[(cross > lo) & (cross < hi)]
+        offsets = transition * np.array([0.0, 0.5, 1, 2, 4, 8, 16])
+        cuts.append((cross[:, None] + np.concatenate([-offsets, offsets])[None, :]).ravel())
+    t = np.unique(np.clip(np.concatenate(cuts), lo, hi))
+    left, width = t[:-1], np.diff(t)
+    nodes = (left[:, None] + 0.5 * width[:, None] * (_GL_NODES + 1)).ravel()
+    weights = (0.5 * width[:, None] * _GL_WEIGHTS).ravel()
+    ix = np.floor((nodes - cmap.origin[0]) / cmap.resolution).astype(np.int64)
+    keep = (ix >= 0) & (ix < cmap.shape[1])
+    nodes, weights, ix = nodes[keep], weights[keep], ix[keep]
+    if len(nodes) == 0:
+        return cmap.outside_cost
+    density = np.exp(-0.5 * ((nodes - mu[0]) / sx) ** 2) / (sx * np.sqrt(2 * np.pi))
+    cond_mean = mu[1] + slope * (nodes - mu[0])
+    # Rows within reach of any conditional mean in the window.
+    ylo = cond_mean.min() - WINDOW_SIGMAS * s
+    yhi = cond_mean.max() + WINDOW_SIGMAS * s
+    iy_lo = max(0, int(np.floor((ylo - cmap.origin[1]) / cmap.resolution)))
+    iy_hi = min(cmap.shape[0], int(np.floor((yhi - cmap.origin[1]) / cmap.resolution)) + 1)
+    if iy_hi <= iy_lo:
+        return cmap.outside_cost
+    rows = ye[iy_lo : iy_hi + 1]
+    cdf = ndtr((rows[None, :] - cond_mean[:, None]) / s)
+    masses = np.diff(cdf, axis=1)
+    mprime = cmap.values[iy_lo:iy_hi, :] - cmap.outside_cost
+    column_values = np.einsum("ny,yn->n", masses, mprime[:, ix])
+    return float(cmap.outside_cost + np.sum(weights * density * column_values))
