@@ -8,7 +8,7 @@ comparison sharper.  Vectorised over runs; seeded.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,6 +23,8 @@ FloatArray = NDArray[np.float64]
 
 #: Confidence level of the reported interval.
 CONFIDENCE = 0.99
+#: Runs simulated at once (bounds memory; part of what makes a seed reproducible).
+CHUNK_RUNS = 20_000
 
 
 @dataclass(frozen=True)
@@ -36,8 +38,6 @@ class AecdResult:
     runs: int
     #: Mean unassisted cost of the rest of the plan over the runs.
     expected_cost: float
-    #: Per-run differences (runs, L), kept for pooled statistics.
-    samples: FloatArray
 
 
 def simulate_unassisted(
@@ -63,68 +63,121 @@ def run_aecd(
     runs: int = 1000,
     seed: int = 0,
     belief: Belief | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> AecdResult:
+    """AECD per candidate over ``runs`` paired runs, drawn in fixed-size chunks so that any
+    number of runs fits in memory and the result depends only on (seed, runs)."""
     belief = belief or Belief()
     check_step(plan, belief.step, "current step", lo=0, hi=plan.m)
+    if kind not in ("relocation", "localization"):
+        raise ValueError(f"unknown assistance kind {kind!r} (use relocation or localization)")
     if isinstance(runs, bool) or int(runs) != runs or runs < 2:
         raise ValueError(f"runs must be an integer ≥ 2, got {runs!r}")
     runs = int(runs)
     steps = resolve_candidates(plan, candidates, belief.step)
     rng = np.random.default_rng(seed)
+    total = np.zeros(len(steps))
+    total_sq = np.zeros(len(steps))
+    unassisted = 0.0
+    done = 0
+    while done < runs:
+        n = min(CHUNK_RUNS, runs - done)
+        diffs, cost = _chunk(cmap, plan, noise, kind, steps, belief, rng, n)
+        total += diffs.sum(axis=0)
+        total_sq += np.square(diffs).sum(axis=0)
+        unassisted += float(cost.sum())
+        done += n
+        if progress is not None:
+            progress(done, runs)
+    mean = total / runs
+    var = np.clip(total_sq - runs * mean**2, 0.0, None) / (runs - 1)
+    stderr = np.sqrt(var / runs)
+    half = student_t.ppf(0.5 + CONFIDENCE / 2, runs - 1) * stderr
+    ci = np.stack([mean - half, mean + half], axis=1)
+    return AecdResult(kind, steps, plan.tau(steps), mean, stderr, ci, runs, unassisted / runs)
+
+
+def _chunk(
+    cmap: CostMap,
+    plan: Plan,
+    noise: MotionNoise,
+    kind: Kind,
+    steps: Sequence[int],
+    belief: Belief,
+    rng: np.random.Generator,
+    runs: int,
+) -> tuple[FloatArray, FloatArray]:
+    """``J − J_A`` (runs, L) for one chunk of paired runs, and each run's unassisted cost."""
     m, c = plan.m, belief.step
     z = rng.standard_normal((runs, m, 2))
     z0 = rng.standard_normal((runs, 2))
     x = simulate_unassisted(plan, noise, z, belief, z0)
     cost = cmap.lookup(x)  # (runs, m+1)
-    unassisted_total = cost[:, c + 1 :].sum(axis=1)
-    eps = x[:, 1:] - x[:, :-1] - plan.displacements()[None]  # ε_k, k = 1…m
     diffs = np.empty((runs, len(steps)))
     if kind == "relocation":
         for i, l in enumerate(steps):
-            # Placed on p_l before step l is counted, then the same noise onwards (§5).
-            drift = np.concatenate([np.zeros((runs, 1, 2)), np.cumsum(eps[:, l:], axis=1)], 1)
-            assisted = cmap.lookup(plan.points[None, l:] + drift)
+            # Placed on p_l before step l is counted, then the same noise onwards (§5): the
+            # assisted run is the unassisted one shifted by its error at l.
+            assisted = cmap.lookup(x[:, l:] - (x[:, l] - plan.points[l])[:, None])
             diffs[:, i] = cost[:, l:].sum(axis=1) - assisted.sum(axis=1)
-    elif kind == "localization":
+    else:
         longest = int(np.ceil(np.linalg.norm(x - plan.points[None], axis=2).max())) + 1
         zc = rng.standard_normal((runs, longest, 2))
         for i, l in enumerate(steps):
             diffs[:, i] = cost[:, l + 1 :].sum(axis=1) - _localized_cost(
-                cmap, plan, noise, x[:, l], eps[:, l:], zc, l
+                cmap, noise, plan.points[l], x[:, l:], zc
             )
-    else:
-        raise ValueError(f"unknown assistance kind {kind!r} (use relocation or localization)")
-    mean = diffs.mean(axis=0)
-    stderr = diffs.std(axis=0, ddof=1) / np.sqrt(runs)
-    half = student_t.ppf(0.5 + CONFIDENCE / 2, runs - 1) * stderr
-    ci = np.stack([mean - half, mean + half], axis=1)
-    return AecdResult(
-        kind, steps, plan.tau(steps), mean, stderr, ci, runs, float(unassisted_total.mean()), diffs
-    )
+    return diffs, cost[:, c + 1 :].sum(axis=1)
+
+
+@dataclass(frozen=True)
+class Agreement:
+    """VOA against AECD with Bonferroni-corrected intervals across the candidates."""
+
+    inside: NDArray[np.bool_]
+    z: FloatArray  # (VOA − AECD) / stderr
+    half_width: FloatArray  # corrected interval half-width per candidate
+    voa_range: float
+
+    @property
+    def all_inside(self) -> bool:
+        return bool(self.inside.all())
+
+    @property
+    def width_share(self) -> float:
+        """Largest corrected interval width as a share of the VOA range."""
+        return float(2 * self.half_width.max() / self.voa_range) if self.voa_range > 0 else np.inf
+
+
+def agreement(voa: FloatArray, result: AecdResult, family_alpha: float = 0.01) -> Agreement:
+    """Is every candidate's VOA inside its AECD interval at family-wise level
+    ``family_alpha`` (Bonferroni: each interval at ``1 − family_alpha / L``)?"""
+    voa = np.asarray(voa, dtype=np.float64)
+    quantile = student_t.ppf(1 - family_alpha / (2 * len(voa)), result.runs - 1)
+    half = quantile * result.stderr
+    z = (voa - result.aecd) / np.where(result.stderr > 0, result.stderr, np.inf)
+    inside = np.abs(voa - result.aecd) <= half
+    return Agreement(inside, z, half, float(voa.max() - voa.min()))
 
 
 def _localized_cost(
-    cmap: CostMap,
-    plan: Plan,
-    noise: MotionNoise,
-    x_l: FloatArray,
-    eps_after: FloatArray,
-    zc: FloatArray,
-    l: int,
+    cmap: CostMap, noise: MotionNoise, p_l: FloatArray, x_after: FloatArray, zc: FloatArray
 ) -> FloatArray:
-    """Cost after localization at l (§6): the corrective path towards p_l from the true
-    ``x_l``, then the rest of the plan from where the agent really is.  ``eps_after`` holds
-    ε_{l+1…m} (the same noise as the unassisted run); ``zc`` the corrective draws."""
-    runs = len(x_l)
-    to_plan = plan.points[l][None] - x_l
+    """Cost after localization at l (§6): the corrective path towards ``p_l`` from the true
+    ``x_l``, then the rest of the plan from where the agent really is, with the same noise
+    as the unassisted run.  ``x_after`` holds the unassisted ``x_l … x_m`` (runs, m−l+1, 2);
+    ``zc`` the standard-normal corrective draws."""
+    runs = len(x_after)
+    x_l = x_after[:, 0]
+    to_plan = p_l[None] - x_l
     d = np.linalg.norm(to_plan, axis=1)
     m_corr = np.rint(d).astype(np.int64)
     u = np.divide(to_plan, d[:, None], out=np.zeros_like(to_plan), where=d[:, None] > 0)
-    u_safe = np.where(d[:, None] > 0, u, [1.0, 0.0])
     k_max = int(m_corr.max(initial=0))
     total = np.zeros(runs)
-    end = x_l.copy()
+    end = x_l
     if k_max > 0:
+        u_safe = np.where(d[:, None] > 0, u, [1.0, 0.0])
         corr_eps = np.einsum("nij,nkj->nki", noise.factor(u_safe), zc[:, :k_max])
         j = np.arange(1, k_max + 1)
         y = x_l[:, None] + j[None, :, None] * u[:, None] + np.cumsum(corr_eps, axis=1)
@@ -132,7 +185,6 @@ def _localized_cost(
         total += np.where(active, cmap.lookup(y), 0.0).sum(axis=1)
         last = np.clip(m_corr - 1, 0, None)
         end = np.where((m_corr > 0)[:, None], y[np.arange(runs), last], x_l)
-    resumed = end[:, None] + (plan.points[None, l + 1 :] - plan.points[l]) + np.cumsum(
-        eps_after, axis=1
-    )
+    # Resuming from `end` with the unassisted run's own noise: its path shifted by end − x_l.
+    resumed = x_after[:, 1:] + (end - x_l)[:, None]
     return total + cmap.lookup(resumed).sum(axis=1)

@@ -57,6 +57,10 @@ class CostMap:
         if not np.isfinite(outside):
             raise MapError(f"outside cost must be finite, got {self.outside_cost!r}")
         values.setflags(write=False)
+        # One ring of outside cells lets lookup clip indices instead of masking.
+        bordered = np.pad(values, 1, constant_values=outside)
+        bordered.setflags(write=False)
+        object.__setattr__(self, "_bordered", bordered)
         object.__setattr__(self, "values", values)
         object.__setattr__(self, "resolution", resolution)
         object.__setattr__(self, "origin", (ox, oy))
@@ -89,9 +93,10 @@ class CostMap:
 
     def lookup(self, points: ArrayLike) -> FloatArray:
         """``M(x)`` for points (..., 2): the value of the containing cell, or the outside cost."""
-        ix, iy = self.cell_index(points)
+        p = np.asarray(points, dtype=np.float64)
         ny, nx = self.shape
-        inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
-        out = np.full(ix.shape, self.outside_cost, dtype=np.float64)
-        out[inside] = self.values[iy[inside], ix[inside]]
-        return out
+        fx = np.floor((p[..., 0] - self.origin[0]) / self.resolution)
+        fy = np.floor((p[..., 1] - self.origin[1]) / self.resolution)
+        ix = np.clip(fx, -1, nx).astype(np.intp) + 1
+        iy = np.clip(fy, -1, ny).astype(np.intp) + 1
+        return self._bordered[iy, ix]  # type: ignore[attr-defined, no-any-return]

@@ -39,8 +39,9 @@ WINDOW_SIGMAS = 8.5
 FULL_COV_RTOL = 1e-11
 #: ``|Σxy| ≤ DIAGONAL_RHO·√(Σxx Σyy)`` counts as diagonal (the effect is below 1e-14).
 DIAGONAL_RHO = 1e-14
-#: ``det Σ ≤ RANK_ONE_DET·Σxx Σyy`` counts as rank one (conditional std below 1e-9 σ).
-RANK_ONE_DET = 1e-18
+#: ``det Σ ≤ RANK_ONE_DET·Σxx Σyy`` counts as rank one (conditional s.d. below 1e-6 σ):
+#: well above the rounding of ``det`` for an exactly rank-one matrix (~1e-16·Σxx Σyy).
+RANK_ONE_DET = 1e-12
 #: Largest gathered window (elements) per batch, to bound memory.
 _CHUNK_ELEMENTS = 1 << 22
 #: Windows larger than this (cells) use the dense product instead of a gather.
@@ -173,7 +174,8 @@ def _conditional(cmap: CostMap, mu: FloatArray, a: float, b: float, c: float) ->
     lo, hi = mu[0] - WINDOW_SIGMAS * sx, mu[0] + WINDOW_SIGMAS * sx
     # Length scales of the integrand in x: the x density and each conditional transition.
     transition = s / abs(slope)
-    h = 0.5 * min(sx, transition)
+    # A uniform mesh resolves the density; sharp transitions get graded points below.
+    h = 0.5 * sx if transition < 0.5 * sx else 0.5 * min(sx, transition)
     cuts = [xe[(xe > lo) & (xe < hi)], np.linspace(lo, hi, int(np.ceil((hi - lo) / h)) + 1)]
     if transition < 0.5 * sx:
         # Where m(x) crosses a row edge the integrand turns fast: grade the mesh there.

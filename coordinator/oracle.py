@@ -29,7 +29,9 @@ def _axis_mass(lo: float, hi: float, mu: float, var: float) -> float:
     return _phi((hi - mu) / s) - _phi((lo - mu) / s)
 
 
-def _rect_mass(x0: float, x1: float, y0: float, y1: float, mu: np.ndarray, cov: np.ndarray) -> float:
+def _rect_mass(
+    x0: float, x1: float, y0: float, y1: float, mu: np.ndarray, cov: np.ndarray
+) -> float:
     if cov[0, 1] == 0.0:
         return _axis_mass(x0, x1, mu[0], cov[0, 0]) * _axis_mass(y0, y1, mu[1], cov[1, 1])
     # Genz's bivariate normal algorithm (double precision in two dimensions).
