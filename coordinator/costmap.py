@@ -99,4 +99,4 @@ class CostMap:
         fy = np.floor((p[..., 1] - self.origin[1]) / self.resolution)
         ix = np.clip(fx, -1, nx).astype(np.intp) + 1
         iy = np.clip(fy, -1, ny).astype(np.intp) + 1
-        return self._bordered[iy, ix]  # type: ignore[attr-defined, no-any-return]
+        return self._bordered[iy, ix]  # type: ignore[attr-defined]

@@ -197,3 +197,41 @@ def oracle_localization_paper(
         cov = mean_cov + _since(plan, noise, l, l + j)
         resumed += oracle_expected_cost(cmap, plan.points[l + j], cov)
     return _remaining(cmap, plan, sig, l) - corrective - resumed
+
+
+def oracle_paired_run(
+    cmap: CostMap, plan: Plan, noise: MotionNoise, kind: str, l: int, rng: np.random.Generator
+) -> float:
+    """One paired run of the §8 simulator, step by step: ``J − J_A`` for assistance at l
+    (starting on p_0 with no uncertainty)."""
+    x = plan.points[0].copy()
+    unassisted = 0.0
+    before = 0.0
+    noise_after = []
+    for k in range(1, plan.m + 1):
+        d = plan.points[k] - plan.points[k - 1]
+        eps = noise.factor((d / np.linalg.norm(d))[None])[0] @ rng.standard_normal(2)
+        x = x + d + eps
+        unassisted += float(cmap.lookup(x))
+        if k <= l:
+            x_l = x.copy()
+            if k < l or kind == "localization":
+                before += float(cmap.lookup(x))
+        else:
+            noise_after.append((d, eps))
+    if kind == "relocation":
+        y = plan.points[l].copy()
+        assisted = before + float(cmap.lookup(y))
+    else:
+        y = x_l
+        p_l = plan.points[l]
+        dist = float(np.linalg.norm(p_l - y))
+        u = (p_l - y) / dist if dist > 0 else np.array([1.0, 0.0])
+        assisted = before
+        for _ in range(round(dist)):
+            y = y + u + noise.factor(u[None])[0] @ rng.standard_normal(2)
+            assisted += float(cmap.lookup(y))
+    for d, eps in noise_after:
+        y = y + d + eps
+        assisted += float(cmap.lookup(y))
+    return unassisted - assisted

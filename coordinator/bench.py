@@ -1,0 +1,143 @@
+"""``voa bench``: the engine's speed on the paper setting, beside the direct-summation oracle
+measured in the same run.
+
+Setting: 100×100 paper random map (seed 0), straight paper path (10, 10) → (70, 70),
+ΔΣ = 0.2, the 15 paper candidates.  Fast figures are medians of repeated runs.  The oracle
+is far too slow to run whole (hours for localization), so its figure is its measured time
+per Gaussian (it sums every cell) times the number of Gaussians the direct formula needs
+for the job; the AECD oracle is a step-by-step simulator timed on a sample of runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--repeats", type=int, default=7, help="timed repeats per figure (median)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def _median_ms(fn: Callable[[], object], repeats: int) -> float:
+    fn()  # warm caches (padded maps, scipy imports)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return 1000 * statistics.median(times)
+
+
+def run(args: argparse.Namespace) -> int:
+    from coordinator import oracle
+    from coordinator.aecd import run_aecd
+    from coordinator.costmap import CostMap
+    from coordinator.engine import OUTER_SIGMAS, compute_voa
+    from coordinator.mapgen import paper_random_map
+    from robots.motion import MotionNoise, Plan, belief_covariances, paper_candidates
+
+    if args.repeats < 1:
+        print("voa: error: --repeats must be at least 1", file=sys.stderr)
+        return 2
+    cmap = CostMap(paper_random_map(0))
+    plan = Plan.from_waypoints([[10.0, 10.0], [70.0, 70.0]])
+    noise = MotionNoise.isotropic(0.2)
+    steps = paper_candidates(plan.m)
+    m = plan.m
+    sigma = belief_covariances(plan, noise)
+
+    def log(msg: str) -> None:
+        print(f"bench: {msg}", file=sys.stderr, flush=True)
+
+    fast: dict[str, float] = {}
+    jobs: dict[str, Callable[[], object]] = {
+        "relocation": lambda: compute_voa(cmap, plan, noise, "relocation", steps),
+        "localization_exact": lambda: compute_voa(
+            cmap, plan, noise, "localization", steps, method="exact"
+        ),
+        "localization_paper": lambda: compute_voa(
+            cmap, plan, noise, "localization", steps, method="paper"
+        ),
+        "aecd_1000_runs": lambda: run_aecd(
+            cmap, plan, noise, "relocation", [steps[7]], runs=1000, seed=1
+        ),
+    }
+    for name, job in jobs.items():
+        log(f"timing {name} ({args.repeats} repeats)")
+        fast[name] = _median_ms(job, args.repeats)
+
+    log("timing the oracle per Gaussian")
+    probe = [(plan.points[k], sigma[k]) for k in (10, 40, 80)]
+
+    def oracle_call(mu: np.ndarray, cov: np.ndarray) -> Callable[[], float]:
+        return lambda: oracle.oracle_expected_cost(cmap, mu, cov)
+
+    per_gaussian_ms = statistics.median(_median_ms(oracle_call(mu, c), 2) for mu, c in probe)
+    counts = {
+        "relocation": sum(2 * (m - l + 1) for l in steps),
+        "localization_paper": sum(_paper_count(plan, sigma[l], l, OUTER_SIGMAS) for l in steps),
+        "localization_exact": sum(_exact_count(plan, sigma[l], l, OUTER_SIGMAS) for l in steps),
+    }
+    oracle_ms = {name: n * per_gaussian_ms for name, n in counts.items()}
+    log("timing the step-by-step AECD simulator")
+    rng = np.random.default_rng(1)
+    sample = 50
+    t = time.perf_counter()
+    for _ in range(sample):
+        oracle.oracle_paired_run(cmap, plan, noise, "relocation", steps[7], rng)
+    oracle_ms["aecd_1000_runs"] = 1000 * (time.perf_counter() - t) * 1000 / sample
+
+    doc: dict[str, Any] = {
+        "setting": f"paper map seed 0, path (10,10)->(70,70), m={m}, dsigma=0.2, 15 candidates",
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, "
+        f"Python {platform.python_version()}",
+        "oracle_per_gaussian_ms": per_gaussian_ms,
+        "oracle_gaussians": counts,
+    }
+    for name in jobs:
+        doc[f"{name}_ms"] = fast[name]
+        doc[f"{name}_oracle_ms"] = oracle_ms[name]
+        doc[f"{name}_speedup"] = oracle_ms[name] / fast[name]
+    if args.json:
+        print(json.dumps(doc))
+    else:
+        print(f"{doc['setting']}\n{doc['machine']}")
+        print(f"{'figure':<22}{'engine ms':>12}{'oracle ms':>16}{'speed-up':>12}")
+        for name in jobs:
+            print(
+                f"{name:<22}{fast[name]:>12.2f}{oracle_ms[name]:>16.0f}"
+                f"{oracle_ms[name] / fast[name]:>11.0f}×"
+            )
+        print("(oracle: per-Gaussian time × Gaussians of the direct formula; AECD: sampled runs)")
+    return 0
+
+
+def _paper_count(plan: Any, cov_l: np.ndarray, l: int, outer: float) -> int:
+    """Gaussians in ``oracle_localization_paper``: m' per lattice cell, the resumed and the
+    remaining plan."""
+    p = plan.points[l]
+    sd = np.sqrt(np.diag(cov_l))
+    ix = np.arange(np.floor(p[0] - outer * sd[0]), np.floor(p[0] + outer * sd[0]) + 1)
+    iy = np.arange(np.floor(p[1] - outer * sd[1]), np.floor(p[1] + outer * sd[1]) + 1)
+    gx, gy = np.meshgrid(ix + 0.5, iy + 0.5)
+    m_corr = np.rint(np.hypot(gx - p[0], gy - p[1]))
+    return int(m_corr.sum()) + 2 * (plan.m - l)
+
+
+def _exact_count(plan: Any, cov_l: np.ndarray, l: int, outer: float) -> int:
+    """Gaussians in ``oracle_localization_exact`` at its default rule (10 radial nodes per
+    annulus, 128 angles): m'(r) + m − l per node, plus the remaining plan."""
+    r_max = outer * np.sqrt(np.linalg.eigvalsh(cov_l)[1])
+    annuli = int(np.floor(r_max + 0.5)) + 1
+    per_node = sum(n + (plan.m - l) for n in range(annuli))
+    return 10 * 128 * per_node + (plan.m - l)

@@ -1,0 +1,203 @@
+"""``voa compute`` and ``voa aecd``: VOA and its Monte Carlo check for one path on one map.
+
+Both read the same inputs; bad arguments exit with status 2 and a one-line reason.
+``--map paper:SEED`` generates the paper's random map for that seed instead of reading a file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+import numpy as np
+
+from coordinator.costmap import CostMap, MapError
+from robots.motion import ModelError, MotionNoise, Plan
+
+
+class UsageError(ValueError):
+    """An argument that parses but makes no sense; reported in one line."""
+
+
+def _floats(text: str, count: int | None, what: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise UsageError(f"{what} must be comma-separated numbers, got {text!r}") from None
+    if count is not None and len(values) != count:
+        raise UsageError(f"{what} needs {count} numbers, got {len(values)} in {text!r}")
+    if not all(np.isfinite(values)):
+        raise UsageError(f"{what} must be finite, got {text!r}")
+    return values
+
+
+def parse_path(text: str) -> np.ndarray:
+    """``"X0,Y0;X1,Y1;..."`` → waypoints (T+1, 2)."""
+    points = [p for p in text.replace(" ", "").split(";") if p]
+    return np.array([_floats(p, 2, f"waypoint {p!r}") for p in points], dtype=np.float64)
+
+
+def parse_candidates(text: str) -> str | list[int]:
+    if text in ("paper", "all"):
+        return text
+    try:
+        return [int(v) for v in text.split(",")]
+    except ValueError:
+        raise UsageError(
+            f"--candidates must be paper, all or comma-separated steps, got {text!r}"
+        ) from None
+
+
+def add_model_arguments(p: argparse.ArgumentParser) -> None:
+    """The inputs shared by ``compute`` and ``aecd`` (and ``reproduce``-style tools)."""
+    p.add_argument("--map", required=True, help="cost map: .npy, .csv, ROS .yaml, or paper:SEED")
+    p.add_argument("--resolution", type=float, help="metres per cell (default: the file's, or 1)")
+    p.add_argument("--origin", type=float, nargs=2, metavar=("OX", "OY"), help="lower-left corner")
+    p.add_argument("--outside-cost", type=float, default=0.0, help="cost off the grid (default 0)")
+    p.add_argument("--path", required=True, help='waypoints "X0,Y0;X1,Y1;..." in metres')
+    p.add_argument("--step-length", type=float, default=1.0, help="metres per step (default 1)")
+    noise = p.add_mutually_exclusive_group(required=True)
+    noise.add_argument("--delta-sigma", type=float, help="isotropic per-step variance ΔΣ (m²)")
+    noise.add_argument("--q", help="world-frame per-step covariance QXX,QXY,QYY (m²)")
+    noise.add_argument("--q-path", help="path-frame per-step variances ALONG,CROSS (m²)")
+    p.add_argument("--kind", required=True, choices=["relocation", "localization"])
+    p.add_argument("--method", default="exact", choices=["exact", "paper"], help="localization")
+    p.add_argument("--candidates", default="paper", help="paper (default), all, or L1,L2,...")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def add_compute_arguments(p: argparse.ArgumentParser) -> None:
+    add_model_arguments(p)
+
+
+def add_aecd_arguments(p: argparse.ArgumentParser) -> None:
+    add_model_arguments(p)
+    p.add_argument("--runs", type=int, required=True, help="paired runs per candidate")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+
+
+def load_inputs(args: argparse.Namespace) -> tuple[CostMap, Plan, MotionNoise, str | list[int]]:
+    from coordinator.mapfiles import load_map
+    from coordinator.mapgen import paper_random_map
+
+    origin = tuple(args.origin) if args.origin else None
+    if args.map.startswith("paper:"):
+        try:
+            seed = int(args.map.split(":", 1)[1])
+        except ValueError:
+            raise UsageError(f"--map paper:SEED needs an integer seed, got {args.map!r}") from None
+        cmap = CostMap(
+            paper_random_map(seed),
+            resolution=args.resolution or 1.0,
+            origin=(origin[0], origin[1]) if origin else (0.0, 0.0),
+            outside_cost=args.outside_cost,
+        )
+    else:
+        cmap = load_map(
+            args.map, resolution=args.resolution, origin=origin, outside_cost=args.outside_cost
+        )
+    plan = Plan.from_waypoints(parse_path(args.path), args.step_length)
+    if args.delta_sigma is not None:
+        noise = MotionNoise.isotropic(args.delta_sigma)
+    elif args.q is not None:
+        noise = MotionNoise.world(*_floats(args.q, 3, "--q"))
+    else:
+        noise = MotionNoise.path_frame(*_floats(args.q_path, 2, "--q-path"))
+    return cmap, plan, noise, parse_candidates(args.candidates)
+
+
+def _fail(message: str) -> int:
+    print(f"voa: error: {message}", file=sys.stderr)
+    return 2
+
+
+def run_compute(args: argparse.Namespace) -> int:
+    from coordinator.engine import compute_voa
+
+    try:
+        cmap, plan, noise, candidates = load_inputs(args)
+        result = compute_voa(cmap, plan, noise, args.kind, candidates, method=args.method)
+    except (MapError, ModelError, UsageError, ValueError, OSError) as exc:
+        return _fail(str(exc))
+    rows = [
+        {"step": int(s), "tau": float(t), "voa": float(v)}
+        for s, t, v in zip(result.steps, result.tau, result.voa, strict=True)
+    ]
+    doc = _header(plan, args, result.expected_cost) | {"candidates": rows}
+    _emit(doc, args.json, ["step", "tau", "voa"])
+    return 0
+
+
+def run_aecd(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from coordinator.aecd import run_aecd as aecd
+
+    try:
+        cmap, plan, noise, candidates = load_inputs(args)
+        with tqdm(total=args.runs, unit="run", file=sys.stderr, disable=None, leave=False) as bar:
+            result = aecd(
+                cmap,
+                plan,
+                noise,
+                args.kind,
+                candidates,
+                runs=args.runs,
+                seed=args.seed,
+                progress=lambda done, _total: bar.update(done - bar.n),
+            )
+    except (MapError, ModelError, UsageError, ValueError, OSError) as exc:
+        return _fail(str(exc))
+    rows = [
+        {
+            "step": int(s),
+            "tau": float(t),
+            "aecd": float(a),
+            "stderr": float(e),
+            "ci99": [float(ci[0]), float(ci[1])],
+        }
+        for s, t, a, e, ci in zip(
+            result.steps, result.tau, result.aecd, result.stderr, result.ci99, strict=True
+        )
+    ]
+    doc = _header(plan, args, result.expected_cost) | {
+        "runs": result.runs,
+        "seed": args.seed,
+        "candidates": rows,
+    }
+    _emit(doc, args.json, ["step", "tau", "aecd", "stderr", "ci99"])
+    return 0
+
+
+def _header(plan: Plan, args: argparse.Namespace, expected_cost: float) -> dict[str, Any]:
+    return {
+        "m": plan.m,
+        "kind": args.kind,
+        "method": args.method,
+        "expected_cost": float(expected_cost),
+    }
+
+
+def _emit(doc: dict[str, Any], as_json: bool, columns: list[str]) -> None:
+    if as_json:
+        print(json.dumps(doc))
+        return
+    print(
+        f"kind={doc['kind']} method={doc['method']} m={doc['m']} "
+        f"expected unassisted cost={doc['expected_cost']:.6f}"
+        + (f" runs={doc['runs']} seed={doc['seed']}" if "runs" in doc else "")
+    )
+    print("  ".join(f"{c:>22}" if c == "ci99" else f"{c:>10}" for c in columns))
+    for row in doc["candidates"]:
+        cells = []
+        for c in columns:
+            v = row[c]
+            if c == "step":
+                cells.append(f"{v:>10d}")
+            elif c == "ci99":
+                cells.append(f"[{v[0]:>9.5f}, {v[1]:>9.5f}]")
+            else:
+                cells.append(f"{v:>10.5f}")
+        print("  ".join(cells))
