@@ -16,6 +16,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("compute", "coordinator.commands", "VOA for every candidate step of one path"),
     ("aecd", "coordinator.commands", "Monte Carlo AECD (the ground truth VOA must match)"),
     ("bench", "coordinator.bench", "benchmark the engine against the direct-summation oracle"),
+    ("reproduce", "coordinator.reproduce", "the paper's evaluation, reproduced in one command"),
     ("drone-sim", "drone.sim", "the SITL-style MAVLink drone vehicle"),
 ]
 
