@@ -112,6 +112,9 @@ class AssistMsg(_Msg):
     decision_id: Annotated[str, Field(min_length=1, max_length=64)]
     kind: Literal["relocation", "localization"]
     step: Annotated[int, Field(ge=1)]
+    #: The plan the step refers to; a robot refuses an assist for another plan. Optional so
+    #: that senders written before it still validate.
+    plan_id: Annotated[str, Field(min_length=1, max_length=64)] | None = None
 
 
 class TruthMsg(_Msg):
