@@ -22,9 +22,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from robots.bus import Bus, BusSettings, open_session
+from robots.bus import Bus, BusSettings, build_config, config_dict, open_session
 from robots.motion import Plan
 from robots.protocol import AssistMsg, BeliefMsg, PlanMsg, TruthMsg, decode, encode, encoding_of
+from robots.scenario import ScenarioError, build_robots, load_cost_map, load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -223,3 +224,87 @@ def test_router_restart_beliefs_resume(tmp_path: Path) -> None:
             with router(port, tmp_path, "router2"):
                 wait_for(lambda: w.latest("r1").seq > before + 2, 20, "beliefs after restart")
                 wait_for(lambda: w.alive == {"r1"}, 5, "the token back")
+
+
+def test_settings_come_from_env_and_options() -> None:
+    env = {"VOA_CONNECT": "tcp/10.0.0.1:7447, tcp/10.0.0.2:7447", "VOA_FLEET": "site/a"}
+    s = BusSettings.from_env("client", environ=env, lease_ms=2000)
+    assert s.connect == ("tcp/10.0.0.1:7447", "tcp/10.0.0.2:7447") and s.fleet == "site/a"
+    s = BusSettings.from_env("client", environ=env, connect=["tcp/127.0.0.1:1"], fleet=None)
+    assert s.connect == ("tcp/127.0.0.1:1",) and s.fleet == "site/a"
+    conf = config_dict(BusSettings.from_env("client", environ={}, lease_ms=2000))
+    assert conf["scouting/multicast/enabled"] is False
+    assert conf["scouting/gossip/enabled"] is False
+    assert conf["connect/endpoints"] == ["tcp/127.0.0.1:7447"]
+    assert conf["connect/timeout_ms"] == 10_000 and conf["transport/link/tx/lease"] == 2000
+    routed = config_dict(BusSettings.from_env("router", environ={"VOA_LISTEN": "tcp/[::]:9"}))
+    assert routed["listen/endpoints"] == ["tcp/[::]:9"]
+    assert "transport/link/tx/lease" not in routed  # Zenoh's default lease for the router
+    build_config(BusSettings())  # Zenoh accepts every key
+    with pytest.raises(ValueError, match="fleet"):
+        BusSettings.from_env(environ={"VOA_FLEET": "a/*"})
+
+
+SCENARIO = """
+map: tiny.csv
+robots:
+  - id: slow
+    waypoints: [[0.5, 0.5], [3.5, 0.5]]
+    step_length: 0.5
+    noise: {q: [[0.01, 0.0], [0.0, 0.002]], frame: path}
+    speed: 0.5
+    start_delay: 1.0
+"""
+
+
+def test_scenario_file_is_read_and_checked(tmp_path: Path) -> None:
+    (tmp_path / "tiny.csv").write_text("1,2,3,4\n5,6,7,8\n")
+    path = tmp_path / "fleet.yaml"
+    path.write_text(SCENARIO)
+    scenario, base = load_scenario(path)
+    [robot] = build_robots(scenario, load_cost_map(scenario.map or "", base), seed=0)
+    assert robot.plan.m == 6 and robot.noise.frame == "path" and robot.next_time == 1.0
+    assert robot.step_duration() == 1.0  # 0.5 m at 0.5 m/s
+    path.write_text(SCENARIO.replace("frame: path}", "frame: path, delta_sigma: 0.2}"))
+    with pytest.raises(ScenarioError, match="exactly one of"):
+        load_scenario(path)
+    path.write_text(SCENARIO.replace("id: slow", "id: 'bad id'"))
+    with pytest.raises(ScenarioError, match="id"):
+        load_scenario(path)
+
+
+def test_scenario_robot_refuses_bad_assists(shared_router: int, tmp_path: Path) -> None:
+    fleet = "voa/t-scenario"
+    path = tmp_path / "fleet.json"
+    path.write_text(
+        '{"robots": [{"id": "s1", "waypoints": [[10, 10], [40, 10]], "start_delay": 0.5}]}'
+    )
+    with watcher(shared_router, fleet) as w, robots(shared_router, fleet, tmp_path,
+                                                    "--scenario", str(path)):  # fmt: skip
+        wait_for(lambda: "s1" in w.plans and len(w.beliefs["s1"]) > 0, 15, "s1 publishing")
+        assert w.plans["s1"].waypoints == [(10.0, 10.0), (40.0, 10.0)]
+        key = w.bus.keys.assist("s1")
+        w.bus.session.put(key, b"{not json", encoding=encoding_of("voa.assist/1"))
+        stale = AssistMsg(
+            schema="voa.assist/1", robot_id="s1", decision_id="d9", kind="localization",
+            step=20, plan_id="another-plan",
+        )  # fmt: skip
+        w.bus.session.put(key, encode(stale), encoding=encoding_of(stale))
+        log = tmp_path / "robot.log"
+        wait_for(lambda: "refused: wrong_plan" in log.read_text(), 5, "the wrong_plan refusal")
+        assert "assist rejected: malformed" in log.read_text()
+        assert not any(b.correcting for b in w.beliefs["s1"])
+
+
+def test_a_frozen_robot_is_seen_gone_within_the_lease(shared_router: int, tmp_path: Path) -> None:
+    fleet = "voa/t-frozen"
+    with watcher(shared_router, fleet) as w, robots(shared_router, fleet, tmp_path, "--robots",
+                                                    "1") as proc:  # fmt: skip
+        wait_for(lambda: w.alive == {"r1"}, 15, "the token")
+        proc.send_signal(signal.SIGSTOP)
+        try:
+            started = time.monotonic()
+            wait_for(lambda: not w.alive, 4, "the frozen robot's token to go")
+            assert time.monotonic() - started < 3.5  # 2000 ms lease, not Zenoh's 10 s
+        finally:
+            proc.send_signal(signal.SIGCONT)
