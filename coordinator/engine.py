@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 
 from coordinator.costmap import CostMap
 from coordinator.gaussian_cost import expected_costs
+from coordinator.localization_quadrature import expected_after, outer_density
 from robots.motion import (
     MotionNoise,
     Plan,
@@ -88,8 +89,12 @@ def compute_voa(
     candidates: str | Sequence[int] = "paper",
     belief: Belief | None = None,
     method: Method = "exact",
+    rtol: float = LOCALIZATION_RTOL,
 ) -> VoaResult:
-    """VOA of ``kind`` assistance at each candidate step (``"paper"``, ``"all"`` or steps)."""
+    """VOA of ``kind`` assistance at each candidate step (``"paper"``, ``"all"`` or steps).
+
+    ``rtol`` is the relative tolerance to which the exact localization quadrature is
+    refined (two successive levels must agree to it)."""
     belief = belief or Belief()
     steps = resolve_candidates(plan, candidates, belief.step)
     s = _setup(cmap, plan, noise, belief, steps)
@@ -99,7 +104,7 @@ def compute_voa(
         voa = _relocation(s, steps)
     elif kind == "localization":
         if method == "exact":
-            voa, levels = _localization_exact(s, steps)
+            voa, levels = _localization_exact(s, steps, rtol)
         elif method == "paper":
             voa = _localization_paper(s, steps)
         else:
@@ -118,7 +123,7 @@ def _relocation(s: _Setup, steps: Sequence[int]) -> FloatArray:
     ks = np.array([p[2] for p in pairs])
     assisted = expected_costs(s.cmap, s.plan.points[ks], s.cumq[ks] - s.cumq[ls])
     gain = s.unassisted[ks] - assisted
-    return np.bincount(idx, weights=gain, minlength=len(steps))
+    return np.asarray(np.bincount(idx, weights=gain, minlength=len(steps)), dtype=np.float64)
 
 
 def _remaining(s: _Setup, l: int) -> float:
@@ -149,36 +154,86 @@ class _Batch:
             return np.zeros(n)
         values = expected_costs(cmap, np.concatenate(self.means), np.concatenate(self.covs))
         w = np.concatenate(self.weights)
-        return np.bincount(np.concatenate(self.owner), weights=w * values, minlength=n)
+        sums = np.bincount(np.concatenate(self.owner), weights=w * values, minlength=n)
+        return np.asarray(sums, dtype=np.float64)
 
 
 def _smallest_sd(cov: FloatArray) -> float:
     return float(np.sqrt(max(np.linalg.eigvalsh(cov)[0], 0.0)))
 
 
-def _localization_exact(s: _Setup, steps: Sequence[int]) -> tuple[FloatArray, list[int]]:
+def _localization_exact(
+    s: _Setup, steps: Sequence[int], rtol: float
+) -> tuple[FloatArray, list[int]]:
     """§6 with the outer expectation over ``x_l ~ N(p_l, Σ_l)`` by polar quadrature around
     ``p_l``: Gauss–Legendre in r on each annulus where ``m' = round(r)`` is constant (the
     integrand jumps only at r = n + ½) and the trapezoid rule in θ (periodic, so spectrally
     accurate).  Each term of the sum gets the angular resolution its own kernel needs.  The
-    rule is refined (level 0, 1, …) until two levels agree to ``LOCALIZATION_RTOL``."""
-    voa = np.empty(len(steps))
-    levels = []
+    rule is refined (level 0, 1, …) until two levels agree to ``rtol`` of the value.
+
+    Axis-aligned noise that does not turn with the heading takes the fast rule of
+    ``localization_quadrature`` (shared kernels ``K·Q``); everything else the general
+    rule ``_localization_level``."""
+    voa = np.zeros(len(steps))
+    levels = [0] * len(steps)
     scale = max(float(np.abs(s.cmap.values).max()), abs(s.cmap.outside_cost), 1e-300)
+    # The floor keeps a VOA of ~0 from chasing noise-free digits forever.
+    floor = 1e-12 * scale * s.plan.m
+    q = _axis_aligned_q(s.noise)
+    fast: list[int] = []
     for i, l in enumerate(steps):
+        lam = np.linalg.eigvalsh(s.sigma[l])
+        if lam[1] <= 0:
+            continue  # x_l = p_l surely: localization changes nothing.
+        if q is not None and lam[0] > 1e-12 * lam[1]:
+            fast.append(i)
+            continue
         previous = _localization_level(s, l, 0)
         level = 1
         while True:
             current = _localization_level(s, l, level)
-            # The floor keeps a VOA of ~0 from chasing noise-free digits forever.
-            floor = 1e-12 * scale * s.plan.m
-            if abs(current - previous) <= LOCALIZATION_RTOL * max(abs(current), floor) or level >= 5:
+            if abs(current - previous) <= rtol * max(abs(current), floor) or level >= 5:
                 break
             previous = current
             level += 1
         voa[i] = current
-        levels.append(level)
+        levels[i] = level
+    if fast and q is not None:
+        outers = [
+            outer_density(steps[i], s.plan.points[steps[i]], s.sigma[steps[i]], OUTER_SIGMAS)
+            for i in fast
+        ]
+        remaining = np.array([_remaining(s, steps[i]) for i in fast])
+        active = np.arange(len(fast))
+        prev_fast = remaining - expected_after(s.cmap, s.plan.points, q, outers, 0)
+        level = 1
+        while len(active):
+            cur_fast = remaining[active] - expected_after(
+                s.cmap, s.plan.points, q, [outers[a] for a in active], level
+            )
+            done = np.abs(cur_fast - prev_fast[active]) <= rtol * np.maximum(
+                np.abs(cur_fast), floor
+            )
+            if level >= 6:
+                done[:] = True
+            for a, value in zip(active[done], cur_fast[done], strict=True):
+                voa[fast[a]] = value
+                levels[fast[a]] = level
+            prev_fast[active] = cur_fast
+            active = active[~done]
+            level += 1
     return voa, levels
+
+
+def _axis_aligned_q(noise: MotionNoise) -> tuple[float, float] | None:
+    """``(qx, qy)`` when every step's noise is the same ``diag(qx, qy)`` with both variances
+    positive (world frame, or isotropic in any frame), else None."""
+    q = noise.q
+    if not (noise.frame == "world" or noise.is_isotropic):
+        return None
+    if q[0, 1] != 0.0 or q[0, 0] <= 0.0 or q[1, 1] <= 0.0:
+        return None
+    return float(q[0, 0]), float(q[1, 1])
 
 
 def _localization_level(
@@ -223,8 +278,10 @@ def _localization_level(
                 weight = ww * dens
             else:
                 reach = (n - corr_steps + 0.5) if base_cov is None else 0.5
-                kernel_sd = np.sqrt(corr_steps) * q_sd if base_cov is None else np.sqrt(
-                    max(corr_steps * q_sd**2 + _smallest_sd(base_cov) ** 2, 0.0)
+                kernel_sd = (
+                    np.sqrt(corr_steps) * q_sd
+                    if base_cov is None
+                    else np.sqrt(max(corr_steps * q_sd**2 + _smallest_sd(base_cov) ** 2, 0.0))
                 )
                 n_theta = _angular_nodes(reach, kernel_sd, beta, hi, w, level)
                 theta = (np.arange(n_theta) + 0.5) * (2 * np.pi / n_theta)
@@ -339,4 +396,3 @@ def _cell_probabilities(
         cell = CostMap(one, resolution=r, origin=(ox + cx * r, oy + cy * r))
         probs[c] = expected_costs(cell, mean[None], cov[None])[0]
     return probs
-

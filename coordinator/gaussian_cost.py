@@ -44,8 +44,6 @@ DIAGONAL_RHO = 1e-14
 RANK_ONE_DET = 1e-12
 #: Largest gathered window (elements) per batch, to bound memory.
 _CHUNK_ELEMENTS = 1 << 22
-#: Windows larger than this (cells) use the dense product instead of a gather.
-_GATHER_MAX = 1024
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(12)
 
 
@@ -74,6 +72,16 @@ def expected_cost(cmap: CostMap, mean: ArrayLike, cov: ArrayLike) -> float:
     return float(expected_costs(cmap, np.asarray(mean)[None], np.asarray(cov)[None])[0])
 
 
+def diagonal_expected_costs(
+    cmap: CostMap, means: ArrayLike, sx: ArrayLike, sy: ArrayLike
+) -> FloatArray:
+    """``E M(N(μ_g, diag(sx_g², sy_g²)))`` for means (G, 2) and per-axis s.d. (G,) → (G,)."""
+    mu = np.asarray(means, dtype=np.float64).reshape(-1, 2)
+    return _separable(
+        cmap, mu, np.asarray(sx, dtype=np.float64).ravel(), np.asarray(sy, dtype=np.float64).ravel()
+    )
+
+
 def _edge_cdf(edges: FloatArray, mu: FloatArray, sigma: FloatArray) -> FloatArray:
     """``P(X < edge)`` for X ~ N(mu, sigma²) row-wise; sigma = 0 is a point mass."""
     mu, sigma = mu[:, None], sigma[:, None]
@@ -85,22 +93,28 @@ def _separable(cmap: CostMap, mu: FloatArray, sx: FloatArray, sy: FloatArray) ->
     """Diagonal Gaussians: windowed sums of per-axis cell masses against ``M'``."""
     r = cmap.resolution
     ny, nx = cmap.shape
-    hx = np.ceil(WINDOW_SIGMAS * sx / r).astype(np.int64) + 1
-    hy = np.ceil(WINDOW_SIGMAS * sy / r).astype(np.int64) + 1
-    # Small windows are gathered (bucketed by power-of-two size so each batch has one
-    # shape); wide ones go through one dense matrix product over the whole grid.
-    wx = _pow2(2 * hx + 1)
-    wy = _pow2(2 * hy + 1)
-    dense = (wx * wy > _GATHER_MAX) | (wx >= nx) | (wy >= ny)
+    # Window of 2h + 1 cells around the cell holding μ: h·r ≥ WINDOW_SIGMAS·σ + r.
+    wx = 2 * (np.ceil(WINDOW_SIGMAS * sx / r).astype(np.int64) + 1) + 1
+    wy = 2 * (np.ceil(WINDOW_SIGMAS * sy / r).astype(np.int64) + 1) + 1
+    # Windows wider than the grid go through one dense product over the whole grid;
+    # the rest are gathered in batches of one exact window shape (no padding to powers
+    # of two: the gathered cells are the cost).
+    dense = (wx >= nx) | (wy >= ny)
     result = np.empty(len(mu))
     if dense.any():
         result[dense] = _separable_dense(cmap, mu[dense], sx[dense], sy[dense])
-    for key in set(zip(wx[~dense].tolist(), wy[~dense].tolist(), strict=True)):
-        idx = np.flatnonzero((wx == key[0]) & (wy == key[1]) & ~dense)
-        step = max(1, _CHUNK_ELEMENTS // (key[0] * key[1]))
-        for s in range(0, len(idx), step):
-            sel = idx[s : s + step]
-            result[sel] = _separable_window(cmap, mu[sel], sx[sel], sy[sel], *key)
+    rest = np.flatnonzero(~dense)
+    if len(rest) == 0:
+        return result
+    keys = wx[rest] * (ny + nx + 2) + wy[rest]
+    order = rest[np.argsort(keys, kind="stable")]
+    bounds = np.flatnonzero(np.diff(np.sort(keys))) + 1
+    for group in np.split(order, bounds):
+        kx, ky = int(wx[group[0]]), int(wy[group[0]])
+        step = max(1, _CHUNK_ELEMENTS // (kx * ky))
+        for s in range(0, len(group), step):
+            sel = group[s : s + step]
+            result[sel] = _separable_window(cmap, mu[sel], sx[sel], sy[sel], kx, ky)
     return result
 
 
@@ -111,16 +125,12 @@ def _separable_dense(cmap: CostMap, mu: FloatArray, sx: FloatArray, sy: FloatArr
     return cmap.outside_cost + np.einsum("gx,gx->g", ay @ mprime, ax)
 
 
-def _pow2(n: NDArray[np.int64]) -> NDArray[np.int64]:
-    return (1 << np.ceil(np.log2(np.maximum(n, 1))).astype(np.int64)).astype(np.int64)
-
-
 def _padded(cmap: CostMap, pad: int) -> FloatArray:
     """``M' = M − outside`` with a zero border of ``pad`` cells: off-grid cells cost nothing."""
     cache = cmap.__dict__.setdefault("_padded_cache", {})
     if pad not in cache:
         cache[pad] = np.pad(cmap.values - cmap.outside_cost, pad)
-    return cache[pad]  # type: ignore[no-any-return]
+    return cache[pad]
 
 
 def _separable_window(
@@ -138,12 +148,58 @@ def _separable_window(
     ye = oy + r * (iy0[:, None] + np.arange(wy + 1))
     ax = np.diff(_edge_cdf(xe, mu[:, 0], sx), axis=1)
     ay = np.diff(_edge_cdf(ye, mu[:, 1], sy), axis=1)
-    pad = max(wx, wy)
+    pad = max(ny, nx)  # windows narrower than the grid never leave this border
     mp = _padded(cmap, pad)
     rows = (iy0 + pad)[:, None, None] + np.arange(wy)[None, :, None]
     cols = (ix0 + pad)[:, None, None] + np.arange(wx)[None, None, :]
     window = mp[rows, cols]
     return cmap.outside_cost + np.einsum("gyx,gy,gx->g", window, ay, ax, optimize=True)
+
+
+def grid_expected_costs(
+    cmap: CostMap,
+    centres: ArrayLike,
+    offsets_x: ArrayLike,
+    offsets_y: ArrayLike,
+    sx: float,
+    sy: float,
+) -> FloatArray:
+    """``E M(N(c_k + (a, b), diag(sx², sy²)))`` for every centre ``c_k`` (K, 2) and every pair
+    of offsets ``a ∈ offsets_x``, ``b ∈ offsets_y`` → (K, len(offsets_y), len(offsets_x)).
+
+    One covariance shared by a small tensor grid of means around each centre: the per-axis
+    cell masses are computed once per axis and contracted with the map window as two
+    matrix products (``A_y M' A_xᵀ``), so N² means cost ``N·w²`` instead of ``N²·w²`` and
+    ``2N·w`` CDFs instead of ``2N²·w``.  Exact up to the ``WINDOW_SIGMAS`` truncation,
+    like ``_separable``.  Both standard deviations must be positive."""
+    c = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
+    mx, ix0 = _window_masses(cmap, c[:, 0], np.asarray(offsets_x, dtype=np.float64), sx, 0)
+    my, iy0 = _window_masses(cmap, c[:, 1], np.asarray(offsets_y, dtype=np.float64), sy, 1)
+    pad = max(cmap.shape)
+    mp = _padded(cmap, pad)
+    rows = (iy0 + pad)[:, None, None] + np.arange(my.shape[2])[None, :, None]
+    cols = (ix0 + pad)[:, None, None] + np.arange(mx.shape[2])[None, None, :]
+    return cmap.outside_cost + (my @ mp[rows, cols]) @ np.swapaxes(mx, 1, 2)
+
+
+def _window_masses(
+    cmap: CostMap, centre: FloatArray, offsets: FloatArray, sd: float, axis: int
+) -> tuple[FloatArray, NDArray[np.int64]]:
+    """Cell masses (K, N, w) along ``axis`` for the means ``centre[k] + offsets[a]``, in one
+    window of w cells per centre (starting at the returned cell index), wide enough to hold
+    ±``WINDOW_SIGMAS``·sd around every mean.  Windows wider than the grid are cut to the
+    grid plus its zero border, which changes nothing."""
+    r = cmap.resolution
+    n = cmap.shape[1 - axis]
+    o = cmap.origin[axis]
+    span = float(offsets.max() - offsets.min()) + 2 * WINDOW_SIGMAS * sd
+    width = min(int(np.ceil(span / r)) + 2, 3 * n)
+    start = np.floor((centre + offsets.min() - WINDOW_SIGMAS * sd - o) / r).astype(np.int64)
+    start = np.clip(start, -n, 2 * n - width)
+    edges = o + r * (start[:, None] + np.arange(width + 1))
+    mu = centre[:, None] + offsets[None, :]
+    cdf = ndtr((edges[:, None, :] - mu[:, :, None]) / sd)
+    return np.diff(cdf, axis=2), start
 
 
 def _line(cmap: CostMap, mu: FloatArray, cov: FloatArray) -> float:
