@@ -83,18 +83,18 @@ def _example1(path: Path, example: dict[str, Any]) -> Path:
     values = example1_reward_map(example["waypoints"], example["map_seed"])
     w = np.array(example["waypoints"])
     fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
-    im = left.imshow(values, origin="lower", cmap="RdBu_r", vmin=-1, vmax=1)
+    scale = float(np.abs(values).max())
+    im = left.imshow(values, origin="lower", cmap="RdBu_r", vmin=-scale, vmax=scale)
     left.plot(w[:, 0], w[:, 1], "k.-")
     left.set_title("Example 1: reward near the waypoints, risk elsewhere")
     fig.colorbar(im, ax=left, fraction=0.046)
-    steps = np.array(example["steps"])
-    tau = steps / steps.max()
+    tau = np.array(example["steps"]) / example["m"]
     for kind, marker in (("relocation", "o"), ("localization", "s")):
         a = example[kind]["aecd"]
         ci = np.array(a["ci99"])
         right.fill_between(tau, ci[:, 0], ci[:, 1], alpha=0.25)
         right.plot(tau, example[kind]["voa"], marker + "-", ms=3, label=f"VOA {kind}")
-    right.set_xlabel("candidate (relative)")
+    right.set_xlabel("τ (progress)")
     right.set_title("VOA and AECD 99% band")
     right.legend(fontsize=8)
     fig.tight_layout()

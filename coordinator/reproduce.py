@@ -14,6 +14,7 @@ import hashlib
 import json
 import os
 import platform
+import signal
 import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -227,7 +228,7 @@ def run(args: argparse.Namespace) -> int:
         return 130
     results = [json.loads(_map_file(maps_dir, i).read_text()) for i in range(config.maps)]
     print("model-mismatch study …", file=sys.stderr)
-    from coordinator.mismatch import run_mismatch_study
+    from coordinator.mismatch import markdown, run_mismatch_study
 
     mismatch = run_mismatch_study(maps=config.mismatch_maps, seed=config.seed)
     example = _example1(config)
@@ -237,7 +238,7 @@ def run(args: argparse.Namespace) -> int:
         f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
     )
     (out / "report.json").write_text(json.dumps(report, indent=2))
-    (out / "report.md").write_text(render_markdown(report, mismatch.markdown()))
+    (out / "report.md").write_text(render_markdown(report, markdown(mismatch)))
     if not args.no_figures:
         from coordinator.figures import write_figures
 
@@ -245,6 +246,11 @@ def run(args: argparse.Namespace) -> int:
     print(summary_line(report))
     print(f"report: {out / 'report.md'}")
     return 0
+
+
+def _ignore_sigint() -> None:
+    """Workers leave Ctrl-C to the parent, which stops them and saves what is finished."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _map_file(maps_dir: Path, index: int) -> Path:
@@ -255,29 +261,36 @@ def _run_maps(config: Config, pending: list[int], maps_dir: Path, workers: int) 
     from tqdm import tqdm
 
     bar = tqdm(total=config.maps, initial=config.maps - len(pending), unit="map", file=sys.stderr)
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        futures: dict[Future[dict[str, Any]], int] = {}
-        queue = list(pending)
-        try:
-            while queue or futures:
-                while queue and len(futures) < 2 * workers:
-                    i = queue.pop(0)
-                    futures[pool.submit(run_map, config, i)] = i
-                done, _ = wait(futures, return_when=FIRST_COMPLETED)
-                for fut in done:
-                    i = futures.pop(fut)
-                    path = _map_file(maps_dir, i)
-                    tmp = path.with_suffix(".tmp")
-                    tmp.write_text(json.dumps(fut.result()))
-                    tmp.replace(path)  # atomic: a map file is complete or absent
-                    bar.update(1)
-        except BaseException:
-            for fut in futures:
-                fut.cancel()
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise
-        finally:
-            bar.close()
+    pool = ProcessPoolExecutor(
+        max_workers=workers, mp_context=get_context("spawn"), initializer=_ignore_sigint
+    )
+    futures: dict[Future[dict[str, Any]], int] = {}
+    queue = list(pending)
+    try:
+        while queue or futures:
+            while queue and len(futures) < 2 * workers:
+                i = queue.pop(0)
+                futures[pool.submit(run_map, config, i)] = i
+            done, _ = wait(futures, return_when=FIRST_COMPLETED)
+            for fut in done:
+                i = futures.pop(fut)
+                path = _map_file(maps_dir, i)
+                tmp = path.with_suffix(".tmp")
+                tmp.write_text(json.dumps(fut.result()))
+                tmp.replace(path)  # atomic: a map file is complete or absent
+                bar.update(1)
+    except BaseException:
+        # Ctrl-C (or a failed map): drop the maps in flight — they are redone on resume —
+        # instead of waiting for them; finished maps are already on disk.
+        workers_alive = getattr(pool, "_processes", None) or {}
+        for process in list(workers_alive.values()):
+            process.terminate()
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    else:
+        pool.shutdown(wait=True)
+    finally:
+        bar.close()
 
 
 def _example1(config: Config) -> dict[str, Any]:
@@ -293,7 +306,12 @@ def _example1(config: Config) -> dict[str, Any]:
     plan = Plan.from_waypoints(waypoints)
     steps = paper_candidates(plan.m)
     noise = MotionNoise.isotropic(config.sim_delta_sigma)
-    result: dict[str, Any] = {"waypoints": waypoints, "steps": steps, "map_seed": config.seed}
+    result: dict[str, Any] = {
+        "waypoints": waypoints,
+        "steps": steps,
+        "m": plan.m,
+        "map_seed": config.seed,
+    }
     runs_of = {"relocation": config.runs_relocation, "localization": config.runs_localization}
     for kind in KINDS:
         runs = runs_of[kind]
@@ -379,7 +397,7 @@ def summary_line(report: dict[str, Any]) -> str:
         f"{c['top1_within_20pct']:.0%}; localization top-1/2/3 {lc['top1']:.0%}/{lc['top2']:.0%}/"
         f"{lc['top3']:.0%}; agreement reloc {report['agreement']['relocation']:.1%}, "
         f"loc {report['agreement']['localization']:.1%}; mismatch within 1 sd "
-        f"{report['mismatch'].get('within_one_sd', float('nan')):.1%}"
+        f"{report['mismatch']['within_sd_share']:.1%} (paper 3999/4000)"
     )
 
 
