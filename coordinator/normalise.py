@@ -1,0 +1,121 @@
+"""From raw VOA to one decision (spec voa-model.md §10): feasibility, normalisation, choice.
+
+Pure functions, no I/O: the service calls them with what it knows, and a test (or an
+operator explaining a decision) calls them again with the inputs stored in the decision
+record and gets the same answer.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from coordinator.settings import Strategy
+from robots.motion import Plan
+
+STRATEGIES: tuple[Strategy, ...] = ("none", "path_length", "remaining_cost", "per_flight_second")
+#: ``per_flight_second`` divides by at least this many seconds, so that a helper already at
+#: the intercept does not turn a tiny VOA into an infinite score.
+MIN_FLIGHT_S = 1.0
+
+
+@dataclass(frozen=True)
+class Helper:
+    """The assisting drone as the decision sees it: where it waits, how fast and how far
+    it flies (``range_m`` is an out-and-back budget: it must come home)."""
+
+    home: tuple[float, float]
+    speed: float
+    range_m: float
+
+
+@dataclass(frozen=True)
+class Intercept:
+    step: int
+    flight_s: float
+
+
+def feasible_intercepts(
+    plan: Plan, current_step: int, robot_speed: float, helper: Helper, max_candidates: int
+) -> list[Intercept]:
+    """Future steps ``l`` with ``c < l < m`` that the helper reaches no later than the robot
+    (flight time to ``p_l`` ≤ robot time to step ``l``) and within its range, thinned to at
+    most ``max_candidates`` evenly spaced ones (the engine's cost grows with their number)."""
+    step_s = plan.length / plan.m / robot_speed
+    home = np.asarray(helper.home, dtype=np.float64)
+    out: list[Intercept] = []
+    for l in range(current_step + 1, plan.m):
+        dist = float(np.linalg.norm(plan.points[l] - home))
+        flight = dist / helper.speed
+        if flight <= (l - current_step) * step_s and 2.0 * dist <= helper.range_m:
+            out.append(Intercept(l, flight))
+    if len(out) > max_candidates:
+        picks = sorted({round(i) for i in np.linspace(0, len(out) - 1, max_candidates)})
+        out = [out[i] for i in picks]
+    return out
+
+
+def normalise(
+    strategy: Strategy,
+    voa: Sequence[float],
+    *,
+    path_length: float,
+    remaining_cost: float,
+    flight_s: Sequence[float],
+) -> list[float | None]:
+    """Normalised scores per candidate; ``None`` where the strategy is undefined
+    (``remaining_cost`` when the expected remaining cost is not positive)."""
+    if strategy == "none":
+        return [float(v) for v in voa]
+    if strategy == "path_length":
+        return [float(v) / path_length for v in voa]
+    if strategy == "remaining_cost":
+        if not remaining_cost > 0:
+            return [None for _ in voa]
+        return [float(v) / remaining_cost for v in voa]
+    if strategy == "per_flight_second":
+        return [float(v) / max(float(t), MIN_FLIGHT_S) for v, t in zip(voa, flight_s, strict=True)]
+    raise ValueError(f"unknown normalisation {strategy!r} (use one of {', '.join(STRATEGIES)})")
+
+
+@dataclass(frozen=True)
+class Scored:
+    """One (robot, kind, candidate step) with its raw VOA and normalised score."""
+
+    robot_id: str
+    kind: str
+    step: int
+    voa: float
+    score: float | None
+
+
+def _key(c: Scored) -> tuple[float, str, int, str]:
+    # Highest score first; ties to the lowest robot id (string order: ids are opaque), then
+    # the earliest step, then the kind name so the choice never depends on input order.
+    assert c.score is not None
+    return (-c.score, c.robot_id, c.step, c.kind)
+
+
+def choose(
+    candidates: Iterable[Scored],
+    threshold: float,
+    busy_robots: Iterable[str] = (),
+    helpers_free: int = 1,
+) -> Scored | None:
+    """The candidate with the highest score strictly above ``threshold`` among robots without
+    an active decision, or ``None`` (also when no helper is free)."""
+    if helpers_free < 1:
+        return None
+    busy = set(busy_robots)
+    eligible = [
+        c
+        for c in candidates
+        if c.robot_id not in busy
+        and c.score is not None
+        and math.isfinite(c.score)
+        and c.score > threshold
+    ]
+    return min(eligible, key=_key) if eligible else None

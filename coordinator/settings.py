@@ -1,0 +1,93 @@
+"""Every knob of the coordinator service in one typed object (env prefix ``VOA_``).
+
+Command-line options of ``voa coordinator`` win over the environment, which wins over the
+defaults below.  Lists (``VOA_CONNECT``, ``VOA_KINDS``) are comma-separated, the same way
+``robots/bus.py`` reads ``VOA_CONNECT``, so one environment configures the whole fleet.
+
+==========================  ==============================  =====================================
+variable                    default                         meaning
+==========================  ==============================  =====================================
+``VOA_CONNECT``             ``tcp/127.0.0.1:7447``          Zenoh router endpoint(s)
+``VOA_FLEET``               ``voa/default``                 fleet key prefix
+``VOA_API_HOST``            ``127.0.0.1``                   REST bind address
+``VOA_API_PORT``            ``8080``                        REST port
+``VOA_DB``                  ``voa.db``                      SQLite file of decisions and events
+``VOA_MAP``                 ``paper:0``                     cost map (file or ``paper:SEED``)
+``VOA_NORMALISATION``       ``path_length``                 none, path_length, remaining_cost,
+                                                            per_flight_second (spec §10)
+``VOA_THRESHOLD``           ``0``                           a score must be strictly above it
+``VOA_DEBOUNCE_S``          ``0.2``                         wait this long after a belief
+``VOA_KINDS``               ``relocation,localization``     assistance kinds considered
+``VOA_LOCALIZATION_METHOD`` ``paper``                       engine method for localization
+``VOA_MAX_CANDIDATES``      ``15``                          evenly spaced feasible steps per robot
+``VOA_HELPER_SPEED``        ``5.0``                         helper ground speed, m/s
+``VOA_HELPER_RANGE``        ``1000``                        out-and-back flight budget, m
+``VOA_HELPER_HOME``         ``0,0``                         where the helper waits, m
+==========================  ==============================  =====================================
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from robots.protocol import DEFAULT_FLEET, Keys
+
+Strategy = Literal["none", "path_length", "remaining_cost", "per_flight_second"]
+KindName = Literal["relocation", "localization"]
+
+
+def _split(value: object) -> object:
+    if isinstance(value, str):
+        return [part.strip() for part in value.split(",") if part.strip()]
+    return value
+
+
+class CoordinatorSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="VOA_", extra="ignore")
+
+    connect: Annotated[list[str], NoDecode] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    fleet: str = DEFAULT_FLEET
+    api_host: str = "127.0.0.1"
+    api_port: Annotated[int, Field(ge=0, le=65535)] = 8080
+    db: str = "voa.db"
+    map: str = "paper:0"
+    normalisation: Strategy = "path_length"
+    threshold: float = 0.0
+    debounce_s: Annotated[float, Field(ge=0, le=60)] = 0.2
+    kinds: Annotated[list[KindName], NoDecode] = Field(
+        default_factory=lambda: list[KindName](["relocation", "localization"])
+    )
+    #: ``paper`` because ``exact`` localization costs seconds per candidate on a 100×100 map.
+    localization_method: Literal["exact", "paper"] = "paper"
+    #: The engine's cost grows with the number of candidates; the paper itself uses 15.
+    max_candidates: Annotated[int, Field(ge=1, le=1000)] = 15
+    helper_speed: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 5.0
+    helper_range: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 1000.0
+    helper_home: Annotated[tuple[float, float], NoDecode] = (0.0, 0.0)
+    #: Seconds the REST server waits for open requests at SIGTERM.
+    shutdown_timeout_s: Annotated[float, Field(gt=0)] = 2.0
+
+    @field_validator("connect", "kinds", mode="before")
+    @classmethod
+    def _comma_list(cls, value: object) -> object:
+        return _split(value)
+
+    @field_validator("helper_home", mode="before")
+    @classmethod
+    def _point(cls, value: object) -> object:
+        return _split(value)
+
+    @field_validator("kinds")
+    @classmethod
+    def _some_kind(cls, value: list[KindName]) -> list[KindName]:
+        if not value:
+            raise ValueError("at least one assistance kind is needed")
+        return list(dict.fromkeys(value))
+
+    @field_validator("fleet")
+    @classmethod
+    def _fleet(cls, value: str) -> str:
+        return Keys(value).fleet

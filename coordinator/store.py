@@ -1,0 +1,327 @@
+"""The coordinator's memory: decisions and robot events in one SQLite file.
+
+A repository: callers see pydantic models, never SQL rows.  Writes are idempotent (a
+decision or event id is written once; a replay is ignored), so a restarted coordinator can
+re-publish or re-record without duplicating anything.
+
+Durability: WAL journal with ``synchronous=FULL``.  WAL with ``NORMAL`` already survives a
+killed process, but may lose the last commits on a power cut or OS crash; decisions are an
+audit trail, written a few times per second at most, so the fsync per commit is cheap.
+
+The schema is created by numbered migrations recorded in ``schema_migrations``; a new
+schema change is a new entry at the end of ``MIGRATIONS``, never an edit of an old one.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Generic, Literal, TypeVar
+
+from pydantic import BaseModel, Field
+
+DecisionStatus = Literal["proposed", "dispatched", "executing", "done", "failed", "cancelled"]
+#: Statuses in which a decision still holds its robot and the helper.
+ACTIVE: tuple[DecisionStatus, ...] = ("proposed", "dispatched", "executing")
+EventKind = Literal["online", "offline", "plan"]
+
+MIGRATIONS: list[str] = [
+    """
+    CREATE TABLE decisions (
+        id TEXT PRIMARY KEY,
+        robot_id TEXT NOT NULL,
+        kind TEXT NOT NULL,
+        step INTEGER NOT NULL,
+        status TEXT NOT NULL,
+        created_at REAL NOT NULL,
+        updated_at REAL NOT NULL,
+        record TEXT NOT NULL
+    );
+    CREATE INDEX decisions_robot ON decisions (robot_id, created_at);
+    CREATE INDEX decisions_status ON decisions (status, created_at);
+    CREATE INDEX decisions_created ON decisions (created_at);
+    CREATE TABLE robot_events (
+        id TEXT PRIMARY KEY,
+        robot_id TEXT NOT NULL,
+        event TEXT NOT NULL,
+        at REAL NOT NULL,
+        detail TEXT NOT NULL
+    );
+    CREATE INDEX robot_events_robot ON robot_events (robot_id, at);
+    """,
+]
+
+
+class StatusChange(BaseModel):
+    status: DecisionStatus
+    at: float
+    reason: str = ""
+
+
+class Decision(BaseModel):
+    """One decision.  ``record`` holds everything needed to recompute and explain it
+    (see ``coordinator/service.py``); ``history`` every status it went through."""
+
+    id: str
+    robot_id: str
+    kind: str
+    step: int
+    status: DecisionStatus
+    created_at: float
+    updated_at: float
+    record: dict[str, Any] = Field(default_factory=dict)
+    history: list[StatusChange] = Field(default_factory=list)
+
+
+class RobotEvent(BaseModel):
+    id: str
+    robot_id: str
+    event: EventKind
+    at: float
+    detail: dict[str, Any] = Field(default_factory=dict)
+
+
+T = TypeVar("T")
+
+
+class Page(BaseModel, Generic[T]):
+    items: list[T]
+    total: int
+
+
+class Store:
+    """Open with ``with Store(path) as store:``; safe to share between threads."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = str(path)
+        self._db: sqlite3.Connection | None = None
+        self._lock = threading.Lock()
+
+    # --- lifecycle ---------------------------------------------------------------------------
+
+    def open(self) -> Store:
+        if self.path != ":memory:":
+            Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+        db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+        db.execute("PRAGMA journal_mode=WAL")
+        db.execute("PRAGMA synchronous=FULL")
+        db.execute("PRAGMA busy_timeout=5000")
+        self._db = db
+        self._migrate()
+        return self
+
+    def close(self) -> None:
+        with self._lock:
+            if self._db is not None:
+                self._db.close()
+                self._db = None
+
+    def __enter__(self) -> Store:
+        return self.open()
+
+    def __exit__(
+        self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    @property
+    def is_open(self) -> bool:
+        return self._db is not None
+
+    def _conn(self) -> sqlite3.Connection:
+        if self._db is None:
+            raise RuntimeError("store is closed")
+        return self._db
+
+    def _migrate(self) -> None:
+        db = self._conn()
+        with self._lock:
+            db.execute(
+                "CREATE TABLE IF NOT EXISTS schema_migrations "
+                "(version INTEGER PRIMARY KEY, applied_at REAL NOT NULL)"
+            )
+            row = db.execute("SELECT COALESCE(MAX(version), 0) FROM schema_migrations").fetchone()
+            for version, script in enumerate(MIGRATIONS, start=1):
+                if version <= row[0]:
+                    continue
+                db.execute("BEGIN IMMEDIATE")
+                try:
+                    for statement in script.split(";"):
+                        if statement.strip():
+                            db.execute(statement)
+                    db.execute(
+                        "INSERT INTO schema_migrations VALUES (?, ?)", (version, time.time())
+                    )
+                    db.execute("COMMIT")
+                except BaseException:
+                    db.execute("ROLLBACK")
+                    raise
+
+    def schema_version(self) -> int:
+        with self._lock:
+            row = self._conn().execute("SELECT MAX(version) FROM schema_migrations").fetchone()
+        return int(row[0] or 0)
+
+    # --- decisions ---------------------------------------------------------------------------
+
+    def add_decision(self, d: Decision) -> bool:
+        """Insert ``d``; False (and nothing written) if its id is already stored."""
+        doc = {"record": d.record, "history": [h.model_dump() for h in d.history]}
+        with self._lock:
+            cur = self._conn().execute(
+                "INSERT OR IGNORE INTO decisions VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (
+                    d.id,
+                    d.robot_id,
+                    d.kind,
+                    d.step,
+                    d.status,
+                    d.created_at,
+                    d.updated_at,
+                    json.dumps(doc),
+                ),
+            )
+        return cur.rowcount == 1
+
+    def set_status(
+        self, decision_id: str, status: DecisionStatus, at: float, reason: str = ""
+    ) -> tuple[Decision | None, bool]:
+        """Move a decision to ``status`` (appending to its history); ``(decision, changed)``.
+        Setting the status it already has changes nothing, so replays are harmless."""
+        with self._lock:
+            db = self._conn()
+            db.execute("BEGIN IMMEDIATE")
+            try:
+                d = self._get(decision_id)
+                if d is None or d.status == status:
+                    db.execute("COMMIT")
+                    return d, False
+                d.history.append(StatusChange(status=status, at=at, reason=reason))
+                d.status, d.updated_at = status, at
+                doc = {"record": d.record, "history": [h.model_dump() for h in d.history]}
+                db.execute(
+                    "UPDATE decisions SET status = ?, updated_at = ?, record = ? WHERE id = ?",
+                    (status, at, json.dumps(doc), decision_id),
+                )
+                db.execute("COMMIT")
+            except BaseException:
+                db.execute("ROLLBACK")
+                raise
+        return d, True
+
+    def get_decision(self, decision_id: str) -> Decision | None:
+        with self._lock:
+            return self._get(decision_id)
+
+    def _get(self, decision_id: str) -> Decision | None:
+        row = (
+            self._conn().execute("SELECT * FROM decisions WHERE id = ?", (decision_id,)).fetchone()
+        )
+        return _decision(row) if row else None
+
+    def list_decisions(
+        self,
+        *,
+        robot_id: str | None = None,
+        status: str | None = None,
+        kind: str | None = None,
+        since: float | None = None,
+        until: float | None = None,
+        limit: int = 50,
+        offset: int = 0,
+    ) -> Page[Decision]:
+        """Newest first; ``since`` inclusive, ``until`` exclusive (on ``created_at``)."""
+        where, args = _filters(
+            [
+                ("robot_id = ?", robot_id),
+                ("status = ?", status),
+                ("kind = ?", kind),
+                ("created_at >= ?", since),
+                ("created_at < ?", until),
+            ]
+        )
+        with self._lock:
+            db = self._conn()
+            total = db.execute(f"SELECT COUNT(*) FROM decisions{where}", args).fetchone()[0]
+            rows = db.execute(
+                f"SELECT * FROM decisions{where} ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
+                [*args, limit, offset],
+            ).fetchall()
+        return Page[Decision](items=[_decision(r) for r in rows], total=int(total))
+
+    def active_decisions(self) -> list[Decision]:
+        marks = ",".join("?" * len(ACTIVE))
+        with self._lock:
+            rows = (
+                self._conn()
+                .execute(
+                    f"SELECT * FROM decisions WHERE status IN ({marks}) ORDER BY created_at",
+                    ACTIVE,
+                )
+                .fetchall()
+            )
+        return [_decision(r) for r in rows]
+
+    def count_by_status(self) -> dict[str, int]:
+        with self._lock:
+            rows = (
+                self._conn()
+                .execute("SELECT status, COUNT(*) FROM decisions GROUP BY status")
+                .fetchall()
+            )
+        return {str(s): int(n) for s, n in rows}
+
+    # --- robot events ------------------------------------------------------------------------
+
+    def add_event(self, e: RobotEvent) -> bool:
+        with self._lock:
+            cur = self._conn().execute(
+                "INSERT OR IGNORE INTO robot_events VALUES (?, ?, ?, ?, ?)",
+                (e.id, e.robot_id, e.event, e.at, json.dumps(e.detail)),
+            )
+        return cur.rowcount == 1
+
+    def list_events(
+        self, *, robot_id: str | None = None, limit: int = 50, offset: int = 0
+    ) -> Page[RobotEvent]:
+        where, args = _filters([("robot_id = ?", robot_id)])
+        with self._lock:
+            db = self._conn()
+            total = db.execute(f"SELECT COUNT(*) FROM robot_events{where}", args).fetchone()[0]
+            rows = db.execute(
+                f"SELECT id, robot_id, event, at, detail FROM robot_events{where} "
+                "ORDER BY at DESC, id LIMIT ? OFFSET ?",
+                [*args, limit, offset],
+            ).fetchall()
+        items = [
+            RobotEvent(id=i, robot_id=r, event=ev, at=at, detail=json.loads(det))
+            for i, r, ev, at, det in rows
+        ]
+        return Page[RobotEvent](items=items, total=int(total))
+
+
+def _filters(pairs: list[tuple[str, object]]) -> tuple[str, list[object]]:
+    used = [(sql, v) for sql, v in pairs if v is not None]
+    if not used:
+        return "", []
+    return " WHERE " + " AND ".join(sql for sql, _ in used), [v for _, v in used]
+
+
+def _decision(row: tuple[Any, ...]) -> Decision:
+    did, robot_id, kind, step, status, created, updated, doc = row
+    body = json.loads(doc)
+    return Decision(
+        id=did,
+        robot_id=robot_id,
+        kind=kind,
+        step=step,
+        status=status,
+        created_at=created,
+        updated_at=updated,
+        record=body["record"],
+        history=body["history"],
+    )

@@ -1,0 +1,107 @@
+"""FleetState: validation beyond the schema, counted by reason; bad input never overwrites."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import pytest
+
+from coordinator.fleet import FleetState
+from robots.protocol import Keys
+
+KEYS = Keys("t/fleet")
+
+
+def plan(rid: str = "r1", plan_id: str = "p1", **over: Any) -> bytes:
+    doc = {
+        "schema": "voa.plan/1",
+        "robot_id": rid,
+        "plan_id": plan_id,
+        "waypoints": [[0, 0], [10, 0]],
+        "noise": {"q": [[0.2, 0], [0, 0.2]]},
+    } | over
+    return json.dumps(doc).encode()
+
+
+def belief(rid: str = "r1", plan_id: str = "p1", seq: int = 0, step: int = 0, **over: Any) -> bytes:
+    doc = {
+        "schema": "voa.belief/1",
+        "robot_id": rid,
+        "plan_id": plan_id,
+        "seq": seq,
+        "stamp": float(seq),
+        "step": step,
+        "mean": [step, 0],
+        "cov": [[0.2 * step, 0], [0, 0.2 * step]],
+    } | over
+    return json.dumps(doc).encode()
+
+
+@pytest.fixture
+def fleet() -> FleetState:
+    f = FleetState(KEYS)
+    assert f.ingest("plan", KEYS.plan("r1"), plan(), 1.0).new_plan
+    assert f.ingest("belief", KEYS.belief("r1"), belief(seq=5, step=2), 1.0).accepted
+    return f
+
+
+@pytest.mark.parametrize(
+    ("kind", "rid", "payload", "reason"),
+    [
+        ("belief", "r1", belief(seq=5, step=3), "out_of_order"),
+        ("belief", "r1", belief(seq=4, step=3), "out_of_order"),
+        ("belief", "r1", belief(plan_id="p0", seq=9), "plan_mismatch"),
+        ("belief", "r1", belief(seq=9, step=11), "step_out_of_range"),
+        ("belief", "r1", belief(rid="r2", seq=9), "key_mismatch"),
+        ("belief", "r2", belief(rid="r2", seq=9), "unknown_robot"),
+        ("belief", "r1", b"{nope", "malformed"),
+        ("belief", "r1", belief(seq=9, cov=[[1, 0], [0, -1]]), "non_psd"),
+        ("belief", "r1", belief(seq=9).replace(b'"seq": 9', b'"seq": NaN'), "non_finite"),
+        ("plan", "r1", plan(waypoints=[[1, 1], [1, 1]], plan_id="p2"), "bad_plan"),
+        ("plan", "r1", plan(waypoints=[[0, 0], [20, 0]]), "plan_id_reused"),
+        ("plan", "r1", plan(rid="r9"), "key_mismatch"),
+        ("plan", "r1", belief(), "unknown_schema"),
+    ],
+)
+def test_rejections_are_counted_and_change_nothing(
+    fleet: FleetState, kind: Any, rid: str, payload: bytes, reason: str
+) -> None:
+    before = fleet.robot("r1")
+    key = KEYS.plan(rid) if kind == "plan" else KEYS.belief(rid)
+    verdict = fleet.ingest(kind, key, payload, 2.0)
+    assert not verdict.accepted and verdict.reason == reason
+    assert fleet.rejected == {(kind, reason): 1}
+    assert fleet.robot("r1") == before
+    assert fleet.robot("r2") is None  # an unknown robot's belief is not kept
+
+
+def test_good_state_moves_on(fleet: FleetState) -> None:
+    assert fleet.ingest("belief", KEYS.belief("r1"), belief(seq=6, step=3), 2.0).accepted
+    view = fleet.robot("r1")
+    assert view is not None and view.belief is not None and view.belief.step == 3
+    assert fleet.received == {"plan": 1, "belief": 2}
+
+
+def test_same_plan_again_is_a_no_op(fleet: FleetState) -> None:
+    verdict = fleet.ingest("plan", KEYS.plan("r1"), plan(), 3.0)
+    assert verdict.accepted and not verdict.new_plan
+    view = fleet.robot("r1")
+    assert view is not None and view.belief is not None  # belief kept
+
+
+def test_new_plan_drops_old_belief_and_sequence(fleet: FleetState) -> None:
+    assert fleet.ingest("plan", KEYS.plan("r1"), plan(plan_id="p2"), 3.0).new_plan
+    view = fleet.robot("r1")
+    assert view is not None and view.belief is None
+    assert fleet.ingest("belief", KEYS.belief("r1"), belief(plan_id="p2", seq=0), 3.0).accepted
+
+
+def test_presence_and_restart_of_a_robot_process(fleet: FleetState) -> None:
+    assert fleet.set_online("r1", True, 1.0) and not fleet.set_online("r1", True, 1.5)
+    assert fleet.online_count() == 1
+    assert fleet.set_online("r1", False, 2.0) and not fleet.is_online("r1")
+    # A restarted robot counts seq from 0 again under the same plan id.
+    fleet.set_online("r1", True, 3.0)
+    assert fleet.ingest("belief", KEYS.belief("r1"), belief(seq=0, step=0), 3.0).accepted
+    assert [v.robot_id for v in fleet.robots()] == ["r1"]
