@@ -21,6 +21,11 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("drone-bench", "drone.bench", "latency from decision to first COMMAND_ACK"),
     ("router", "robots.router", "a Zenoh router for the fleet (routing only)"),
     ("robot", "robots.process", "simulated ground robots publishing their beliefs"),
+    (
+        "coordinator",
+        "coordinator.process",
+        "the coordinator service: ingest, VOA, decisions, store, REST",
+    ),
 ]
 
 

@@ -1,0 +1,248 @@
+"""The REST face of the coordinator, assembled in one place.
+
+:func:`create_app` builds the FastAPI app; its lifespan enters the store and the service (which
+opens the bus session and starts the worker) as context managers, so a test — or uvicorn —
+starts and stops the whole coordinator cleanly.  Handlers are thin: they read the service's
+snapshots or the store's repository and shape the answer.  Lists are ``{"items", "total"}``;
+an unknown id is 404, a bad parameter 422 with a message.
+"""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from typing import Annotated, Any
+
+from fastapi import FastAPI, HTTPException, Path, Query, Request
+from fastapi.responses import PlainTextResponse
+from pydantic import BaseModel
+
+from coordinator.costmap import CostMap
+from coordinator.fleet import RobotView
+from coordinator.service import Dispatcher, Service
+from coordinator.settings import CoordinatorSettings, KindName
+from coordinator.store import Decision, DecisionStatus, Page, Store
+
+RobotIdPath = Annotated[str, Path(pattern=r"^[A-Za-z0-9_-]{1,64}$")]
+
+
+class Health(BaseModel):
+    ok: bool
+    bus_connected: bool
+    store_open: bool
+    robots_online: int
+
+
+class Robot(BaseModel):
+    robot_id: str
+    online: bool
+    last_change: float
+    plan: dict[str, Any] | None
+    belief: dict[str, Any] | None
+    active_decision: str | None
+
+
+class Candidate(BaseModel):
+    step: int
+    flight_s: float
+    voa: float
+    score: float | None
+
+
+class KindVoa(BaseModel):
+    expected_cost: float
+    path_length: float
+    candidates: list[Candidate]
+
+
+class RobotVoa(BaseModel):
+    robot_id: str
+    plan_id: str | None
+    strategy: str
+    computed_at: float | None
+    belief: dict[str, Any] | None
+    kinds: dict[str, KindVoa]
+
+
+def create_app(
+    settings: CoordinatorSettings, cmap: CostMap, dispatcher: Dispatcher | None = None
+) -> FastAPI:
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        with Store(settings.db) as store, Service(settings, store, cmap, dispatcher) as service:
+            app.state.store = store
+            app.state.service = service
+            yield
+
+    app = FastAPI(
+        title="VOA fleet coordinator",
+        summary="Which robot the helper should assist, where and when (Value of Assistance).",
+        version="1",
+        lifespan=lifespan,
+    )
+    _routes(app)
+    return app
+
+
+def _service(request: Request) -> Service:
+    return request.app.state.service
+
+
+def _store(request: Request) -> Store:
+    return request.app.state.store
+
+
+def _robot(view: RobotView, active: dict[str, Decision]) -> Robot:
+    d = active.get(view.robot_id)
+    return Robot(
+        robot_id=view.robot_id,
+        online=view.online,
+        last_change=view.last_change,
+        plan=view.plan.msg.model_dump(by_alias=True) if view.plan else None,
+        belief=view.belief.model_dump(by_alias=True) if view.belief else None,
+        active_decision=d.id if d else None,
+    )
+
+
+def _routes(app: FastAPI) -> None:
+    @app.get("/health")
+    def health(request: Request) -> Health:
+        service, store = _service(request), _store(request)
+        ok = service.connected and store.is_open
+        return Health(
+            ok=ok,
+            bus_connected=service.connected,
+            store_open=store.is_open,
+            robots_online=service.counters()[2],
+        )
+
+    @app.get("/robots")
+    def robots(request: Request) -> Page[Robot]:
+        service = _service(request)
+        active = service.active()
+        items = [_robot(v, active) for v in service.robots()]
+        return Page[Robot](items=items, total=len(items))
+
+    @app.get("/robots/{robot_id}", responses={404: {"description": "unknown robot"}})
+    def robot(request: Request, robot_id: RobotIdPath) -> Robot:
+        service = _service(request)
+        view = service.robot(robot_id)
+        if view is None:
+            raise HTTPException(404, f"unknown robot {robot_id!r}")
+        return _robot(view, service.active())
+
+    @app.get("/robots/{robot_id}/voa", responses={404: {"description": "unknown robot"}})
+    def robot_voa(request: Request, robot_id: RobotIdPath) -> RobotVoa:
+        service = _service(request)
+        if service.robot(robot_id) is None:
+            raise HTTPException(404, f"unknown robot {robot_id!r}")
+        scores = service.scores(robot_id)
+        strategy = service.settings.normalisation
+        if scores is None:
+            return RobotVoa(
+                robot_id=robot_id,
+                plan_id=None,
+                strategy=strategy,
+                computed_at=None,
+                belief=None,
+                kinds={},
+            )
+        kinds = {
+            kind: KindVoa(
+                expected_cost=ks.expected_cost,
+                path_length=ks.path_length,
+                candidates=[
+                    Candidate(step=st, flight_s=f, voa=v, score=sc)
+                    for st, f, v, sc in zip(ks.steps, ks.flight_s, ks.voa, ks.score, strict=True)
+                ],
+            )
+            for kind, ks in scores.kinds.items()
+        }
+        return RobotVoa(
+            robot_id=robot_id,
+            plan_id=scores.plan_id,
+            strategy=strategy,
+            computed_at=scores.computed_at,
+            belief=scores.belief,
+            kinds=kinds,
+        )
+
+    @app.get("/decisions")
+    def decisions(
+        request: Request,
+        robot: Annotated[str | None, Query(pattern=r"^[A-Za-z0-9_-]{1,64}$")] = None,
+        status: DecisionStatus | None = None,
+        kind: KindName | None = None,
+        since: Annotated[float | None, Query(allow_inf_nan=False, description="unix s")] = None,
+        until: Annotated[float | None, Query(allow_inf_nan=False, description="unix s")] = None,
+        limit: Annotated[int, Query(ge=1, le=1000)] = 50,
+        offset: Annotated[int, Query(ge=0, le=10**9)] = 0,
+    ) -> Page[Decision]:
+        if since is not None and until is not None and until < since:
+            raise HTTPException(422, "until must not be before since")
+        return _store(request).list_decisions(
+            robot_id=robot,
+            status=status,
+            kind=kind,
+            since=since,
+            until=until,
+            limit=limit,
+            offset=offset,
+        )
+
+    @app.get("/decisions/{decision_id}", responses={404: {"description": "unknown decision"}})
+    def decision(request: Request, decision_id: Annotated[str, Path(max_length=64)]) -> Decision:
+        d = _store(request).get_decision(decision_id)
+        if d is None:
+            raise HTTPException(404, f"unknown decision {decision_id!r}")
+        return d
+
+    @app.get("/metrics", response_class=PlainTextResponse)
+    def metrics(request: Request) -> str:
+        return prometheus_text(_service(request), _store(request))
+
+
+def prometheus_text(service: Service, store: Store) -> str:
+    """The Prometheus text exposition format (version 0.0.4)."""
+    received, rejected, online = service.counters()
+    lines = [
+        "# HELP voa_messages_total Messages received from the bus, by kind.",
+        "# TYPE voa_messages_total counter",
+    ]
+    lines += [f'voa_messages_total{{kind="{k}"}} {n}' for k, n in sorted(received.items())]
+    lines += [
+        "# HELP voa_messages_rejected_total Messages refused, by kind and reason.",
+        "# TYPE voa_messages_rejected_total counter",
+    ]
+    lines += [
+        f'voa_messages_rejected_total{{kind="{k}",reason="{r}"}} {n}'
+        for (k, r), n in sorted(rejected.items())
+    ]
+    h = service.voa_seconds
+    lines += [
+        "# HELP voa_computation_seconds Time of one VOA engine call (one robot, one kind).",
+        "# TYPE voa_computation_seconds histogram",
+    ]
+    lines += [
+        f'voa_computation_seconds_bucket{{le="{b}"}} {c}'
+        for b, c in zip(h.buckets, h.counts, strict=True)
+    ]
+    lines += [
+        f'voa_computation_seconds_bucket{{le="+Inf"}} {h.total}',
+        f"voa_computation_seconds_sum {h.sum:.6f}",
+        f"voa_computation_seconds_count {h.total}",
+        "# HELP voa_decisions Decisions in the store, by status.",
+        "# TYPE voa_decisions gauge",
+    ]
+    lines += [
+        f'voa_decisions{{status="{s}"}} {n}' for s, n in sorted(store.count_by_status().items())
+    ]
+    lines += [
+        "# HELP voa_robots_online Robots whose liveliness token is present.",
+        "# TYPE voa_robots_online gauge",
+        f"voa_robots_online {online}",
+        "# HELP voa_compute_errors_total VOA computations that failed.",
+        "# TYPE voa_compute_errors_total counter",
+        f"voa_compute_errors_total {service.compute_errors}",
+    ]
+    return "\n".join(lines) + "\n"

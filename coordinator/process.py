@@ -1,0 +1,122 @@
+"""``voa coordinator``: the coordinator service (ingest, VOA, decisions, store, REST).
+
+Every option also comes from the environment (``coordinator/settings.py`` lists them all):
+``--connect`` ``VOA_CONNECT`` (repeatable / comma-separated), ``--fleet`` ``VOA_FLEET``,
+``--api-host`` ``VOA_API_HOST``, ``--api-port`` ``VOA_API_PORT``, ``--db`` ``VOA_DB``,
+``--map`` ``VOA_MAP``, ``--normalisation`` ``VOA_NORMALISATION``, ``--threshold``
+``VOA_THRESHOLD``, ``--kinds`` ``VOA_KINDS``.  Options win over the environment.
+
+SIGTERM or SIGINT: uvicorn stops accepting requests, waits at most ``shutdown_timeout_s`` for
+open ones, then the lifespan closes the service (worker, bus) and the store; exit 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+from typing import Any
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="Zenoh router endpoint, repeatable (env VOA_CONNECT; default tcp/127.0.0.1:7447)",
+    )
+    parser.add_argument("--fleet", help="fleet key prefix (env VOA_FLEET; default voa/default)")
+    parser.add_argument("--api-host", help="REST bind address (env VOA_API_HOST; 127.0.0.1)")
+    parser.add_argument("--api-port", type=int, help="REST port (env VOA_API_PORT; 8080)")
+    parser.add_argument("--db", help="SQLite file (env VOA_DB; default voa.db)")
+    parser.add_argument("--map", help="cost map file or paper:SEED (env VOA_MAP; paper:0)")
+    parser.add_argument(
+        "--normalisation",
+        choices=["none", "path_length", "remaining_cost", "per_flight_second"],
+        help="score normalisation (env VOA_NORMALISATION; default path_length)",
+    )
+    parser.add_argument("--threshold", type=float, help="minimum score (env VOA_THRESHOLD; 0)")
+    parser.add_argument("--kinds", help="relocation,localization (env VOA_KINDS; default both)")
+
+
+def _settings(args: argparse.Namespace) -> Any:
+    from coordinator.settings import CoordinatorSettings
+
+    given = {
+        name: getattr(args, name)
+        for name in (
+            "connect",
+            "fleet",
+            "api_host",
+            "api_port",
+            "db",
+            "map",
+            "normalisation",
+            "threshold",
+            "kinds",
+        )
+        if getattr(args, name, None) is not None
+    }
+    return CoordinatorSettings(**given)
+
+
+def load_cost_map(spec: str) -> Any:
+    """The map named like ``voa compute --map`` (a file or ``paper:SEED``), by its loader."""
+    from coordinator.commands import load_inputs
+
+    # load_inputs reads a whole compute job; a dummy path and noise let us reuse its map part.
+    job = argparse.Namespace(
+        map=spec,
+        resolution=None,
+        origin=None,
+        outside_cost=0.0,
+        path="0,0;1,0",
+        step_length=1.0,
+        delta_sigma=0.0,
+        q=None,
+        q_path=None,
+        candidates="all",
+    )
+    return load_inputs(job)[0]
+
+
+def run(args: argparse.Namespace) -> int:
+    import uvicorn
+    from pydantic import ValidationError
+
+    from coordinator.api import create_app
+    from coordinator.commands import UsageError
+    from coordinator.costmap import MapError
+
+    logging.basicConfig(
+        level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s %(message)s"
+    )
+    try:
+        settings = _settings(args)
+        cmap = load_cost_map(settings.map)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        print(f"voa: error: {first['loc'][0]}: {first['msg']}", file=sys.stderr)
+        return 2
+    except (MapError, UsageError, ValueError, OSError) as exc:
+        print(f"voa: error: {exc}", file=sys.stderr)
+        return 2
+    config = uvicorn.Config(
+        create_app(settings, cmap),
+        host=settings.api_host,
+        port=settings.api_port,
+        log_level="warning",
+        timeout_graceful_shutdown=int(max(1, settings.shutdown_timeout_s)),
+        lifespan="on",
+    )
+    server = uvicorn.Server(config)
+    logging.getLogger("voa.coordinator").info(
+        "REST on http://%s:%d (db %s)", settings.api_host, settings.api_port, settings.db
+    )
+    # uvicorn restores the handlers it found and re-raises the signal after its graceful
+    # shutdown; with these no-op handlers in place a SIGTERM ends the process with status 0.
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, lambda *_: None)
+    server.run()
+    return 0 if server.started else 1

@@ -1,0 +1,551 @@
+"""The coordinator's imperative shell: bus in, VOA and decisions out, store behind.
+
+Threads and what they own:
+
+- zenoh callback threads (plans, beliefs, liveliness, plan replies) only update
+  :class:`~coordinator.fleet.FleetState` under ``self._lock``, mark robots dirty and wake the
+  worker; they never compute VOA (a slow callback blocks zenoh's receive thread);
+- one worker thread waits ``debounce_s`` after a wake-up (so a burst of beliefs costs one
+  computation), recomputes VOA for the dirty robots from their latest belief, and decides;
+- the REST handlers read snapshots under the same lock.  Nothing is handed to asyncio: the
+  handlers are plain functions run in FastAPI's thread pool, so no loop is involved.
+
+A decision is *active* while its status is proposed/dispatched/executing, its robot is online
+on the decision's plan and has not yet reached the step.  An active decision holds its robot
+(one decision per robot) and the helper (one helper).  Without a :class:`Dispatcher` a
+decision ends ``proposed``; it stops being active when the robot passes the step.  A robot
+whose liveliness token goes away is offline at once and its active decision is cancelled
+(reason ``robot offline``); after a router restart every token goes and comes back within ~1 s,
+so such a restart cancels the decisions that were active (documented, accepted).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from types import TracebackType
+from typing import Any, Protocol
+
+import numpy as np
+
+from coordinator.costmap import CostMap
+from coordinator.fleet import FleetState, MsgKind, RobotView
+from coordinator.normalise import Helper, Scored, choose, feasible_intercepts, normalise
+from coordinator.settings import CoordinatorSettings
+from coordinator.store import ACTIVE, Decision, DecisionStatus, RobotEvent, StatusChange, Store
+
+log = logging.getLogger("voa.coordinator")
+
+DECISION_SCHEMA = "voa.decision/1"
+#: Histogram buckets of one robot's VOA computation, in seconds.
+BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
+#: A plan query is sent at most this often per robot (beliefs of an unknown robot trigger it).
+PLAN_QUERY_INTERVAL_S = 1.0
+#: After a restart, reloaded decisions of robots not seen online within this time are dropped.
+RELOAD_GRACE_S = 3.0
+
+StatusReport = Callable[[str, DecisionStatus, str], None]
+
+
+class Dispatcher(Protocol):
+    """Takes a decision to the helper (the drone issue implements it).  It reports progress
+    through ``report(decision_id, status, reason)`` from any thread."""
+
+    def dispatch(self, decision: Decision, report: StatusReport) -> None: ...
+
+    def cancel(self, decision_id: str, reason: str) -> None: ...
+
+
+@dataclass(frozen=True)
+class KindScores:
+    expected_cost: float
+    path_length: float
+    steps: list[int]
+    flight_s: list[float]
+    voa: list[float]
+    score: list[float | None]
+
+
+@dataclass(frozen=True)
+class RobotScores:
+    robot_id: str
+    plan_id: str
+    belief: dict[str, Any]
+    computed_at: float
+    kinds: dict[str, KindScores]
+
+
+@dataclass
+class Histogram:
+    buckets: tuple[float, ...] = BUCKETS
+    counts: list[int] = field(default_factory=lambda: [0] * len(BUCKETS))
+    total: int = 0
+    sum: float = 0.0
+
+    def observe(self, seconds: float) -> None:
+        self.total += 1
+        self.sum += seconds
+        for i, b in enumerate(self.buckets):
+            if seconds <= b:
+                self.counts[i] += 1
+
+
+def decision_id(robot_id: str, plan_id: str, kind: str, step: int, seq: int) -> str:
+    """Deterministic: the same inputs always name the same decision (replays are no-ops)."""
+    text = f"{robot_id}|{plan_id}|{kind}|{step}|{seq}"
+    return "d-" + hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def robot_scores(
+    settings: CoordinatorSettings,
+    cmap: CostMap,
+    view: RobotView,
+    computed_at: float,
+    timer: Callable[[float], None] | None = None,
+) -> RobotScores | None:
+    """VOA of every enabled kind over the feasible candidates of one robot (pure but for
+    ``timer``, which receives each engine call's duration)."""
+    from coordinator.engine import Belief, compute_voa
+
+    if view.plan is None or view.belief is None:
+        return None
+    tracked, b = view.plan, view.belief
+    helper = Helper(settings.helper_home, settings.helper_speed, settings.helper_range)
+    intercepts = feasible_intercepts(
+        tracked.plan, b.step, tracked.msg.speed, helper, settings.max_candidates
+    )
+    steps = [i.step for i in intercepts]
+    flights = [i.flight_s for i in intercepts]
+    kinds: dict[str, KindScores] = {}
+    for kind in settings.kinds:
+        if not steps:
+            kinds[kind] = KindScores(0.0, tracked.plan.length, [], [], [], [])
+            continue
+        t0 = time.perf_counter()
+        result = compute_voa(
+            cmap,
+            tracked.plan,
+            tracked.noise,
+            kind,
+            steps,
+            belief=Belief(b.step, np.asarray(b.cov, dtype=np.float64)),
+            method=settings.localization_method,
+        )
+        if timer is not None:
+            timer(time.perf_counter() - t0)
+        voa = [float(v) for v in result.voa]
+        score = normalise(
+            settings.normalisation,
+            voa,
+            path_length=tracked.plan.length,
+            remaining_cost=result.expected_cost,
+            flight_s=flights,
+        )
+        kinds[kind] = KindScores(
+            result.expected_cost, tracked.plan.length, steps, flights, voa, score
+        )
+    return RobotScores(
+        view.robot_id, tracked.msg.plan_id, b.model_dump(by_alias=True), computed_at, kinds
+    )
+
+
+def scored_candidates(scores: RobotScores, current_step: int) -> list[Scored]:
+    """The candidates a decision may pick: those still ahead of the robot."""
+    out = []
+    for kind, ks in scores.kinds.items():
+        for step, v, s in zip(ks.steps, ks.voa, ks.score, strict=True):
+            if step > current_step:
+                out.append(Scored(scores.robot_id, kind, step, v, s))
+    return out
+
+
+class Service:
+    """``with Service(settings, store, cmap) as service:`` joins the bus and runs the worker."""
+
+    def __init__(
+        self,
+        settings: CoordinatorSettings,
+        store: Store,
+        cmap: CostMap,
+        dispatcher: Dispatcher | None = None,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        from robots.protocol import Keys
+
+        self.settings = settings
+        self.store = store
+        self.cmap = cmap
+        self.dispatcher = dispatcher
+        self._clock = clock
+        self.keys = Keys(settings.fleet)
+        self.fleet = FleetState(self.keys)
+        self._lock = threading.RLock()
+        self._dirty: set[str] = set()
+        self._scores: dict[str, RobotScores] = {}
+        self._active: dict[str, Decision] = {}
+        self._plan_asked: dict[str, float] = {}
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._worker: threading.Thread | None = None
+        self._bus: Any = None
+        self._bus_cm: Any = None
+        self._publisher: Any = None
+        self._started = 0.0
+        self._reloaded: set[str] = set()
+        self.voa_seconds = Histogram()
+        self.compute_errors = 0
+        self.decisions_made = 0
+        self.published: Counter[str] = Counter()
+
+    # --- lifecycle ---------------------------------------------------------------------------
+
+    def __enter__(self) -> Service:
+        from robots.bus import BusSettings, open_session
+
+        self._started = self._clock()
+        for d in self.store.active_decisions():
+            self._active[d.robot_id] = d
+            self._reloaded.add(d.id)
+        if self._active:
+            log.info("reloaded %d active decision(s) from the store", len(self._active))
+        bus_settings = BusSettings(
+            mode="client", connect=tuple(self.settings.connect), fleet=self.settings.fleet
+        )
+        self._bus_cm = open_session(bus_settings)
+        self._bus = self._bus_cm.__enter__()
+        try:
+            self._declare()
+        except BaseException:
+            self._bus_cm.__exit__(None, None, None)
+            raise
+        self._worker = threading.Thread(target=self._run, name="voa-worker", daemon=True)
+        self._worker.start()
+        log.info(
+            "coordinator up: fleet %s via %s, map %s (%s), normalisation %s",
+            self.settings.fleet,
+            ",".join(self.settings.connect),
+            self.settings.map,
+            self.cmap.version,
+            self.settings.normalisation,
+        )
+        return self
+
+    def _declare(self) -> None:
+        from robots.protocol import encoding_of
+
+        bus, keys = self._bus, self.keys
+        self._publisher = bus.publisher(keys.decisions, encoding_of(DECISION_SCHEMA))
+        bus.subscribe(keys.all_plans(), lambda s: self._on_sample("plan", s))
+        bus.subscribe(keys.all_beliefs(), lambda s: self._on_sample("belief", s))
+        bus.subscribe_liveliness(keys.all_alive_robots(), self._on_alive, history=True)
+        bus.token(keys.alive_coordinator)
+        self._ask_plans(keys.all_plans())
+
+    def __exit__(
+        self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self._stop.set()
+        self._wake.set()
+        if self._worker is not None:
+            self._worker.join(timeout=15)
+        if self._bus_cm is not None:
+            self._bus_cm.__exit__(None, None, None)
+            self._bus = None
+        log.info("coordinator stopped")
+
+    @property
+    def connected(self) -> bool:
+        return self._bus is not None and not self._stop.is_set()
+
+    # --- zenoh callbacks (zenoh's threads: update state, wake the worker, return) ------------
+
+    def _on_sample(self, kind: MsgKind, sample: Any) -> None:
+        key, payload = str(sample.key_expr), sample.payload.to_bytes()
+        now = self._clock()
+        with self._lock:
+            verdict = self.fleet.ingest(kind, key, payload, now)
+            rid = verdict.robot_id
+            if verdict.accepted and rid is not None:
+                self._dirty.add(rid)
+                if verdict.new_plan:
+                    plan_id = self.fleet.robot(rid).plan.msg.plan_id  # type: ignore[union-attr]
+                    self._scores.pop(rid, None)
+                    held = self._active.get(rid)
+                    # A plan new to us may be the one a reloaded decision was made for.
+                    if held is not None and held.record.get("plan_id") != plan_id:
+                        self._cancel(rid, "plan changed", now)
+        if not verdict.accepted:
+            log.warning("%s on %s rejected: %s (%s)", kind, key, verdict.reason, verdict.detail)
+            if verdict.reason == "unknown_robot" and rid is not None:
+                self._ask_plan_of(rid, now)
+            return
+        if verdict.new_plan and rid is not None:
+            log.info("robot %s: plan %s", rid, plan_id)
+            self._event(rid, "plan", now, {"plan_id": plan_id})
+        self._wake.set()
+
+    def _on_alive(self, sample: Any) -> None:
+        import zenoh
+
+        rid = self.keys.robot_of(str(sample.key_expr))
+        if rid is None:
+            return
+        online = sample.kind == zenoh.SampleKind.PUT
+        now = self._clock()
+        with self._lock:
+            changed = self.fleet.set_online(rid, online, now)
+            known = self.fleet.robot(rid)
+            if not online:
+                self._cancel(rid, "robot offline", now)
+                self._scores.pop(rid, None)
+                self._dirty.discard(rid)
+            else:
+                self._dirty.add(rid)
+        if changed:
+            log.info("robot %s %s", rid, "online" if online else "offline")
+            self._event(rid, "online" if online else "offline", now, {})
+        if online and (known is None or known.plan is None):
+            self._ask_plan_of(rid, now)
+        self._wake.set()
+
+    def _ask_plan_of(self, rid: str, now: float) -> None:
+        with self._lock:
+            if now - self._plan_asked.get(rid, -1e9) < PLAN_QUERY_INTERVAL_S:
+                return
+            self._plan_asked[rid] = now
+        self._ask_plans(self.keys.plan(rid))
+
+    def _ask_plans(self, selector: str) -> None:
+        def on_reply(reply: Any) -> None:
+            if reply.ok is not None:
+                self._on_sample("plan", reply.ok)
+
+        if self._bus is not None:
+            self._bus.session.get(selector, on_reply, timeout=2.0)
+
+    def _event(self, rid: str, event: str, now: float, detail: dict[str, Any]) -> None:
+        eid = f"{rid}:{event}:{int(now * 1e9)}"
+        self.store.add_event(
+            RobotEvent(id=eid, robot_id=rid, event=event, at=now, detail=detail)  # type: ignore[arg-type]
+        )
+
+    # --- decisions ---------------------------------------------------------------------------
+
+    def _cancel(self, rid: str, reason: str, now: float) -> None:
+        """Cancel ``rid``'s active decision (caller holds the lock)."""
+        d = self._active.pop(rid, None)
+        if d is None:
+            return
+        self._set_status(d.id, "cancelled", reason, now)
+        if self.dispatcher is not None:
+            self.dispatcher.cancel(d.id, reason)
+
+    def report(self, decision_id: str, status: DecisionStatus, reason: str = "") -> None:
+        """Status from the dispatcher (any thread)."""
+        with self._lock:
+            d = self._set_status(decision_id, status, reason, self._clock())
+            if d is not None and d.status not in ACTIVE:
+                current = self._active.get(d.robot_id)
+                if current is not None and current.id == d.id:
+                    del self._active[d.robot_id]
+
+    def _set_status(
+        self, did: str, status: DecisionStatus, reason: str, now: float
+    ) -> Decision | None:
+        d, changed = self.store.set_status(did, status, now, reason)
+        if d is not None and changed:
+            log.info("decision %s %s (%s)", did, status, reason or "-")
+            self._publish(d)
+        return d
+
+    def _publish(self, d: Decision) -> None:
+        if self._publisher is None:
+            return
+        doc = {"schema": DECISION_SCHEMA, **d.model_dump()}
+        self._publisher.put(json.dumps(doc).encode())
+        self.published[d.status] += 1
+
+    def _refresh_active(self, now: float) -> None:
+        """Forget active decisions that no longer hold their robot (caller holds the lock)."""
+        for rid, d in list(self._active.items()):
+            view = self.fleet.robot(rid)
+            plan_id = d.record.get("plan_id")
+            if view is not None and view.online and view.belief is not None:
+                if view.belief.plan_id != plan_id:
+                    self._cancel(rid, "plan changed", now)
+                elif view.belief.step >= d.step:
+                    del self._active[rid]
+                    log.info("decision %s: robot %s reached step %d", d.id, rid, d.step)
+            elif d.id in self._reloaded and now - self._started > RELOAD_GRACE_S:
+                # Its robot never came back after our restart: nothing holds it any more.
+                del self._active[rid]
+
+    def _decide(self, now: float) -> Decision | None:
+        s = self.settings
+        with self._lock:
+            self._refresh_active(now)
+            considered: dict[str, dict[str, Any]] = {}
+            candidates: list[Scored] = []
+            for rid, scores in self._scores.items():
+                view = self.fleet.robot(rid)
+                if view is None or not view.online or view.belief is None:
+                    continue
+                if rid in self._active or view.belief.correcting:
+                    continue
+                if view.belief.plan_id != scores.plan_id:
+                    continue
+                current = view.belief.step
+                mine = scored_candidates(scores, current)
+                candidates.extend(mine)
+                considered[rid] = _robot_record(view, scores, current)
+            choice = choose(candidates, s.threshold, self._active, 1 - len(self._active))
+            if choice is None:
+                return None
+            chosen = self._scores[choice.robot_id]
+            seq = int(chosen.belief["seq"])
+            did = decision_id(choice.robot_id, chosen.plan_id, choice.kind, choice.step, seq)
+            record = {
+                "plan_id": chosen.plan_id,
+                "strategy": s.normalisation,
+                "threshold": s.threshold,
+                "map": s.map,
+                "map_version": self.cmap.version,
+                "model": {
+                    "kinds": list(s.kinds),
+                    "localization_method": s.localization_method,
+                    "max_candidates": s.max_candidates,
+                    "helper": {
+                        "home": list(s.helper_home),
+                        "speed": s.helper_speed,
+                        "range": s.helper_range,
+                    },
+                },
+                "choice": {
+                    "robot_id": choice.robot_id,
+                    "kind": choice.kind,
+                    "step": choice.step,
+                    "voa": choice.voa,
+                    "score": choice.score,
+                },
+                "robots": considered,
+            }
+            d = Decision(
+                id=did,
+                robot_id=choice.robot_id,
+                kind=choice.kind,
+                step=choice.step,
+                status="proposed",
+                created_at=now,
+                updated_at=now,
+                record=record,
+                history=[StatusChange(status="proposed", at=now, reason="")],
+            )
+            if not self.store.add_decision(d):
+                return None  # already decided from these very inputs
+            self._active[d.robot_id] = d
+            self.decisions_made += 1
+        log.info(
+            "decision %s: %s %s at step %d (score %.6g, voa %.6g)",
+            d.id,
+            d.robot_id,
+            d.kind,
+            d.step,
+            choice.score or 0.0,
+            choice.voa,
+        )
+        self._publish(d)
+        if self.dispatcher is not None:
+            self.dispatcher.dispatch(d, self.report)
+        return d
+
+    # --- the worker --------------------------------------------------------------------------
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self._wake.wait(timeout=0.5)
+            if self._stop.wait(self.settings.debounce_s):
+                return
+            self._wake.clear()
+            try:
+                self._cycle()
+            except Exception:  # one bad cycle must not end the service
+                log.exception("worker cycle failed")
+
+    def _cycle(self) -> None:
+        now = self._clock()
+        with self._lock:
+            dirty, self._dirty = self._dirty, set()
+            views = [v for v in (self.fleet.robot(r) for r in sorted(dirty)) if v is not None]
+        for view in views:
+            if self._stop.is_set():
+                return
+            if not view.online or view.belief is None or view.belief.correcting:
+                continue
+            try:
+                scores = robot_scores(self.settings, self.cmap, view, now, self._observe)
+            except ValueError as exc:  # ModelError / MapError are ValueErrors
+                self.compute_errors += 1
+                log.warning("robot %s: VOA failed: %s", view.robot_id, exc)
+                continue
+            with self._lock:
+                current = self.fleet.robot(view.robot_id)
+                if scores is not None and current is not None and current.online:
+                    self._scores[view.robot_id] = scores
+        self._decide(self._clock())
+
+    def _observe(self, seconds: float) -> None:
+        with self._lock:
+            self.voa_seconds.observe(seconds)
+
+    # --- read side (REST) --------------------------------------------------------------------
+
+    def robots(self) -> list[RobotView]:
+        with self._lock:
+            return self.fleet.robots()
+
+    def robot(self, rid: str) -> RobotView | None:
+        with self._lock:
+            return self.fleet.robot(rid)
+
+    def scores(self, rid: str) -> RobotScores | None:
+        with self._lock:
+            return self._scores.get(rid)
+
+    def active(self) -> dict[str, Decision]:
+        with self._lock:
+            return dict(self._active)
+
+    def counters(self) -> tuple[Counter[MsgKind], Counter[tuple[MsgKind, str]], int]:
+        with self._lock:
+            return (
+                Counter(self.fleet.received),
+                Counter(self.fleet.rejected),
+                self.fleet.online_count(),
+            )
+
+
+def _robot_record(view: RobotView, scores: RobotScores, current: int) -> dict[str, Any]:
+    """One robot's inputs and scores as they enter a decision (enough to recompute it)."""
+    assert view.plan is not None
+    return {
+        "plan": view.plan.msg.model_dump(by_alias=True),
+        "belief": scores.belief,
+        "current_step": current,
+        "kinds": {
+            kind: {
+                "expected_cost": ks.expected_cost,
+                "path_length": ks.path_length,
+                "candidates": [
+                    {"step": st, "flight_s": f, "voa": v, "score": sc, "eligible": st > current}
+                    for st, f, v, sc in zip(ks.steps, ks.flight_s, ks.voa, ks.score, strict=True)
+                ],
+            }
+            for kind, ks in scores.kinds.items()
+        },
+    }

@@ -1,0 +1,151 @@
+"""The REST API against a running ``voa coordinator`` (uvicorn) with httpx: shapes, 404, 422,
+metrics text, OpenAPI.  Robots are played by the test's own Zenoh session."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import httpx
+import pytest
+from test_coordinator_process import Fleet, fake_robot, wait_for
+
+
+@pytest.fixture(scope="module")
+def api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    tmp = tmp_path_factory.mktemp("api")
+    fleet = Fleet(tmp, "test/api")
+    with (
+        fleet.router(),
+        fleet.coordinator(tmp / "voa.db", VOA_MAX_CANDIDATES="4") as (_proc, url),
+        fleet.session() as bus,
+    ):
+        fake_robot(bus, "a1", steps=3)
+        fake_robot(bus, "b2", steps=2)
+        wait_for(lambda: httpx.get(f"{url}/decisions").json()["total"], 30, "a decision")
+        yield url
+
+
+def get(url: str, path: str, **params: Any) -> httpx.Response:
+    return httpx.get(f"{url}{path}", params=params, timeout=5)
+
+
+def test_health(api: str) -> None:
+    body = get(api, "/health").json()
+    assert body == {"ok": True, "bus_connected": True, "store_open": True, "robots_online": 2}
+
+
+def test_robots(api: str) -> None:
+    page = get(api, "/robots").json()
+    assert page["total"] == 2 and [r["robot_id"] for r in page["items"]] == ["a1", "b2"]
+    a1 = get(api, "/robots/a1").json()
+    assert a1["online"] and a1["plan"]["plan_id"] == "p1" and a1["belief"]["seq"] == 2
+
+
+def test_robot_voa_has_raw_and_normalised_scores_per_kind(api: str) -> None:
+    body = wait_for(lambda: (b := get(api, "/robots/a1/voa").json())["kinds"] and b, 20, "voa")
+    assert body["strategy"] == "path_length" and set(body["kinds"]) == {
+        "relocation",
+        "localization",
+    }
+    for kind in body["kinds"].values():
+        assert 0 < len(kind["candidates"]) <= 4
+        for c in kind["candidates"]:
+            assert c["step"] > body["belief"]["step"]
+            assert c["score"] == pytest.approx(c["voa"] / kind["path_length"])
+
+
+def test_decisions_list_and_item(api: str) -> None:
+    page = get(api, "/decisions").json()
+    assert set(page) == {"items", "total"} and page["total"] == len(page["items"]) >= 1
+    d = page["items"][0]
+    assert get(api, f"/decisions/{d['id']}").json() == d
+    rec = d["record"]
+    assert (
+        rec["strategy"] == "path_length"
+        and rec["map_version"]
+        and rec["choice"]["step"] == d["step"]
+    )
+    assert d["history"][0]["status"] == "proposed"
+    assert (
+        get(api, "/decisions", robot=d["robot_id"], status="proposed", kind=d["kind"]).json()[
+            "total"
+        ]
+        >= 1
+    )
+    assert get(api, "/decisions", robot="nobody").json() == {"items": [], "total": 0}
+    assert get(api, "/decisions", since=d["created_at"] + 1).json()["total"] == 0
+    assert get(api, "/decisions", until=d["created_at"]).json()["total"] == 0
+    assert get(api, "/decisions", limit=1, offset=5).json()["items"] == []
+
+
+@pytest.mark.parametrize(
+    "path",
+    ["/robots/zz", "/robots/zz/voa", "/decisions/d-unknown", "/robots/a1/nothing"],
+)
+def test_unknown_is_404(api: str, path: str) -> None:
+    r = get(api, path)
+    assert r.status_code == 404 and r.json()["detail"]
+
+
+@pytest.mark.parametrize(
+    "params",
+    [
+        {"limit": 0},
+        {"limit": 100000},
+        {"limit": "x"},
+        {"offset": -1},
+        {"offset": 10**20},
+        {"status": "bogus"},
+        {"kind": "teleport"},
+        {"since": "nan"},
+        {"since": "inf"},
+        {"since": "yesterday"},
+        {"since": 10, "until": 5},
+        {"robot": "../etc"},
+    ],
+)
+def test_bad_parameters_are_422_with_a_message(api: str, params: dict[str, Any]) -> None:
+    r = get(api, "/decisions", **params)
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"]
+
+
+@pytest.mark.parametrize(
+    "path", ["/robots/" + "x" * 100, "/robots/a%20b", "/decisions/" + "d" * 99]
+)
+def test_bad_ids_are_4xx_never_500(api: str, path: str) -> None:
+    assert 400 <= get(api, path).status_code < 500
+
+
+def test_metrics_text(api: str) -> None:
+    r = get(api, "/metrics")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
+    text = r.text
+    for name in (
+        "voa_messages_total",
+        "voa_messages_rejected_total",
+        "voa_computation_seconds",
+        "voa_decisions",
+        "voa_robots_online",
+    ):
+        assert f"# TYPE {name} " in text
+    assert 'voa_messages_total{kind="belief"}' in text
+    assert 'voa_decisions{status="proposed"}' in text
+    assert "voa_robots_online 2" in text
+    count = [ln for ln in text.splitlines() if ln.startswith("voa_computation_seconds_count")]
+    assert float(count[0].split()[1]) >= 1
+
+
+def test_openapi_and_docs(api: str) -> None:
+    spec = get(api, "/openapi.json").json()
+    assert {
+        "/health",
+        "/robots",
+        "/robots/{robot_id}",
+        "/robots/{robot_id}/voa",
+        "/decisions",
+        "/decisions/{decision_id}",
+        "/metrics",
+    } <= set(spec["paths"])
+    assert get(api, "/docs").status_code == 200

@@ -1,0 +1,298 @@
+"""``voa coordinator`` as a real process on 127.0.0.1: hostile input over Zenoh, SIGTERM,
+SIGKILL and restart.  Also the helpers the API and end-to-end tests share.
+
+Every wait is bounded, every process is killed in ``finally`` and every test uses its own
+fleet prefix, database and free ports.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from robots.bus import Bus, BusSettings, open_session
+from robots.protocol import Keys
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def wait_for(condition: Callable[[], Any], timeout: float, what: str) -> Any:
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            value = condition()
+        except (httpx.HTTPError, KeyError, IndexError):
+            value = None
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(0.05)
+
+
+@contextmanager
+def voa(
+    *args: str, log: Path, env: dict[str, str] | None = None
+) -> Iterator[subprocess.Popen[bytes]]:
+    """Run ``voa <args>``; kill it on the way out whatever happened."""
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("VOA_")} | (env or {})
+    with log.open("ab") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "coordinator.cli", *args],
+            cwd=ROOT,
+            env=clean,
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+        )
+        try:
+            yield proc
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            proc.wait(timeout=10)
+
+
+class Fleet:
+    """A router and the endpoints of one test's fleet."""
+
+    def __init__(self, tmp: Path, fleet: str) -> None:
+        self.tmp = tmp
+        self.fleet = fleet
+        self.keys = Keys(fleet)
+        self.zport = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.zport}"
+
+    def router(self) -> Any:
+        return voa("router", "--listen", self.endpoint, log=self.tmp / "router.log")
+
+    @contextmanager
+    def coordinator(self, db: Path, **env: str) -> Iterator[tuple[subprocess.Popen[bytes], str]]:
+        port = free_port()
+        with voa(
+            "coordinator",
+            "--connect",
+            self.endpoint,
+            "--fleet",
+            self.fleet,
+            "--api-port",
+            str(port),
+            "--db",
+            str(db),
+            log=self.tmp / "coordinator.log",
+            env={"VOA_DEBOUNCE_S": "0.05"} | env,
+        ) as proc:
+            url = f"http://127.0.0.1:{port}"
+            wait_for(lambda: httpx.get(f"{url}/health", timeout=1).json()["ok"], 20, "health")
+            yield proc, url
+
+    @contextmanager
+    def session(self) -> Iterator[Bus]:
+        with open_session(BusSettings(connect=(self.endpoint,), fleet=self.fleet)) as bus:
+            yield bus
+
+
+PLAN = {
+    "schema": "voa.plan/1",
+    "plan_id": "p1",
+    "waypoints": [[2.0, 2.0], [26.0, 20.0]],
+    "noise": {"q": [[0.2, 0.0], [0.0, 0.2]]},
+}
+
+
+def plan_bytes(rid: str, **over: Any) -> bytes:
+    return json.dumps(PLAN | {"robot_id": rid} | over).encode()
+
+
+def belief_bytes(rid: str, seq: int, step: int, plan_id: str = "p1") -> bytes:
+    v = 0.2 * step
+    doc = {
+        "schema": "voa.belief/1",
+        "robot_id": rid,
+        "plan_id": plan_id,
+        "seq": seq,
+        "stamp": float(seq),
+        "step": step,
+        "mean": [2.0, 2.0],
+        "cov": [[v, 0], [0, v]],
+    }
+    return json.dumps(doc).encode()
+
+
+def fake_robot(bus: Bus, rid: str, steps: int = 3) -> Any:
+    """Plan, token and ``steps`` beliefs of robot ``rid`` published from the test's session."""
+    keys = bus.keys
+    bus.queryable(keys.plan(rid), lambda q: q.reply(keys.plan(rid), plan_bytes(rid)))
+    bus.session.put(keys.plan(rid), plan_bytes(rid))
+    token = bus.token(keys.alive_robot(rid))
+    for seq in range(steps):
+        bus.session.put(keys.belief(rid), belief_bytes(rid, seq, seq))
+    return token
+
+
+def metrics(url: str) -> dict[str, float]:
+    out = {}
+    for line in httpx.get(f"{url}/metrics", timeout=2).text.splitlines():
+        if line and not line.startswith("#"):
+            name, value = line.rsplit(" ", 1)
+            out[name] = float(value)
+    return out
+
+
+# --- hostile input --------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def hostile(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Fleet, Bus, str, Any]]:
+    tmp = tmp_path_factory.mktemp("hostile")
+    fleet = Fleet(tmp, "test/hostile")
+    with fleet.router(), fleet.coordinator(tmp / "voa.db", VOA_KINDS="relocation") as (proc, url):
+        with fleet.session() as bus:
+            fake_robot(bus, "good", steps=4)
+            wait_for(
+                lambda: httpx.get(f"{url}/robots/good").json()["belief"]["seq"] == 3,
+                10,
+                "the good robot's belief",
+            )
+            yield fleet, bus, url, proc
+
+
+junk = st.one_of(
+    st.binary(max_size=300),
+    st.text(max_size=200).map(str.encode),
+    st.dictionaries(
+        st.text(max_size=8),
+        st.none() | st.integers() | st.floats() | st.text(max_size=8),
+        max_size=6,
+    ).map(lambda d: json.dumps(d | {"schema": "voa.belief/1"}).encode()),
+    st.builds(
+        lambda seq, step, a: json.dumps(
+            {
+                "schema": "voa.belief/1",
+                "robot_id": "good",
+                "plan_id": "p1",
+                "seq": seq,
+                "stamp": 0.0,
+                "step": step,
+                "mean": [0.0, 0.0],
+                "cov": [[a, 1.0], [1.0, a]],
+            }
+        ).encode(),
+        st.integers(-5, 3),
+        st.integers(-3, 200),
+        st.floats(-1, 0.99),
+    ),
+)
+
+
+@settings(
+    max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(payload=junk, plan=st.booleans())
+def test_hostile_payloads_are_refused(hostile: Any, payload: bytes, plan: bool) -> None:
+    fleet, bus, _url, _proc = hostile
+    key = fleet.keys.plan("good") if plan else fleet.keys.belief("good")
+    bus.session.put(key, payload)
+
+
+def test_after_the_storm_state_is_intact_and_rejections_counted(hostile: Any) -> None:
+    fleet, bus, url, proc = hostile
+    keys = fleet.keys
+    named = {
+        "out_of_order": belief_bytes("good", 1, 1),
+        "plan_mismatch": belief_bytes("good", 99, 1, plan_id="other"),
+        "step_out_of_range": belief_bytes("good", 99, 500),
+        "non_finite": belief_bytes("good", 99, 1).replace(b"0.2", b"NaN"),
+        "unknown_robot": belief_bytes("ghost", 0, 0),
+        # Last: Zenoh's default congestion control may drop small samples queued behind it.
+        "oversized": b" " * (70 * 1024),
+    }
+    bus.session.put(keys.plan("good"), plan_bytes("good", waypoints=[[1, 1], [1, 1]], plan_id="x"))
+    for reason, payload in named.items():
+        bus.session.put(keys.belief("ghost" if reason == "unknown_robot" else "good"), payload)
+        time.sleep(0.02)
+
+    def counted() -> dict[str, float] | None:
+        m = metrics(url)
+        want = [f'voa_messages_rejected_total{{kind="belief",reason="{r}"}}' for r in named]
+        want.append('voa_messages_rejected_total{kind="plan",reason="bad_plan"}')
+        return m if all(m.get(w, 0) >= 1 for w in want) else None
+
+    m = wait_for(counted, 10, "every rejection reason counted")
+    assert proc.poll() is None
+    robot = httpx.get(f"{url}/robots/good").json()
+    assert robot["plan"]["plan_id"] == "p1" and robot["belief"]["seq"] == 3 and robot["online"]
+    assert httpx.get(f"{url}/robots/ghost").status_code == 404
+    rejected = sum(v for k, v in m.items() if k.startswith("voa_messages_rejected_total"))
+    received = sum(v for k, v in m.items() if k.startswith("voa_messages_total"))
+    assert rejected >= 60 and received >= rejected + 5
+    # Good input still flows.
+    bus.session.put(keys.belief("good"), belief_bytes("good", 4, 4))
+    wait_for(lambda: httpx.get(f"{url}/robots/good").json()["belief"]["seq"] == 4, 5, "seq 4")
+
+
+# --- lifecycle ------------------------------------------------------------------------------
+
+
+def test_sigterm_is_clean_and_sigkill_restart_keeps_history(tmp_path: Path) -> None:
+    fleet = Fleet(tmp_path, "test/restart")
+    db = tmp_path / "voa.db"
+    with fleet.router(), fleet.session() as bus:
+        token = fake_robot(bus, "r1", steps=2)
+        with fleet.coordinator(db, VOA_KINDS="relocation") as (proc, url):
+            # A late joiner: the plan comes from the queryable, the belief is the next one.
+            wait_for(lambda: httpx.get(f"{url}/robots/r1").json()["online"], 10, "r1 online")
+            bus.session.put(fleet.keys.belief("r1"), belief_bytes("r1", 2, 1))
+            first = wait_for(
+                lambda: httpx.get(f"{url}/decisions").json()["items"], 15, "a decision"
+            )
+            d = first[0]
+            assert d["robot_id"] == "r1" and d["status"] == "proposed"
+            proc.send_signal(signal.SIGKILL)
+            proc.wait(timeout=5)
+        with fleet.coordinator(db, VOA_KINDS="relocation") as (proc, url):
+            page = httpx.get(f"{url}/decisions").json()
+            assert page["total"] == 1 and page["items"][0]["id"] == d["id"]
+            # Fleet picked up again (the plan by query, presence by liveliness history) and the
+            # reloaded decision still holds r1: the same belief does not decide twice.
+            wait_for(lambda: httpx.get(f"{url}/robots/r1").json()["online"], 10, "r1 online")
+            bus.session.put(fleet.keys.belief("r1"), belief_bytes("r1", 5, 1))
+            wait_for(lambda: httpx.get(f"{url}/robots/r1").json()["belief"]["seq"] == 5, 5, "seq")
+            time.sleep(0.5)
+            assert httpx.get(f"{url}/decisions").json()["total"] == 1
+            assert httpx.get(f"{url}/robots/r1").json()["active_decision"] == d["id"]
+            # The robot goes: offline at once and its decision is cancelled with a reason.
+            token.undeclare()
+            wait_for(
+                lambda: httpx.get(f"{url}/decisions/{d['id']}").json()["status"] == "cancelled",
+                3,
+                "cancellation",
+            )
+            gone = httpx.get(f"{url}/decisions/{d['id']}").json()
+            assert gone["history"][-1]["reason"] == "robot offline"
+            assert not httpx.get(f"{url}/robots/r1").json()["online"]
+            t0 = time.monotonic()
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(timeout=8) == 0
+            assert time.monotonic() - t0 < 5
+    log = (tmp_path / "coordinator.log").read_text()
+    assert "coordinator stopped" in log and "Traceback" not in log
