@@ -17,6 +17,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("aecd", "coordinator.commands", "Monte Carlo AECD (the ground truth VOA must match)"),
     ("bench", "coordinator.bench", "benchmark the engine against the direct-summation oracle"),
     ("reproduce", "coordinator.reproduce", "the paper's evaluation, reproduced in one command"),
+    ("demo", "coordinator.demo", "the whole fleet on loopback: router, robots, drone, coordinator"),
     ("drone-sim", "drone.sim", "the SITL-style MAVLink drone vehicle"),
     ("drone-bench", "drone.bench", "latency from decision to first COMMAND_ACK"),
     ("router", "robots.router", "a Zenoh router for the fleet (routing only)"),
@@ -36,12 +37,18 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"voa: error: {message}\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="voa", description=__doc__.splitlines()[0])
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """Every sub-command is listed, but only the one being run imports its module, so a
+    command never pays for (or breaks on) another command's dependencies."""
+    words = sys.argv[1:] if argv is None else argv
+    chosen = next((w for w in words if not w.startswith("-")), None)
+    parser = _Parser(prog="voa", description=(__doc__ or "").splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     for name, module_name, help_text in COMMANDS:
-        module = importlib.import_module(module_name)
         p = sub.add_parser(name, help=help_text, description=help_text)
+        if name != chosen:
+            continue
+        module = importlib.import_module(module_name)
         adder = getattr(module, f"add_{name.replace('-', '_')}_arguments", None)
         (adder or module.add_arguments)(p)
         p.set_defaults(_module=module, _name=name)
@@ -49,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = build_parser(argv).parse_args(argv)
     runner = getattr(args._module, f"run_{args._name.replace('-', '_')}", None)
     return int((runner or args._module.run)(args) or 0)
 
