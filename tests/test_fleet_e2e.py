@@ -1,0 +1,155 @@
+"""End to end on 127.0.0.1: ``voa router`` + ``voa robot --robots 3 --time-scale 20`` +
+``voa coordinator``.  Decisions appear over Zenoh and REST; each one is recomputed offline
+from the inputs its record holds (compute_voa + normalise.choose) and must agree; after
+``kill -9`` of the robot process its robots are offline within 3 s and get no new decision."""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+from test_coordinator_process import Fleet, voa, wait_for
+
+from coordinator.engine import Belief, compute_voa
+from coordinator.normalise import Helper, Scored, choose, feasible_intercepts, normalise
+from coordinator.process import load_cost_map
+from robots.motion import MotionNoise, Plan
+
+
+def recompute(record: dict[str, Any], cmap: Any) -> Scored | None:
+    """The decision its record's inputs give, computed here from scratch."""
+    model = record["model"]
+    helper = Helper(
+        tuple(model["helper"]["home"]), model["helper"]["speed"], model["helper"]["range"]
+    )
+    scored: list[Scored] = []
+    for rid, robot in record["robots"].items():
+        p, b = robot["plan"], robot["belief"]
+        plan = Plan.from_waypoints(p["waypoints"], p["step_length"])
+        noise = MotionNoise(np.asarray(p["noise"]["q"]), frame=p["noise"]["frame"])
+        intercepts = feasible_intercepts(
+            plan, b["step"], p["speed"], helper, model["max_candidates"]
+        )
+        for kind, stored in robot["kinds"].items():
+            steps = [i.step for i in intercepts]
+            assert steps == [c["step"] for c in stored["candidates"]]
+            if not steps:
+                continue
+            result = compute_voa(
+                cmap,
+                plan,
+                noise,
+                kind,
+                steps,
+                belief=Belief(b["step"], np.asarray(b["cov"])),
+                method=model["localization_method"],
+            )
+            np.testing.assert_allclose(
+                result.voa, [c["voa"] for c in stored["candidates"]], rtol=1e-9, atol=1e-12
+            )
+            scores = normalise(
+                record["strategy"],
+                list(result.voa),
+                path_length=plan.length,
+                remaining_cost=result.expected_cost,
+                flight_s=[i.flight_s for i in intercepts],
+            )
+            scored += [
+                Scored(rid, kind, st, float(v), s)
+                for st, v, s in zip(steps, result.voa, scores, strict=True)
+                if st > robot["current_step"]
+            ]
+    return choose(scored, record["threshold"])
+
+
+@pytest.mark.timeout(120)
+def test_fleet_end_to_end(tmp_path: Path) -> None:
+    fleet = Fleet(tmp_path, "test/e2e")
+    heard: list[dict[str, Any]] = []
+    lock = threading.Lock()
+
+    def on_decision(sample: Any) -> None:
+        with lock:
+            heard.append(json.loads(sample.payload.to_bytes()))
+
+    with fleet.router(), fleet.session() as bus:
+        bus.subscribe(fleet.keys.decisions, on_decision)
+        with fleet.coordinator(tmp_path / "voa.db", VOA_KINDS="relocation") as (_coord, url):
+            robots = voa(
+                "robot",
+                "--robots",
+                "3",
+                "--time-scale",
+                "20",
+                "--connect",
+                fleet.endpoint,
+                "--fleet",
+                fleet.fleet,
+                log=tmp_path / "robot.log",
+            )
+            with robots as proc:
+                wait_for(
+                    lambda: httpx.get(f"{url}/health").json()["robots_online"] == 3,
+                    15,
+                    "three robots online",
+                )
+                page = wait_for(
+                    lambda: (p := httpx.get(f"{url}/decisions").json())["total"] and p,
+                    15,
+                    "a decision over REST",
+                )
+                wait_for(lambda: len(heard) >= 1, 5, "a decision over Zenoh")
+                proc.send_signal(signal.SIGKILL)
+                t_kill = time.monotonic()
+                proc.wait(timeout=5)
+                wait_for(
+                    lambda: httpx.get(f"{url}/health").json()["robots_online"] == 0,
+                    3,
+                    "robots offline within 3 s",
+                )
+                assert time.monotonic() - t_kill < 3
+            robots_now = httpx.get(f"{url}/robots").json()
+            assert robots_now["total"] == 3 and not any(r["online"] for r in robots_now["items"])
+            settled = httpx.get(f"{url}/decisions", params={"limit": 1000}).json()
+            time.sleep(1.0)
+            after = httpx.get(f"{url}/decisions", params={"limit": 1000}).json()
+            assert after["total"] == settled["total"] >= page["total"]
+            assert not any(
+                d["status"] in ("proposed", "dispatched") and d["created_at"] > time.time() - 1.0
+                for d in after["items"]
+            )
+    cmap = load_cost_map("paper:0")
+    with lock:
+        zenoh_ids = {d["id"] for d in heard}
+    assert {d["id"] for d in after["items"]} <= zenoh_ids  # each one was published as made
+    assert all(d["schema"] == "voa.decision/1" for d in heard)
+    for d in after["items"]:
+        rec = d["record"]
+        assert rec["map_version"] == cmap.version
+        again = recompute(rec, cmap)
+        assert again is not None
+        assert (again.robot_id, again.kind, again.step) == (d["robot_id"], d["kind"], d["step"])
+        # Nothing still holds a killed robot: active decisions were cancelled with a reason.
+        assert d["status"] in ("proposed", "cancelled")
+        if d["status"] == "cancelled":
+            assert d["history"][-1]["reason"] == "robot offline"
+    # The check above bites: when the robots died another robot still had a positive score,
+    # so a coordinator that kept offline robots would have decided again once the helper was
+    # freed by the cancellation — and the cancellation itself went out over Zenoh.
+    oldest = after["items"][-1]
+    others = [
+        max((c["score"] for c in k["candidates"] if c["eligible"]), default=-1.0)
+        for rid, robot in oldest["record"]["robots"].items()
+        if rid != oldest["robot_id"]
+        for k in robot["kinds"].values()
+    ]
+    assert max(others) > oldest["record"]["threshold"]
+    with lock:
+        assert any(h["status"] == "cancelled" for h in heard if h["id"] == oldest["id"])
