@@ -18,6 +18,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("bench", "coordinator.bench", "benchmark the engine against the direct-summation oracle"),
     ("reproduce", "coordinator.reproduce", "the paper's evaluation, reproduced in one command"),
     ("demo", "coordinator.demo", "the whole fleet on loopback: router, robots, drone, coordinator"),
+    ("healthcheck", "coordinator.healthcheck", "container health probes (HTTP, bus, MAVLink)"),
     ("drone-sim", "drone.sim", "the SITL-style MAVLink drone vehicle"),
     ("drone-bench", "drone.bench", "latency from decision to first COMMAND_ACK"),
     ("router", "robots.router", "a Zenoh router for the fleet (routing only)"),

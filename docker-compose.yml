@@ -1,0 +1,79 @@
+# The fleet as services: a zenohd router and one service per process, each running the same
+# `voa` sub-command as on a laptop, configured by environment variables.
+# Ports are published on the host's loopback only.
+x-voa: &voa
+  build: .
+  image: voa-fleet
+  restart: unless-stopped
+  environment: &voa-env
+    VOA_CONNECT: tcp/zenoh:7447
+    VOA_FLEET: voa/default
+
+services:
+  zenoh:
+    image: eclipse/zenoh:1.10.2
+    command: ["--no-multicast-scouting", "-l", "tcp/0.0.0.0:7447", "--rest-http-port", "8000"]
+    restart: unless-stopped
+    ports:
+      - "127.0.0.1:7447:7447"
+    healthcheck:
+      test: ["CMD-SHELL", "wget -q -O- http://127.0.0.1:8000/@/local/router || exit 1"]
+      interval: 10s
+      timeout: 3s
+      retries: 5
+
+  drone:
+    <<: *voa
+    command: ["drone-sim"]
+    environment:
+      <<: *voa-env
+      VOA_DRONE_MAVLINK: tcpin:0.0.0.0:5760,udpout:127.0.0.1:14555
+      VOA_DRONE_TIME_SCALE: "10"
+    healthcheck:
+      # The vehicle's second link heartbeats to this port: a live autopilot answers in 1 s.
+      test: ["CMD", "voa", "healthcheck", "--mavlink", "udpin:127.0.0.1:14555"]
+      interval: 15s
+      timeout: 10s
+      retries: 3
+
+  coordinator:
+    <<: *voa
+    command: ["coordinator"]
+    environment:
+      <<: *voa-env
+      VOA_API_HOST: 0.0.0.0
+      VOA_API_PORT: "8080"
+      VOA_DB: /data/voa.db
+      VOA_MAP: examples/paper_map_seed0.npy
+    volumes:
+      - voa-data:/data
+    ports:
+      - "127.0.0.1:8080:8080"
+    depends_on:
+      zenoh:
+        condition: service_healthy
+      drone:
+        condition: service_started
+    healthcheck:
+      test: ["CMD", "voa", "healthcheck", "--http", "http://127.0.0.1:8080/health"]
+      interval: 10s
+      timeout: 5s
+      retries: 5
+
+  robots:
+    <<: *voa
+    command: ["robot", "--robots", "3", "--time-scale", "10", "--map", "examples/paper_map_seed0.npy"]
+    depends_on:
+      zenoh:
+        condition: service_healthy
+      coordinator:
+        condition: service_healthy
+    healthcheck:
+      # Healthy while the router sees this process's robots alive.
+      test: ["CMD", "voa", "healthcheck", "--alive", "robots/*"]
+      interval: 15s
+      timeout: 10s
+      retries: 3
+
+volumes:
+  voa-data:

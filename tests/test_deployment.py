@@ -1,0 +1,99 @@
+"""docker-compose.yml and the Dockerfile stay true to the code: every service runs a real
+``voa`` sub-command whose options parse, every variable it sets is one the code reads, and
+the health probes it relies on work against live processes."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from coordinator.cli import COMMANDS, build_parser
+from coordinator.launcher import Launcher, free_port, wait_for_port, wait_until
+from coordinator.settings import CoordinatorSettings
+
+ROOT = Path(__file__).resolve().parents[1]
+VOA = [sys.executable, "-m", "coordinator.cli"]
+
+
+def compose() -> dict[str, Any]:
+    return yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+
+
+def voa_services() -> dict[str, dict[str, Any]]:
+    return {n: s for n, s in compose()["services"].items() if s.get("image") == "voa-fleet"}
+
+
+def known_variables() -> set[str]:
+    """Every VOA_* variable some module reads."""
+    names = {f"VOA_{field.upper()}" for field in CoordinatorSettings.model_fields}
+    for path in [
+        *ROOT.glob("robots/*.py"),
+        *ROOT.glob("drone/*.py"),
+        *ROOT.glob("coordinator/*.py"),
+    ]:
+        names |= set(re.findall(r'"(VOA_[A-Z0-9_]+)"', path.read_text()))
+    return names
+
+
+def test_services_and_policies() -> None:
+    doc = compose()
+    assert {"zenoh", "coordinator", "robots", "drone"} <= set(doc["services"])
+    assert doc["services"]["zenoh"]["image"].startswith("eclipse/zenoh")
+    for name, service in doc["services"].items():
+        assert service.get("restart") == "unless-stopped", name
+        assert "healthcheck" in service, name
+        for port in service.get("ports", []):
+            assert port.startswith("127.0.0.1:"), f"{name} publishes {port} beyond loopback"
+    assert "voa-data" in doc["volumes"]
+    assert any(v.startswith("voa-data:") for v in doc["services"]["coordinator"]["volumes"])
+
+
+@pytest.mark.parametrize("name", ["coordinator", "robots", "drone"])
+def test_commands_exist_and_parse(name: str) -> None:
+    service = voa_services()[name]
+    commands = {c[0] for c in COMMANDS}
+    for argv in (service["command"], service["healthcheck"]["test"][2:]):
+        assert argv[0] in commands
+        build_parser(argv).parse_args(argv)  # exits (fails the test) on an unknown option
+    assert service["healthcheck"]["test"][:2] == ["CMD", "voa"]
+
+
+def test_every_variable_is_read_by_the_code() -> None:
+    known = known_variables()
+    for name, service in voa_services().items():
+        for var in service["environment"]:
+            assert var in known, f"{name} sets {var}, which no module reads"
+
+
+def test_dockerfile_installs_the_project() -> None:
+    text = (ROOT / "Dockerfile").read_text()
+    for package in ("coordinator", "robots", "drone", "examples"):
+        assert f"COPY {package} {package}" in text
+    assert "pip install" in text and 'ENTRYPOINT ["voa"]' in text
+
+
+def probe(*args: str) -> int:
+    return subprocess.run([*VOA, "healthcheck", *args], capture_output=True, timeout=60).returncode
+
+
+def test_health_probes_against_live_processes() -> None:
+    router_port, udp_port, api_port = free_port(), free_port(), free_port()
+    endpoint = f"tcp/127.0.0.1:{router_port}"
+    with Launcher(echo=None) as fleet:
+        fleet.start("router", "router", "--listen", endpoint)
+        assert wait_for_port(router_port, 15)
+        assert probe("--alive", "robots/*", "--connect", endpoint, "--timeout", "1") == 1
+        fleet.start("robots", "robot", "--robots", "1", "--time-scale", "1", "--connect", endpoint)
+        fleet.start("drone", "drone-sim", "--mavlink", f"udpout:127.0.0.1:{udp_port}")
+        # Docker retries a failing probe; so does the test, while the robots start.
+        assert wait_until(
+            lambda: probe("--alive", "robots/*", "--connect", endpoint, "--timeout", "2") == 0, 30
+        )
+        assert probe("--mavlink", f"udpin:127.0.0.1:{udp_port}", "--timeout", "5") == 0
+        assert probe("--http", f"http://127.0.0.1:{api_port}/health", "--timeout", "1") == 1
