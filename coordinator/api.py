@@ -13,7 +13,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Annotated, Any
 
-from fastapi import FastAPI, HTTPException, Path, Query, Request
+from fastapi import FastAPI, HTTPException, Path, Query, Request, Response
 from fastapi.responses import PlainTextResponse
 from pydantic import BaseModel
 
@@ -21,7 +21,7 @@ from coordinator.costmap import CostMap
 from coordinator.fleet import RobotView
 from coordinator.service import Dispatcher, Service
 from coordinator.settings import CoordinatorSettings, KindName
-from coordinator.store import Decision, DecisionStatus, Page, Store
+from coordinator.store import Decision, DecisionStatus, Page, RobotEvent, Store
 
 RobotIdPath = Annotated[str, Path(pattern=r"^[A-Za-z0-9_-]{1,64}$")]
 
@@ -105,10 +105,13 @@ def _robot(view: RobotView, active: dict[str, Decision]) -> Robot:
 
 
 def _routes(app: FastAPI) -> None:
-    @app.get("/health")
-    def health(request: Request) -> Health:
+    @app.get("/health", responses={503: {"model": Health, "description": "not healthy"}})
+    def health(request: Request, response: Response) -> Health:
+        """200 when the bus reaches a router and the store is open, else 503 (same body)."""
         service, store = _service(request), _store(request)
         ok = service.connected and store.is_open
+        if not ok:
+            response.status_code = 503
         return Health(
             ok=ok,
             bus_connected=service.connected,
@@ -166,6 +169,19 @@ def _routes(app: FastAPI) -> None:
             belief=scores.belief,
             kinds=kinds,
         )
+
+    @app.get("/robots/{robot_id}/events", responses={404: {"description": "unknown robot"}})
+    def robot_events(
+        request: Request,
+        robot_id: RobotIdPath,
+        limit: Annotated[int, Query(ge=1, le=1000)] = 50,
+        offset: Annotated[int, Query(ge=0, le=10**9)] = 0,
+    ) -> Page[RobotEvent]:
+        """Online / offline / plan events of one robot, newest first (kept across restarts)."""
+        page = _store(request).list_events(robot_id=robot_id, limit=limit, offset=offset)
+        if page.total == 0 and _service(request).robot(robot_id) is None:
+            raise HTTPException(404, f"unknown robot {robot_id!r}")
+        return page
 
     @app.get("/decisions")
     def decisions(

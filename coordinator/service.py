@@ -116,6 +116,8 @@ def robot_scores(
     if view.plan is None or view.belief is None:
         return None
     tracked, b = view.plan, view.belief
+    # The engine takes the belief as centred on the plan (spec §3: x_c ~ N(p_c, Σ_c)); the
+    # reported mean is recorded with the decision but does not enter the VOA.
     helper = Helper(settings.helper_home, settings.helper_speed, settings.helper_range)
     intercepts = feasible_intercepts(
         tracked.plan, b.step, tracked.msg.speed, helper, settings.max_candidates
@@ -261,7 +263,14 @@ class Service:
 
     @property
     def connected(self) -> bool:
-        return self._bus is not None and not self._stop.is_set()
+        """The session is open and reaches at least one router (a client has no other path)."""
+        bus = self._bus
+        if bus is None or self._stop.is_set():
+            return False
+        try:
+            return bool(list(bus.session.info.routers_zid()))
+        except Exception:  # a closing session: not connected
+            return False
 
     # --- zenoh callbacks (zenoh's threads: update state, wake the worker, return) ------------
 

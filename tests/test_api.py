@@ -42,6 +42,13 @@ def test_robots(api: str) -> None:
     assert a1["online"] and a1["plan"]["plan_id"] == "p1" and a1["belief"]["seq"] == 2
 
 
+def test_robot_events(api: str) -> None:
+    page = get(api, "/robots/a1/events").json()
+    assert {e["event"] for e in page["items"]} == {"online", "plan"} and page["total"] == 2
+    assert get(api, "/robots/a1/events", limit=1).json()["items"][0]["robot_id"] == "a1"
+    assert get(api, "/robots/zz/events").status_code == 404
+
+
 def test_robot_voa_has_raw_and_normalised_scores_per_kind(api: str) -> None:
     body = wait_for(lambda: (b := get(api, "/robots/a1/voa").json())["kinds"] and b, 20, "voa")
     assert body["strategy"] == "path_length" and set(body["kinds"]) == {
@@ -81,7 +88,7 @@ def test_decisions_list_and_item(api: str) -> None:
 
 @pytest.mark.parametrize(
     "path",
-    ["/robots/zz", "/robots/zz/voa", "/decisions/d-unknown", "/robots/a1/nothing"],
+    ["/robots/zz", "/robots/zz/voa", "/robots/zz/events", "/decisions/d-unknown", "/robots/a1/x"],
 )
 def test_unknown_is_404(api: str, path: str) -> None:
     r = get(api, path)

@@ -296,3 +296,22 @@ def test_sigterm_is_clean_and_sigkill_restart_keeps_history(tmp_path: Path) -> N
             assert time.monotonic() - t0 < 5
     log = (tmp_path / "coordinator.log").read_text()
     assert "coordinator stopped" in log and "Traceback" not in log
+
+
+def test_router_restart_is_survived(tmp_path: Path) -> None:
+    fleet = Fleet(tmp_path, "test/router")
+    with fleet.router() as router, fleet.coordinator(tmp_path / "voa.db") as (proc, url):
+        router.kill()
+        router.wait(timeout=5)
+        r = wait_for(
+            lambda: (h := httpx.get(f"{url}/health")).status_code == 503 and h,
+            10,
+            "unhealthy without a router",
+        )
+        assert r.json()["bus_connected"] is False and r.json()["store_open"] is True
+        with fleet.router():
+            wait_for(lambda: httpx.get(f"{url}/health").status_code == 200, 10, "reconnected")
+            with fleet.session() as bus:
+                fake_robot(bus, "r1", steps=2)
+                wait_for(lambda: httpx.get(f"{url}/robots/r1").json()["online"], 10, "r1")
+        assert proc.poll() is None
