@@ -315,3 +315,42 @@ def test_router_restart_is_survived(tmp_path: Path) -> None:
                 fake_robot(bus, "r1", steps=2)
                 wait_for(lambda: httpx.get(f"{url}/robots/r1").json()["online"], 10, "r1")
         assert proc.poll() is None
+
+
+class RecordingDispatcher:
+    """A stand-in for the drone side: accepts at once, then reports done."""
+
+    def __init__(self) -> None:
+        self.cancelled: list[tuple[str, str]] = []
+
+    def dispatch(self, decision: Any, report: Callable[[str, Any, str], None]) -> None:
+        report(decision.id, "dispatched", "helper on its way")
+        report(decision.id, "done", "assisted")
+
+    def cancel(self, decision_id: str, reason: str) -> None:
+        self.cancelled.append((decision_id, reason))
+
+
+def test_an_attached_dispatcher_moves_decisions_on(tmp_path: Path) -> None:
+    from coordinator.process import load_cost_map
+    from coordinator.service import Service
+    from coordinator.settings import CoordinatorSettings
+    from coordinator.store import Store
+
+    fleet = Fleet(tmp_path, "test/dispatch")
+    conf = CoordinatorSettings(
+        connect=[fleet.endpoint],
+        fleet=fleet.fleet,
+        debounce_s=0.05,
+        kinds=["relocation"],
+        db=str(tmp_path / "voa.db"),
+    )
+    with fleet.router(), Store(conf.db) as store:
+        with Service(conf, store, load_cost_map(conf.map), RecordingDispatcher()) as service:
+            with fleet.session() as bus:
+                fake_robot(bus, "r1", steps=2)
+                done = wait_for(lambda: store.list_decisions(status="done").items, 10, "done")
+        d = done[0]
+        assert [h.status for h in d.history] == ["proposed", "dispatched", "done"]
+        assert d.history[1].reason == "helper on its way"
+        assert service.active() == {}
