@@ -354,3 +354,66 @@ def test_an_attached_dispatcher_moves_decisions_on(tmp_path: Path) -> None:
         assert [h.status for h in d.history] == ["proposed", "dispatched", "done"]
         assert d.history[1].reason == "helper on its way"
         assert service.active() == {}
+
+
+def test_options_win_over_environment_which_wins_over_defaults(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from coordinator.cli import build_parser
+    from coordinator.process import _settings
+
+    def _parse(argv: list[str]) -> Any:
+        return build_parser(argv).parse_args(argv)
+
+    for name in list(os.environ):
+        if name.startswith("VOA_"):
+            monkeypatch.delenv(name)
+    defaults = _settings(_parse(["coordinator"]))
+    assert (defaults.api_host, defaults.api_port, defaults.db) == ("127.0.0.1", 8080, "voa.db")
+    assert defaults.normalisation == "path_length"
+    assert defaults.connect == ["tcp/127.0.0.1:7447"]
+    monkeypatch.setenv("VOA_CONNECT", "tcp/10.0.0.1:7447, tcp/10.0.0.2:7447")
+    monkeypatch.setenv("VOA_KINDS", "relocation")
+    monkeypatch.setenv("VOA_API_PORT", "9000")
+    monkeypatch.setenv("VOA_HELPER_HOME", "5,6")
+    env = _settings(_parse(["coordinator"]))
+    assert env.connect == ["tcp/10.0.0.1:7447", "tcp/10.0.0.2:7447"] and env.api_port == 9000
+    assert env.kinds == ["relocation"] and env.helper_home == (5.0, 6.0)
+    args = [
+        "coordinator",
+        "--connect",
+        "tcp/127.0.0.1:1",
+        "--connect",
+        "tcp/127.0.0.1:2",
+        "--api-port",
+        "9100",
+        "--fleet",
+        "x/y",
+        "--db",
+        "a.db",
+        "--map",
+        "paper:3",
+    ]
+    cli = _settings(_parse(args))
+    assert cli.connect == ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"] and cli.api_port == 9100
+    assert (cli.fleet, cli.db, cli.map, cli.kinds) == ("x/y", "a.db", "paper:3", ["relocation"])
+
+
+def test_bad_configuration_exits_2(tmp_path: Path) -> None:
+    for args, env in [
+        (["--map", str(tmp_path / "missing.npy")], {}),
+        (["--kinds", "teleport"], {}),
+        ([], {"VOA_API_PORT": "many"}),
+        (["--fleet", "a/*"], {}),
+    ]:
+        clean = {k: v for k, v in os.environ.items() if not k.startswith("VOA_")} | env
+        done = subprocess.run(
+            [sys.executable, "-m", "coordinator.cli", "coordinator", *args],
+            cwd=ROOT,
+            env=clean,
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+        assert done.returncode == 2, (args, done.stderr)
+        assert done.stderr.startswith("voa: error: ") and "Traceback" not in done.stderr

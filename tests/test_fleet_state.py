@@ -6,6 +6,8 @@ import json
 from typing import Any
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from coordinator.fleet import FleetState
 from robots.protocol import Keys
@@ -105,3 +107,28 @@ def test_presence_and_restart_of_a_robot_process(fleet: FleetState) -> None:
     fleet.set_online("r1", True, 3.0)
     assert fleet.ingest("belief", KEYS.belief("r1"), belief(seq=0, step=0), 3.0).accepted
     assert [v.robot_id for v in fleet.robots()] == ["r1"]
+
+
+@given(
+    kind=st.sampled_from(["plan", "belief"]),
+    rid=st.sampled_from(["r1", "r2", "bad id", ""]),
+    payload=st.one_of(
+        st.binary(max_size=200),
+        st.builds(
+            belief,
+            st.sampled_from(["r1", "r2"]),
+            st.sampled_from(["p1", "p2"]),
+            st.integers(-2, 20),
+            st.integers(-2, 20),
+        ),
+        st.builds(plan, st.sampled_from(["r1", "r2"]), st.sampled_from(["p1", "p2"])),
+    ),
+)
+def test_never_raises_and_every_message_is_counted(kind: Any, rid: str, payload: bytes) -> None:
+    f = FleetState(KEYS)
+    f.ingest("plan", KEYS.plan("r1"), plan(), 0.0)
+    verdict = f.ingest(kind, f"t/fleet/robots/{rid}/{kind}", payload, 1.0)
+    assert sum(f.received.values()) == 2
+    assert sum(f.rejected.values()) == (0 if verdict.accepted else 1)
+    view = f.robot("r1")
+    assert view is not None and view.plan is not None
