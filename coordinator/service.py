@@ -96,9 +96,11 @@ class Histogram:
                 self.counts[i] += 1
 
 
-def decision_id(robot_id: str, plan_id: str, kind: str, step: int, seq: int) -> str:
-    """Deterministic: the same inputs always name the same decision (replays are no-ops)."""
-    text = f"{robot_id}|{plan_id}|{kind}|{step}|{seq}"
+def decision_id(robot_id: str, plan_id: str, kind: str, step: int, seq: int, epoch: float) -> str:
+    """Deterministic: the same inputs name the same decision, so replays are no-ops.
+    ``epoch`` (when the robot last came online or changed plan) separates a restarted robot
+    process, whose seeded simulation repeats the very same (plan, seq, step) sequence."""
+    text = f"{robot_id}|{plan_id}|{kind}|{step}|{seq}|{epoch:.6f}"
     return "d-" + hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -418,7 +420,8 @@ class Service:
                 return None
             chosen = self._scores[choice.robot_id]
             seq = int(chosen.belief["seq"])
-            did = decision_id(choice.robot_id, chosen.plan_id, choice.kind, choice.step, seq)
+            epoch = self.fleet.robot(choice.robot_id).last_change  # type: ignore[union-attr]
+            did = decision_id(choice.robot_id, chosen.plan_id, choice.kind, choice.step, seq, epoch)
             record = {
                 "plan_id": chosen.plan_id,
                 "strategy": s.normalisation,
@@ -546,6 +549,7 @@ def _robot_record(view: RobotView, scores: RobotScores, current: int) -> dict[st
         "plan": view.plan.msg.model_dump(by_alias=True),
         "belief": scores.belief,
         "current_step": current,
+        "online_since": view.last_change,
         "kinds": {
             kind: {
                 "expected_cost": ks.expected_cost,

@@ -417,3 +417,33 @@ def test_bad_configuration_exits_2(tmp_path: Path) -> None:
         )
         assert done.returncode == 2, (args, done.stderr)
         assert done.stderr.startswith("voa: error: ") and "Traceback" not in done.stderr
+
+
+def test_a_restarted_robot_process_gets_decisions_again(tmp_path: Path) -> None:
+    """A seeded robot repeats the same beliefs after a restart: that must not look like a
+    replay of its old decision."""
+    fleet = Fleet(tmp_path, "test/rerun")
+    with (
+        fleet.router(),
+        fleet.coordinator(tmp_path / "voa.db", VOA_KINDS="relocation") as (_proc, url),
+        fleet.session() as bus,
+    ):
+        token = fake_robot(bus, "r1", steps=2)
+        wait_for(lambda: httpx.get(f"{url}/decisions").json()["total"] == 1, 10, "decision 1")
+        token.undeclare()
+        wait_for(
+            lambda: (
+                httpx.get(f"{url}/decisions", params={"status": "cancelled"}).json()["total"] == 1
+            ),
+            5,
+            "cancelled",
+        )
+        fake_robot(bus, "r1", steps=2)
+        page = wait_for(
+            lambda: (p := httpx.get(f"{url}/decisions").json())["total"] == 2 and p,
+            10,
+            "decision 2",
+        )
+        first, second = page["items"][1], page["items"][0]
+        assert first["id"] != second["id"] and first["step"] == second["step"]
+        assert second["status"] == "proposed"
