@@ -14,6 +14,10 @@ A robot whose mission is finished stops moving but keeps its token, its plan que
 its belief/truth heartbeat: its belief then has ``step == m`` of its plan and its truth
 ``finished: true`` with the final executed cost.
 
+Every option also comes from the environment when not given: ``VOA_ROBOTS``,
+``VOA_SCENARIO``, ``VOA_MAP``, ``VOA_SEED``, ``VOA_TIME_SCALE``, ``VOA_BELIEF_RATE`` (and the bus
+variables ``VOA_CONNECT`` / ``VOA_FLEET``).
+
 Simulated time runs ``--time-scale`` times faster than the wall clock; every stamp and the
 plan's speed are in simulated seconds. SIGTERM or SIGINT: undeclare everything, close, exit 0.
 """
@@ -22,39 +26,70 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import queue
 import signal
 import sys
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 log = logging.getLogger("voa.robot")
 
 
+#: Options that also come from the environment: (attribute, variable, type, default).
+ENVIRONMENT: tuple[tuple[str, str, type, Any], ...] = (
+    ("robots", "VOA_ROBOTS", int, None),
+    ("scenario", "VOA_SCENARIO", str, None),
+    ("map", "VOA_MAP", str, None),
+    ("seed", "VOA_SEED", int, 0),
+    ("time_scale", "VOA_TIME_SCALE", float, 1.0),
+    ("belief_rate", "VOA_BELIEF_RATE", float, 5.0),
+)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from robots.bus import add_bus_arguments
 
     fleet = parser.add_mutually_exclusive_group()
-    fleet.add_argument("--robots", type=int, default=None, help="simulate N generated robots r1…rN")
-    fleet.add_argument("--scenario", help="JSON or YAML file describing the robots")
+    fleet.add_argument("--robots", type=int, help="simulate N generated robots r1…rN (VOA_ROBOTS)")
+    fleet.add_argument("--scenario", help="JSON or YAML file describing the robots (VOA_SCENARIO)")
     parser.add_argument(
         "--map",
-        help="cost map: .npy, .csv, ROS .yaml or paper:SEED (default: the scenario's, "
+        help="cost map: .npy, .csv, ROS .yaml or paper:SEED (VOA_MAP; default: the scenario's, "
         "else paper:0)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--seed", type=int, help="random seed (VOA_SEED; default 0)")
     parser.add_argument(
-        "--time-scale", type=float, default=1.0, help="simulated seconds per wall second"
+        "--time-scale", type=float, help="simulated seconds per wall second (VOA_TIME_SCALE; 1)"
     )
     parser.add_argument(
         "--belief-rate",
         type=float,
-        default=5.0,
-        help="publish each belief at least this often, Hz of wall time (default 5)",
+        help="publish each belief at least this often, Hz of wall time (VOA_BELIEF_RATE; 5)",
     )
     add_bus_arguments(parser)
+
+
+def resolve_environment(args: argparse.Namespace, environ: Mapping[str, str]) -> None:
+    """Fill options not given on the command line from ``VOA_*`` variables, then defaults.
+    A command-line ``--robots`` or ``--scenario`` shadows both variables."""
+    chosen = args.robots is not None or args.scenario is not None
+    for attr, var, kind, default in ENVIRONMENT:
+        if getattr(args, attr) is not None:
+            continue
+        raw = environ.get(var, "").strip()
+        if raw and not (chosen and attr in ("robots", "scenario")):
+            try:
+                setattr(args, attr, kind(raw))
+            except ValueError:
+                raise ValueError(f"{var}={raw!r} is not a valid {kind.__name__}") from None
+        else:
+            setattr(args, attr, default)
+    if args.robots is not None and args.scenario is not None:
+        raise ValueError("give either robots (--robots/VOA_ROBOTS) or a scenario, not both")
 
 
 @dataclass
@@ -239,6 +274,11 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(
         level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s %(message)s"
     )
+    try:
+        resolve_environment(args, os.environ)
+    except ValueError as exc:
+        print(f"voa: error: {exc}", file=sys.stderr)
+        return 2
     if not args.time_scale > 0 or not args.belief_rate > 0:
         print("voa: error: --time-scale and --belief-rate must be positive", file=sys.stderr)
         return 2
