@@ -58,12 +58,12 @@ def expected_costs(cmap: CostMap, means: ArrayLike, covs: ArrayLike) -> FloatArr
     diag = np.abs(b) <= DIAGONAL_RHO * np.sqrt(a * c)
     if diag.any():
         out[diag] = _separable(cmap, mu[diag], np.sqrt(a[diag]), np.sqrt(c[diag]))
-    for g in np.flatnonzero(~diag):
-        det = a[g] * c[g] - b[g] ** 2
-        if det <= RANK_ONE_DET * a[g] * c[g]:
-            out[g] = _line(cmap, mu[g], cov[g])
-        else:
-            out[g] = _conditional(cmap, mu[g], a[g], b[g], c[g])
+    line = ~diag & (a * c - b * b <= RANK_ONE_DET * a * c)
+    for g in np.flatnonzero(line):
+        out[g] = _line(cmap, mu[g], cov[g])
+    full = ~diag & ~line
+    if full.any():
+        out[full] = _conditional(cmap, mu[full], a[full], b[full], c[full])
     return out
 
 
@@ -94,12 +94,14 @@ def _separable(cmap: CostMap, mu: FloatArray, sx: FloatArray, sy: FloatArray) ->
     r = cmap.resolution
     ny, nx = cmap.shape
     # Window of 2h + 1 cells around the cell holding μ: h·r ≥ WINDOW_SIGMAS·σ + r.
-    wx = 2 * (np.ceil(WINDOW_SIGMAS * sx / r).astype(np.int64) + 1) + 1
-    wy = 2 * (np.ceil(WINDOW_SIGMAS * sy / r).astype(np.int64) + 1) + 1
-    # Windows wider than the grid go through one dense product over the whole grid;
-    # the rest are gathered in batches of one exact window shape (no padding to powers
-    # of two: the gathered cells are the cost).
-    dense = (wx >= nx) | (wy >= ny)
+    # The half-width h is rounded up to a multiple of 4 cells: a wider window changes
+    # nothing but the few distinct shapes make few batches (each has a fixed cost).
+    wx = 2 * (4 * np.ceil((np.ceil(WINDOW_SIGMAS * sx / r) + 1) / 4).astype(np.int64)) + 1
+    wy = 2 * (4 * np.ceil((np.ceil(WINDOW_SIGMAS * sy / r) + 1) / 4).astype(np.int64)) + 1
+    # Large windows go through one dense product over the whole grid (a BLAS product
+    # costs far less per cell than gathering a window: the break-even is near a tenth of
+    # the grid); the rest are gathered in batches of one window shape.
+    dense = (wx >= nx) | (wy >= ny) | (10 * wx * wy >= nx * ny)
     result = np.empty(len(mu))
     if dense.any():
         result[dense] = _separable_dense(cmap, mu[dense], sx[dense], sy[dense])
@@ -144,8 +146,8 @@ def _separable_window(
     # Window start (in cells), clipped so the window overlaps the zero-padded grid.
     ix0 = np.clip(cx - wx // 2, -wx, nx)
     iy0 = np.clip(cy - wy // 2, -wy, ny)
-    xe = ox + r * (ix0[:, None] + np.arange(wx + 1))
-    ye = oy + r * (iy0[:, None] + np.arange(wy + 1))
+    xe = ox + r * (ix0[:, None] + np.arange(wx + 1, dtype=np.float64))
+    ye = oy + r * (iy0[:, None] + np.arange(wy + 1, dtype=np.float64))
     ax = np.diff(_edge_cdf(xe, mu[:, 0], sx), axis=1)
     ay = np.diff(_edge_cdf(ye, mu[:, 1], sy), axis=1)
     pad = max(ny, nx)  # windows narrower than the grid never leave this border
@@ -153,7 +155,7 @@ def _separable_window(
     rows = (iy0 + pad)[:, None, None] + np.arange(wy)[None, :, None]
     cols = (ix0 + pad)[:, None, None] + np.arange(wx)[None, None, :]
     window = mp[rows, cols]
-    return cmap.outside_cost + np.einsum("gyx,gy,gx->g", window, ay, ax, optimize=True)
+    return cmap.outside_cost + np.einsum("gx,gx->g", (ay[:, None, :] @ window)[:, 0, :], ax)
 
 
 def grid_expected_costs(
@@ -220,46 +222,179 @@ def _line(cmap: CostMap, mu: FloatArray, cov: FloatArray) -> float:
     return float(cmap.outside_cost + values @ mass)
 
 
-def _conditional(cmap: CostMap, mu: FloatArray, a: float, b: float, c: float) -> float:
+def _conditional(
+    cmap: CostMap, mu: FloatArray, a: FloatArray, b: FloatArray, c: FloatArray
+) -> FloatArray:
     """Full-rank correlated Σ = [[a, b], [b, c]] by Gauss–Legendre over x of the exact
-    conditional y masses (module docstring)."""
+    conditional y masses (module docstring), for many Gaussians at once.
+
+    The x window is cut to the grid's columns (off the grid ``M' = 0``).  Each Gaussian
+    gets its own breakpoints: the cell x-edges, a uniform mesh, and graded points around
+    every x where the conditional mean crosses one of the grid's row edges (also just
+    outside the window: the transition reaches in).  A batch stores them padded with the
+    window's right end, cut to the longest list; padding only adds panels of zero width.
+    Gaussians are sorted by their work so that a batch pads little."""
+    r = cmap.resolution
+    ny, nx = cmap.shape
+    ox, oy = cmap.origin
     sx = np.sqrt(a)
     slope = b / a
     s = np.sqrt(c - b * b / a)
-    xe, ye = cmap.x_edges(), cmap.y_edges()
-    lo, hi = mu[0] - WINDOW_SIGMAS * sx, mu[0] + WINDOW_SIGMAS * sx
     # Length scales of the integrand in x: the x density and each conditional transition.
-    transition = s / abs(slope)
-    # A uniform mesh resolves the density; sharp transitions get graded points below.
-    h = 0.5 * sx if transition < 0.5 * sx else 0.5 * min(sx, transition)
-    cuts = [xe[(xe > lo) & (xe < hi)], np.linspace(lo, hi, int(np.ceil((hi - lo) / h)) + 1)]
-    if transition < 0.5 * sx:
-        # Where m(x) crosses a row edge the integrand turns fast: grade the mesh there.
-        cross = mu[0] + (ye - mu[1]) / slope
-        cross = cross[(cross > lo) & (cross < hi)]
-        offsets = transition * np.array([0.0, 0.5, 1, 2, 4, 8, 16])
-        cuts.append((cross[:, None] + np.concatenate([-offsets, offsets])[None, :]).ravel())
-    t = np.unique(np.clip(np.concatenate(cuts), lo, hi))
-    left, width = t[:-1], np.diff(t)
-    nodes = (left[:, None] + 0.5 * width[:, None] * (_GL_NODES + 1)).ravel()
-    weights = (0.5 * width[:, None] * _GL_WEIGHTS).ravel()
-    ix = np.floor((nodes - cmap.origin[0]) / cmap.resolution).astype(np.int64)
-    keep = (ix >= 0) & (ix < cmap.shape[1])
-    nodes, weights, ix = nodes[keep], weights[keep], ix[keep]
-    if len(nodes) == 0:
-        return cmap.outside_cost
-    density = np.exp(-0.5 * ((nodes - mu[0]) / sx) ** 2) / (sx * np.sqrt(2 * np.pi))
-    cond_mean = mu[1] + slope * (nodes - mu[0])
-    # Rows within reach of any conditional mean in the window.
-    ylo = cond_mean.min() - WINDOW_SIGMAS * s
-    yhi = cond_mean.max() + WINDOW_SIGMAS * s
-    iy_lo = max(0, int(np.floor((ylo - cmap.origin[1]) / cmap.resolution)))
-    iy_hi = min(cmap.shape[0], int(np.floor((yhi - cmap.origin[1]) / cmap.resolution)) + 1)
-    if iy_hi <= iy_lo:
-        return cmap.outside_cost
-    rows = ye[iy_lo : iy_hi + 1]
-    cdf = ndtr((rows[None, :] - cond_mean[:, None]) / s)
-    masses = np.diff(cdf, axis=1)
-    mprime = cmap.values[iy_lo:iy_hi, :] - cmap.outside_cost
-    column_values = np.einsum("ny,yn->n", masses, mprime[:, ix])
-    return float(cmap.outside_cost + np.sum(weights * density * column_values))
+    transition = s / np.abs(slope)
+    graded = transition < 0.5 * sx
+    # A uniform mesh resolves the density; sharp transitions get graded points.
+    h = np.where(graded, sx, np.minimum(sx, transition))
+    lo = np.maximum(mu[:, 0] - WINDOW_SIGMAS * sx, ox)
+    hi = np.minimum(mu[:, 0] + WINDOW_SIGMAS * sx, ox + r * nx)
+    # Range of the conditional mean over the window.
+    m_lo = mu[:, 1] + np.minimum(slope * (lo - mu[:, 0]), slope * (hi - mu[:, 0]))
+    m_hi = m_lo + np.abs(slope) * (hi - lo)
+    # Grid row edges whose crossing grades the mesh, and grid rows any node can reach.
+    reach = _GRADING[-1] * s
+    e_lo = np.clip(np.ceil((m_lo - reach - oy) / r), 0, ny + 1)
+    e_hi = np.clip(np.floor((m_hi + reach - oy) / r), -1, ny)
+    n_cross = np.where(graded, np.maximum(e_hi - e_lo + 1, 0), 0).astype(np.int64)
+    y_lo = np.clip(np.floor((m_lo - WINDOW_SIGMAS * s - oy) / r), 0, ny)
+    # (up to one row past the top: ``_conditional_sum`` needs the window to end either
+    # above every conditional mean's reach or in that zero row)
+    y_hi = np.clip(np.floor((m_hi + WINDOW_SIGMAS * s - oy) / r), -1, ny)
+    n_rows = np.maximum(y_hi - y_lo + 1, 0).astype(np.int64)
+    n_mesh = np.ceil((hi - lo) / h).astype(np.int64)
+    edge0 = np.where(graded, e_lo, -1.0)
+    out = np.full(len(mu), cmap.outside_cost)
+    live = np.flatnonzero((hi > lo) & (n_rows > 0))
+
+    def breakpoints(g: NDArray[np.int64]) -> FloatArray:
+        return _breakpoints(
+            cmap, mu[g], slope[g], s[g], lo[g], hi[g], n_mesh[g], edge0[g], n_cross[g]
+        )
+
+    # Pass 1: how many breakpoints each Gaussian really has (cheap next to the masses).
+    n_cuts = np.zeros(len(mu), dtype=np.int64)
+    bound = n_mesh + np.ceil((hi - lo) / r).astype(np.int64) + _GRADES.size * n_cross + 3
+    for g in _chunks(live, bound[live]):
+        t = breakpoints(g)
+        n_cuts[g] = (t < hi[g, None]).sum(axis=1) + 1
+    # Pass 2: batches of bounded size, padded little: sorted by rows in buckets of ~20%,
+    # then by breakpoints.
+    bucket = np.floor(np.log(np.maximum(n_rows, 1)) / np.log(1.2))
+    order = live[np.lexsort((n_cuts[live], bucket[live]))]
+    for g in _chunks(order, n_cuts[order] * _GL_NODES.size, n_rows[order]):
+        t = breakpoints(g)[:, : int(n_cuts[g].max())]
+        out[g] = _conditional_sum(
+            cmap, mu[g], sx[g], slope[g], s[g], t, y_lo[g].astype(np.int64), int(n_rows[g].max())
+        )
+    return out
+
+
+def _chunks(
+    order: NDArray[np.int64], size_a: NDArray[np.int64], size_b: NDArray[np.int64] | None = None
+) -> list[NDArray[np.int64]]:
+    """Consecutive pieces of ``order`` whose padded work ``len · max(size_a) · max(size_b)``
+    stays below ``_CHUNK_ELEMENTS`` (at least one element each)."""
+    pieces = []
+    begin = 0
+    while begin < len(order):
+        cost = np.arange(1, len(order) - begin + 1) * np.maximum.accumulate(size_a[begin:])
+        if size_b is not None:
+            cost = cost * np.maximum.accumulate(size_b[begin:])
+        end = begin + max(1, int(np.searchsorted(cost, _CHUNK_ELEMENTS, side="right")))
+        pieces.append(order[begin:end])
+        begin = end
+    return pieces
+
+
+#: Graded breakpoints around a crossing of a row edge, in units of the transition width.
+_GRADING = np.array([0.0, 0.5, 1, 2, 4, 8, 16])
+_GRADES = np.concatenate([-_GRADING[:0:-1], _GRADING])
+
+
+def _breakpoints(
+    cmap: CostMap,
+    mu: FloatArray,
+    slope: FloatArray,
+    s: FloatArray,
+    lo: FloatArray,
+    hi: FloatArray,
+    n_mesh: NDArray[np.int64],
+    edge0: FloatArray,
+    n_cross: NDArray[np.int64],
+) -> FloatArray:
+    """Sorted x breakpoints (G, K) of ``_conditional``: a mesh of ``n_mesh`` intervals on
+    [lo, hi], the cell x-edges inside, and graded points around the crossings of the row
+    edges ``edge0 … edge0 + n_cross − 1``; padded at the end with ``hi``."""
+    r = cmap.resolution
+    ox, oy = cmap.origin
+    g = len(mu)
+    span = hi - lo
+    lo_c, hi_c = lo[:, None], hi[:, None]
+    k = np.arange(int(n_mesh.max()) + 1, dtype=np.float64)
+    uniform = np.where(k <= n_mesh[:, None], lo_c + span[:, None] * k / n_mesh[:, None], hi_c)
+    xe = ox + r * (np.floor((lo - ox) / r)[:, None] + np.arange(int(np.ceil(span.max() / r)) + 2))
+    cuts = [uniform, xe]
+    width = int(n_cross.max())
+    if width:
+        # Where m(x) = μ_y + slope·(x − μ_x) crosses a row edge the integrand turns fast.
+        j = np.arange(width)
+        ye = oy + r * (edge0[:, None] + j)
+        cross = mu[:, 0, None] + (ye - mu[:, 1, None]) / slope[:, None]
+        graded = (cross[:, :, None] + (s / np.abs(slope))[:, None, None] * _GRADES).reshape(g, -1)
+        valid = np.repeat(j < n_cross[:, None], _GRADES.size, axis=1)
+        cuts.append(np.where(valid, graded, hi_c))
+    t = np.concatenate(cuts, axis=1)
+    # Points outside the window become padding.
+    return np.sort(np.where((t >= lo_c) & (t < hi_c), t, hi_c), axis=1)
+
+
+def _conditional_sum(
+    cmap: CostMap,
+    mu: FloatArray,
+    sx: FloatArray,
+    slope: FloatArray,
+    s: FloatArray,
+    t: FloatArray,
+    row0: NDArray[np.int64],
+    n_rows: int,
+) -> FloatArray:
+    """``_conditional`` for one batch: Gauss–Legendre on the panels between breakpoints
+    ``t`` of the conditional masses of rows ``row0 … row0 + n_rows − 1`` (past the grid:
+    zeros)."""
+    r = cmap.resolution
+    ny, nx = cmap.shape
+    ox, oy = cmap.origin
+    g = len(mu)
+    left, width_t = t[:, :-1], np.diff(t, axis=1)
+    nodes = (left[:, :, None] + 0.5 * width_t[:, :, None] * (_GL_NODES + 1)).reshape(g, -1)
+    weights = (0.5 * width_t[:, :, None] * _GL_WEIGHTS).reshape(g, -1)
+    z = (nodes - mu[:, 0, None]) / sx[:, None]
+    density = np.exp(-0.5 * z * z) / (sx[:, None] * np.sqrt(2 * np.pi))
+    cond_mean = mu[:, 1, None] + slope[:, None] * (nodes - mu[:, 0, None])
+    # Summation by parts over the rows: Σ_k M'_k (Φ(e_{k+1}) − Φ(e_k)) =
+    # M'_top + Σ_k Φ(e_k)(M'_{k−1} − M'_k), since the window's top edge has Φ = 1 and its
+    # bottom edge Φ = 0 to within Φ(−WINDOW_SIGMAS): one CDF per row and no differences.
+    pad = max(ny, nx)  # rows past the grid (fewer than ny) and off-grid columns read zeros
+    mp = _padded(cmap, pad)
+    dp = _row_differences(cmap, pad)
+    stride = mp.shape[1]
+    ix = np.clip(np.floor((nodes - ox) / r).astype(np.int64), -1, nx) + pad
+    base = (row0[:, None] + pad) * stride + ix  # flat index of (row0, column) per node
+    top = mp.ravel()[base + (n_rows - 1) * stride]
+    z = oy + r * (row0[:, None, None] + np.arange(n_rows)) - cond_mean[:, :, None]
+    z *= (1.0 / s)[:, None, None]
+    cdf = ndtr(z, out=z)
+    diffs = dp.ravel()[base[:, :, None] + stride * np.arange(n_rows)]
+    column_values = top + np.einsum("gny,gny->gn", cdf, diffs)
+    return cmap.outside_cost + np.einsum("gn,gn->g", weights * density, column_values)
+
+
+def _row_differences(cmap: CostMap, pad: int) -> FloatArray:
+    """``M'[iy − 1, ix] − M'[iy, ix]`` on the zero-padded grid of ``_padded``."""
+    cache = cmap.__dict__.setdefault("_row_difference_cache", {})
+    if pad not in cache:
+        mp = _padded(cmap, pad)
+        d = np.zeros_like(mp)
+        d[1:] = mp[:-1] - mp[1:]
+        d[0] = -mp[0]
+        cache[pad] = d
+    return cache[pad]

@@ -110,16 +110,27 @@ def test_localization_paper_matches_oracle(noise_name: str) -> None:
 @pytest.mark.parametrize("noise_name", ["isotropic", "path-frame"])
 def test_localization_exact_matches_oracle(noise_name: str) -> None:
     # Small on purpose: the oracle evaluates every node of a fine polar rule one Gaussian
-    # and one cell at a time.
-    cmap = random_map(4, shape=(8, 9), outside=0.6)
-    plan = Plan.from_waypoints([[1.5, 1.0], [7.5, 6.0]])
-    noise = NOISES[noise_name]
-    belief = Belief(1, np.array([[0.2, 0.05], [0.05, 0.3]]))
+    # and one cell at a time.  Path-frame noise makes every kernel correlated (one
+    # bivariate-normal evaluation per cell in the oracle), so that case is smaller still:
+    # a 4×5 map with the path along its lower-left edge, four annuli.
+    if noise_name == "isotropic":
+        cmap = random_map(4, shape=(8, 9), outside=0.6)
+        plan = Plan.from_waypoints([[1.5, 1.0], [7.5, 6.0]])
+        noise = NOISES["isotropic"]
+        belief = Belief(1, np.array([[0.2, 0.05], [0.05, 0.3]]))
+        l = 3
+    else:
+        cmap = random_map(4, shape=(4, 5), outside=0.6)
+        plan = Plan.from_waypoints([[0.7, 0.6], [3.9, 3.1]])
+        noise = MotionNoise.path_frame(0.2, 0.08)
+        belief = Belief(1, np.array([[0.05, 0.01], [0.01, 0.04]]))
+        l = 2
     fast = compute_voa(
-        cmap, plan, noise, "localization", [3], belief=belief, method="exact", rtol=1e-11
+        cmap, plan, noise, "localization", [l], belief=belief, method="exact", rtol=1e-11
     )
+    # 48 angles agree with 96 to ~1e-13 here; the radial rule needs its 10 nodes.
     slow = oracle.oracle_localization_exact(
-        cmap, plan, noise, 3, belief, radial_nodes=10, angular_nodes=96
+        cmap, plan, noise, l, belief, radial_nodes=10, angular_nodes=48 if l == 2 else 96
     )
     assert fast.voa[0] == pytest.approx(slow, rel=RTOL)
 
