@@ -64,6 +64,17 @@ class RobotVoa(BaseModel):
     kinds: dict[str, KindVoa]
 
 
+class Drone(BaseModel):
+    url: str | None = None
+    link: bool
+    link_error: str | None = None
+    mode: str | None = None
+    armed: bool | None = None
+    position: dict[str, float] | None = None
+    battery_pct: float | None = None
+    job: dict[str, Any] | None = None
+
+
 def create_app(
     settings: CoordinatorSettings, cmap: CostMap, dispatcher: Dispatcher | None = None
 ) -> FastAPI:
@@ -212,6 +223,15 @@ def _routes(app: FastAPI) -> None:
         if d is None:
             raise HTTPException(404, f"unknown decision {decision_id!r}")
         return d
+
+    @app.get("/drone")
+    def drone(request: Request) -> Drone:
+        """The helper drone: link, mode, armed, position (map metres), battery, current job.
+        Always 200; ``link`` is false when no drone is attached or it is not answering."""
+        status = getattr(_service(request).dispatcher, "status", None)
+        if status is None:
+            return Drone(link=False, link_error="no drone attached (start with --mavlink)")
+        return Drone(**status())
 
     @app.get("/metrics", response_class=PlainTextResponse)
     def metrics(request: Request) -> str:

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from coordinator.settings import Strategy
+from drone.feasibility import Helper as DroneHelper
+from drone.feasibility import feasibility
 from robots.motion import Plan
 
 STRATEGIES: tuple[Strategy, ...] = ("none", "path_length", "remaining_cost", "per_flight_second")
@@ -52,6 +54,32 @@ def feasible_intercepts(
         flight = dist / helper.speed
         if flight <= (l - current_step) * step_s and 2.0 * dist <= helper.range_m:
             out.append(Intercept(l, flight))
+    if len(out) > max_candidates:
+        picks = sorted({round(i) for i in np.linspace(0, len(out) - 1, max_candidates)})
+        out = [out[i] for i in picks]
+    return out
+
+
+def drone_intercepts(
+    plan: Plan,
+    current_step: int,
+    robot_speed: float,
+    drone: DroneHelper,
+    max_candidates: int,
+) -> list[Intercept]:
+    """Like :func:`feasible_intercepts`, from the drone's real state: steps ``c < l < m``
+    whose ``p_l`` the drone reaches from where it is before the robot reaches step ``l``,
+    and within its battery (drone/feasibility.py).  The robot's step takes
+    ``step_length / speed`` simulated seconds, the clock the drone flies on too."""
+    steps = np.arange(current_step + 1, plan.m, dtype=np.int64)
+    if steps.size == 0:
+        return []
+    f = feasibility(drone, current_step, plan.step_length / robot_speed, steps, plan.points[steps])
+    out = [
+        Intercept(int(l), float(t))
+        for l, t, ok in zip(f.steps, f.flight_s, f.eligible, strict=True)
+        if ok
+    ]
     if len(out) > max_candidates:
         picks = sorted({round(i) for i in np.linspace(0, len(out) - 1, max_candidates)})
         out = [out[i] for i in picks]

@@ -4,7 +4,9 @@ Every option also comes from the environment (``coordinator/settings.py`` lists 
 ``--connect`` ``VOA_CONNECT`` (repeatable / comma-separated), ``--fleet`` ``VOA_FLEET``,
 ``--api-host`` ``VOA_API_HOST``, ``--api-port`` ``VOA_API_PORT``, ``--db`` ``VOA_DB``,
 ``--map`` ``VOA_MAP``, ``--normalisation`` ``VOA_NORMALISATION``, ``--threshold``
-``VOA_THRESHOLD``, ``--kinds`` ``VOA_KINDS``.  Options win over the environment.
+``VOA_THRESHOLD``, ``--kinds`` ``VOA_KINDS``, ``--mavlink`` ``VOA_MAVLINK`` (the drone, e.g.
+``tcp:127.0.0.1:5760``; without it no drone is attached and decisions stay ``proposed``).
+Options win over the environment.
 
 SIGTERM or SIGINT: uvicorn stops accepting requests, waits at most ``shutdown_timeout_s`` for
 open ones, then the lifespan closes the service (worker, bus) and the store; exit 0.
@@ -38,6 +40,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--threshold", type=float, help="minimum score (env VOA_THRESHOLD; 0)")
     parser.add_argument("--kinds", help="relocation,localization (env VOA_KINDS; default both)")
+    parser.add_argument(
+        "--mavlink",
+        metavar="URL",
+        help="the helper drone's pymavlink connection, e.g. tcp:127.0.0.1:5760 "
+        "(env VOA_MAVLINK; default: no drone)",
+    )
 
 
 def _settings(args: argparse.Namespace) -> Any:
@@ -55,6 +63,7 @@ def _settings(args: argparse.Namespace) -> Any:
             "normalisation",
             "threshold",
             "kinds",
+            "mavlink",
         )
         if getattr(args, name, None) is not None
     }
@@ -81,6 +90,28 @@ def load_cost_map(spec: str) -> Any:
     return load_inputs(job)[0]
 
 
+def drone_dispatcher(settings: Any) -> Any:
+    """The DroneDispatcher ``settings`` describe, or None without ``mavlink``."""
+    if not settings.mavlink:
+        return None
+    from coordinator.dispatcher import DroneConfig, DroneDispatcher
+    from drone.frames import Geodetic
+    from drone.mapframe import MapFrame
+
+    return DroneDispatcher(
+        DroneConfig(
+            url=settings.mavlink,
+            frame=MapFrame(Geodetic(*settings.map_origin)),
+            home=settings.helper_home,
+            cruise_mps=settings.helper_speed,
+            takeoff_alt=settings.takeoff_alt,
+            battery_s=settings.helper_battery_s,
+            reserve_s=settings.helper_reserve_s,
+            overhead_s=settings.helper_overhead_s,
+        )
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     import uvicorn
     from pydantic import ValidationError
@@ -103,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"voa: error: {exc}", file=sys.stderr)
         return 2
     config = uvicorn.Config(
-        create_app(settings, cmap),
+        create_app(settings, cmap, drone_dispatcher(settings)),
         host=settings.api_host,
         port=settings.api_port,
         log_level="warning",

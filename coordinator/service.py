@@ -10,10 +10,18 @@ Threads and what they own:
 - the REST handlers read snapshots under the same lock.  Nothing is handed to asyncio: the
   handlers are plain functions run in FastAPI's thread pool, so no loop is involved.
 
-A decision is *active* while its status is proposed/dispatched/executing, its robot is online
-on the decision's plan and has not yet reached the step.  An active decision holds its robot
-(one decision per robot) and the helper (one helper).  Without a :class:`Dispatcher` a
-decision ends ``proposed``; it stops being active when the robot passes the step.  A robot
+A decision is *active* while its status is in ``store.ACTIVE`` and its robot is online on
+the decision's plan.  An active decision holds its robot (one decision per robot) and the
+helper (one helper).  Without a :class:`Dispatcher` a decision ends ``proposed``; it stops
+being active when the robot passes the step.  With one, the dispatcher ends it (completed,
+failed or cancelled); a dispatcher that also offers ``helper_state()`` (the drone's real
+position and battery, :class:`coordinator.dispatcher.DroneDispatcher`) decides which
+candidates are feasible (spec §10), and gets the service as its
+:class:`~coordinator.dispatcher.FleetLink` (beliefs, liveliness, the assist publisher).
+
+Truth (``robots/<id>/truth``) is read for evaluation records only: a completed decision's
+record gains ``outcome`` — the executed cost when the assist took effect and when the
+mission ended, next to the predicted VOA.  It never enters a decision.  A robot
 whose liveliness token goes away is offline at once and its active decision is cancelled
 (reason ``robot offline``); after a router restart every token goes and comes back within ~1 s,
 so such a restart cancels the decisions that were active (documented, accepted).
@@ -36,9 +44,18 @@ import numpy as np
 
 from coordinator.costmap import CostMap
 from coordinator.fleet import FleetState, MsgKind, RobotView
-from coordinator.normalise import Helper, Scored, choose, feasible_intercepts, normalise
+from coordinator.normalise import (
+    Helper,
+    Intercept,
+    Scored,
+    choose,
+    drone_intercepts,
+    feasible_intercepts,
+    normalise,
+)
 from coordinator.settings import CoordinatorSettings
 from coordinator.store import ACTIVE, Decision, DecisionStatus, RobotEvent, StatusChange, Store
+from drone.feasibility import Helper as DroneHelper
 
 log = logging.getLogger("voa.coordinator")
 
@@ -60,6 +77,12 @@ class Dispatcher(Protocol):
     def dispatch(self, decision: Decision, report: StatusReport) -> None: ...
 
     def cancel(self, decision_id: str, reason: str) -> None: ...
+
+
+class HelperSource(Protocol):
+    """A dispatcher that knows its drone's real state (``None``: it cannot take a job)."""
+
+    def helper_state(self) -> DroneHelper | None: ...
 
 
 @dataclass(frozen=True)
@@ -110,9 +133,11 @@ def robot_scores(
     view: RobotView,
     computed_at: float,
     timer: Callable[[float], None] | None = None,
+    drone: DroneHelper | None = None,
 ) -> RobotScores | None:
     """VOA of every enabled kind over the feasible candidates of one robot (pure but for
-    ``timer``, which receives each engine call's duration)."""
+    ``timer``, which receives each engine call's duration).  With ``drone`` (the helper's
+    real state) feasibility is drone/feasibility.py's; else the configured helper's."""
     from coordinator.engine import Belief, compute_voa
 
     if view.plan is None or view.belief is None:
@@ -120,10 +145,16 @@ def robot_scores(
     tracked, b = view.plan, view.belief
     # The engine takes the belief as centred on the plan (spec §3: x_c ~ N(p_c, Σ_c)); the
     # reported mean is recorded with the decision but does not enter the VOA.
-    helper = Helper(settings.helper_home, settings.helper_speed, settings.helper_range)
-    intercepts = feasible_intercepts(
-        tracked.plan, b.step, tracked.msg.speed, helper, settings.max_candidates
-    )
+    intercepts: list[Intercept]
+    if drone is not None:
+        intercepts = drone_intercepts(
+            tracked.plan, b.step, tracked.msg.speed, drone, settings.max_candidates
+        )
+    else:
+        helper = Helper(settings.helper_home, settings.helper_speed, settings.helper_range)
+        intercepts = feasible_intercepts(
+            tracked.plan, b.step, tracked.msg.speed, helper, settings.max_candidates
+        )
     steps = [i.step for i in intercepts]
     flights = [i.flight_s for i in intercepts]
     kinds: dict[str, KindScores] = {}
@@ -202,6 +233,10 @@ class Service:
         self._publisher: Any = None
         self._started = 0.0
         self._reloaded: set[str] = set()
+        #: Latest truth per robot and completed decisions awaiting their final cost
+        #: (evaluation only: never read when deciding).
+        self._truths: dict[str, Any] = {}
+        self._awaiting_outcome: dict[str, str] = {}
         self.voa_seconds = Histogram()
         self.compute_errors = 0
         self.decisions_made = 0
@@ -230,6 +265,11 @@ class Service:
             raise
         self._worker = threading.Thread(target=self._run, name="voa-worker", daemon=True)
         self._worker.start()
+        # A drone dispatcher flies through this service's view of the fleet.
+        bind = getattr(self.dispatcher, "bind", None)
+        if bind is not None:
+            bind(self)
+            self.dispatcher.start()  # type: ignore[union-attr]
         log.info(
             "coordinator up: fleet %s via %s, map %s (%s), normalisation %s",
             self.settings.fleet,
@@ -247,6 +287,7 @@ class Service:
         self._publisher = bus.publisher(keys.decisions, encoding_of(DECISION_SCHEMA))
         bus.subscribe(keys.all_plans(), lambda s: self._on_sample("plan", s))
         bus.subscribe(keys.all_beliefs(), lambda s: self._on_sample("belief", s))
+        bus.subscribe(keys.all_truths(), self._on_truth)
         bus.subscribe_liveliness(keys.all_alive_robots(), self._on_alive, history=True)
         bus.token(keys.alive_coordinator)
         self._ask_plans(keys.all_plans())
@@ -258,6 +299,9 @@ class Service:
         self._wake.set()
         if self._worker is not None:
             self._worker.join(timeout=15)
+        close = getattr(self.dispatcher, "close", None)
+        if close is not None:
+            close()
         if self._bus_cm is not None:
             self._bus_cm.__exit__(None, None, None)
             self._bus = None
@@ -325,6 +369,51 @@ class Service:
             self._ask_plan_of(rid, now)
         self._wake.set()
 
+    def _on_truth(self, sample: Any) -> None:
+        """Evaluation only: keep the latest truth; finish the outcome of a completed decision."""
+        from robots.protocol import ProtocolError, TruthMsg, decode
+
+        try:
+            truth = decode(sample.payload.to_bytes(), TruthMsg)
+        except ProtocolError:
+            return
+        with self._lock:
+            self._truths[truth.robot_id] = truth
+            did = self._awaiting_outcome.get(truth.robot_id)
+            if did is None or not truth.finished:
+                return
+            del self._awaiting_outcome[truth.robot_id]
+            d = self.store.set_outcome(
+                did, {"executed_cost": truth.executed_cost, "finished": True}
+            )
+            if d is not None:
+                self._publish(d)
+
+    # --- FleetLink: the dispatcher's view of the robots (any thread) -------------------------
+
+    def belief_of(self, robot_id: str) -> Any:
+        with self._lock:
+            view = self.fleet.robot(robot_id)
+            return None if view is None else view.belief
+
+    def plan_of(self, robot_id: str) -> Any:
+        with self._lock:
+            view = self.fleet.robot(robot_id)
+            return None if view is None or view.plan is None else view.plan.msg
+
+    def is_online(self, robot_id: str) -> bool:
+        with self._lock:
+            view = self.fleet.robot(robot_id)
+            return view is not None and view.online
+
+    def send_assist(self, msg: Any) -> None:
+        from robots.protocol import encode, encoding_of
+
+        bus = self._bus
+        if bus is not None:
+            bus.session.put(self.keys.assist(msg.robot_id), encode(msg), encoding=encoding_of(msg))
+            self.published["assist"] += 1
+
     def _ask_plan_of(self, rid: str, now: float) -> None:
         with self._lock:
             if now - self._plan_asked.get(rid, -1e9) < PLAN_QUERY_INTERVAL_S:
@@ -358,13 +447,39 @@ class Service:
             self.dispatcher.cancel(d.id, reason)
 
     def report(self, decision_id: str, status: DecisionStatus, reason: str = "") -> None:
-        """Status from the dispatcher (any thread)."""
+        """Status from the dispatcher (any thread).  A decision that has ended stays ended: a
+        late report (e.g. after the service cancelled it) changes nothing."""
         with self._lock:
+            known = self.store.get_decision(decision_id)
+            if known is None or known.status not in ACTIVE:
+                return
             d = self._set_status(decision_id, status, reason, self._clock())
+            if d is not None and status in ("completed", "done"):
+                d = self._record_outcome(d)
             if d is not None and d.status not in ACTIVE:
                 current = self._active.get(d.robot_id)
                 if current is not None and current.id == d.id:
                     del self._active[d.robot_id]
+
+    def _record_outcome(self, d: Decision) -> Decision:
+        """The realised result next to the prediction (caller holds the lock)."""
+        truth = self._truths.get(d.robot_id)
+        outcome: dict[str, Any] = {
+            "predicted_voa": d.record.get("choice", {}).get("voa"),
+            "executed_cost_at_assist": None if truth is None else truth.executed_cost,
+            "truth_step_at_assist": None if truth is None else truth.step,
+            "executed_cost": None,
+            "finished": False,
+        }
+        if truth is not None and truth.finished:
+            outcome |= {"executed_cost": truth.executed_cost, "finished": True}
+        else:
+            self._awaiting_outcome[d.robot_id] = d.id
+        updated = self.store.set_outcome(d.id, outcome)
+        if updated is not None:
+            self._publish(updated)
+            return updated
+        return d
 
     def _set_status(
         self, did: str, status: DecisionStatus, reason: str, now: float
@@ -390,7 +505,7 @@ class Service:
             if view is not None and view.online and view.belief is not None:
                 if view.belief.plan_id != plan_id:
                     self._cancel(rid, "plan changed", now)
-                elif view.belief.step >= d.step:
+                elif view.belief.step >= d.step and self.dispatcher is None:
                     del self._active[rid]
                     log.info("decision %s: robot %s reached step %d", d.id, rid, d.step)
             elif d.id in self._reloaded and now - self._started > RELOAD_GRACE_S:
@@ -499,8 +614,15 @@ class Service:
                 return
             if not view.online or view.belief is None or view.belief.correcting:
                 continue
+            drone = self._drone_state()
+            if drone is None and hasattr(self.dispatcher, "helper_state"):
+                with self._lock:  # no drone to fly: no candidates until it can
+                    self._scores.pop(view.robot_id, None)
+                continue
             try:
-                scores = robot_scores(self.settings, self.cmap, view, now, self._observe)
+                scores = robot_scores(
+                    self.settings, self.cmap, view, now, self._observe, drone=drone
+                )
             except ValueError as exc:  # ModelError / MapError are ValueErrors
                 self.compute_errors += 1
                 log.warning("robot %s: VOA failed: %s", view.robot_id, exc)
@@ -510,6 +632,10 @@ class Service:
                 if scores is not None and current is not None and current.online:
                     self._scores[view.robot_id] = scores
         self._decide(self._clock())
+
+    def _drone_state(self) -> DroneHelper | None:
+        source = getattr(self.dispatcher, "helper_state", None)
+        return None if source is None else source()
 
     def _observe(self, seconds: float) -> None:
         with self._lock:

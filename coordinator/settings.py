@@ -23,6 +23,15 @@ variable                    default                         meaning
 ``VOA_HELPER_SPEED``        ``5.0``                         helper ground speed, m/s
 ``VOA_HELPER_RANGE``        ``1000``                        out-and-back flight budget, m
 ``VOA_HELPER_HOME``         ``0,0``                         where the helper waits, m
+``VOA_MAVLINK``             (none)                          the drone's pymavlink URL (e.g.
+                                                            ``tcp:127.0.0.1:5760``); none: no
+                                                            drone, decisions stay ``proposed``
+``VOA_MAP_ORIGIN``          ``-35.363261,149.165230,584``   lat, lon, alt AMSL of map (0, 0)
+``VOA_TAKEOFF_ALT``         ``10``                          flight altitude above the map, m
+``VOA_HELPER_BATTERY_S``    ``1200``                        flight time on a full battery, s
+``VOA_HELPER_RESERVE_S``    ``60``                          battery kept back after returning, s
+``VOA_HELPER_OVERHEAD_S``   ``10``                          simulated s added to every outbound
+                                                            flight (mode, arm, take off, links)
 ==========================  ==============================  =====================================
 """
 
@@ -67,6 +76,13 @@ class CoordinatorSettings(BaseSettings):
     helper_speed: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 5.0
     helper_range: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 1000.0
     helper_home: Annotated[tuple[float, float], NoDecode] = (0.0, 0.0)
+    mavlink: str | None = None
+    #: Where map point (0, 0) lies on the earth (SITL's default home, where drone-sim boots).
+    map_origin: Annotated[tuple[float, float, float], NoDecode] = (-35.363261, 149.165230, 584.0)
+    takeoff_alt: Annotated[float, Field(gt=0, le=500, allow_inf_nan=False)] = 10.0
+    helper_battery_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 1200.0
+    helper_reserve_s: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 60.0
+    helper_overhead_s: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 10.0
     #: Seconds the REST server waits for open requests at SIGTERM.
     shutdown_timeout_s: Annotated[float, Field(gt=0)] = 2.0
 
@@ -75,7 +91,7 @@ class CoordinatorSettings(BaseSettings):
     def _comma_list(cls, value: object) -> object:
         return _split(value)
 
-    @field_validator("helper_home", mode="before")
+    @field_validator("helper_home", "map_origin", mode="before")
     @classmethod
     def _point(cls, value: object) -> object:
         return _split(value)

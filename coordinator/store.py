@@ -24,9 +24,28 @@ from typing import Any, Generic, Literal, TypeVar
 
 from pydantic import BaseModel, Field
 
-DecisionStatus = Literal["proposed", "dispatched", "executing", "done", "failed", "cancelled"]
+#: The drone's lifecycle is ``proposed → dispatched → en_route → assisting → completed |
+#: failed | cancelled``; ``executing`` and ``done`` are the generic names a dispatcher without
+#: a flight phase may use.
+DecisionStatus = Literal[
+    "proposed",
+    "dispatched",
+    "en_route",
+    "assisting",
+    "executing",
+    "completed",
+    "done",
+    "failed",
+    "cancelled",
+]
 #: Statuses in which a decision still holds its robot and the helper.
-ACTIVE: tuple[DecisionStatus, ...] = ("proposed", "dispatched", "executing")
+ACTIVE: tuple[DecisionStatus, ...] = (
+    "proposed",
+    "dispatched",
+    "en_route",
+    "assisting",
+    "executing",
+)
 EventKind = Literal["online", "offline", "plan"]
 
 MIGRATIONS: list[str] = [
@@ -212,6 +231,28 @@ class Store:
                 db.execute("ROLLBACK")
                 raise
         return d, True
+
+    def set_outcome(self, decision_id: str, outcome: dict[str, Any]) -> Decision | None:
+        """Merge ``outcome`` into the record's ``outcome`` (the realised result, for evaluation
+        only); the status and history are left alone."""
+        with self._lock:
+            db = self._conn()
+            db.execute("BEGIN IMMEDIATE")
+            try:
+                d = self._get(decision_id)
+                if d is None:
+                    db.execute("COMMIT")
+                    return None
+                d.record["outcome"] = {**d.record.get("outcome", {}), **outcome}
+                doc = {"record": d.record, "history": [h.model_dump() for h in d.history]}
+                db.execute(
+                    "UPDATE decisions SET record = ? WHERE id = ?", (json.dumps(doc), decision_id)
+                )
+                db.execute("COMMIT")
+            except BaseException:
+                db.execute("ROLLBACK")
+                raise
+        return d
 
     def get_decision(self, decision_id: str) -> Decision | None:
         with self._lock:

@@ -18,6 +18,9 @@ Options, each overriding its environment variable, which overrides the default:
 - ``--battery-capacity-s S`` / ``VOA_DRONE_BATTERY_CAPACITY_S``: flight time on a full
   battery (1200).
 - ``--sysid N`` / ``VOA_DRONE_SYSID``: the MAVLink system id (1).
+- ``--prearm-fail TEXT`` / ``VOA_DRONE_PREARM_FAIL``: a pre-arm check that always fails with
+  this text (arming is refused with STATUSTEXT "Arm: TEXT" unless ``ARMING_CHECK`` is 0);
+  for testing a ground station's refusal handling.
 
 The vehicle's parameters (``drone/params.py``) are ArduCopter's: a ground station sets, for
 example, ``SYSID_MYGCS`` (whose heartbeats count for the GCS failsafe, default 255) and
@@ -64,6 +67,7 @@ class Settings:
     home: tuple[float, float, float] = DEFAULT_HOME
     battery_capacity_s: float = DEFAULT_BATTERY_CAPACITY_S
     sysid: int = 1
+    prearm_fail: str | None = None
 
     def __post_init__(self) -> None:
         if not self.mavlink or any(not url.strip() for url in self.mavlink):
@@ -97,6 +101,7 @@ class Settings:
         scale = pick(args.time_scale, "VOA_DRONE_TIME_SCALE")
         battery = pick(args.battery_capacity_s, "VOA_DRONE_BATTERY_CAPACITY_S")
         sysid = pick(args.sysid, "VOA_DRONE_SYSID")
+        prearm_fail = pick(getattr(args, "prearm_fail", None), "VOA_DRONE_PREARM_FAIL")
         try:
             return cls(
                 mavlink=tuple(urls) if urls else DEFAULT_MAVLINK,
@@ -106,6 +111,7 @@ class Settings:
                 if battery is None
                 else float(battery),
                 sysid=1 if sysid is None else int(sysid),
+                prearm_fail=prearm_fail,
             )
         except (TypeError, ValueError) as exc:
             raise ValueError(str(exc)) from exc
@@ -148,6 +154,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--sysid", type=int, metavar="N", help="MAVLink system id (default 1; env VOA_DRONE_SYSID)"
     )
+    parser.add_argument(
+        "--prearm-fail",
+        metavar="TEXT",
+        help="a pre-arm check that always fails with TEXT, for tests (env VOA_DRONE_PREARM_FAIL)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -171,6 +182,7 @@ def run(args: argparse.Namespace) -> int:
         sysid=settings.sysid,
         battery_capacity_s=settings.battery_capacity_s,
         params={"SIM_SPEEDUP": settings.time_scale},
+        prearm_fail=settings.prearm_fail,
     )
     links: list[Link] = []
     try:

@@ -190,6 +190,7 @@ class Vehicle:
         battery_capacity_s: float = 1200.0,
         params: Mapping[str, float] | None = None,
         ready_after_s: float = READY_AFTER_S,
+        prearm_fail: str | None = None,
     ) -> None:
         if not battery_capacity_s > 0:
             raise ValueError(f"battery capacity must be positive seconds, got {battery_capacity_s}")
@@ -213,6 +214,8 @@ class Vehicle:
         self.gcs_failsafe = False
         self.battery_capacity_s = float(battery_capacity_s)
         self._ready_after_s = ready_after_s
+        #: A pre-arm check that always fails with this text (to test refusals).
+        self.prearm_fail = prearm_fail
         self._target = np.zeros(3)
         self._vel_cmd = np.zeros(3)
         self._vel_cmd_time = 0.0
@@ -316,6 +319,8 @@ class Vehicle:
             return "AHRS: EKF3 waiting for GPS config data"
         if self.params["ARMING_CHECK"] != 0 and self.battery_failsafe:
             return "Battery failsafe"
+        if self.params["ARMING_CHECK"] != 0 and self.prearm_fail:
+            return self.prearm_fail
         return None
 
     # ------------------------------------------------------------------ speed limits
