@@ -94,10 +94,11 @@ def _separable(cmap: CostMap, mu: FloatArray, sx: FloatArray, sy: FloatArray) ->
     r = cmap.resolution
     ny, nx = cmap.shape
     # Window of 2h + 1 cells around the cell holding μ: h·r ≥ WINDOW_SIGMAS·σ + r.
-    # The half-width h is rounded up to a multiple of 4 cells: a wider window changes
-    # nothing but the few distinct shapes make few batches (each has a fixed cost).
-    wx = 2 * (4 * np.ceil((np.ceil(WINDOW_SIGMAS * sx / r) + 1) / 4).astype(np.int64)) + 1
-    wy = 2 * (4 * np.ceil((np.ceil(WINDOW_SIGMAS * sy / r) + 1) / 4).astype(np.int64)) + 1
+    # The half-width h is rounded up to a multiple of max(1, ⌊h/4⌋) cells: a wider window
+    # changes nothing, costs at most ~25% more cells, and the few distinct shapes make few
+    # batches (each has a fixed cost).
+    wx = 2 * _rounded_half_width(WINDOW_SIGMAS * sx / r) + 1
+    wy = 2 * _rounded_half_width(WINDOW_SIGMAS * sy / r) + 1
     # Large windows go through one dense product over the whole grid (a BLAS product
     # costs far less per cell than gathering a window: the break-even is near a tenth of
     # the grid); the rest are gathered in batches of one window shape.
@@ -118,6 +119,12 @@ def _separable(cmap: CostMap, mu: FloatArray, sx: FloatArray, sy: FloatArray) ->
             sel = group[s : s + step]
             result[sel] = _separable_window(cmap, mu[sel], sx[sel], sy[sel], kx, ky)
     return result
+
+
+def _rounded_half_width(reach: FloatArray) -> NDArray[np.int64]:
+    h = np.ceil(reach).astype(np.int64) + 1
+    q = np.maximum(1, h // 4)
+    return np.asarray(q * -(-h // q), dtype=np.int64)
 
 
 def _separable_dense(cmap: CostMap, mu: FloatArray, sx: FloatArray, sy: FloatArray) -> FloatArray:
