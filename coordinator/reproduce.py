@@ -144,9 +144,12 @@ def run_map(config: Config, index: int) -> dict[str, Any]:
         noise = MotionNoise.isotropic(ds)
         for kind in KINDS:
             out["voa"][kind][str(ds)] = compute_voa(cmap, plan, noise, kind, steps).voa.tolist()
-        out["voa_paper"][str(ds)] = compute_voa(
-            cmap, plan, noise, "localization", steps, method="paper"
-        ).voa.tolist()
+    # The paper's recipe is compared with exact at the simulator's ΔΣ only: that is where
+    # AECD can tell the two apart.
+    sim_ds = config.sim_delta_sigma
+    out["voa_paper"][str(sim_ds)] = compute_voa(
+        cmap, plan, MotionNoise.isotropic(sim_ds), "localization", steps, method="paper"
+    ).voa.tolist()
     sim = MotionNoise.isotropic(config.sim_delta_sigma)
     runs = {"relocation": config.runs_relocation, "localization": config.runs_localization}
     for k_index, kind in enumerate(KINDS):
