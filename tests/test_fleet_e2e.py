@@ -154,3 +154,32 @@ def test_fleet_end_to_end(tmp_path: Path, env: dict[str, str], time_scale: str) 
             assert d["history"][-1]["reason"] == "robot offline"
     with lock:
         assert any(h["status"] == "cancelled" for h in heard if h["id"] == after["items"][-1]["id"])
+
+
+@pytest.mark.timeout(60)
+def test_a_frozen_robot_process_is_offline_within_3_s(tmp_path: Path) -> None:
+    """SIGSTOP leaves the socket open: only the robots' 2 s lease tells the coordinator."""
+    fleet = Fleet(tmp_path, "test/frozen")
+    with (
+        fleet.router(),
+        fleet.coordinator(tmp_path / "voa.db", VOA_KINDS="relocation") as (
+            _coord,
+            url,
+        ),
+    ):
+        args = ["--robots", "2", "--time-scale", "1", "--connect", fleet.endpoint]
+        with voa("robot", *args, "--fleet", fleet.fleet, log=tmp_path / "robot.log") as proc:
+            wait_for(lambda: httpx.get(f"{url}/health").json()["robots_online"] == 2, 15, "online")
+            proc.send_signal(signal.SIGSTOP)
+            frozen = time.monotonic()
+            try:
+                wait_for(
+                    lambda: httpx.get(f"{url}/health").json()["robots_online"] == 0,
+                    3,
+                    "frozen robots offline within 3 s",
+                )
+                assert time.monotonic() - frozen < 3
+                robots = httpx.get(f"{url}/robots").json()["items"]
+                assert [r["online"] for r in robots] == [False, False]
+            finally:
+                proc.send_signal(signal.SIGCONT)
