@@ -6,11 +6,8 @@ prefix so that one test's robots never show up in another's subscriptions.
 
 from __future__ import annotations
 
-import os
 import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 from collections import defaultdict
@@ -21,6 +18,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from test_coordinator_process import voa
 
 from robots.bus import Bus, BusSettings, build_config, config_dict, open_session
 from robots.motion import Plan
@@ -44,24 +42,6 @@ def wait_for(condition: Callable[[], bool], timeout: float, what: str) -> None:
         time.sleep(0.02)
 
 
-@contextmanager
-def voa(*args: str, log: Path) -> Iterator[subprocess.Popen[bytes]]:
-    """Run ``voa <args>``; kill it on the way out whatever happened."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith("VOA_")}
-    with log.open("wb") as err:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "coordinator.cli", *args],
-            cwd=ROOT,
-            env=env,
-            stdout=subprocess.DEVNULL,
-            stderr=err,
-        )
-        try:
-            yield proc
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-            proc.wait(timeout=10)
 
 
 def router(port: int, tmp: Path, name: str = "router") -> Any:
