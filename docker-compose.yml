@@ -45,6 +45,8 @@ services:
       VOA_API_PORT: "8080"
       VOA_DB: /data/voa.db
       VOA_MAP: examples/paper_map_seed0.npy
+      VOA_MAVLINK: tcp:drone:5760
+      VOA_KINDS: relocation
     volumes:
       - voa-data:/data
     ports:

@@ -236,7 +236,7 @@ class Service:
         #: Latest truth per robot and completed decisions awaiting their final cost
         #: (evaluation only: never read when deciding).
         self._truths: dict[str, Any] = {}
-        self._awaiting_outcome: dict[str, str] = {}
+        self._awaiting_outcome: dict[str, list[str]] = {}
         self.voa_seconds = Histogram()
         self.compute_errors = 0
         self.decisions_made = 0
@@ -379,15 +379,14 @@ class Service:
             return
         with self._lock:
             self._truths[truth.robot_id] = truth
-            did = self._awaiting_outcome.get(truth.robot_id)
-            if did is None or not truth.finished:
+            if not truth.finished or truth.robot_id not in self._awaiting_outcome:
                 return
-            del self._awaiting_outcome[truth.robot_id]
-            d = self.store.set_outcome(
-                did, {"executed_cost": truth.executed_cost, "finished": True}
-            )
-            if d is not None:
-                self._publish(d)
+            for did in self._awaiting_outcome.pop(truth.robot_id):
+                d = self.store.set_outcome(
+                    did, {"executed_cost": truth.executed_cost, "finished": True}
+                )
+                if d is not None:
+                    self._publish(d)
 
     # --- FleetLink: the dispatcher's view of the robots (any thread) -------------------------
 
@@ -474,7 +473,7 @@ class Service:
         if truth is not None and truth.finished:
             outcome |= {"executed_cost": truth.executed_cost, "finished": True}
         else:
-            self._awaiting_outcome[d.robot_id] = d.id
+            self._awaiting_outcome.setdefault(d.robot_id, []).append(d.id)
         updated = self.store.set_outcome(d.id, outcome)
         if updated is not None:
             self._publish(updated)
