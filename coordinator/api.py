@@ -281,4 +281,27 @@ def prometheus_text(service: Service, store: Store) -> str:
         "# TYPE voa_compute_errors_total counter",
         f"voa_compute_errors_total {service.compute_errors}",
     ]
+    lat = service.belief_latency
+    qs = (0.5, 0.9, 0.99, 0.999)
+    lines += [
+        "# HELP voa_belief_to_voa_seconds Belief received → VOA from it stored (quantiles over"
+        " the latest samples).",
+        "# TYPE voa_belief_to_voa_seconds summary",
+    ]
+    lines += [
+        f'voa_belief_to_voa_seconds{{quantile="{q}"}} {v:.6f}'.replace("nan", "NaN")
+        for q, v in zip(qs, lat.quantiles(qs), strict=True)
+    ]
+    lines += [
+        f"voa_belief_to_voa_seconds_sum {lat.sum:.6f}",
+        f"voa_belief_to_voa_seconds_count {lat.total}",
+        "# HELP voa_beliefs_superseded_total Beliefs replaced by a newer one before a VOA from"
+        " them was stored.",
+        "# TYPE voa_beliefs_superseded_total counter",
+        f"voa_beliefs_superseded_total {service.beliefs_superseded}",
+        "# HELP voa_voa_reused_total Beliefs whose plan, step and covariance were unchanged"
+        " (VOA reused).",
+        "# TYPE voa_voa_reused_total counter",
+        f"voa_voa_reused_total {service.voa_reused}",
+    ]
     return "\n".join(lines) + "\n"

@@ -21,6 +21,11 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("healthcheck", "coordinator.healthcheck", "container health probes (HTTP, bus, MAVLink)"),
     ("drone-sim", "drone.sim", "the SITL-style MAVLink drone vehicle"),
     ("drone-bench", "drone.bench", "latency from decision to first COMMAND_ACK"),
+    (
+        "load-bench",
+        "coordinator.loadbench",
+        "fleet load: belief ingest, decision latency, REST latency",
+    ),
     ("router", "robots.router", "a Zenoh router for the fleet (routing only)"),
     ("robot", "robots.process", "simulated ground robots publishing their beliefs"),
     (

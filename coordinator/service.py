@@ -34,9 +34,9 @@ import json
 import logging
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from types import TracebackType
 from typing import Any, Protocol
 
@@ -62,6 +62,8 @@ log = logging.getLogger("voa.coordinator")
 DECISION_SCHEMA = "voa.decision/1"
 #: Histogram buckets of one robot's VOA computation, in seconds.
 BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
+#: The belief → VOA latency summary keeps this many of the most recent samples.
+LATENCY_SAMPLES = 100_000
 #: A plan query is sent at most this often per robot (beliefs of an unknown robot trigger it).
 PLAN_QUERY_INTERVAL_S = 1.0
 #: After a restart, reloaded decisions of robots not seen online within this time are dropped.
@@ -117,6 +119,43 @@ class Histogram:
         for i, b in enumerate(self.buckets):
             if seconds <= b:
                 self.counts[i] += 1
+
+
+@dataclass
+class Summary:
+    """Quantiles over the most recent ``LATENCY_SAMPLES`` observations; count and sum over
+    all of them (a Prometheus summary)."""
+
+    samples: deque[float] = field(default_factory=lambda: deque(maxlen=LATENCY_SAMPLES))
+    total: int = 0
+    sum: float = 0.0
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def observe(self, seconds: float) -> None:
+        with self._lock:
+            self.total += 1
+            self.sum += seconds
+            self.samples.append(seconds)
+
+    def quantiles(self, qs: tuple[float, ...]) -> list[float]:
+        """Nearest-rank quantiles of the kept samples (NaN when there are none)."""
+        with self._lock:
+            data = sorted(self.samples)
+        if not data:
+            return [float("nan") for _ in qs]
+        return [data[min(len(data) - 1, max(0, int(q * len(data) + 0.5) - 1))] for q in qs]
+
+
+def same_inputs(scores: RobotScores, view: RobotView) -> bool:
+    """Whether ``view``'s belief gives the very VOA ``scores`` holds: same plan, step and
+    covariance (the mean, seq and stamp do not enter the VOA)."""
+    b, plan = view.belief, view.plan
+    if b is None or plan is None or scores.plan_id != plan.msg.plan_id:
+        return False
+    return bool(
+        scores.belief.get("step") == b.step
+        and scores.belief.get("cov") == b.model_dump(by_alias=True)["cov"]
+    )
 
 
 def decision_id(robot_id: str, plan_id: str, kind: str, step: int, seq: int, epoch: float) -> str:
@@ -238,6 +277,13 @@ class Service:
         self._truths: dict[str, Any] = {}
         self._awaiting_outcome: dict[str, list[str]] = {}
         self.voa_seconds = Histogram()
+        #: Belief received (callback entry) → VOA from it stored, per belief that got there.
+        self.belief_latency = Summary()
+        #: Accepted beliefs replaced by a newer one before a VOA from them was stored.
+        self.beliefs_superseded = 0
+        #: VOA reused because a belief changed neither plan, step nor covariance.
+        self.voa_reused = 0
+        self._pending: dict[str, tuple[int, float]] = {}
         self.compute_errors = 0
         self.decisions_made = 0
         self.published: Counter[str] = Counter()
@@ -321,6 +367,7 @@ class Service:
     # --- zenoh callbacks (zenoh's threads: update state, wake the worker, return) ------------
 
     def _on_sample(self, kind: MsgKind, sample: Any) -> None:
+        received = time.perf_counter()
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
         now = self._clock()
         with self._lock:
@@ -328,7 +375,13 @@ class Service:
             rid = verdict.robot_id
             if verdict.accepted and rid is not None:
                 self._dirty.add(rid)
+                if kind == "belief":
+                    b = self.fleet.robot(rid).belief  # type: ignore[union-attr]
+                    if self._pending.get(rid) is not None:
+                        self.beliefs_superseded += 1
+                    self._pending[rid] = (b.seq, received)  # type: ignore[union-attr]
                 if verdict.new_plan:
+                    self._pending.pop(rid, None)
                     plan_id = self.fleet.robot(rid).plan.msg.plan_id  # type: ignore[union-attr]
                     self._scores.pop(rid, None)
                     held = self._active.get(rid)
@@ -359,6 +412,7 @@ class Service:
             if not online:
                 self._cancel(rid, "robot offline", now)
                 self._scores.pop(rid, None)
+                self._pending.pop(rid, None)
                 self._dirty.discard(rid)
             else:
                 self._dirty.add(rid)
@@ -515,7 +569,9 @@ class Service:
         s = self.settings
         with self._lock:
             self._refresh_active(now)
-            considered: dict[str, dict[str, Any]] = {}
+            if len(self._active) >= 1:  # the one helper is taken: nothing to choose
+                return None
+            inputs: list[tuple[RobotView, RobotScores, int]] = []
             candidates: list[Scored] = []
             for rid, scores in self._scores.items():
                 view = self.fleet.robot(rid)
@@ -526,12 +582,13 @@ class Service:
                 if view.belief.plan_id != scores.plan_id:
                     continue
                 current = view.belief.step
-                mine = scored_candidates(scores, current)
-                candidates.extend(mine)
-                considered[rid] = _robot_record(view, scores, current)
+                candidates.extend(scored_candidates(scores, current))
+                inputs.append((view, scores, current))
             choice = choose(candidates, s.threshold, self._active, 1 - len(self._active))
             if choice is None:
                 return None
+            # Built only now: with a thousand robots the records cost more than choosing.
+            considered = {v.robot_id: _robot_record(v, sc, c) for v, sc, c in inputs}
             chosen = self._scores[choice.robot_id]
             seq = int(chosen.belief["seq"])
             epoch = self.fleet.robot(choice.robot_id).last_change  # type: ignore[union-attr]
@@ -608,6 +665,7 @@ class Service:
         with self._lock:
             dirty, self._dirty = self._dirty, set()
             views = [v for v in (self.fleet.robot(r) for r in sorted(dirty)) if v is not None]
+            held = {v.robot_id: self._scores.get(v.robot_id) for v in views}
         for view in views:
             if self._stop.is_set():
                 return
@@ -618,18 +676,30 @@ class Service:
                 with self._lock:  # no drone to fly: no candidates until it can
                     self._scores.pop(view.robot_id, None)
                 continue
-            try:
-                scores = robot_scores(
-                    self.settings, self.cmap, view, now, self._observe, drone=drone
+            before = held[view.robot_id]
+            if before is not None and same_inputs(before, view) and drone is None:
+                # The same plan, step and covariance give the same VOA: record the new belief.
+                scores: RobotScores | None = replace(
+                    before, belief=view.belief.model_dump(by_alias=True)
                 )
-            except ValueError as exc:  # ModelError / MapError are ValueErrors
-                self.compute_errors += 1
-                log.warning("robot %s: VOA failed: %s", view.robot_id, exc)
-                continue
+                self.voa_reused += 1
+            else:
+                try:
+                    scores = robot_scores(
+                        self.settings, self.cmap, view, now, self._observe, drone=drone
+                    )
+                except ValueError as exc:  # ModelError / MapError are ValueErrors
+                    self.compute_errors += 1
+                    log.warning("robot %s: VOA failed: %s", view.robot_id, exc)
+                    continue
             with self._lock:
                 current = self.fleet.robot(view.robot_id)
                 if scores is not None and current is not None and current.online:
                     self._scores[view.robot_id] = scores
+                    pending = self._pending.get(view.robot_id)
+                    if pending is not None and pending[0] == scores.belief.get("seq"):
+                        del self._pending[view.robot_id]
+                        self.belief_latency.observe(time.perf_counter() - pending[1])
         self._decide(self._clock())
 
     def _drone_state(self) -> DroneHelper | None:
