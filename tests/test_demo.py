@@ -27,7 +27,8 @@ def children_of(pid: int) -> set[int]:
         except OSError:
             continue
         parents[int(entry.name)] = int(fields[1])
-    found, frontier = set(), {pid}
+    found: set[int] = set()
+    frontier = {pid}
     while frontier:
         frontier = {p for p, parent in parents.items() if parent in frontier} - found
         found |= frontier
