@@ -8,7 +8,7 @@ from typing import Any
 
 import httpx
 import pytest
-from test_coordinator_process import Fleet, fake_robot, wait_for
+from test_coordinator_process import Fleet, fake_robot, online, wait_for
 
 
 @pytest.fixture(scope="module")
@@ -20,8 +20,8 @@ def api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
         fleet.coordinator(tmp / "voa.db", VOA_MAX_CANDIDATES="4") as (_proc, url),
         fleet.session() as bus,
     ):
-        fake_robot(bus, "a1", steps=3)
-        fake_robot(bus, "b2", steps=2)
+        fake_robot(bus, "a1", steps=3, known=online(url, "a1"))
+        fake_robot(bus, "b2", steps=2, known=online(url, "b2"))
         wait_for(lambda: httpx.get(f"{url}/decisions").json()["total"], 30, "a decision")
         yield url
 

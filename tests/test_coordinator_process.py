@@ -138,15 +138,35 @@ def belief_bytes(rid: str, seq: int, step: int, plan_id: str = "p1") -> bytes:
     return json.dumps(doc).encode()
 
 
-def fake_robot(bus: Bus, rid: str, steps: int = 3) -> Any:
-    """Plan, token and ``steps`` beliefs of robot ``rid`` published from the test's session."""
+def fake_robot(bus: Bus, rid: str, steps: int = 3, known: Callable[[], bool] | None = None) -> Any:
+    """Plan, token and ``steps`` beliefs of robot ``rid`` published from the test's session.
+
+    ``known`` (e.g. "the coordinator lists rid online") is awaited before the beliefs: on a
+    loaded machine they could otherwise overtake the token and the plan and be refused, as
+    the coordinator must refuse beliefs of a robot it does not know yet."""
     keys = bus.keys
-    bus.queryable(keys.plan(rid), lambda q: q.reply(keys.plan(rid), plan_bytes(rid)))
-    bus.session.put(keys.plan(rid), plan_bytes(rid))
+    if rid not in _QUERYABLES.setdefault(id(bus), set()):
+        bus.queryable(keys.plan(rid), lambda q: q.reply(keys.plan(rid), plan_bytes(rid)))
+        _QUERYABLES[id(bus)].add(rid)
     token = bus.token(keys.alive_robot(rid))
+    bus.session.put(keys.plan(rid), plan_bytes(rid))
+    if known is not None:
+        wait_for(known, 10, f"the coordinator to know {rid}")
     for seq in range(steps):
         bus.session.put(keys.belief(rid), belief_bytes(rid, seq, seq))
     return token
+
+
+#: Plan queryables already declared per bus session (one per robot is enough).
+_QUERYABLES: dict[int, set[str]] = {}
+
+
+def online(url: str, rid: str) -> Callable[[], bool]:
+    def check() -> bool:
+        r = httpx.get(f"{url}/robots/{rid}", timeout=2).json()
+        return bool(r.get("online") and r.get("plan"))
+
+    return check
 
 
 def metrics(url: str) -> dict[str, float]:
@@ -167,7 +187,7 @@ def hostile(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Fleet, B
     fleet = Fleet(tmp, "test/hostile")
     with fleet.router(), fleet.coordinator(tmp / "voa.db", VOA_KINDS="relocation") as (proc, url):
         with fleet.session() as bus:
-            fake_robot(bus, "good", steps=4)
+            fake_robot(bus, "good", steps=4, known=online(url, "good"))
             wait_for(
                 lambda: httpx.get(f"{url}/robots/good").json()["belief"]["seq"] == 3,
                 10,
@@ -312,8 +332,7 @@ def test_router_restart_is_survived(tmp_path: Path) -> None:
         with fleet.router():
             wait_for(lambda: httpx.get(f"{url}/health").status_code == 200, 10, "reconnected")
             with fleet.session() as bus:
-                fake_robot(bus, "r1", steps=2)
-                wait_for(lambda: httpx.get(f"{url}/robots/r1").json()["online"], 10, "r1")
+                fake_robot(bus, "r1", steps=2, known=online(url, "r1"))
         assert proc.poll() is None
 
 
@@ -329,6 +348,11 @@ class RecordingDispatcher:
 
     def cancel(self, decision_id: str, reason: str) -> None:
         self.cancelled.append((decision_id, reason))
+
+
+def _online_in(service: Any, rid: str) -> bool:
+    view = service.robot(rid)
+    return view is not None and view.online and view.plan is not None
 
 
 def test_an_attached_dispatcher_moves_decisions_on(tmp_path: Path) -> None:
@@ -348,7 +372,7 @@ def test_an_attached_dispatcher_moves_decisions_on(tmp_path: Path) -> None:
     with fleet.router(), Store(conf.db) as store:
         with Service(conf, store, load_cost_map(conf.map), RecordingDispatcher()) as service:
             with fleet.session() as bus:
-                fake_robot(bus, "r1", steps=2)
+                fake_robot(bus, "r1", steps=2, known=lambda: _online_in(service, "r1"))
                 done = wait_for(lambda: store.list_decisions(status="done").items, 10, "done")
         d = done[0]
         assert [h.status for h in d.history] == ["proposed", "dispatched", "done"]
@@ -428,7 +452,7 @@ def test_a_restarted_robot_process_gets_decisions_again(tmp_path: Path) -> None:
         fleet.coordinator(tmp_path / "voa.db", VOA_KINDS="relocation") as (_proc, url),
         fleet.session() as bus,
     ):
-        token = fake_robot(bus, "r1", steps=2)
+        token = fake_robot(bus, "r1", steps=2, known=online(url, "r1"))
         wait_for(lambda: httpx.get(f"{url}/decisions").json()["total"] == 1, 10, "decision 1")
         token.undeclare()
         wait_for(
@@ -438,7 +462,7 @@ def test_a_restarted_robot_process_gets_decisions_again(tmp_path: Path) -> None:
             5,
             "cancelled",
         )
-        fake_robot(bus, "r1", steps=2)
+        fake_robot(bus, "r1", steps=2, known=online(url, "r1"))
         page = wait_for(
             lambda: (p := httpx.get(f"{url}/decisions").json())["total"] == 2 and p,
             10,
