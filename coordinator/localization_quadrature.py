@@ -30,11 +30,13 @@ levels agree to the requested tolerance.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.special import erfc, erfcinv
 
 from coordinator.costmap import CostMap
 from coordinator.gaussian_cost import diagonal_expected_costs, grid_expected_costs
@@ -102,8 +104,23 @@ def expected_after(
     outers: list[OuterDensity],
     level: int,
 ) -> FloatArray:
-    """``E_{x_l}[G(x_l)]`` of §6 (corrective path plus resumed plan) per candidate."""
-    return _corrective(cmap, q, outers, level) + _resumed(cmap, points, q, outers, level)
+    """``E_{x_l}[G(x_l)]`` of §6 (corrective path plus resumed plan) per candidate.
+
+    Isotropic outer densities (Σ_l ∝ I, e.g. the paper's setting) take the circle-integral
+    rules ``_corrective_isotropic`` and ``_resumed_isotropic``; the others the polar rules
+    ``_corrective`` and ``_resumed``."""
+    out = np.zeros(len(outers))
+    iso = [c for c, o in enumerate(outers) if _isotropic(o)]
+    other = [c for c, o in enumerate(outers) if not _isotropic(o)]
+    if iso:
+        sel = [outers[c] for c in iso]
+        out[iso] = _corrective_isotropic(cmap, q, sel, level) + _resumed_isotropic(
+            cmap, points, q, sel, level
+        )
+    if other:
+        sel = [outers[c] for c in other]
+        out[other] = _corrective(cmap, q, sel, level) + _resumed(cmap, points, q, sel, level)
+    return out
 
 
 # --- resumed plan: shared interpolation tables ---------------------------------------------
@@ -268,3 +285,270 @@ def _corrective(
         np.concatenate(owner), weights=np.concatenate(weights) * values, minlength=len(outers)
     )
     return np.asarray(sums, dtype=np.float64)
+
+
+# --- isotropic outer density: circle integrals of interpolants, shared lattices -----------
+#
+# When Σ_l = σ_l²·I the outer density depends on r only, so every term of §6 is an integral
+# over radii of circle integrals ``A(ρ) = ∫₀^{2π} S(c + ρ·e(θ)) dθ`` of a kernel's expected
+# cost around some centre c, against a radial weight.  Two tools do this without evaluating
+# any Gaussian per candidate and quadrature node:
+#
+# * **Circle integrals of a Chebyshev interpolant.**  For the N×N tensor interpolant of S
+#   on a square ``c + 2a·[−½, ½]²`` the circle integral at radius ρ ≤ a is a polynomial of
+#   degree N − 1 in ``u = (ρ/2a)²`` (only even powers of cos θ, sin θ survive), so it is
+#   known exactly from its values at N Chebyshev nodes in u ∈ [0, ¼]; those values are
+#   ``⟨B(ρ_i), T⟩`` with the table T and the basis circle integrals B (``_circle_basis``,
+#   the trapezoid rule with 2N nodes is exact for them).  Any radial weight w then enters
+#   through the 1-D moments ``μ_i = ∫ w(ρ)·L_i(u(ρ)) dρ`` of the Lagrange basis in u.
+#   The error is the interpolation error of S on the square (``_interpolation_error``).
+# * **A shared lattice** (corrective steps far from p_l, below).
+
+
+@functools.lru_cache(maxsize=64)
+def _gauss_legendre(n: int) -> tuple[FloatArray, FloatArray]:
+    """Gauss–Legendre nodes and weights on [−1, 1] (cached, read-only)."""
+    x, w = np.polynomial.legendre.leggauss(n)
+    x.setflags(write=False)
+    w.setflags(write=False)
+    return x, w
+
+
+def _isotropic(o: OuterDensity) -> bool:
+    return bool(o.lam[0] >= o.lam[1] * (1.0 - 1e-12))
+
+
+@functools.lru_cache(maxsize=16)
+def _circle_basis(n: int) -> FloatArray:
+    """``B[i, b, a] = ∫₀^{2π} ℓ_b(ρ_i sin θ)·ℓ_a(ρ_i cos θ) dθ`` (n, n, n) for the Chebyshev
+    basis on [−½, ½] and ``ρ_i = √u_i`` at the Chebyshev nodes u_i of [0, ¼]: exact by the
+    trapezoid rule with 2n nodes (the integrand is a trigonometric polynomial of degree
+    ≤ 2n − 2).  Read-only: shared by every call."""
+    rho = np.sqrt(_u_nodes(n))
+    n_theta = 2 * n
+    theta = (np.arange(n_theta) + 0.5) * (2 * np.pi / n_theta)
+    lx = lagrange_basis(n, np.outer(rho, np.cos(theta)).ravel()).reshape(n, n, n_theta)
+    ly = lagrange_basis(n, np.outer(rho, np.sin(theta)).ravel()).reshape(n, n, n_theta)
+    out = np.matmul(ly.transpose(1, 0, 2), lx.transpose(1, 2, 0)) * (2 * np.pi / n_theta)
+    out.setflags(write=False)
+    return np.asarray(out, dtype=np.float64)
+
+
+def _u_nodes(n: int) -> FloatArray:
+    """Chebyshev nodes of u = ρ² ∈ [0, ¼] (ρ in units of the table's side)."""
+    return np.asarray((chebyshev_nodes(n) + 0.5) / 4.0, dtype=np.float64)
+
+
+def _u_basis(n: int, u: FloatArray) -> FloatArray:
+    """Lagrange basis (n, len(u)) of ``_u_nodes(n)`` at u ∈ [0, ¼]."""
+    return lagrange_basis(n, 4.0 * u - 0.5)
+
+
+def _circle_integrals(tables: FloatArray) -> FloatArray:
+    """(G, n) circle integrals at the radii of ``_circle_basis`` of (G, n, n) tables."""
+    g, n = tables.shape[0], tables.shape[1]
+    basis = _circle_basis(n).reshape(n, n * n)
+    return np.asarray(tables.reshape(g, n * n) @ basis.T, dtype=np.float64)
+
+
+def _radial_density(o: OuterDensity, r: FloatArray) -> FloatArray:
+    """φ_l at radius r for an isotropic outer density."""
+    return np.asarray(o.norm * np.exp(-0.5 * r * r / o.lam[1]), dtype=np.float64)
+
+
+def _resumed_isotropic(
+    cmap: CostMap,
+    points: FloatArray,
+    q: tuple[float, float],
+    outers: list[OuterDensity],
+    level: int,
+) -> FloatArray:
+    """``_resumed`` for isotropic outer densities: the same tables ``S_K`` on the unit square
+    around ``p_k`` and the same interpolation error, but the outer expectation over annulus
+    n of candidate c is ``∫ φ_l(r)·r·A(|r − n|) dr`` with A the circle integral of the
+    interpolant (exact, see above), by Gauss–Legendre in r with N + 4 + 2·level nodes (the
+    integrand is a polynomial of degree 2N − 2 in r times φ_l·r)."""
+    m = len(points) - 1
+    q_min = min(q)
+    cand, ann, k_pt = [], [], []
+    for c, o in enumerate(outers):
+        ns = np.array([a[0] for a in o.annuli])
+        js = np.arange(1, m - o.step + 1)
+        nn, jj = np.meshgrid(ns, js, indexing="ij")
+        cand.append(np.full(nn.size, c))
+        ann.append(nn.ravel())
+        k_pt.append(o.step + jj.ravel())
+    c_all = np.concatenate(cand)
+    n_all = np.concatenate(ann)
+    k_all = np.concatenate(k_pt)
+    kern = n_all + (k_all - np.array([o.step for o in outers])[c_all])
+    sizes = {int(kk): _table_size(math.sqrt(kk * q_min), level) for kk in np.unique(kern)}
+    moments = {size: _annulus_moments(outers, size, level) for size in set(sizes.values())}
+    total = np.zeros(len(outers))
+    order = np.argsort(kern, kind="stable")
+    bounds = np.flatnonzero(np.diff(kern[order])) + 1
+    for group in np.split(order, bounds):
+        kk = int(kern[group[0]])
+        size = sizes[kk]
+        nodes = chebyshev_nodes(size)
+        pts, inverse = np.unique(k_all[group], return_inverse=True)
+        table = grid_expected_costs(
+            cmap, points[pts], nodes, nodes, math.sqrt(kk * q[0]), math.sqrt(kk * q[1])
+        )
+        circles = _circle_integrals(table)  # (P, N)
+        mu = moments[size][c_all[group], n_all[group]]  # (G, N)
+        contrib = np.einsum("gi,gi->g", mu, circles[inverse])
+        total += np.bincount(c_all[group], weights=contrib, minlength=len(outers))
+    return total
+
+
+def _annulus_moments(outers: list[OuterDensity], size: int, level: int) -> FloatArray:
+    """``μ[c, n, i] = ∫_{annulus n} φ_c(r)·r·L_i((r − n)²) dr`` (C, n_max+1, N)."""
+    n_ann = max(len(o.annuli) for o in outers)
+    out = np.zeros((len(outers), n_ann, size))
+    gx, gw = _gauss_legendre(size + 4 + 2 * level)
+    for c, o in enumerate(outers):
+        ann = np.array(o.annuli)
+        n, lo, hi = ann[:, 0], ann[:, 1], ann[:, 2]
+        r = lo[:, None] + (hi - lo)[:, None] * 0.5 * (gx + 1)  # (A, R)
+        wr = (hi - lo)[:, None] * 0.5 * gw * r * _radial_density(o, r)
+        basis = _u_basis(size, ((r - n[:, None]) ** 2).ravel()).reshape(size, *r.shape)
+        out[c, : len(ann)] = np.einsum("iar,ar->ai", basis, wr)
+    return out
+
+
+#: Width of the ramp between the near and the far corrective rule, in s.d. of the kernel.
+RAMP_SDS = 1.0
+
+
+def _level_eps(level: int) -> float:
+    return TABLE_EPS * 0.01**level
+
+
+def _corrective_isotropic(
+    cmap: CostMap, q: tuple[float, float], outers: list[OuterDensity], level: int
+) -> FloatArray:
+    """``E[Σ_{j ≤ m'} S_{jQ}(x_l + j·u)]`` per candidate for isotropic outer densities.
+
+    Corrective step j is at ``p_l + ρ·e`` with ρ = |r − j|: r = j + ρ (the main branch,
+    ρ ≤ R − j) or r = j − ρ (the wrapped part of annulus j, ρ ≤ ½), so the term is
+    ``∫ w_j(ρ)·A_j(ρ) dρ`` with ``w_j(ρ) = φ(j+ρ)(j+ρ)·[ρ ≤ R−j] + φ(j−ρ)(j−ρ)·[ρ ≤ ½]`` and
+    A_j the circle integral of ``S_j = E M(N(·, jQ))`` around p_l — or, in the plane,
+    ``∫ S_j(p_l + z)·w_j(|z|)/|z| dz``.  The main branch is split by the ramp
+    ``χ(ρ) = ½ erfc((s_c − ρ)/δ)`` (δ = ``RAMP_SDS``·σ_j, s_c = τδ with ½ erfc τ = ε):
+
+    * **far**, ``w·χ/|z|``: smooth (χ(0) ≤ ε removes the 1/|z|), so the trapezoid rule on
+      a lattice of spacing h is spectrally accurate: its error is the integrand's spectrum
+      at 2π/h, at most ``exp(−(2π/h)²/(2(1/σ_j² + 2/δ²)))`` (the kernel's Gaussian damping
+      convolved with the ramp's); h is chosen so that this is below ε.  ``S_j`` on the
+      lattice does not depend on the candidate: one ``grid_expected_costs`` call per j
+      serves them all, and a candidate costs one weighted sum.
+    * **near**, the wrapped part and ``w·(1 − χ)``: supported in ρ ≤ a = 2τδ, so it is the
+      1-D integral of the exact circle integrals of the Chebyshev interpolant of ``S_j`` on
+      the square ``p_l + [−a, a]²`` (error: the interpolation bound, ε).
+    When the whole disc ρ ≤ R − j fits in the square (large j) there is no far part."""
+    eps = _level_eps(level)
+    tau = _erfc_quantile(eps)
+    big_l = -math.log(eps) + 3.0
+    q_min = min(q)
+    n_max = max(len(o.annuli) for o in outers) - 1
+    total = np.zeros(len(outers))
+    for j in range(1, n_max + 1):
+        sigma = math.sqrt(j * q_min)
+        sx, sy = math.sqrt(j * q[0]), math.sqrt(j * q[1])
+        delta = RAMP_SDS * sigma
+        s_c = tau * delta
+        a = 2 * tau * delta
+        live = [c for c, o in enumerate(outers) if len(o.annuli) > j]
+        size = _box_size(sigma / (2 * a), eps)
+        nodes = 2 * a * chebyshev_nodes(size)
+        centres = np.array([outers[c].centre for c in live])
+        circles = _circle_integrals(grid_expected_costs(cmap, centres, nodes, nodes, sx, sy))
+        far = [c for c in live if outers[c].radius - j > a]
+        rho, w, owner = [], [], []
+        for row, c in enumerate(live):
+            ramp = (s_c, delta) if c in far else None
+            r_c, w_c = _near_weights(outers[c], j, a, size, ramp, level)
+            rho.append(r_c)
+            w.append(w_c)
+            owner.append(np.full(r_c.size, row))
+        # Σ_nodes w·A_interp(ρ) with A_interp(ρ) = Σ_i A(ρ_i)·L_i((ρ/2a)²).
+        # Most candidates share the nodes: the basis is evaluated once per distinct ρ.
+        uniq, inverse = np.unique(np.concatenate(rho), return_inverse=True)
+        basis = _u_basis(size, (uniq / (2 * a)) ** 2)[:, inverse]  # (N, P)
+        per_node = np.einsum("ip,pi->p", basis, circles[np.concatenate(owner)])
+        near = np.bincount(np.concatenate(owner), weights=np.concatenate(w) * per_node)
+        total[live] += near
+        if not far:
+            continue
+        h = 2 * math.pi / math.sqrt(2 * big_l * (1 / sigma**2 + 2 / delta**2))
+        lo = np.min([outers[c].centre - (outers[c].radius - j) for c in far], axis=0)
+        hi = np.max([outers[c].centre + (outers[c].radius - j) for c in far], axis=0)
+        ix = np.arange(math.floor(lo[0] / h), math.ceil(hi[0] / h) + 1)
+        iy = np.arange(math.floor(lo[1] / h), math.ceil(hi[1] / h) + 1)
+        xs, ys = h * ix, h * iy
+        lattice = grid_expected_costs(cmap, np.zeros((1, 2)), xs, ys, sx, sy)[0]
+        for c in far:
+            o = outers[c]
+            reach = o.radius - j
+            cx = slice(
+                int(np.searchsorted(xs, o.centre[0] - reach)),
+                int(np.searchsorted(xs, o.centre[0] + reach, side="right")),
+            )
+            cy = slice(
+                int(np.searchsorted(ys, o.centre[1] - reach)),
+                int(np.searchsorted(ys, o.centre[1] + reach, side="right")),
+            )
+            dx = xs[cx] - o.centre[0]
+            dy = ys[cy] - o.centre[1]
+            rho = np.sqrt(dy[:, None] ** 2 + dx[None, :] ** 2)
+            keep = rho <= reach
+            rho_k = rho[keep]
+            chi = 0.5 * erfc((s_c - rho_k) / delta)
+            w = chi * _radial_density(o, rho_k + j) * (rho_k + j) / np.maximum(rho_k, 1e-300)
+            total[c] += h * h * float(w @ lattice[cy, cx][keep])
+    return total
+
+
+def _erfc_quantile(eps: float) -> float:
+    """τ with ½ erfc(τ) = eps."""
+    return float(erfcinv(2 * eps))
+
+
+def _box_size(sigma: float, eps: float) -> int:
+    n = 4
+    while _interpolation_error(n, sigma) > eps and n < 400:
+        n += 2
+    return n
+
+
+def _near_weights(
+    o: OuterDensity,
+    j: int,
+    a: float,
+    size: int,
+    ramp: tuple[float, float] | None,
+    level: int,
+) -> tuple[FloatArray, FloatArray]:
+    """Nodes ρ and weights of ``∫ w_near(ρ)·A(ρ) dρ`` for the near corrective weight
+    (wrapped part plus main branch times 1 − χ), by Gauss–Legendre: [0, ½] for the wrapped
+    part and [0, min(a, R − j)] for the main branch.  With A the circle integral of an
+    N×N interpolant the integrand is a polynomial of degree 2N − 2 in ρ times smooth
+    factors (φ on the scale σ_l, the ramp on δ = a/(2τ)); N + 24 + 4·level nodes."""
+    gx, gw = _gauss_legendre(size + 24 + 4 * level)
+    parts = []
+    weights = []
+    # Wrapped part of annulus j: r = j − ρ, ρ ∈ [0, ½] (annulus j always reaches r = j).
+    rho = 0.25 * (gx + 1)
+    parts.append(rho)
+    weights.append(0.25 * gw * _radial_density(o, j - rho) * (j - rho))
+    top = min(a, o.radius - j)
+    if top > 0:
+        rho = 0.5 * top * (gx + 1)
+        w = 0.5 * top * gw * _radial_density(o, j + rho) * (j + rho)
+        if ramp is not None:
+            s_c, delta = ramp
+            w = w * (1.0 - 0.5 * erfc((s_c - rho) / delta))
+        parts.append(rho)
+        weights.append(w)
+    return np.concatenate(parts), np.concatenate(weights)
