@@ -142,6 +142,12 @@ def _padded(cmap: CostMap, pad: int) -> FloatArray:
     return cache[pad]
 
 
+def _windows(values: FloatArray, wy: int, wx: int) -> FloatArray:
+    """Read-only view (…, wy, wx) of every wy×wx window of ``values``: indexing it with
+    window starts copies whole blocks, far faster than gathering cell by cell."""
+    return np.lib.stride_tricks.sliding_window_view(values, (wy, wx))
+
+
 def _separable_window(
     cmap: CostMap, mu: FloatArray, sx: FloatArray, sy: FloatArray, wx: int, wy: int
 ) -> FloatArray:
@@ -158,10 +164,7 @@ def _separable_window(
     ax = np.diff(_edge_cdf(xe, mu[:, 0], sx), axis=1)
     ay = np.diff(_edge_cdf(ye, mu[:, 1], sy), axis=1)
     pad = max(ny, nx)  # windows narrower than the grid never leave this border
-    mp = _padded(cmap, pad)
-    rows = (iy0 + pad)[:, None, None] + np.arange(wy)[None, :, None]
-    cols = (ix0 + pad)[:, None, None] + np.arange(wx)[None, None, :]
-    window = mp[rows, cols]
+    window = _windows(_padded(cmap, pad), wy, wx)[iy0 + pad, ix0 + pad]
     return cmap.outside_cost + np.einsum("gx,gx->g", (ay[:, None, :] @ window)[:, 0, :], ax)
 
 
@@ -184,11 +187,8 @@ def grid_expected_costs(
     c = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
     mx, ix0 = _window_masses(cmap, c[:, 0], np.asarray(offsets_x, dtype=np.float64), sx, 0)
     my, iy0 = _window_masses(cmap, c[:, 1], np.asarray(offsets_y, dtype=np.float64), sy, 1)
-    pad = max(cmap.shape)
-    mp = _padded(cmap, pad)
-    rows = (iy0 + pad)[:, None, None] + np.arange(my.shape[2])[None, :, None]
-    cols = (ix0 + pad)[:, None, None] + np.arange(mx.shape[2])[None, None, :]
-    return cmap.outside_cost + (my @ mp[rows, cols]) @ np.swapaxes(mx, 1, 2)
+    windows = _windows(_padded(cmap, 0), my.shape[2], mx.shape[2])
+    return cmap.outside_cost + (my @ windows[iy0, ix0]) @ np.swapaxes(mx, 1, 2)
 
 
 def _window_masses(
@@ -196,15 +196,15 @@ def _window_masses(
 ) -> tuple[FloatArray, NDArray[np.int64]]:
     """Cell masses (K, N, w) along ``axis`` for the means ``centre[k] + offsets[a]``, in one
     window of w cells per centre (starting at the returned cell index), wide enough to hold
-    ±``WINDOW_SIGMAS``·sd around every mean.  Windows wider than the grid are cut to the
-    grid plus its zero border, which changes nothing."""
+    ±``WINDOW_SIGMAS``·sd around every mean.  Off the grid ``M' = 0``, so every window is
+    moved into the grid (and cut to it): the cells it gives up are off the grid."""
     r = cmap.resolution
     n = cmap.shape[1 - axis]
     o = cmap.origin[axis]
     span = float(offsets.max() - offsets.min()) + 2 * WINDOW_SIGMAS * sd
-    width = min(int(np.ceil(span / r)) + 2, 3 * n)
+    width = min(int(np.ceil(span / r)) + 2, n)
     start = np.floor((centre + offsets.min() - WINDOW_SIGMAS * sd - o) / r).astype(np.int64)
-    start = np.clip(start, -n, 2 * n - width)
+    start = np.clip(start, 0, n - width)
     edges = o + r * (start[:, None] + np.arange(width + 1))
     mu = centre[:, None] + offsets[None, :]
     cdf = ndtr((edges[:, None, :] - mu[:, :, None]) / sd)

@@ -418,7 +418,7 @@ def _annulus_moments(outers: list[OuterDensity], size: int, level: int) -> Float
 
 
 #: Width of the ramp between the near and the far corrective rule, in s.d. of the kernel.
-RAMP_SDS = 1.0
+RAMP_SDS = 0.6
 
 
 def _level_eps(level: int) -> float:
@@ -502,11 +502,15 @@ def _corrective_isotropic(
             dx = xs[cx] - o.centre[0]
             dy = ys[cy] - o.centre[1]
             rho = np.sqrt(dy[:, None] ** 2 + dx[None, :] ** 2)
-            keep = rho <= reach
-            rho_k = rho[keep]
-            chi = 0.5 * erfc((s_c - rho_k) / delta)
-            w = chi * _radial_density(o, rho_k + j) * (rho_k + j) / np.maximum(rho_k, 1e-300)
-            total[c] += h * h * float(w @ lattice[cy, cx][keep])
+            r = rho + j
+            # w(ρ)/ρ = φ(j + ρ)(j + ρ)/ρ, cut at ρ = R − j; φ's constant factor at the end.
+            w = np.exp((-0.5 / o.lam[1]) * r * r) * r / np.maximum(rho, 1e-300)
+            w[rho > reach] = 0.0
+            # The ramp differs from 1 (by more than ε) only in the square |Δ| < a.
+            ry = slice(int(np.searchsorted(dy, -a)), int(np.searchsorted(dy, a)))
+            rx = slice(int(np.searchsorted(dx, -a)), int(np.searchsorted(dx, a)))
+            w[ry, rx] *= 0.5 * erfc((s_c - rho[ry, rx]) / delta)
+            total[c] += h * h * o.norm * float(np.einsum("yx,yx->", w, lattice[cy, cx]))
     return total
 
 
@@ -516,8 +520,14 @@ def _erfc_quantile(eps: float) -> float:
 
 
 def _box_size(sigma: float, eps: float) -> int:
+    """Smallest even N ≥ 4 with ``_interpolation_error(N, σ) ≤ eps`` (in logarithms)."""
     n = 4
-    while _interpolation_error(n, sigma) > eps and n < 400:
+    while n < 400:
+        log_err = (
+            math.log(4) + n * math.log(math.sqrt(n) / (4 * sigma)) - n / 2 - math.lgamma(n + 1)
+        )
+        if log_err <= math.log(eps):
+            break
         n += 2
     return n
 
