@@ -25,6 +25,8 @@ No sampling anywhere.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.special import ndtr
@@ -206,9 +208,49 @@ def _window_masses(
     start = np.floor((centre + offsets.min() - WINDOW_SIGMAS * sd - o) / r).astype(np.int64)
     start = np.clip(start, 0, n - width)
     edges = o + r * (start[:, None] + np.arange(width + 1))
-    mu = centre[:, None] + offsets[None, :]
-    cdf = ndtr((edges[:, None, :] - mu[:, :, None]) / sd)
+    mid = 0.5 * float(offsets.max() + offsets.min())
+    terms = _taylor_terms(0.5 * float(offsets.max() - offsets.min()) / sd)
+    if terms is None:
+        mu = centre[:, None] + offsets[None, :]
+        cdf = ndtr((edges[:, None, :] - mu[:, :, None]) / sd)
+    else:
+        cdf = _taylor_cdf(edges, centre + mid, offsets - mid, sd, terms)
     return np.diff(cdf, axis=2), start
+
+
+#: Offsets within this many s.d. of their midpoint take ``_taylor_cdf``.
+_TAYLOR_REACH = 0.5
+
+
+def _taylor_terms(reach: float) -> int | None:
+    """Terms M of ``_taylor_cdf`` for offsets within ``reach`` s.d.: the remainder after M
+    terms is below ``reach^M / √(M!)`` (|He_{M−1}(z)·φ(z)| ≤ √((M−1)!)), taken ≤ 1e-17."""
+    if reach > _TAYLOR_REACH:
+        return None
+    m = 1
+    while m < 60 and m * math.log(max(reach, 1e-300)) - 0.5 * math.lgamma(m + 1) > -39.1:
+        m += 1  # e^−39.1 ≈ 1e-17
+    return m
+
+
+def _taylor_cdf(
+    edges: FloatArray, mean: FloatArray, shifts: FloatArray, sd: float, terms: int
+) -> FloatArray:
+    """``Φ((e − mean_k − t_a)/sd)`` (K, N, E) for small shifts t_a by Taylor expansion in t:
+    ``Φ(z − t/sd) = Φ(z) − φ(z)·Σ_{m≥1} (t/sd)^m/m!·He_{m−1}(z)`` (He: probabilists'
+    Hermite polynomials), so one CDF and one density per edge serve all N shifts."""
+    z = (edges - mean[:, None]) / sd  # (K, E)
+    phi = np.exp(-0.5 * z * z) / np.sqrt(2 * np.pi)
+    he_prev, he = np.zeros_like(z), np.ones_like(z)  # He_{−1} := 0, He_0 = 1
+    series = np.empty((terms, *z.shape))
+    for m in range(1, terms + 1):
+        series[m - 1] = he  # He_{m−1}
+        he_prev, he = he, z * he - (m - 1) * he_prev
+    powers = (shifts[:, None] / sd) ** np.arange(1, terms + 1) / np.cumprod(
+        np.arange(1.0, terms + 1)
+    )  # (N, M): (t/sd)^m / m!
+    correction = np.einsum("am,mke->kae", powers, series) * phi[:, None, :]
+    return np.asarray(ndtr(z)[:, None, :] - correction, dtype=np.float64)
 
 
 def _line(cmap: CostMap, mu: FloatArray, cov: FloatArray) -> float:

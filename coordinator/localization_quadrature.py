@@ -24,6 +24,23 @@ truncated at the same radius — but organised so the map is touched far less of
   radius ``|r − j|`` that its means sweep, only as many θ nodes as a kernel of s.d.
   ``σ_j`` needs there (``_corrective_angles``).
 
+**Isotropic outer density** (``Σ_l = σ_l²·I``, e.g. the paper's setting with a zero
+initial belief) takes faster rules for both parts, built on exact circle integrals of the
+Chebyshev interpolants (section "isotropic outer density" below):
+
+* resumed plan: the same tables, integrated against ``φ_l(r)·r`` in r only (the θ-sum of
+  the weight matrices is replaced by exact circle integrals);
+* corrective path: far from ``p_l`` the trapezoid rule on a lattice shared by all
+  candidates (one ``grid_expected_costs`` call per step j), near ``p_l`` (the 1/|z|
+  singularity of the corrective position's density and the wrapped part of annulus j)
+  the circle integrals of an interpolant on a square around ``p_l``; an erfc ramp of
+  ``RAMP_SDS``·σ_j splits the two.
+
+Error per kernel and level, relative to ``max|M'|`` times the mass: ``ε = TABLE_EPS·0.01^level``
+for every interpolant (``_interpolation_error``), for the ramp's tails (½ erfc τ = ε) and
+for the lattice's aliasing (the integrand's spectrum at 2π/h); the outer truncation at
+``R`` is the same as the polar rule's.
+
 The rule is indexed by ``level``; ``engine._localization_exact`` refines it until two
 levels agree to the requested tolerance.
 """
