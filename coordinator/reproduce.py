@@ -264,6 +264,10 @@ def _run_maps(config: Config, pending: list[int], maps_dir: Path, workers: int) 
     from tqdm import tqdm
 
     bar = tqdm(total=config.maps, initial=config.maps - len(pending), unit="map", file=sys.stderr)
+    # One BLAS thread per worker: the workers already fill the cores, and oversubscribed
+    # BLAS threads made one map ~2.5× slower on this 2-core machine.
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
     pool = ProcessPoolExecutor(
         max_workers=workers, mp_context=get_context("spawn"), initializer=_ignore_sigint
     )
