@@ -101,10 +101,16 @@ def sys_status(v: Vehicle, _unix: float) -> Message:
         health,
         150,
         round(v.battery_voltage * 1000),
-        round(v.battery_current_a * 100),
+        _centiamps(v.battery_current_a),
         round(v.battery_remaining * 100),
         *(0,) * 6,
     )
+
+
+def _centiamps(amps: float) -> int:
+    """A current in the int16 cA field of SYS_STATUS / BATTERY_STATUS, saturated at INT16_MAX
+    (a tiny ``--battery-capacity-s`` draws more than 327.67 A and would not pack)."""
+    return min(round(amps * 100), 32767)
 
 
 def gps_raw_int(v: Vehicle, _unix: float) -> Message:
@@ -189,7 +195,7 @@ def battery_status(v: Vehicle, _unix: float) -> Message:
         mavlink.MAV_BATTERY_TYPE_UNKNOWN,
         32767,  # INT16_MAX: temperature unknown
         [round(v.battery_voltage * 1000)] + [65535] * 9,
-        round(v.battery_current_a * 100),
+        _centiamps(v.battery_current_a),
         round(v.consumed_mah),
         -1,
         round(v.battery_remaining * 100),

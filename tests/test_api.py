@@ -144,6 +144,21 @@ def test_metrics_text(api: str) -> None:
     assert float(count[0].split()[1]) >= 1
 
 
+def test_drone_without_a_drone_is_200_with_no_link(api: str) -> None:
+    r = get(api, "/drone")
+    assert r.status_code == 200
+    assert r.json() == {
+        "url": None,
+        "link": False,
+        "link_error": "no drone attached (start with --mavlink)",
+        "mode": None,
+        "armed": None,
+        "position": None,
+        "battery_pct": None,
+        "job": None,
+    }
+
+
 def test_openapi_and_docs(api: str) -> None:
     spec = get(api, "/openapi.json").json()
     assert {
@@ -154,5 +169,6 @@ def test_openapi_and_docs(api: str) -> None:
         "/decisions",
         "/decisions/{decision_id}",
         "/metrics",
+        "/drone",
     } <= set(spec["paths"])
     assert get(api, "/docs").status_code == 200

@@ -92,7 +92,14 @@ class Loop:
 
 
 @contextmanager
-def closed_loop(tmp: Path, name: str, *drone_args: str, time_scale: str = "10") -> Iterator[Loop]:
+def closed_loop(
+    tmp: Path,
+    name: str,
+    *drone_args: str,
+    time_scale: str = "10",
+    kinds: str = "relocation",
+    **coordinator_env: str,
+) -> Iterator[Loop]:
     fleet = Fleet(tmp, f"test/{name}")
     mport = free_port()
     with ExitStack() as stack:
@@ -111,7 +118,8 @@ def closed_loop(tmp: Path, name: str, *drone_args: str, time_scale: str = "10") 
             fleet.coordinator(
                 tmp / "voa.db",
                 VOA_MAVLINK=f"tcp:127.0.0.1:{mport}",
-                VOA_KINDS="relocation",
+                VOA_KINDS=kinds,
+                **coordinator_env,
             )
         )
         wait_for(lambda: httpx.get(f"{loop.url}/drone").json()["link"], 15, "drone link")
@@ -215,3 +223,76 @@ def test_the_robot_going_offline_en_route_cancels_the_decision(tmp_path: Path) -
         loop.robot("r2", y=40.0)
         done = loop.wait_status("completed", 30, robot="r2")
         assert [h["status"] for h in done["history"]] == LIFECYCLE
+
+
+DRONE_KEYS = {"url", "link", "link_error", "mode", "armed", "position", "battery_pct", "job"}
+
+
+@pytest.mark.timeout(60)
+def test_a_battery_running_low_in_flight_fails_the_decision_and_the_drone_goes_home(
+    tmp_path: Path,
+) -> None:
+    # The coordinator is told 1200 s of flight (VOA_HELPER_BATTERY_S), so the decision looks
+    # feasible; the vehicle's battery lasts 8 s: it runs low on the way to the robot.
+    with closed_loop(tmp_path, "battery", "--battery-capacity-s", "8") as loop:
+        drone = httpx.get(f"{loop.url}/drone").json()
+        assert set(drone) == DRONE_KEYS and drone["battery_pct"] == pytest.approx(100.0, abs=1)
+        loop.robot("r1")
+        failed = loop.wait_status("failed", 25)
+        reason = failed["history"][-1]["reason"]
+        assert "low battery" in reason and "return home" in reason
+        statuses = [h["status"] for h in failed["history"]]
+        assert statuses[:3] == ["proposed", "dispatched", "en_route"]
+        # The service carries on; the dispatcher drops the job and sends the drone home.
+        assert httpx.get(f"{loop.url}/health").json()["ok"]
+        wait_for(lambda: httpx.get(f"{loop.url}/drone").json()["job"] is None, 5, "job dropped")
+        wait_for(
+            lambda: httpx.get(f"{loop.url}/drone").json()["mode"] in ("RTL", "LAND"),
+            10,
+            "return home",
+        )
+        drone = httpx.get(f"{loop.url}/drone").json()
+        assert drone["link"] and drone["battery_pct"] < 20
+        # With what is left no candidate is feasible: a new robot gets no decision.
+        loop.robot("r2", y=40.0)
+        voa_r2 = wait_for(
+            lambda: (v := httpx.get(f"{loop.url}/robots/r2/voa").json())["computed_at"] and v,
+            15,
+            "r2 scored from the drone's state",
+        )
+        assert set(voa_r2["kinds"]) == {"relocation"}
+        assert all(not k["candidates"] for k in voa_r2["kinds"].values())
+        assert not loop.decisions(robot="r2")
+        assert {d["status"] for d in loop.decisions()} == {"failed"}
+
+
+@pytest.mark.timeout(60)
+def test_a_localization_decision_completes_after_the_corrective_path(tmp_path: Path) -> None:
+    with closed_loop(tmp_path, "loc", kinds="localization") as loop:
+        loop.robot("r1")
+        done = loop.wait_status("completed", 30)
+        assert done["kind"] == "localization"
+        assert [h["status"] for h in done["history"]] == LIFECYCLE
+        l = done["step"]
+        # The robot drove its corrective path at step l (correcting beliefs), then resumed.
+        with loop.lock:
+            after = [b for b in loop.beliefs["r1"] if b.step >= l]
+        flags = [b.correcting for b in after]
+        assert True in flags, "no corrective path driven"
+        first = flags.index(True)
+        assert all(b.step == l for b in after if b.correcting)
+        assert False in flags[first:], "the plan was not resumed"
+        full = wait_for(
+            lambda: (
+                (d := httpx.get(f"{loop.url}/decisions/{done['id']}").json()["record"])["outcome"][
+                    "finished"
+                ]
+                and d
+            ),
+            20,
+            "the final executed cost",
+        )
+        outcome = full["outcome"]
+        assert outcome["predicted_voa"] == pytest.approx(full["choice"]["voa"])
+        assert outcome["executed_cost"] >= outcome["executed_cost_at_assist"] >= 0
+        assert outcome["truth_step_at_assist"] >= l
