@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -184,9 +185,32 @@ def _resumed(
 ) -> FloatArray:
     """``Σ_j E[S_{(m'+j)Q}(p_{l+j} + y_{m'} − p_l)]`` per candidate, with ``S_K`` on the
     square around ``p_k`` replaced by its N×N Chebyshev interpolant (module docstring)."""
+    terms = _resumed_terms(points, outers, min(q), level)
+    weights = {size: _annulus_weights(outers, size, level) for size in set(terms.sizes.values())}
+    total = np.zeros(len(outers))
+    for size, group, table, inverse in _resumed_tables(cmap, points, q, terms):
+        w = weights[size][terms.cand[group], terms.annulus[group]]  # (G, N_y, N_x)
+        contrib = np.einsum("gab,gab->g", w, table[inverse])
+        total += np.bincount(terms.cand[group], weights=contrib, minlength=len(outers))
+    return total
+
+
+@dataclass(frozen=True)
+class _ResumedTerms:
+    """Every (candidate, annulus n, resumed step j) of the resumed plan: kernel K = n + j at
+    point k = l + j, and the Chebyshev table size each kernel needs."""
+
+    cand: NDArray[np.int64]
+    annulus: NDArray[np.int64]
+    point: NDArray[np.int64]
+    kernel: NDArray[np.int64]
+    sizes: dict[int, int]
+
+
+def _resumed_terms(
+    points: FloatArray, outers: list[OuterDensity], q_min: float, level: int
+) -> _ResumedTerms:
     m = len(points) - 1
-    q_min = min(q)
-    # Every (candidate, annulus n, resumed step j): kernel K = n + j at point k = l + j.
     cand, ann, k_pt = [], [], []
     for c, o in enumerate(outers):
         ns = np.array([a[0] for a in o.annuli])
@@ -200,22 +224,25 @@ def _resumed(
     k_all = np.concatenate(k_pt)
     kern = n_all + (k_all - np.array([o.step for o in outers])[c_all])
     sizes = {int(kk): _table_size(math.sqrt(kk * q_min), level) for kk in np.unique(kern)}
-    weights = {size: _annulus_weights(outers, size, level) for size in set(sizes.values())}
-    total = np.zeros(len(outers))
-    order = np.argsort(kern, kind="stable")
-    bounds = np.flatnonzero(np.diff(kern[order])) + 1
+    return _ResumedTerms(c_all, n_all, k_all, kern, sizes)
+
+
+def _resumed_tables(
+    cmap: CostMap, points: FloatArray, q: tuple[float, float], terms: _ResumedTerms
+) -> Iterator[tuple[int, NDArray[np.int64], FloatArray, NDArray[np.int64]]]:
+    """Per kernel K: its table size, the terms using it, ``S_K`` on the Chebyshev grid of
+    each distinct point's square (P, N, N), and each term's index into those tables."""
+    order = np.argsort(terms.kernel, kind="stable")
+    bounds = np.flatnonzero(np.diff(terms.kernel[order])) + 1
     for group in np.split(order, bounds):
-        kk = int(kern[group[0]])
-        size = sizes[kk]
+        kk = int(terms.kernel[group[0]])
+        size = terms.sizes[kk]
         nodes = chebyshev_nodes(size)
-        pts, inverse = np.unique(k_all[group], return_inverse=True)
+        pts, inverse = np.unique(terms.point[group], return_inverse=True)
         table = grid_expected_costs(
             cmap, points[pts], nodes, nodes, math.sqrt(kk * q[0]), math.sqrt(kk * q[1])
         )
-        w = weights[size][c_all[group], n_all[group]]  # (G, N_y, N_x)
-        contrib = np.einsum("gab,gab->g", w, table[inverse])
-        total += np.bincount(c_all[group], weights=contrib, minlength=len(outers))
-    return total
+        yield size, group, table, inverse
 
 
 def _annulus_weights(outers: list[OuterDensity], size: int, level: int) -> FloatArray:
@@ -385,37 +412,14 @@ def _resumed_isotropic(
     n of candidate c is ``∫ φ_l(r)·r·A(|r − n|) dr`` with A the circle integral of the
     interpolant (exact, see above), by Gauss–Legendre in r with N + 4 + 2·level nodes (the
     integrand is a polynomial of degree 2N − 2 in r times φ_l·r)."""
-    m = len(points) - 1
-    q_min = min(q)
-    cand, ann, k_pt = [], [], []
-    for c, o in enumerate(outers):
-        ns = np.array([a[0] for a in o.annuli])
-        js = np.arange(1, m - o.step + 1)
-        nn, jj = np.meshgrid(ns, js, indexing="ij")
-        cand.append(np.full(nn.size, c))
-        ann.append(nn.ravel())
-        k_pt.append(o.step + jj.ravel())
-    c_all = np.concatenate(cand)
-    n_all = np.concatenate(ann)
-    k_all = np.concatenate(k_pt)
-    kern = n_all + (k_all - np.array([o.step for o in outers])[c_all])
-    sizes = {int(kk): _table_size(math.sqrt(kk * q_min), level) for kk in np.unique(kern)}
-    moments = {size: _annulus_moments(outers, size, level) for size in set(sizes.values())}
+    terms = _resumed_terms(points, outers, min(q), level)
+    moments = {size: _annulus_moments(outers, size, level) for size in set(terms.sizes.values())}
     total = np.zeros(len(outers))
-    order = np.argsort(kern, kind="stable")
-    bounds = np.flatnonzero(np.diff(kern[order])) + 1
-    for group in np.split(order, bounds):
-        kk = int(kern[group[0]])
-        size = sizes[kk]
-        nodes = chebyshev_nodes(size)
-        pts, inverse = np.unique(k_all[group], return_inverse=True)
-        table = grid_expected_costs(
-            cmap, points[pts], nodes, nodes, math.sqrt(kk * q[0]), math.sqrt(kk * q[1])
-        )
+    for size, group, table, inverse in _resumed_tables(cmap, points, q, terms):
         circles = _circle_integrals(table)  # (P, N)
-        mu = moments[size][c_all[group], n_all[group]]  # (G, N)
+        mu = moments[size][terms.cand[group], terms.annulus[group]]  # (G, N)
         contrib = np.einsum("gi,gi->g", mu, circles[inverse])
-        total += np.bincount(c_all[group], weights=contrib, minlength=len(outers))
+        total += np.bincount(terms.cand[group], weights=contrib, minlength=len(outers))
     return total
 
 
