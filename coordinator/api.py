@@ -283,6 +283,21 @@ def prometheus_text(service: Service, store: Store) -> str:
     ]
     lat = service.belief_latency
     qs = (0.5, 0.9, 0.99, 0.999)
+    first_ack = getattr(service.dispatcher, "first_ack", None)
+    if first_ack is not None:
+        lines += [
+            "# HELP voa_decision_to_first_ack_seconds Decision handed to the drone → the"
+            " vehicle's first COMMAND_ACK for it.",
+            "# TYPE voa_decision_to_first_ack_seconds summary",
+        ]
+        lines += [
+            f'voa_decision_to_first_ack_seconds{{quantile="{q}"}} {v:.6f}'.replace("nan", "NaN")
+            for q, v in zip(qs, first_ack.quantiles(qs), strict=True)
+        ]
+        lines += [
+            f"voa_decision_to_first_ack_seconds_sum {first_ack.sum:.6f}",
+            f"voa_decision_to_first_ack_seconds_count {first_ack.total}",
+        ]
     lines += [
         "# HELP voa_belief_to_voa_seconds Belief received → VOA from it stored (quantiles over"
         " the latest samples).",

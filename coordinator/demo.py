@@ -236,4 +236,27 @@ def _summary(httpx: Any, api: str) -> str:
         lines.append(
             f"  {d['id']}: {d['robot_id']} {d['kind']} at step {d['step']} → {d['status']}"
         )
+    ack = _first_ack(httpx, api)
+    if ack:
+        lines.append(ack)
     return "\n".join(lines)
+
+
+def _first_ack(httpx: Any, api: str) -> str:
+    """The coordinator's decision → first COMMAND_ACK summary, from ``/metrics``."""
+    try:
+        text = httpx.get(f"{api}/metrics", timeout=2.0).text
+    except httpx.HTTPError:
+        return ""
+    name = "voa_decision_to_first_ack_seconds"
+    values = {}
+    for line in text.splitlines():
+        if line.startswith(name) and " " in line:
+            key, value = line.rsplit(" ", 1)
+            values[key] = float(value)
+    count = int(values.get(f"{name}_count", 0))
+    if not count:
+        return ""
+    p50 = values[f'{name}{{quantile="0.5"}}'] * 1000
+    p99 = values[f'{name}{{quantile="0.99"}}'] * 1000
+    return f"decision → first COMMAND_ACK over {count}: p50 {p50:.2f} ms, p99 {p99:.2f} ms"

@@ -35,6 +35,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+from coordinator.service import Summary
 from coordinator.store import Decision, DecisionStatus
 from drone.feasibility import Helper
 from drone.mapframe import MapFrame
@@ -127,6 +128,8 @@ class DroneDispatcher:
         self._homing = False
         #: perf_counter time each decision was handed over (for the decision-to-ACK figure).
         self.handed_over: dict[str, float] = {}
+        #: Decision handed over → the vehicle's first COMMAND_ACK for it (``/metrics``).
+        self.first_ack = Summary()
 
     # --- lifecycle ---------------------------------------------------------------------------
 
@@ -360,6 +363,7 @@ class DroneDispatcher:
         self._check_robot(fleet, job, before_step=True)
         self._homing = False
         self._airborne(pilot, job)
+        self._note_first_ack(pilot, d.id)
         self._set_phase(job, "en_route", f"flying to ({tx:.1f}, {ty:.1f})")
         pilot.goto(tx, ty, c.takeoff_alt)
         deadline = time.monotonic() + c.job_timeout_s
@@ -396,6 +400,18 @@ class DroneDispatcher:
                 fleet.send_assist(msg)  # the robot keeps one pending assist: resending is safe
                 sent_at = time.monotonic()
             time.sleep(c.poll_s)
+
+    def _note_first_ack(self, pilot: Pilot, decision_id: str) -> None:
+        """Time from the hand-over to the first acknowledged command sent for this job (none
+        when the vehicle was already flying in GUIDED and needed no command)."""
+        handed = self.handed_over.get(decision_id)
+        if handed is None:
+            return
+        for t in list(pilot.timings):
+            if t.requested_at >= handed:
+                if t.acked_at is not None:
+                    self.first_ack.observe(t.acked_at - handed)
+                return
 
     def _airborne(self, pilot: Pilot, job: Job) -> None:
         """GUIDED, armed and at the cruise altitude (or already flying)."""

@@ -23,7 +23,7 @@ from typing import Any
 
 import httpx
 import pytest
-from test_coordinator_process import Fleet, free_port, voa, wait_for
+from test_coordinator_process import Fleet, free_port, metrics, voa, wait_for
 
 from robots.motion import Plan
 from robots.protocol import BeliefMsg, decode
@@ -169,6 +169,10 @@ def test_a_decision_is_flown_and_the_robot_belief_resets(tmp_path: Path) -> None
         # No job left; the drone goes home by itself.
         wait_for(lambda: httpx.get(f"{loop.url}/drone").json()["job"] is None, 5, "idle")
         assert {d["status"] for d in loop.decisions()} <= {"completed"}
+        # The decision-to-first-COMMAND_ACK figure is kept (its size is a benchmark matter).
+        figures = metrics(loop.url)
+        assert figures["voa_decision_to_first_ack_seconds_count"] >= 1
+        assert figures['voa_decision_to_first_ack_seconds{quantile="0.99"}'] > 0
 
 
 @pytest.mark.timeout(90)
