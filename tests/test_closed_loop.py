@@ -127,6 +127,24 @@ def closed_loop(
 
 
 @pytest.mark.timeout(60)
+def assert_outcome(url: str, done: dict[str, Any], l: int) -> None:
+    """The realised outcome sits beside the prediction once the robot's mission has ended."""
+    full = wait_for(
+        lambda: (
+            (d := httpx.get(f"{url}/decisions/{done['id']}").json()["record"])["outcome"][
+                "finished"
+            ]
+            and d
+        ),
+        20,
+        "the final executed cost",
+    )
+    outcome = full["outcome"]
+    assert outcome["predicted_voa"] == pytest.approx(full["choice"]["voa"])
+    assert outcome["executed_cost"] >= outcome["executed_cost_at_assist"] >= 0
+    assert outcome["truth_step_at_assist"] >= l
+
+
 def test_a_decision_is_flown_and_the_robot_belief_resets(tmp_path: Path) -> None:
     with closed_loop(tmp_path, "loop") as loop:
         drone = httpx.get(f"{loop.url}/drone").json()
@@ -152,20 +170,7 @@ def test_a_decision_is_flown_and_the_robot_belief_resets(tmp_path: Path) -> None
         assert [h["status"] for h in done["history"]] == LIFECYCLE
         assert all(h["reason"] for h in done["history"][1:])
         # The realised outcome beside the prediction (the final cost once the mission ends).
-        full = wait_for(
-            lambda: (
-                (d := httpx.get(f"{loop.url}/decisions/{done['id']}").json()["record"])["outcome"][
-                    "finished"
-                ]
-                and d
-            ),
-            20,
-            "the final executed cost",
-        )
-        outcome = full["outcome"]
-        assert outcome["predicted_voa"] == pytest.approx(full["choice"]["voa"])
-        assert outcome["executed_cost"] >= outcome["executed_cost_at_assist"] >= 0
-        assert outcome["truth_step_at_assist"] >= l
+        assert_outcome(loop.url, done, l)
         # No job left; the drone goes home by itself.
         wait_for(lambda: httpx.get(f"{loop.url}/drone").json()["job"] is None, 5, "idle")
         assert {d["status"] for d in loop.decisions()} <= {"completed"}
@@ -286,17 +291,4 @@ def test_a_localization_decision_completes_after_the_corrective_path(tmp_path: P
         first = flags.index(True)
         assert all(b.step == l for b in after if b.correcting)
         assert False in flags[first:], "the plan was not resumed"
-        full = wait_for(
-            lambda: (
-                (d := httpx.get(f"{loop.url}/decisions/{done['id']}").json()["record"])["outcome"][
-                    "finished"
-                ]
-                and d
-            ),
-            20,
-            "the final executed cost",
-        )
-        outcome = full["outcome"]
-        assert outcome["predicted_voa"] == pytest.approx(full["choice"]["voa"])
-        assert outcome["executed_cost"] >= outcome["executed_cost_at_assist"] >= 0
-        assert outcome["truth_step_at_assist"] >= l
+        assert_outcome(loop.url, done, l)
