@@ -19,7 +19,7 @@ from pydantic import BaseModel
 
 from coordinator.costmap import CostMap
 from coordinator.fleet import RobotView
-from coordinator.service import Dispatcher, Service
+from coordinator.service import Dispatcher, Service, Summary
 from coordinator.settings import CoordinatorSettings, KindName
 from coordinator.store import Decision, DecisionStatus, Page, RobotEvent, Store
 
@@ -281,35 +281,19 @@ def prometheus_text(service: Service, store: Store) -> str:
         "# TYPE voa_compute_errors_total counter",
         f"voa_compute_errors_total {service.compute_errors}",
     ]
-    lat = service.belief_latency
-    qs = (0.5, 0.9, 0.99, 0.999)
     first_ack = getattr(service.dispatcher, "first_ack", None)
     if first_ack is not None:
-        lines += [
-            "# HELP voa_decision_to_first_ack_seconds Decision handed to the drone → the"
-            " vehicle's first COMMAND_ACK for it.",
-            "# TYPE voa_decision_to_first_ack_seconds summary",
-        ]
-        lines += [
-            f'voa_decision_to_first_ack_seconds{{quantile="{q}"}} {v:.6f}'.replace("nan", "NaN")
-            for q, v in zip(qs, first_ack.quantiles(qs), strict=True)
-        ]
-        lines += [
-            f"voa_decision_to_first_ack_seconds_sum {first_ack.sum:.6f}",
-            f"voa_decision_to_first_ack_seconds_count {first_ack.total}",
-        ]
+        lines += _summary_lines(
+            "voa_decision_to_first_ack_seconds",
+            "Decision handed to the drone → the vehicle's first COMMAND_ACK for it.",
+            first_ack,
+        )
+    lines += _summary_lines(
+        "voa_belief_to_voa_seconds",
+        "Belief received → VOA from it stored (quantiles over the latest samples).",
+        service.belief_latency,
+    )
     lines += [
-        "# HELP voa_belief_to_voa_seconds Belief received → VOA from it stored (quantiles over"
-        " the latest samples).",
-        "# TYPE voa_belief_to_voa_seconds summary",
-    ]
-    lines += [
-        f'voa_belief_to_voa_seconds{{quantile="{q}"}} {v:.6f}'.replace("nan", "NaN")
-        for q, v in zip(qs, lat.quantiles(qs), strict=True)
-    ]
-    lines += [
-        f"voa_belief_to_voa_seconds_sum {lat.sum:.6f}",
-        f"voa_belief_to_voa_seconds_count {lat.total}",
         "# HELP voa_beliefs_superseded_total Beliefs replaced by a newer one before a VOA from"
         " them was stored.",
         "# TYPE voa_beliefs_superseded_total counter",
@@ -320,3 +304,19 @@ def prometheus_text(service: Service, store: Store) -> str:
         f"voa_voa_reused_total {service.voa_reused}",
     ]
     return "\n".join(lines) + "\n"
+
+
+def _summary_lines(name: str, help_text: str, summary: Summary) -> list[str]:
+    """A Prometheus summary: quantiles of the kept samples, sum and count of all."""
+    qs = (0.5, 0.9, 0.99, 0.999)
+    quantiles = [
+        f'{name}{{quantile="{q}"}} {v:.6f}'.replace("nan", "NaN")
+        for q, v in zip(qs, summary.quantiles(qs), strict=True)
+    ]
+    return [
+        f"# HELP {name} {help_text}",
+        f"# TYPE {name} summary",
+        *quantiles,
+        f"{name}_sum {summary.sum:.6f}",
+        f"{name}_count {summary.total}",
+    ]
