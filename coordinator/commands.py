@@ -80,24 +80,11 @@ def add_aecd_arguments(p: argparse.ArgumentParser) -> None:
 
 def load_inputs(args: argparse.Namespace) -> tuple[CostMap, Plan, MotionNoise, str | list[int]]:
     from coordinator.mapfiles import load_map
-    from coordinator.mapgen import paper_random_map
 
-    origin = tuple(args.origin) if args.origin else None
-    if args.map.startswith("paper:"):
-        try:
-            seed = int(args.map.split(":", 1)[1])
-        except ValueError:
-            raise UsageError(f"--map paper:SEED needs an integer seed, got {args.map!r}") from None
-        cmap = CostMap(
-            paper_random_map(seed),
-            resolution=args.resolution or 1.0,
-            origin=(origin[0], origin[1]) if origin else (0.0, 0.0),
-            outside_cost=args.outside_cost,
-        )
-    else:
-        cmap = load_map(
-            args.map, resolution=args.resolution, origin=origin, outside_cost=args.outside_cost
-        )
+    origin = (args.origin[0], args.origin[1]) if args.origin else None
+    cmap = load_map(
+        args.map, resolution=args.resolution, origin=origin, outside_cost=args.outside_cost
+    )
     plan = Plan.from_waypoints(parse_path(args.path), args.step_length)
     if args.delta_sigma is not None:
         noise = MotionNoise.isotropic(args.delta_sigma)

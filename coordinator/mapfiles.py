@@ -14,6 +14,10 @@ Formats, chosen by extension:
     A ROS ``map_server`` map: YAML metadata plus a PGM or PNG image (see ``_read_ros``
     for the pixel-to-cost mapping and ``_write_ros`` for the reverse).
 
+``paper:SEED``
+    Not a file: the paper's random map for that seed (``mapgen.paper_random_map``), so every
+    command and process that takes a map takes a generated one the same way.
+
 npy and csv carry no metadata: their resolution is 1 m and origin (0, 0) unless the
 caller passes ``resolution`` / ``origin``, which also override a ROS map's own values.
 Every failure is a :class:`MapError` whose message starts with the file's path.
@@ -54,12 +58,27 @@ def load_map(
     outside_cost: float = 0.0,
     unknown_cost: float = 0.5,
 ) -> CostMap:
-    """Read a cost map from ``path`` (.npy, .csv, .yaml/.yml by extension).
+    """Read a cost map from ``path`` (.npy, .csv, .yaml/.yml by extension), or generate
+    the paper's map for ``paper:SEED``.
 
     ``resolution`` (m/cell) and ``origin`` (m, world position of the lower-left corner of
     cell (0, 0)) override the file's metadata; ``unknown_cost`` is the cost of unknown
     cells of a ROS map. Raises :class:`MapError` naming the file and the problem.
     """
+    spec = str(path)
+    if spec.startswith("paper:"):
+        from coordinator.mapgen import paper_random_map
+
+        try:
+            seed = int(spec.split(":", 1)[1])
+        except ValueError:
+            raise MapError(f"map paper:SEED needs an integer seed, got {spec!r}") from None
+        return CostMap(
+            paper_random_map(seed),
+            resolution=1.0 if resolution is None else resolution,
+            origin=(0.0, 0.0) if origin is None else origin,
+            outside_cost=outside_cost,
+        )
     p = Path(path)
     ext = p.suffix.lower()
     if ext not in (".npy", ".csv", *_ROS_EXTS):

@@ -70,26 +70,6 @@ def _settings(args: argparse.Namespace) -> Any:
     return CoordinatorSettings(**given)
 
 
-def load_cost_map(spec: str) -> Any:
-    """The map named like ``voa compute --map`` (a file or ``paper:SEED``), by its loader."""
-    from coordinator.commands import load_inputs
-
-    # load_inputs reads a whole compute job; a dummy path and noise let us reuse its map part.
-    job = argparse.Namespace(
-        map=spec,
-        resolution=None,
-        origin=None,
-        outside_cost=0.0,
-        path="0,0;1,0",
-        step_length=1.0,
-        delta_sigma=0.0,
-        q=None,
-        q_path=None,
-        candidates="all",
-    )
-    return load_inputs(job)[0]
-
-
 def drone_dispatcher(settings: Any) -> Any:
     """The DroneDispatcher ``settings`` describe, or None without ``mavlink``."""
     if not settings.mavlink:
@@ -117,20 +97,20 @@ def run(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from coordinator.api import create_app
-    from coordinator.commands import UsageError
     from coordinator.costmap import MapError
+    from coordinator.mapfiles import load_map
 
     logging.basicConfig(
         level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s %(message)s"
     )
     try:
         settings = _settings(args)
-        cmap = load_cost_map(settings.map)
+        cmap = load_map(settings.map)
     except ValidationError as exc:
         first = exc.errors()[0]
         print(f"voa: error: {first['loc'][0]}: {first['msg']}", file=sys.stderr)
         return 2
-    except (MapError, UsageError, ValueError, OSError) as exc:
+    except (MapError, ValueError, OSError) as exc:
         print(f"voa: error: {exc}", file=sys.stderr)
         return 2
     config = uvicorn.Config(

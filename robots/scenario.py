@@ -121,16 +121,10 @@ def generated_scenario(count: int, seed: int) -> Scenario:
 def load_cost_map(spec: str, base: Path | None = None) -> CostMap:
     """A cost map from a file (.npy, .csv, ROS .yaml) or ``paper:SEED`` (generated)."""
     from coordinator.mapfiles import load_map
-    from coordinator.mapgen import paper_random_map
 
-    if spec.startswith("paper:"):
-        try:
-            return CostMap(paper_random_map(int(spec.split(":", 1)[1])))
-        except ValueError:
-            raise ScenarioError(f"map paper:SEED needs an integer seed, got {spec!r}") from None
-    path = Path(spec)
-    if base is not None and not path.is_absolute():
-        path = base / path
+    path: str | Path = spec
+    if base is not None and not spec.startswith("paper:") and not Path(spec).is_absolute():
+        path = base / spec
     try:
         return load_map(path)
     except MapError as exc:

@@ -356,7 +356,7 @@ def _online_in(service: Any, rid: str) -> bool:
 
 
 def test_an_attached_dispatcher_moves_decisions_on(tmp_path: Path) -> None:
-    from coordinator.process import load_cost_map
+    from coordinator.mapfiles import load_map
     from coordinator.service import Service
     from coordinator.settings import CoordinatorSettings
     from coordinator.store import Store
@@ -370,7 +370,7 @@ def test_an_attached_dispatcher_moves_decisions_on(tmp_path: Path) -> None:
         db=str(tmp_path / "voa.db"),
     )
     with fleet.router(), Store(conf.db) as store:
-        with Service(conf, store, load_cost_map(conf.map), RecordingDispatcher()) as service:
+        with Service(conf, store, load_map(conf.map), RecordingDispatcher()) as service:
             with fleet.session() as bus:
                 fake_robot(bus, "r1", steps=2, known=lambda: _online_in(service, "r1"))
                 done = wait_for(lambda: store.list_decisions(status="done").items, 10, "done")

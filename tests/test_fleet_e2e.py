@@ -18,8 +18,8 @@ import pytest
 from test_coordinator_process import Fleet, voa, wait_for
 
 from coordinator.engine import Belief, compute_voa
+from coordinator.mapfiles import load_map
 from coordinator.normalise import Helper, Scored, choose, feasible_intercepts, normalise
-from coordinator.process import load_cost_map
 from robots.motion import MotionNoise, Plan
 
 
@@ -137,7 +137,7 @@ def test_fleet_end_to_end(tmp_path: Path, env: dict[str, str], time_scale: str) 
                 d["status"] in ("proposed", "dispatched") and d["created_at"] > time.time() - 1.0
                 for d in after["items"]
             )
-    cmap = load_cost_map("paper:0")
+    cmap = load_map("paper:0")
     with lock:
         zenoh_ids = {d["id"] for d in heard}
     assert {d["id"] for d in after["items"]} <= zenoh_ids  # each one was published as made

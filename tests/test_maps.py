@@ -366,3 +366,11 @@ def test_generators_reject_bad_arguments() -> None:
         example1_reward_map([(1.0, 1.0)], 0, width=0.0)
     with pytest.raises(ValueError, match="waypoints"):
         example1_reward_map(np.zeros((3, 3)), 0)
+
+
+def test_paper_spec_generates_the_papers_map() -> None:
+    cmap = load_map("paper:3", outside_cost=0.5, resolution=0.5)
+    np.testing.assert_array_equal(cmap.values, paper_random_map(3))
+    assert (cmap.resolution, cmap.origin, cmap.outside_cost) == (0.5, (0.0, 0.0), 0.5)
+    with pytest.raises(MapError, match="integer seed"):
+        load_map("paper:x")
