@@ -69,9 +69,7 @@ class _Setup:
     unassisted: FloatArray  # E M(N(p_k, Σ_k)) for k = 0…m (0 before c+1)
 
 
-def _setup(
-    cmap: CostMap, plan: Plan, noise: MotionNoise, belief: Belief, candidates: Sequence[int]
-) -> _Setup:
+def _setup(cmap: CostMap, plan: Plan, noise: MotionNoise, belief: Belief) -> _Setup:
     start = check_step(plan, belief.step, "current step", lo=0, hi=plan.m)
     sigma = belief_covariances(plan, noise, start, belief.cov)
     cumq = np.cumsum(step_covariances(plan, noise), axis=0)
@@ -97,7 +95,7 @@ def compute_voa(
     refined (two successive levels must agree to it)."""
     belief = belief or Belief()
     steps = resolve_candidates(plan, candidates, belief.step)
-    s = _setup(cmap, plan, noise, belief, steps)
+    s = _setup(cmap, plan, noise, belief)
     total = float(s.unassisted.sum())
     levels: list[int] = []
     if kind == "relocation":
