@@ -7,7 +7,7 @@ cost goes through :func:`coordinator.gaussian_cost.expected_costs`, batched.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -69,14 +69,28 @@ class _Setup:
     unassisted: FloatArray  # E M(N(p_k, Σ_k)) for k = 0…m (0 before c+1)
 
 
-def _setup(cmap: CostMap, plan: Plan, noise: MotionNoise, belief: Belief) -> _Setup:
+def _setup(
+    cmap: CostMap,
+    plan: Plan,
+    noise: MotionNoise,
+    belief: Belief,
+    extra: Callable[[FloatArray], tuple[FloatArray, FloatArray]] | None = None,
+) -> tuple[_Setup, FloatArray]:
+    """The unassisted belief and costs; ``extra`` (from ``S_k``) names more Gaussians
+    (means, covariances) to evaluate in the same ``expected_costs`` call, whose costs come
+    back second (one call has one fixed cost, and shares CDF rows across both sets)."""
     start = check_step(plan, belief.step, "current step", lo=0, hi=plan.m)
     sigma = belief_covariances(plan, noise, start, belief.cov)
     cumq = np.cumsum(step_covariances(plan, noise), axis=0)
     unassisted = np.zeros(plan.m + 1)
-    ks = np.arange(start + 1, plan.m + 1)
-    unassisted[ks] = expected_costs(cmap, plan.points[ks], sigma[ks])
-    return _Setup(cmap, plan, noise, start, sigma, cumq, unassisted)
+    means, covs = plan.points[start + 1 :], sigma[start + 1 :]
+    if extra is not None:
+        more_means, more_covs = extra(cumq)
+        means = np.concatenate([means, more_means])
+        covs = np.concatenate([covs, more_covs])
+    costs = expected_costs(cmap, means, covs)
+    unassisted[start + 1 :] = costs[: plan.m - start]
+    return _Setup(cmap, plan, noise, start, sigma, cumq, unassisted), costs[plan.m - start :]
 
 
 def compute_voa(
@@ -95,12 +109,15 @@ def compute_voa(
     refined (two successive levels must agree to it)."""
     belief = belief or Belief()
     steps = resolve_candidates(plan, candidates, belief.step)
-    s = _setup(cmap, plan, noise, belief)
-    total = float(s.unassisted.sum())
     levels: list[int] = []
     if kind == "relocation":
-        voa = _relocation(s, steps)
+        owner, ls, ks = _relocation_terms(plan.m, steps)
+        s, assisted = _setup(
+            cmap, plan, noise, belief, lambda cumq: (plan.points[ks], cumq[ks] - cumq[ls])
+        )
+        voa = _relocation(s, len(steps), owner, ks, assisted)
     elif kind == "localization":
+        s = _setup(cmap, plan, noise, belief)[0]
         if method == "exact":
             voa, levels = _localization_exact(s, steps, rtol)
         elif method == "paper":
@@ -109,19 +126,29 @@ def compute_voa(
             raise ValueError(f"unknown localization method {method!r} (use exact or paper)")
     else:
         raise ValueError(f"unknown assistance kind {kind!r} (use relocation or localization)")
+    total = float(s.unassisted.sum())
     return VoaResult(kind, method, steps, plan.tau(steps), voa, total, levels)
 
 
-def _relocation(s: _Setup, steps: Sequence[int]) -> FloatArray:
-    """§5: ``VOA_R(l) = Σ_{k=l..m} E M(N(p_k, Σ_k)) − E M(N(p_k, Σ_{l→k}))``."""
-    m = s.plan.m
-    pairs = [(i, l, k) for i, l in enumerate(steps) for k in range(l, m + 1)]
-    idx = np.array([p[0] for p in pairs])
-    ls = np.array([p[1] for p in pairs])
-    ks = np.array([p[2] for p in pairs])
-    assisted = expected_costs(s.cmap, s.plan.points[ks], s.cumq[ks] - s.cumq[ls])
+def _relocation_terms(
+    m: int, steps: Sequence[int]
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+    """Every term (candidate index, l, k) of §5, k = l…m, as three arrays."""
+    ls_c = np.asarray(steps, dtype=np.int64)
+    counts = m + 1 - ls_c
+    owner = np.repeat(np.arange(len(ls_c)), counts)
+    ls = ls_c[owner]
+    ks = ls + np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+    return owner, ls, ks
+
+
+def _relocation(
+    s: _Setup, n: int, owner: NDArray[np.int64], ks: NDArray[np.int64], assisted: FloatArray
+) -> FloatArray:
+    """§5: ``VOA_R(l) = Σ_{k=l..m} E M(N(p_k, Σ_k)) − E M(N(p_k, Σ_{l→k}))`` from the
+    assisted costs of the terms ``_relocation_terms``."""
     gain = s.unassisted[ks] - assisted
-    return np.asarray(np.bincount(idx, weights=gain, minlength=len(steps)), dtype=np.float64)
+    return np.asarray(np.bincount(owner, weights=gain, minlength=n), dtype=np.float64)
 
 
 def _remaining(s: _Setup, l: int) -> float:

@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.special import ndtr
 
+from coordinator.axis_masses import shared_axis_masses
 from coordinator.costmap import CostMap
 
 FloatArray = NDArray[np.float64]
@@ -55,8 +56,10 @@ def expected_costs(cmap: CostMap, means: ArrayLike, covs: ArrayLike) -> FloatArr
     cov = np.asarray(covs, dtype=np.float64).reshape(-1, 2, 2)
     if len(mu) != len(cov):
         raise ValueError(f"{len(mu)} means but {len(cov)} covariances")
-    out = np.empty(len(mu))
     a, b, c = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]
+    if not b.any():  # all diagonal (the common case: world-frame axis-aligned noise)
+        return _separable(cmap, mu, np.sqrt(a), np.sqrt(c))
+    out = np.empty(len(mu))
     diag = np.abs(b) <= DIAGONAL_RHO * np.sqrt(a * c)
     if diag.any():
         out[diag] = _separable(cmap, mu[diag], np.sqrt(a[diag]), np.sqrt(c[diag]))
@@ -101,26 +104,45 @@ def _separable(cmap: CostMap, mu: FloatArray, sx: FloatArray, sy: FloatArray) ->
     # batches (each has a fixed cost).
     wx = 2 * _rounded_half_width(WINDOW_SIGMAS * sx / r) + 1
     wy = 2 * _rounded_half_width(WINDOW_SIGMAS * sy / r) + 1
-    # Large windows go through one dense product over the whole grid (a BLAS product
-    # costs far less per cell than gathering a window: the break-even is near a tenth of
-    # the grid); the rest are gathered in batches of one window shape.
-    dense = (wx >= nx) | (wy >= ny) | (10 * wx * wy >= nx * ny)
+    # Window shapes are gathered in batches of one shape; a batch whose gathering would cost
+    # more than one dense product over the whole grid per Gaussian goes dense instead (see
+    # ``_DENSE_NS_PER_CELL``): large windows, and the few Gaussians of a rare shape.
+    keys = wx * (ny + nx + 2) + wy
+    order = np.argsort(keys, kind="stable")
+    bounds = np.flatnonzero(np.diff(keys[order])) + 1
+    groups = np.split(order, bounds)
     result = np.empty(len(mu))
-    if dense.any():
-        result[dense] = _separable_dense(cmap, mu[dense], sx[dense], sy[dense])
-    rest = np.flatnonzero(~dense)
-    if len(rest) == 0:
-        return result
-    keys = wx[rest] * (ny + nx + 2) + wy[rest]
-    order = rest[np.argsort(keys, kind="stable")]
-    bounds = np.flatnonzero(np.diff(np.sort(keys))) + 1
-    for group in np.split(order, bounds):
+    dense_cost = _DENSE_NS_PER_CELL * nx * ny
+    windowed: list[NDArray[np.int64]] = []
+    dense: list[NDArray[np.int64]] = []
+    for group in groups:
+        kx, ky = int(wx[group[0]]), int(wy[group[0]])
+        window_cost = _WINDOW_BATCH_NS + len(group) * _WINDOW_NS_PER_CELL * kx * ky
+        if kx >= nx or ky >= ny or len(group) * dense_cost <= window_cost:
+            dense.append(group)
+        else:
+            windowed.append(group)
+    if dense:
+        sel = np.concatenate(dense)
+        step = max(1, _CHUNK_ELEMENTS // (nx + ny))
+        for s in range(0, len(sel), step):
+            part = sel[s : s + step]
+            result[part] = _separable_dense(cmap, mu[part], sx[part], sy[part])
+    for group in windowed:
         kx, ky = int(wx[group[0]]), int(wy[group[0]])
         step = max(1, _CHUNK_ELEMENTS // (kx * ky))
         for s in range(0, len(group), step):
-            sel = group[s : s + step]
-            result[sel] = _separable_window(cmap, mu[sel], sx[sel], sy[sel], kx, ky)
+            part = group[s : s + step]
+            result[part] = _separable_window(cmap, mu[part], sx[part], sy[part], kx, ky)
     return result
+
+
+#: Measured costs (ns, one core) behind the dense/windowed choice of ``_separable``: a dense
+#: BLAS product per grid cell and Gaussian, a gathered window per cell, and a window batch's
+#: fixed cost (a dozen numpy calls).
+_DENSE_NS_PER_CELL = 0.05
+_WINDOW_NS_PER_CELL = 2.0
+_WINDOW_BATCH_NS = 25_000.0
 
 
 def _rounded_half_width(reach: FloatArray) -> NDArray[np.int64]:
@@ -130,10 +152,19 @@ def _rounded_half_width(reach: FloatArray) -> NDArray[np.int64]:
 
 
 def _separable_dense(cmap: CostMap, mu: FloatArray, sx: FloatArray, sy: FloatArray) -> FloatArray:
-    ax = np.diff(_edge_cdf(cmap.x_edges(), mu[:, 0], sx), axis=1)
-    ay = np.diff(_edge_cdf(cmap.y_edges(), mu[:, 1], sy), axis=1)
-    mprime = cmap.values - cmap.outside_cost
-    return cmap.outside_cost + np.einsum("gx,gx->g", ay @ mprime, ax)
+    """Diagonal Gaussians by one dense product ``A_y M' A_xᵀ`` over the whole grid, with the
+    per-axis masses of ``axis_masses`` (windowed CDFs, each distinct row once: rows of the
+    two axes are pooled, so a Gaussian on the diagonal of a square grid costs one row)."""
+    r = cmap.resolution
+    ny, nx = cmap.shape
+    ox, oy = cmap.origin
+    g = len(mu)
+    t = np.concatenate([(mu[:, 0] - ox) / r, (mu[:, 1] - oy) / r])
+    s = np.concatenate([sx, sy]) / r
+    n = np.repeat(np.array([nx, ny], dtype=np.int64), g)
+    rows = shared_axis_masses(t, s, n, max(nx, ny), WINDOW_SIGMAS)
+    ax, ay = rows[:g, :nx], rows[g:, :ny]
+    return cmap.outside_cost + np.einsum("gx,gx->g", ay @ _padded(cmap, 0), ax)
 
 
 def _padded(cmap: CostMap, pad: int) -> FloatArray:

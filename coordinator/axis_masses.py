@@ -1,0 +1,75 @@
+"""Per-axis cell masses of many 1-D normals over the cells of one grid axis (spec §7).
+
+A diagonal Gaussian's mass in cell (ix, iy) is the product of two 1-D masses, each a
+difference of the normal CDF at the cell's edges.  The CDF (``scipy.special.ndtr``, ~15 ns
+per value) is the dominant cost of the separable expected costs, so this module evaluates
+as few of them as the accuracy allows:
+
+* only the edges within ``reach`` standard deviations of the mean (and inside the grid:
+  off-grid cells carry ``M' = 0``) are evaluated; every other cell's mass is below
+  ``Φ(−reach)`` and is taken as zero;
+* requests with the same normalised mean and standard deviation (the same row) are
+  evaluated once — e.g. both axes of a Gaussian on the diagonal of a square grid, or the
+  constant coordinate of the steps of an axis-aligned path.
+
+The evaluated edges of all rows are laid out flat (ragged), so one ``ndtr`` call serves
+every row, whatever its window width.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.special import ndtr
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+def axis_masses(t: FloatArray, s: FloatArray, n: IntArray, width: int, reach: float) -> FloatArray:
+    """Cell masses (G, width) of N(t_g, s_g²) over the unit cells [i, i + 1), i < n_g, of
+    axis g (in cell units: mean and s.d. already divided by the resolution, origin
+    subtracted); cells i ≥ n_g (up to ``width``) get zero.  ``s = 0`` is a point mass in
+    the cell holding t (a mean on an edge belongs to the cell above it).  Rows whose mass
+    reaches more than ``reach`` s.d. from the mean are cut there."""
+    g = len(t)
+    out = np.zeros((g, width))
+    if g == 0:
+        return out
+    # Edge indices lo … hi (inclusive) of the evaluated window, inside [0, n].
+    lo = np.clip(np.floor(t - reach * s), 0, n).astype(np.int64)
+    hi = np.clip(np.floor(t + reach * s) + 1, 0, n).astype(np.int64)
+    counts = hi - lo + 1
+    total = int(counts.sum())
+    owner = np.repeat(np.arange(g), counts)
+    # Edge index of every flat entry: lo of its row plus its position within the row.
+    edge = np.arange(total) - np.repeat(np.cumsum(counts) - counts - lo, counts)
+    diff = edge - t[owner]
+    point = s == 0
+    if point.any():
+        inv = np.where(point, 0.0, 1.0 / np.where(point, 1.0, s))
+        cdf = ndtr(diff * inv[owner])
+        at_point = point[owner]
+        cdf[at_point] = diff[at_point] > 0
+    else:
+        cdf = ndtr(diff * (1.0 / s)[owner])
+    # Masses of cells lo … hi − 1: differences of consecutive edges of the same row.
+    same = owner[1:] == owner[:-1]
+    cells = owner[:-1][same] * width + edge[:-1][same]
+    out.ravel()[cells] = cdf[1:][same] - cdf[:-1][same]
+    return out
+
+
+def shared_axis_masses(
+    t: FloatArray, s: FloatArray, n: IntArray, width: int, reach: float
+) -> FloatArray:
+    """``axis_masses`` with every distinct row (t, s, n) evaluated once."""
+    if len(t) < 2:
+        return axis_masses(t, s, n, width, reach)
+    # One complex key per row (a 1-D unique is far cheaper than a row-wise one); rows of
+    # different lengths n are kept apart by a shift of the mean no real mean can reach.
+    shift = (n - n.min()).astype(np.float64) * (4.0 * float(np.abs(t).max()) + 8.0 * width)
+    first, inverse = np.unique(t + shift + 1j * s, return_index=True, return_inverse=True)[1:]
+    if len(first) == len(t):
+        return axis_masses(t, s, n, width, reach)
+    return axis_masses(t[first], s[first], n[first], width, reach)[inverse.ravel()]

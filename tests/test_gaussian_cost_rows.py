@@ -1,0 +1,65 @@
+"""The per-axis cell masses behind the separable expected costs (coordinator/axis_masses.py)
+against the plain CDF differences they stand for, and the dense/windowed choice."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.special import ndtr
+
+from coordinator import oracle
+from coordinator.axis_masses import axis_masses, shared_axis_masses
+from coordinator.costmap import CostMap
+from coordinator.gaussian_cost import WINDOW_SIGMAS, diagonal_expected_costs
+
+
+def direct_rows(t: np.ndarray, s: np.ndarray, n: np.ndarray, width: int) -> np.ndarray:
+    out = np.zeros((len(t), width))
+    edges = np.arange(width + 1, dtype=np.float64)
+    for g in range(len(t)):
+        if s[g] > 0:
+            cdf = ndtr((edges - t[g]) / s[g])
+        else:
+            cdf = (t[g] < edges).astype(np.float64)
+        out[g, : n[g]] = np.diff(cdf)[: n[g]]
+    return out
+
+
+def test_axis_masses_equal_cdf_differences() -> None:
+    rng = np.random.default_rng(7)
+    t = np.concatenate([rng.uniform(-8.0, 30.0, 40), [3.0, 0.0, 19.999, -0.5, 20.0]])
+    s = np.concatenate([rng.uniform(0.05, 6.0, 40), [0.0, 0.0, 0.0, 0.0, 0.0]])
+    n = rng.choice([20, 14], size=len(t))
+    fast = axis_masses(t, s, n, 20, WINDOW_SIGMAS)
+    np.testing.assert_allclose(fast, direct_rows(t, s, n, 20), rtol=0, atol=4e-16)
+    # Point masses: a mean on an edge belongs to the cell above it; off the axis, nothing.
+    assert fast[40, 3] == 1.0 and fast[41, 0] == 1.0 and fast[42, 19] == (n[42] == 20)
+    assert not fast[43].any() and not fast[44].any()
+
+
+def test_shared_rows_are_the_rows() -> None:
+    rng = np.random.default_rng(8)
+    t = rng.uniform(0.0, 12.0, 30).round(1)
+    s = rng.choice([0.4, 1.3], size=30)
+    n = rng.choice([12, 9], size=30)
+    np.testing.assert_array_equal(
+        shared_axis_masses(t, s, n, 12, WINDOW_SIGMAS), axis_masses(t, s, n, 12, WINDOW_SIGMAS)
+    )
+
+
+def test_many_diagonal_gaussians_match_oracle() -> None:
+    # Enough Gaussians of one window shape for the windowed batches, a few of rare shapes
+    # (those go dense), zero variances, means on the diagonal (shared rows) and off the map.
+    rng = np.random.default_rng(9)
+    cmap = CostMap(rng.random((30, 30)) - 0.4, resolution=0.5, origin=(-1.0, 2.0), outside_cost=0.3)
+    means = rng.uniform([-3.0, 0.0], [16.0, 19.0], size=(160, 2))
+    means[:20, 1] = means[:20, 0] + 3.0  # the same normalised coordinate on both axes
+    sx = np.concatenate([np.full(120, 0.3), rng.uniform(0.0, 4.0, 40)])
+    sy = np.concatenate([np.full(120, 0.3), rng.uniform(0.0, 4.0, 40)])
+    sx[150:] = 0.0
+    fast = diagonal_expected_costs(cmap, means, sx, sy)
+    picks = list(range(0, 160, 7)) + list(range(150, 160))
+    slow = [
+        oracle.oracle_expected_cost(cmap, means[g], np.diag([sx[g] ** 2, sy[g] ** 2]))
+        for g in picks
+    ]
+    np.testing.assert_allclose(fast[picks], slow, rtol=1e-12, atol=1e-14)
