@@ -33,31 +33,32 @@ def axis_masses(t: FloatArray, s: FloatArray, n: IntArray, width: int, reach: fl
     the cell holding t (a mean on an edge belongs to the cell above it).  Rows whose mass
     reaches more than ``reach`` s.d. from the mean are cut there."""
     g = len(t)
-    out = np.zeros((g, width))
     if g == 0:
-        return out
+        return np.zeros((0, width))
     # Edge indices lo … hi (inclusive) of the evaluated window, inside [0, n].
     lo = np.clip(np.floor(t - reach * s), 0, n).astype(np.int64)
     hi = np.clip(np.floor(t + reach * s) + 1, 0, n).astype(np.int64)
     counts = hi - lo + 1
     total = int(counts.sum())
-    owner = np.repeat(np.arange(g), counts)
+    ends = np.cumsum(counts)
     # Edge index of every flat entry: lo of its row plus its position within the row.
-    edge = np.arange(total) - np.repeat(np.cumsum(counts) - counts - lo, counts)
-    diff = edge - t[owner]
+    edge = np.arange(total) - np.repeat(ends - counts - lo, counts)
+    diff = edge - np.repeat(t, counts)
     point = s == 0
     if point.any():
         inv = np.where(point, 0.0, 1.0 / np.where(point, 1.0, s))
-        cdf = ndtr(diff * inv[owner])
-        at_point = point[owner]
+        cdf = ndtr(diff * np.repeat(inv, counts))
+        at_point = np.repeat(point, counts)
         cdf[at_point] = diff[at_point] > 0
     else:
-        cdf = ndtr(diff * (1.0 / s)[owner])
-    # Masses of cells lo … hi − 1: differences of consecutive edges of the same row.
-    same = owner[1:] == owner[:-1]
-    cells = owner[:-1][same] * width + edge[:-1][same]
-    out.ravel()[cells] = cdf[1:][same] - cdf[:-1][same]
-    return out
+        cdf = ndtr(diff * np.repeat(1.0 / s, counts))
+    # The mass of cell ``edge`` is the next entry's CDF minus this one's, except at the
+    # last edge of a row (its "cell" is the next row's first edge): those go to a spare slot.
+    target = edge[:-1] + np.repeat(np.arange(0, g * width, width), counts)[:-1]
+    target[ends[:-1] - 1] = g * width
+    flat = np.zeros(g * width + 1)
+    flat[target] = cdf[1:] - cdf[:-1]
+    return flat[:-1].reshape(g, width)
 
 
 def shared_axis_masses(

@@ -20,7 +20,7 @@ from coordinator.localization_quadrature import expected_after, outer_density
 from robots.motion import (
     MotionNoise,
     Plan,
-    belief_covariances,
+    check_psd,
     check_step,
     resolve_candidates,
     step_covariances,
@@ -80,8 +80,10 @@ def _setup(
     (means, covariances) to evaluate in the same ``expected_costs`` call, whose costs come
     back second (one call has one fixed cost, and shares CDF rows across both sets)."""
     start = check_step(plan, belief.step, "current step", lo=0, hi=plan.m)
-    sigma = belief_covariances(plan, noise, start, belief.cov)
+    # Σ_k = Σ_c + S_k − S_c (motion.belief_covariances, without a second pass over Q_k)
     cumq = np.cumsum(step_covariances(plan, noise), axis=0)
+    sigma = np.zeros_like(cumq)
+    sigma[start:] = check_psd(belief.cov, "start covariance Σ_c") + (cumq[start:] - cumq[start])
     unassisted = np.zeros(plan.m + 1)
     means, covs = plan.points[start + 1 :], sigma[start + 1 :]
     if extra is not None:

@@ -107,12 +107,14 @@ def _separable(cmap: CostMap, mu: FloatArray, sx: FloatArray, sy: FloatArray) ->
     # Window shapes are gathered in batches of one shape; a batch whose gathering would cost
     # more than one dense product over the whole grid per Gaussian goes dense instead (see
     # ``_DENSE_NS_PER_CELL``): large windows, and the few Gaussians of a rare shape.
+    dense_cost = _DENSE_NS_PER_CELL * nx * ny
+    if dense_cost <= _WINDOW_NS_PER_CELL * int((wx * wy).min()):  # small grids: all dense
+        return _separable_dense_chunked(cmap, mu, sx, sy, np.arange(len(mu)), np.empty(len(mu)))
     keys = wx * (ny + nx + 2) + wy
     order = np.argsort(keys, kind="stable")
     bounds = np.flatnonzero(np.diff(keys[order])) + 1
     groups = np.split(order, bounds)
     result = np.empty(len(mu))
-    dense_cost = _DENSE_NS_PER_CELL * nx * ny
     windowed: list[NDArray[np.int64]] = []
     dense: list[NDArray[np.int64]] = []
     for group in groups:
@@ -123,11 +125,7 @@ def _separable(cmap: CostMap, mu: FloatArray, sx: FloatArray, sy: FloatArray) ->
         else:
             windowed.append(group)
     if dense:
-        sel = np.concatenate(dense)
-        step = max(1, _CHUNK_ELEMENTS // (nx + ny))
-        for s in range(0, len(sel), step):
-            part = sel[s : s + step]
-            result[part] = _separable_dense(cmap, mu[part], sx[part], sy[part])
+        _separable_dense_chunked(cmap, mu, sx, sy, np.concatenate(dense), result)
     for group in windowed:
         kx, ky = int(wx[group[0]]), int(wy[group[0]])
         step = max(1, _CHUNK_ELEMENTS // (kx * ky))
@@ -149,6 +147,25 @@ def _rounded_half_width(reach: FloatArray) -> NDArray[np.int64]:
     h = np.ceil(reach).astype(np.int64) + 1
     q = np.maximum(1, h // 4)
     return np.asarray(q * -(-h // q), dtype=np.int64)
+
+
+def _separable_dense_chunked(
+    cmap: CostMap,
+    mu: FloatArray,
+    sx: FloatArray,
+    sy: FloatArray,
+    sel: NDArray[np.int64],
+    result: FloatArray,
+) -> FloatArray:
+    """``result[sel]`` by ``_separable_dense`` in pieces of bounded memory."""
+    step = max(1, _CHUNK_ELEMENTS // sum(cmap.shape))
+    if len(sel) <= step:
+        result[sel] = _separable_dense(cmap, mu[sel], sx[sel], sy[sel])
+        return result
+    for s in range(0, len(sel), step):
+        part = sel[s : s + step]
+        result[part] = _separable_dense(cmap, mu[part], sx[part], sy[part])
+    return result
 
 
 def _separable_dense(cmap: CostMap, mu: FloatArray, sx: FloatArray, sy: FloatArray) -> FloatArray:
