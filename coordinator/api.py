@@ -9,6 +9,7 @@ an unknown id is 404, a bad parameter 422 with a message.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Annotated, Any
@@ -21,7 +22,7 @@ from coordinator.costmap import CostMap
 from coordinator.fleet import RobotView
 from coordinator.service import Dispatcher, Service, Summary
 from coordinator.settings import CoordinatorSettings, KindName
-from coordinator.store import Decision, DecisionStatus, Page, RobotEvent, Store
+from coordinator.store import Decision, DecisionStatus, DecisionSummary, Page, RobotEvent, Store
 
 RobotIdPath = Annotated[str, Path(pattern=r"^[A-Za-z0-9_-]{1,64}$")]
 
@@ -33,13 +34,27 @@ class Health(BaseModel):
     robots_online: int
 
 
-class Robot(BaseModel):
+class RobotSummary(BaseModel):
+    """A robot as listed: presence, where it is on its plan, its latest belief."""
+
     robot_id: str
     online: bool
+    #: When it last came online, went offline or changed plan (unix s).
     last_change: float
-    plan: dict[str, Any] | None
+    #: When a plan or belief of it was last accepted (unix s; None: never).
+    last_seen: float | None
+    plan_id: str | None
+    step: int | None
+    #: ``step / m`` (spec §2's τ) of the latest belief.
+    progress: float | None
     belief: dict[str, Any] | None
     active_decision: str | None
+
+
+class Robot(RobotSummary):
+    """One robot in full: its summary and its plan."""
+
+    plan: dict[str, Any] | None
 
 
 class Candidate(BaseModel):
@@ -103,16 +118,54 @@ def _store(request: Request) -> Store:
     return request.app.state.store
 
 
-def _robot(view: RobotView, active: dict[str, Decision]) -> Robot:
-    d = active.get(view.robot_id)
-    return Robot(
+def _summary(view: RobotView, active_id: str | None) -> RobotSummary:
+    b, plan = view.belief, view.plan
+    return RobotSummary(
         robot_id=view.robot_id,
         online=view.online,
         last_change=view.last_change,
-        plan=view.plan.msg.model_dump(by_alias=True) if view.plan else None,
-        belief=view.belief.model_dump(by_alias=True) if view.belief else None,
-        active_decision=d.id if d else None,
+        last_seen=view.last_seen or None,
+        plan_id=plan.msg.plan_id if plan else None,
+        step=b.step if b else None,
+        progress=b.step / plan.plan.m if b and plan else None,
+        belief=b.model_dump(by_alias=True) if b else None,
+        active_decision=active_id,
     )
+
+
+def _robot(view: RobotView, active: dict[str, Decision]) -> Robot:
+    d = active.get(view.robot_id)
+    summary = _summary(view, d.id if d else None)
+    return Robot(
+        **summary.model_dump(), plan=view.plan.msg.model_dump(by_alias=True) if view.plan else None
+    )
+
+
+class _RobotJson:
+    """Each robot's list entry as JSON, rebuilt only when the robot changed.
+
+    With a thousand robots at 1 Hz, serialising every robot for every ``GET /robots`` costs
+    more than the whole request budget; a page is instead the join of cached fragments, and
+    at most one fragment per belief is ever built.  Always current: the key is the view's
+    version and the robot's active decision."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._cache: dict[str, tuple[tuple[int, str | None], bytes]] = {}
+
+    def page(self, total: int, rows: list[tuple[RobotView, str | None]]) -> bytes:
+        parts = []
+        for view, active_id in rows:
+            key = (view.version, active_id)
+            hit = self._cache.get(view.robot_id)
+            if hit is None or hit[0] != key:
+                body = _summary(view, active_id).model_dump_json().encode()
+                with self._lock:
+                    self._cache[view.robot_id] = (key, body)
+                parts.append(body)
+            else:
+                parts.append(hit[1])
+        return b'{"items":[' + b",".join(parts) + b'],"total":%d}' % total
 
 
 def _routes(app: FastAPI) -> None:
@@ -130,12 +183,18 @@ def _routes(app: FastAPI) -> None:
             robots_online=service.counters()[2],
         )
 
-    @app.get("/robots")
-    def robots(request: Request) -> Page[Robot]:
-        service = _service(request)
-        active = service.active()
-        items = [_robot(v, active) for v in service.robots()]
-        return Page[Robot](items=items, total=len(items))
+    robot_json = _RobotJson()
+
+    @app.get("/robots", response_model=Page[RobotSummary])
+    def robots(
+        request: Request,
+        online: bool | None = None,
+        limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+        offset: Annotated[int, Query(ge=0, le=10**9)] = 0,
+    ) -> Response:
+        """Robots in id order (``online`` filters by presence); ``/robots/{id}`` adds the plan."""
+        total, rows = _service(request).robot_page(online, limit, offset)
+        return Response(robot_json.page(total, rows), media_type="application/json")
 
     @app.get("/robots/{robot_id}", responses={404: {"description": "unknown robot"}})
     def robot(request: Request, robot_id: RobotIdPath) -> Robot:
@@ -204,7 +263,12 @@ def _routes(app: FastAPI) -> None:
         until: Annotated[float | None, Query(allow_inf_nan=False, description="unix s")] = None,
         limit: Annotated[int, Query(ge=1, le=1000)] = 50,
         offset: Annotated[int, Query(ge=0, le=10**9)] = 0,
-    ) -> Page[Decision]:
+        full: Annotated[
+            bool, Query(description="whole records (heavy: each holds every robot considered)")
+        ] = False,
+    ) -> Page[DecisionSummary] | Page[Decision]:
+        """Newest first.  Summaries (choice, history, outcome) unless ``full``; one decision's
+        whole record is ``/decisions/{id}``."""
         if since is not None and until is not None and until < since:
             raise HTTPException(422, "until must not be before since")
         return _store(request).list_decisions(
@@ -215,6 +279,7 @@ def _routes(app: FastAPI) -> None:
             until=until,
             limit=limit,
             offset=offset,
+            full=full,
         )
 
     @app.get("/decisions/{decision_id}", responses={404: {"description": "unknown decision"}})

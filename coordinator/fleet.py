@@ -56,7 +56,12 @@ class RobotView:
     online: bool
     plan: TrackedPlan | None
     belief: BeliefMsg | None
+    #: When the robot last came online, went offline or changed plan.
     last_change: float
+    #: When a plan or belief of it was last accepted (0: never).
+    last_seen: float = 0.0
+    #: Grows with every change of what this view holds (a cache key for readers).
+    version: int = 0
 
 
 class FleetState:
@@ -67,6 +72,9 @@ class FleetState:
         self._last_seq: dict[str, int] = {}
         self._online: dict[str, bool] = {}
         self._changed: dict[str, float] = {}
+        self._seen: dict[str, float] = {}
+        self._version: Counter[str] = Counter()
+        self._ids: list[str] | None = []
         self.received: Counter[MsgKind] = Counter()
         self.rejected: Counter[tuple[MsgKind, str]] = Counter()
 
@@ -84,6 +92,9 @@ class FleetState:
             verdict = Verdict(False, robot_id, exc.reason, exc.detail)
         if not verdict.accepted:
             self.rejected[(kind, verdict.reason or "invalid")] += 1
+        elif robot_id is not None:
+            self._seen[robot_id] = now
+            self._version[robot_id] += 1
         return verdict
 
     def _plan(self, robot_id: str | None, msg: PlanMsg, now: float) -> Verdict:
@@ -99,6 +110,8 @@ class FleetState:
             noise = MotionNoise(msg.noise.q, frame=msg.noise.frame)  # type: ignore[arg-type]
         except ModelError as exc:
             return Verdict(False, robot_id, "bad_plan", str(exc))
+        if robot_id not in self._plans and robot_id not in self._online:
+            self._ids = None
         self._plans[robot_id] = TrackedPlan(msg, plan, noise)
         # The old plan's belief and sequence say nothing about the new plan.
         self._beliefs.pop(robot_id, None)
@@ -136,7 +149,10 @@ class FleetState:
         """Record presence; True if it changed.  Going offline forgets the last ``seq``: a
         restarted robot process counts from 0 again under the same (content-hash) plan id."""
         was = self._online.get(robot_id)
+        if was is None and robot_id not in self._plans:
+            self._ids = None
         self._online[robot_id] = online
+        self._version[robot_id] += 1
         if not online:
             self._last_seq.pop(robot_id, None)
         if was != online:
@@ -158,11 +174,18 @@ class FleetState:
             self._plans.get(robot_id),
             self._beliefs.get(robot_id),
             self._changed.get(robot_id, 0.0),
+            self._seen.get(robot_id, 0.0),
+            self._version[robot_id],
         )
 
+    def robot_ids(self) -> list[str]:
+        """Every robot known by plan or presence, sorted (kept until a new robot appears)."""
+        if self._ids is None:
+            self._ids = sorted(set(self._online) | set(self._plans))
+        return self._ids
+
     def robots(self) -> list[RobotView]:
-        ids = sorted(set(self._online) | set(self._plans))
-        return [v for v in (self.robot(i) for i in ids) if v is not None]
+        return [v for v in (self.robot(i) for i in self.robot_ids()) if v is not None]
 
     def online_count(self) -> int:
         return sum(self._online.values())

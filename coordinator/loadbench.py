@@ -33,8 +33,6 @@ Figures:
 from __future__ import annotations
 
 import argparse
-import asyncio
-import concurrent.futures
 import json
 import os
 import platform
@@ -44,9 +42,6 @@ import threading
 import time
 from pathlib import Path
 from typing import Any
-
-PROBE_POLL_S = 0.005
-PROBE_TIMEOUT_S = 5.0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -121,95 +116,6 @@ def _bus_baseline(bus: Any, endpoint: str, fleet: str, n: int = 300, hz: float =
     return [got[i] - sent[i] for i in sent if i in got], n - len(got)
 
 
-class _Rest:
-    """Open-loop REST load and end-to-end probes on one asyncio loop in its own thread."""
-
-    def __init__(self, url: str) -> None:
-        self.url = url
-        self.loop = asyncio.new_event_loop()
-        self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
-        self.client: Any = None
-        self.probe_lat: list[float] = []
-        self.probe_missed = 0
-        self._probes: list[concurrent.futures.Future[None]] = []
-
-    def __enter__(self) -> _Rest:
-        import httpx
-
-        self.thread.start()
-
-        async def make() -> Any:
-            return httpx.AsyncClient(
-                base_url=self.url,
-                timeout=10.0,
-                limits=httpx.Limits(max_connections=64, max_keepalive_connections=64),
-            )
-
-        self.client = asyncio.run_coroutine_threadsafe(make(), self.loop).result()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        asyncio.run_coroutine_threadsafe(self.client.aclose(), self.loop).result(10)
-        self.loop.call_soon_threadsafe(self.loop.stop)
-        self.thread.join(5)
-
-    def load(self, path: str, rps: float, seconds: float) -> tuple[list[float], int]:
-        """Latencies (s, from each request's scheduled time) and the number of failures."""
-
-        async def one(t_sched: float, out: list[float], bad: list[int]) -> None:
-            try:
-                r = await self.client.get(path)
-                if r.status_code != 200:
-                    bad.append(r.status_code)
-                    return
-            except Exception:
-                bad.append(0)
-                return
-            out.append(time.perf_counter() - t_sched)
-
-        async def main() -> tuple[list[float], int]:
-            out: list[float] = []
-            bad: list[int] = []
-            tasks = []
-            t0 = time.perf_counter()
-            for j in range(max(1, int(rps * seconds))):
-                t_sched = t0 + j / rps
-                delay = t_sched - time.perf_counter()
-                if delay > 0:
-                    await asyncio.sleep(delay)
-                tasks.append(asyncio.create_task(one(t_sched, out, bad)))
-            await asyncio.gather(*tasks)
-            return out, len(bad)
-
-        return asyncio.run_coroutine_threadsafe(main(), self.loop).result()
-
-    def probe(self, rid: str, seq: int, t_sent: float) -> None:
-        """From any thread: time until ``/robots/{rid}/voa`` shows belief ``seq``."""
-
-        async def watch() -> None:
-            while time.perf_counter() - t_sent < PROBE_TIMEOUT_S:
-                try:
-                    r = await self.client.get(f"/robots/{rid}/voa")
-                    belief = r.json().get("belief") or {}
-                    if int(belief.get("seq", -1)) >= seq:
-                        self.probe_lat.append(time.perf_counter() - t_sent)
-                        return
-                except Exception:
-                    pass
-                await asyncio.sleep(PROBE_POLL_S)
-            self.probe_missed += 1
-
-        self._probes.append(asyncio.run_coroutine_threadsafe(watch(), self.loop))
-
-    def wait_probes(self, timeout: float) -> None:
-        deadline = time.monotonic() + timeout
-        for f in self._probes:
-            try:
-                f.result(max(0.0, deadline - time.monotonic()))
-            except Exception:
-                pass
-
-
 def run(args: argparse.Namespace) -> int:
     if args.robots < 1 or not args.rate > 0 or not args.duration > 0 or not args.rest_rps > 0:
         print(
@@ -231,6 +137,7 @@ def _run(args: argparse.Namespace, tmp: Path) -> int:
     import numpy as np
 
     from coordinator.launcher import Launcher, free_port, wait_for_port, wait_until
+    from coordinator.restload import PROBE_TIMEOUT_S, RestLoad
     from robots.bus import BusSettings, open_session
     from robots.protocol import Keys, encoding_of
 
@@ -372,7 +279,7 @@ def _run(args: argparse.Namespace, tmp: Path) -> int:
             total = max(1, round(n * rate * args.duration))
             interval = 1.0 / (n * rate)
             stats = {"sent": 0, "max_lag": 0.0}
-            with _Rest(url) as rest:
+            with RestLoad(url) as rest:
 
                 def publish() -> None:
                     t0 = time.perf_counter()
@@ -410,7 +317,7 @@ def _run(args: argparse.Namespace, tmp: Path) -> int:
                 pub_thread.join()
                 load_wall = time.perf_counter() - wall0
                 cpu1 = {"coordinator": _cpu_s(coord.proc.pid), "router": _cpu_s(router.proc.pid)}
-                rest.wait_probes(PROBE_TIMEOUT_S + 1)
+                probe_lat, probe_missed = rest.probes(PROBE_TIMEOUT_S + 1)
                 sent = stats["sent"]
 
                 # Drain: until every belief is counted or the count stops moving.
@@ -425,7 +332,6 @@ def _run(args: argparse.Namespace, tmp: Path) -> int:
                 wait_until(drained, 30, interval=0.2)
                 time.sleep(1.0)  # the last cycle stores the last VOAs
                 mm = _metrics(url, timeout=30)
-                probe_lat, probe_missed = rest.probe_lat, rest.probe_missed
         if coord.proc.poll() is not None:
             log("the coordinator died during the run")
             return 1

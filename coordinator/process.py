@@ -4,8 +4,9 @@ Every option also comes from the environment (``coordinator/settings.py`` lists 
 ``--connect`` ``VOA_CONNECT`` (repeatable / comma-separated), ``--fleet`` ``VOA_FLEET``,
 ``--api-host`` ``VOA_API_HOST``, ``--api-port`` ``VOA_API_PORT``, ``--db`` ``VOA_DB``,
 ``--map`` ``VOA_MAP``, ``--normalisation`` ``VOA_NORMALISATION``, ``--threshold``
-``VOA_THRESHOLD``, ``--kinds`` ``VOA_KINDS``, ``--mavlink`` ``VOA_MAVLINK`` (the drone, e.g.
-``tcp:127.0.0.1:5760``; without it no drone is attached and decisions stay ``proposed``).
+``VOA_THRESHOLD``, ``--kinds`` ``VOA_KINDS``, ``--workers`` ``VOA_WORKERS`` (processes
+computing VOA), ``--mavlink`` ``VOA_MAVLINK`` (the drone, e.g. ``tcp:127.0.0.1:5760``;
+without it no drone is attached and decisions stay ``proposed``).
 Options win over the environment.
 
 SIGTERM or SIGINT: uvicorn stops accepting requests, waits at most ``shutdown_timeout_s`` for
@@ -41,6 +42,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threshold", type=float, help="minimum score (env VOA_THRESHOLD; 0)")
     parser.add_argument("--kinds", help="relocation,localization (env VOA_KINDS; default both)")
     parser.add_argument(
+        "--workers",
+        type=int,
+        help="processes computing VOA, 0 = in this process (env VOA_WORKERS; default 1)",
+    )
+    parser.add_argument(
         "--mavlink",
         metavar="URL",
         help="the helper drone's pymavlink connection, e.g. tcp:127.0.0.1:5760 "
@@ -63,6 +69,7 @@ def _settings(args: argparse.Namespace) -> Any:
             "normalisation",
             "threshold",
             "kinds",
+            "workers",
             "mavlink",
         )
         if getattr(args, name, None) is not None

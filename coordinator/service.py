@@ -40,21 +40,13 @@ from dataclasses import dataclass, field, replace
 from types import TracebackType
 from typing import Any, Protocol
 
-import numpy as np
-
 from coordinator.costmap import CostMap
 from coordinator.fleet import FleetState, MsgKind, RobotView
-from coordinator.normalise import (
-    Helper,
-    Intercept,
-    Scored,
-    choose,
-    drone_intercepts,
-    feasible_intercepts,
-    normalise,
-)
+from coordinator.normalise import Scored, choose
+from coordinator.scoring import RobotScores, job_of, same_inputs, scored_candidates
 from coordinator.settings import CoordinatorSettings
 from coordinator.store import ACTIVE, Decision, DecisionStatus, RobotEvent, StatusChange, Store
+from coordinator.voa_pool import VoaPool
 from drone.feasibility import Helper as DroneHelper
 
 log = logging.getLogger("voa.coordinator")
@@ -85,25 +77,6 @@ class HelperSource(Protocol):
     """A dispatcher that knows its drone's real state (``None``: it cannot take a job)."""
 
     def helper_state(self) -> DroneHelper | None: ...
-
-
-@dataclass(frozen=True)
-class KindScores:
-    expected_cost: float
-    path_length: float
-    steps: list[int]
-    flight_s: list[float]
-    voa: list[float]
-    score: list[float | None]
-
-
-@dataclass(frozen=True)
-class RobotScores:
-    robot_id: str
-    plan_id: str
-    belief: dict[str, Any]
-    computed_at: float
-    kinds: dict[str, KindScores]
 
 
 @dataclass
@@ -146,97 +119,12 @@ class Summary:
         return [data[min(len(data) - 1, max(0, int(q * len(data) + 0.5) - 1))] for q in qs]
 
 
-def same_inputs(scores: RobotScores, view: RobotView) -> bool:
-    """Whether ``view``'s belief gives the very VOA ``scores`` holds: same plan, step and
-    covariance (the mean, seq and stamp do not enter the VOA)."""
-    b, plan = view.belief, view.plan
-    if b is None or plan is None or scores.plan_id != plan.msg.plan_id:
-        return False
-    return bool(
-        scores.belief.get("step") == b.step
-        and scores.belief.get("cov") == b.model_dump(by_alias=True)["cov"]
-    )
-
-
 def decision_id(robot_id: str, plan_id: str, kind: str, step: int, seq: int, epoch: float) -> str:
     """Deterministic: the same inputs name the same decision, so replays are no-ops.
     ``epoch`` (when the robot last came online or changed plan) separates a restarted robot
     process, whose seeded simulation repeats the very same (plan, seq, step) sequence."""
     text = f"{robot_id}|{plan_id}|{kind}|{step}|{seq}|{epoch:.6f}"
     return "d-" + hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-def robot_scores(
-    settings: CoordinatorSettings,
-    cmap: CostMap,
-    view: RobotView,
-    computed_at: float,
-    timer: Callable[[float], None] | None = None,
-    drone: DroneHelper | None = None,
-) -> RobotScores | None:
-    """VOA of every enabled kind over the feasible candidates of one robot (pure but for
-    ``timer``, which receives each engine call's duration).  With ``drone`` (the helper's
-    real state) feasibility is drone/feasibility.py's; else the configured helper's."""
-    from coordinator.engine import Belief, compute_voa
-
-    if view.plan is None or view.belief is None:
-        return None
-    tracked, b = view.plan, view.belief
-    # The engine takes the belief as centred on the plan (spec §3: x_c ~ N(p_c, Σ_c)); the
-    # reported mean is recorded with the decision but does not enter the VOA.
-    intercepts: list[Intercept]
-    if drone is not None:
-        intercepts = drone_intercepts(
-            tracked.plan, b.step, tracked.msg.speed, drone, settings.max_candidates
-        )
-    else:
-        helper = Helper(settings.helper_home, settings.helper_speed, settings.helper_range)
-        intercepts = feasible_intercepts(
-            tracked.plan, b.step, tracked.msg.speed, helper, settings.max_candidates
-        )
-    steps = [i.step for i in intercepts]
-    flights = [i.flight_s for i in intercepts]
-    kinds: dict[str, KindScores] = {}
-    for kind in settings.kinds:
-        if not steps:
-            kinds[kind] = KindScores(0.0, tracked.plan.length, [], [], [], [])
-            continue
-        t0 = time.perf_counter()
-        result = compute_voa(
-            cmap,
-            tracked.plan,
-            tracked.noise,
-            kind,
-            steps,
-            belief=Belief(b.step, np.asarray(b.cov, dtype=np.float64)),
-            method=settings.localization_method,
-        )
-        if timer is not None:
-            timer(time.perf_counter() - t0)
-        voa = [float(v) for v in result.voa]
-        score = normalise(
-            settings.normalisation,
-            voa,
-            path_length=tracked.plan.length,
-            remaining_cost=result.expected_cost,
-            flight_s=flights,
-        )
-        kinds[kind] = KindScores(
-            result.expected_cost, tracked.plan.length, steps, flights, voa, score
-        )
-    return RobotScores(
-        view.robot_id, tracked.msg.plan_id, b.model_dump(by_alias=True), computed_at, kinds
-    )
-
-
-def scored_candidates(scores: RobotScores, current_step: int) -> list[Scored]:
-    """The candidates a decision may pick: those still ahead of the robot."""
-    out = []
-    for kind, ks in scores.kinds.items():
-        for step, v, s in zip(ks.steps, ks.voa, ks.score, strict=True):
-            if step > current_step:
-                out.append(Scored(scores.robot_id, kind, step, v, s))
-    return out
 
 
 class Service:
@@ -267,6 +155,7 @@ class Service:
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
+        self._pool: VoaPool | None = None
         self._bus: Any = None
         self._bus_cm: Any = None
         self._publisher: Any = None
@@ -309,6 +198,7 @@ class Service:
         except BaseException:
             self._bus_cm.__exit__(None, None, None)
             raise
+        self._pool = VoaPool(self.settings, self.cmap, self.settings.workers)
         self._worker = threading.Thread(target=self._run, name="voa-worker", daemon=True)
         self._worker.start()
         # A drone dispatcher flies through this service's view of the fleet.
@@ -345,6 +235,8 @@ class Service:
         self._wake.set()
         if self._worker is not None:
             self._worker.join(timeout=15)
+        if self._pool is not None:
+            self._pool.close()
         close = getattr(self.dispatcher, "close", None)
         if close is not None:
             close()
@@ -666,41 +558,57 @@ class Service:
             dirty, self._dirty = self._dirty, set()
             views = [v for v in (self.fleet.robot(r) for r in sorted(dirty)) if v is not None]
             held = {v.robot_id: self._scores.get(v.robot_id) for v in views}
+        drone = self._drone_state()
+        needs_drone = hasattr(self.dispatcher, "helper_state")
+        jobs, beliefs = [], {}
         for view in views:
-            if self._stop.is_set():
-                return
             if not view.online or view.belief is None or view.belief.correcting:
                 continue
-            drone = self._drone_state()
-            if drone is None and hasattr(self.dispatcher, "helper_state"):
+            if drone is None and needs_drone:
                 with self._lock:  # no drone to fly: no candidates until it can
                     self._scores.pop(view.robot_id, None)
                 continue
             before = held[view.robot_id]
             if before is not None and same_inputs(before, view) and drone is None:
                 # The same plan, step and covariance give the same VOA: record the new belief.
-                scores: RobotScores | None = replace(
-                    before, belief=view.belief.model_dump(by_alias=True)
-                )
+                self._store_scores(replace(before, belief=view.belief.model_dump(by_alias=True)))
                 self.voa_reused += 1
-            else:
-                try:
-                    scores = robot_scores(
-                        self.settings, self.cmap, view, now, self._observe, drone=drone
-                    )
-                except ValueError as exc:  # ModelError / MapError are ValueErrors
-                    self.compute_errors += 1
-                    log.warning("robot %s: VOA failed: %s", view.robot_id, exc)
-                    continue
-            with self._lock:
-                current = self.fleet.robot(view.robot_id)
-                if scores is not None and current is not None and current.online:
-                    self._scores[view.robot_id] = scores
-                    pending = self._pending.get(view.robot_id)
-                    if pending is not None and pending[0] == scores.belief.get("seq"):
-                        del self._pending[view.robot_id]
-                        self.belief_latency.observe(time.perf_counter() - pending[1])
+                continue
+            job = job_of(view, drone)
+            if job is not None:
+                jobs.append(job)
+                beliefs[view.robot_id] = view.belief
+        assert self._pool is not None, "the service is not running"
+        for result in self._pool.score(jobs):
+            if self._stop.is_set():
+                return
+            for seconds in result.seconds:
+                self._observe(seconds)
+            if result.kinds is None:
+                self.compute_errors += 1
+                log.warning("robot %s: VOA failed: %s", result.robot_id, result.error)
+                if result.worker_died:
+                    with self._lock:  # its belief is still held: score it again next cycle
+                        self._dirty.add(result.robot_id)
+                        self._wake.set()
+                continue
+            belief = beliefs[result.robot_id].model_dump(by_alias=True)
+            self._store_scores(
+                RobotScores(result.robot_id, result.plan_id, belief, now, result.kinds)
+            )
         self._decide(self._clock())
+
+    def _store_scores(self, scores: RobotScores) -> None:
+        """Keep ``scores`` if its robot is still online; time the belief it answers."""
+        with self._lock:
+            current = self.fleet.robot(scores.robot_id)
+            if current is None or not current.online:
+                return
+            self._scores[scores.robot_id] = scores
+            pending = self._pending.get(scores.robot_id)
+            if pending is not None and pending[0] == scores.belief.get("seq"):
+                del self._pending[scores.robot_id]
+                self.belief_latency.observe(time.perf_counter() - pending[1])
 
     def _drone_state(self) -> DroneHelper | None:
         source = getattr(self.dispatcher, "helper_state", None)
@@ -715,6 +623,22 @@ class Service:
     def robots(self) -> list[RobotView]:
         with self._lock:
             return self.fleet.robots()
+
+    def robot_page(
+        self, online: bool | None, limit: int, offset: int
+    ) -> tuple[int, list[tuple[RobotView, str | None]]]:
+        """One page of robots in id order (with their active decision's id) and the total."""
+        with self._lock:
+            ids = self.fleet.robot_ids()
+            if online is not None:
+                ids = [r for r in ids if self.fleet.is_online(r) == online]
+            page = []
+            for rid in ids[offset : offset + limit]:
+                view = self.fleet.robot(rid)
+                if view is not None:
+                    d = self._active.get(rid)
+                    page.append((view, None if d is None else d.id))
+            return len(ids), page
 
     def robot(self, rid: str) -> RobotView | None:
         with self._lock:

@@ -20,6 +20,8 @@ variable                    default                         meaning
 ``VOA_KINDS``               ``relocation,localization``     assistance kinds considered
 ``VOA_LOCALIZATION_METHOD`` ``paper``                       engine method for localization
 ``VOA_MAX_CANDIDATES``      ``15``                          evenly spaced feasible steps per robot
+``VOA_WORKERS``             ``1``                           processes computing VOA (0: in the
+                                                            service's own process)
 ``VOA_HELPER_SPEED``        ``5.0``                         helper ground speed, m/s
 ``VOA_HELPER_RANGE``        ``1000``                        out-and-back flight budget, m
 ``VOA_HELPER_HOME``         ``0,0``                         where the helper waits, m
@@ -73,6 +75,9 @@ class CoordinatorSettings(BaseSettings):
     localization_method: Literal["exact", "paper"] = "paper"
     #: The engine's cost grows with the number of candidates; the paper itself uses 15.
     max_candidates: Annotated[int, Field(ge=1, le=1000)] = 15
+    #: One engine process beside the service: the engine is most of the CPU, and kept out of
+    #: the service's interpreter it cannot delay ingest or REST (coordinator/voa_pool.py).
+    workers: Annotated[int, Field(ge=0, le=64)] = 1
     helper_speed: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 5.0
     helper_range: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 1000.0
     helper_home: Annotated[tuple[float, float], NoDecode] = (0.0, 0.0)

@@ -72,7 +72,25 @@ MIGRATIONS: list[str] = [
     );
     CREATE INDEX robot_events_robot ON robot_events (robot_id, at);
     """,
+    # 2: history, choice and outcome in columns of their own, so that a status change or a
+    # list of decisions never reads or rewrites the record (a decision among a thousand
+    # robots records all of them: about a megabyte).
+    """
+    ALTER TABLE decisions ADD COLUMN history TEXT NOT NULL DEFAULT '[]';
+    ALTER TABLE decisions ADD COLUMN choice TEXT NOT NULL DEFAULT '{}';
+    ALTER TABLE decisions ADD COLUMN outcome TEXT;
+    UPDATE decisions SET
+        history = COALESCE(json_extract(record, '$.history'), '[]'),
+        choice = COALESCE(json_extract(record, '$.record.choice'), '{}'),
+        outcome = json_extract(record, '$.record.outcome'),
+        record = json_remove(json_extract(record, '$.record'), '$.outcome')
+    """,
 ]
+
+_SUMMARY_COLUMNS = (
+    "id, robot_id, kind, step, status, created_at, updated_at, history, choice, outcome"
+)
+_FULL_COLUMNS = f"{_SUMMARY_COLUMNS}, record"
 
 
 class StatusChange(BaseModel):
@@ -93,6 +111,22 @@ class Decision(BaseModel):
     created_at: float
     updated_at: float
     record: dict[str, Any] = Field(default_factory=dict)
+    history: list[StatusChange] = Field(default_factory=list)
+
+
+class DecisionSummary(BaseModel):
+    """A decision without the bulk of its record: what it chose (``choice``: robot, kind,
+    step, voa, score), its status history and, once known, its realised ``outcome``."""
+
+    id: str
+    robot_id: str
+    kind: str
+    step: int
+    status: DecisionStatus
+    created_at: float
+    updated_at: float
+    choice: dict[str, Any] = Field(default_factory=dict)
+    outcome: dict[str, Any] | None = None
     history: list[StatusChange] = Field(default_factory=list)
 
 
@@ -189,10 +223,12 @@ class Store:
 
     def add_decision(self, d: Decision) -> bool:
         """Insert ``d``; False (and nothing written) if its id is already stored."""
-        doc = {"record": d.record, "history": [h.model_dump() for h in d.history]}
+        record = {k: v for k, v in d.record.items() if k != "outcome"}
+        outcome = d.record.get("outcome")
         with self._lock:
             cur = self._conn().execute(
-                "INSERT OR IGNORE INTO decisions VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                f"INSERT OR IGNORE INTO decisions ({_FULL_COLUMNS}) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     d.id,
                     d.robot_id,
@@ -201,7 +237,10 @@ class Store:
                     d.status,
                     d.created_at,
                     d.updated_at,
-                    json.dumps(doc),
+                    json.dumps([h.model_dump() for h in d.history]),
+                    json.dumps(d.record.get("choice", {})),
+                    None if outcome is None else json.dumps(outcome),
+                    json.dumps(record),
                 ),
             )
         return cur.rowcount == 1
@@ -215,44 +254,47 @@ class Store:
             db = self._conn()
             db.execute("BEGIN IMMEDIATE")
             try:
-                d = self._get(decision_id)
-                if d is None or d.status == status:
+                row = db.execute(
+                    "SELECT status, history FROM decisions WHERE id = ?", (decision_id,)
+                ).fetchone()
+                if row is None or row[0] == status:
                     db.execute("COMMIT")
-                    return d, False
-                d.history.append(StatusChange(status=status, at=at, reason=reason))
-                d.status, d.updated_at = status, at
-                doc = {"record": d.record, "history": [h.model_dump() for h in d.history]}
+                    return (None if row is None else self._get(decision_id)), False
+                history = json.loads(row[1])
+                history.append(StatusChange(status=status, at=at, reason=reason).model_dump())
                 db.execute(
-                    "UPDATE decisions SET status = ?, updated_at = ?, record = ? WHERE id = ?",
-                    (status, at, json.dumps(doc), decision_id),
+                    "UPDATE decisions SET status = ?, updated_at = ?, history = ? WHERE id = ?",
+                    (status, at, json.dumps(history), decision_id),
                 )
                 db.execute("COMMIT")
             except BaseException:
                 db.execute("ROLLBACK")
                 raise
-        return d, True
+            return self._get(decision_id), True
 
     def set_outcome(self, decision_id: str, outcome: dict[str, Any]) -> Decision | None:
-        """Merge ``outcome`` into the record's ``outcome`` (the realised result, for evaluation
-        only); the status and history are left alone."""
+        """Merge ``outcome`` into the decision's ``outcome`` (the realised result, for
+        evaluation only); the status and history are left alone."""
         with self._lock:
             db = self._conn()
             db.execute("BEGIN IMMEDIATE")
             try:
-                d = self._get(decision_id)
-                if d is None:
+                row = db.execute(
+                    "SELECT outcome FROM decisions WHERE id = ?", (decision_id,)
+                ).fetchone()
+                if row is None:
                     db.execute("COMMIT")
                     return None
-                d.record["outcome"] = {**d.record.get("outcome", {}), **outcome}
-                doc = {"record": d.record, "history": [h.model_dump() for h in d.history]}
+                merged = {**(json.loads(row[0]) if row[0] else {}), **outcome}
                 db.execute(
-                    "UPDATE decisions SET record = ? WHERE id = ?", (json.dumps(doc), decision_id)
+                    "UPDATE decisions SET outcome = ? WHERE id = ?",
+                    (json.dumps(merged), decision_id),
                 )
                 db.execute("COMMIT")
             except BaseException:
                 db.execute("ROLLBACK")
                 raise
-        return d
+            return self._get(decision_id)
 
     def get_decision(self, decision_id: str) -> Decision | None:
         with self._lock:
@@ -260,7 +302,9 @@ class Store:
 
     def _get(self, decision_id: str) -> Decision | None:
         row = (
-            self._conn().execute("SELECT * FROM decisions WHERE id = ?", (decision_id,)).fetchone()
+            self._conn()
+            .execute(f"SELECT {_FULL_COLUMNS} FROM decisions WHERE id = ?", (decision_id,))
+            .fetchone()
         )
         return _decision(row) if row else None
 
@@ -274,8 +318,10 @@ class Store:
         until: float | None = None,
         limit: int = 50,
         offset: int = 0,
-    ) -> Page[Decision]:
-        """Newest first; ``since`` inclusive, ``until`` exclusive (on ``created_at``)."""
+        full: bool = False,
+    ) -> Page[Decision] | Page[DecisionSummary]:
+        """Newest first; ``since`` inclusive, ``until`` exclusive (on ``created_at``).
+        Summaries unless ``full`` (whole records: heavy with a large fleet)."""
         where, args = _filters(
             [
                 ("robot_id = ?", robot_id),
@@ -288,11 +334,15 @@ class Store:
         with self._lock:
             db = self._conn()
             total = db.execute(f"SELECT COUNT(*) FROM decisions{where}", args).fetchone()[0]
+            columns = _FULL_COLUMNS if full else _SUMMARY_COLUMNS
             rows = db.execute(
-                f"SELECT * FROM decisions{where} ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
+                f"SELECT {columns} FROM decisions{where} "
+                "ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
                 [*args, limit, offset],
             ).fetchall()
-        return Page[Decision](items=[_decision(r) for r in rows], total=int(total))
+        if full:
+            return Page[Decision](items=[_decision(r) for r in rows], total=int(total))
+        return Page[DecisionSummary](items=[_summary(r) for r in rows], total=int(total))
 
     def active_decisions(self) -> list[Decision]:
         marks = ",".join("?" * len(ACTIVE))
@@ -300,7 +350,8 @@ class Store:
             rows = (
                 self._conn()
                 .execute(
-                    f"SELECT * FROM decisions WHERE status IN ({marks}) ORDER BY created_at",
+                    f"SELECT {_FULL_COLUMNS} FROM decisions WHERE status IN ({marks}) "
+                    "ORDER BY created_at",
                     ACTIVE,
                 )
                 .fetchall()
@@ -352,10 +403,9 @@ def _filters(pairs: list[tuple[str, object]]) -> tuple[str, list[object]]:
     return " WHERE " + " AND ".join(sql for sql, _ in used), [v for _, v in used]
 
 
-def _decision(row: tuple[Any, ...]) -> Decision:
-    did, robot_id, kind, step, status, created, updated, doc = row
-    body = json.loads(doc)
-    return Decision(
+def _summary(row: tuple[Any, ...]) -> DecisionSummary:
+    did, robot_id, kind, step, status, created, updated, history, choice, outcome = row[:10]
+    return DecisionSummary(
         id=did,
         robot_id=robot_id,
         kind=kind,
@@ -363,6 +413,25 @@ def _decision(row: tuple[Any, ...]) -> Decision:
         status=status,
         created_at=created,
         updated_at=updated,
-        record=body["record"],
-        history=body["history"],
+        choice=json.loads(choice),
+        outcome=json.loads(outcome) if outcome else None,
+        history=json.loads(history),
+    )
+
+
+def _decision(row: tuple[Any, ...]) -> Decision:
+    s = _summary(row)
+    record = json.loads(row[10])
+    if s.outcome is not None:
+        record["outcome"] = s.outcome
+    return Decision(
+        id=s.id,
+        robot_id=s.robot_id,
+        kind=s.kind,
+        step=s.step,
+        status=s.status,
+        created_at=s.created_at,
+        updated_at=s.updated_at,
+        record=record,
+        history=s.history,
     )

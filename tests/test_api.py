@@ -40,6 +40,22 @@ def test_robots(api: str) -> None:
     assert page["total"] == 2 and [r["robot_id"] for r in page["items"]] == ["a1", "b2"]
     a1 = get(api, "/robots/a1").json()
     assert a1["online"] and a1["plan"]["plan_id"] == "p1" and a1["belief"]["seq"] == 2
+    assert a1["step"] == a1["belief"]["step"] and a1["last_seen"] >= a1["last_change"] > 0
+    assert a1["progress"] == pytest.approx(a1["step"] / 30)  # (2,2)→(26,20): 30 steps
+    listed = page["items"][0]
+    assert "plan" not in listed and listed == {k: v for k, v in a1.items() if k != "plan"}
+
+
+def test_robots_pages_and_filters(api: str) -> None:
+    assert [r["robot_id"] for r in get(api, "/robots", limit=1, offset=1).json()["items"]] == [
+        "b2"
+    ]
+    assert get(api, "/robots", offset=5).json() == {"items": [], "total": 2}
+    assert get(api, "/robots", online="true").json()["total"] == 2
+    assert get(api, "/robots", online="false").json() == {"items": [], "total": 0}
+    for bad in ({"limit": 0}, {"limit": 5000}, {"offset": -1}, {"online": "maybe"}):
+        r = get(api, "/robots", **bad)
+        assert r.status_code == 422 and r.json()["detail"], bad
 
 
 def test_robot_events(api: str) -> None:
@@ -66,13 +82,16 @@ def test_decisions_list_and_item(api: str) -> None:
     page = get(api, "/decisions").json()
     assert set(page) == {"items", "total"} and page["total"] == len(page["items"]) >= 1
     d = page["items"][0]
-    assert get(api, f"/decisions/{d['id']}").json() == d
-    rec = d["record"]
+    full = get(api, f"/decisions/{d['id']}").json()
+    assert get(api, "/decisions", full="true").json()["items"][0] == full
+    rec = full.pop("record")
     assert (
         rec["strategy"] == "path_length"
         and rec["map_version"]
         and rec["choice"]["step"] == d["step"]
     )
+    # A list item is the decision without its record: what it chose, its history.
+    assert d == {**full, "choice": rec["choice"], "outcome": None}
     assert d["history"][0]["status"] == "proposed"
     assert (
         get(api, "/decisions", robot=d["robot_id"], status="proposed", kind=d["kind"]).json()[

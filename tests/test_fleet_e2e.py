@@ -131,7 +131,7 @@ def test_fleet_end_to_end(tmp_path: Path, env: dict[str, str], time_scale: str) 
             assert robots_now["total"] == 3 and not any(r["online"] for r in robots_now["items"])
             settled = httpx.get(f"{url}/decisions", params={"limit": 1000}).json()
             time.sleep(1.0)
-            after = httpx.get(f"{url}/decisions", params={"limit": 1000}).json()
+            after = httpx.get(f"{url}/decisions", params={"limit": 1000, "full": True}).json()
             assert after["total"] == settled["total"] >= page["total"]
             assert not any(
                 d["status"] in ("proposed", "dispatched") and d["created_at"] > time.time() - 1.0

@@ -10,7 +10,8 @@ import sys
 import time
 from pathlib import Path
 
-from coordinator.service import RobotScores, Summary, same_inputs
+from coordinator.scoring import RobotScores, same_inputs
+from coordinator.service import Summary
 from robots.protocol import BeliefMsg
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -1,0 +1,143 @@
+"""VOA in worker processes, so the engine never holds the service's GIL.
+
+With a thousand robots the engine is most of the coordinator's CPU.  Run in the service's
+own process it starves everything that shares the interpreter lock with it — the Zenoh
+callbacks that ingest beliefs and the REST handlers — so every figure of the load benchmark
+went up together.  Here jobs (:class:`coordinator.scoring.ScoreJob`, small and picklable) go
+to ``workers`` spawned processes in chunks, and results come back as each chunk finishes.
+``workers=0`` scores in the calling thread (tests of the pure logic, tiny deployments).
+
+Each worker loads the settings and the map once, at start-up.  A worker that dies (killed,
+out of memory) breaks the pool: the jobs it held come back as errors, the pool is rebuilt,
+and the next cycle goes on.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+import time
+from collections.abc import Iterator, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+
+from coordinator.costmap import CostMap
+from coordinator.scoring import ScoreJob, ScoreResult, score_job
+from coordinator.settings import CoordinatorSettings
+
+log = logging.getLogger("voa.coordinator")
+
+#: Most jobs per chunk: small enough that the first results come back early, large enough
+#: that the per-chunk round trip (~0.2 ms) stays well under the chunk's engine time.
+MAX_CHUNK = 16
+
+#: How often a worker checks that the service that started it is still there.
+PARENT_POLL_S = 0.5
+
+_settings: CoordinatorSettings | None = None
+_cmap: CostMap | None = None
+
+
+def _init(settings: CoordinatorSettings, cmap: CostMap, parent: int) -> None:
+    import signal
+    import threading
+
+    # Ctrl-C reaches the whole process group; the service, not its workers, shuts down.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    global _settings, _cmap
+    _settings, _cmap = settings, cmap
+    threading.Thread(target=_exit_with, args=(parent,), name="parent-watch", daemon=True).start()
+
+
+def _exit_with(parent: int) -> None:
+    """End this worker when the service is gone.  A worker holds both ends of its task
+    pipe, so a SIGKILLed service never shows it an end of file: it would wait forever."""
+    while os.getppid() == parent:
+        time.sleep(PARENT_POLL_S)
+    os._exit(0)
+
+
+def _warm() -> int:
+    """Import the engine (numpy, scipy) before the first real job needs it."""
+    import coordinator.engine  # noqa: F401
+
+    return os.getpid()
+
+
+def _score_chunk(jobs: Sequence[ScoreJob]) -> list[ScoreResult]:
+    assert _settings is not None and _cmap is not None, "worker not initialised"
+    return [score_job(_settings, _cmap, job) for job in jobs]
+
+
+class VoaPool:
+    """``score(jobs)`` yields one :class:`ScoreResult` per job, in completion order."""
+
+    def __init__(self, settings: CoordinatorSettings, cmap: CostMap, workers: int) -> None:
+        if workers < 0:
+            raise ValueError(f"workers must be >= 0, got {workers}")
+        self.settings, self.cmap, self.workers = settings, cmap, workers
+        self.restarts = 0
+        self._pool: ProcessPoolExecutor | None = None
+        if workers:
+            self._pool = self._start()
+
+    def _start(self) -> ProcessPoolExecutor:
+        pool = ProcessPoolExecutor(
+            max_workers=self.workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_init,
+            initargs=(self.settings, self.cmap, os.getpid()),
+        )
+        for _ in range(self.workers):
+            pool.submit(_warm)
+        return pool
+
+    def score(self, jobs: Sequence[ScoreJob]) -> Iterator[ScoreResult]:
+        if not jobs:
+            return
+        if self._pool is None:
+            for job in jobs:
+                yield score_job(self.settings, self.cmap, job)
+            return
+        size = max(1, min(MAX_CHUNK, -(-len(jobs) // self.workers)))
+        chunks = [list(jobs[i : i + size]) for i in range(0, len(jobs), size)]
+        futures: dict[Future[list[ScoreResult]], list[ScoreJob]] = {}
+        try:
+            for chunk in chunks:
+                futures[self._pool.submit(_score_chunk, chunk)] = chunk
+        except BrokenProcessPool:
+            pass  # reported below, per job, like the chunks already submitted
+        broken = False
+        for future in as_completed(futures):
+            try:
+                yield from future.result()
+            except BrokenProcessPool:
+                broken = True
+                yield from (_failed(j, "VOA worker process died") for j in futures[future])
+        unsent = [j for c in chunks[len(futures) :] for j in c]
+        yield from (_failed(j, "VOA worker process died") for j in unsent)
+        if broken or unsent:
+            self._restart()
+
+    def _restart(self) -> None:
+        self.restarts += 1
+        log.error("VOA worker pool broken: starting a new one (restart %d)", self.restarts)
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+        self._pool = self._start()
+
+    def pids(self) -> list[int]:
+        """The worker processes' ids (empty when scoring in-process)."""
+        if self._pool is None:
+            return []
+        return [p.pid for p in getattr(self._pool, "_processes", {}).values() if p.pid]
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+
+def _failed(job: ScoreJob, reason: str) -> ScoreResult:
+    return ScoreResult(job.robot_id, job.plan_id, job.step, None, (), reason, worker_died=True)
