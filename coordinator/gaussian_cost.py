@@ -235,10 +235,104 @@ def grid_expected_costs(
     ``2N·w`` CDFs instead of ``2N²·w``.  Exact up to the ``WINDOW_SIGMAS`` truncation,
     like ``_separable``.  Both standard deviations must be positive."""
     c = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
-    mx, ix0 = _window_masses(cmap, c[:, 0], np.asarray(offsets_x, dtype=np.float64), sx, 0)
-    my, iy0 = _window_masses(cmap, c[:, 1], np.asarray(offsets_y, dtype=np.float64), sy, 1)
+    ox = np.asarray(offsets_x, dtype=np.float64)
+    oy = np.asarray(offsets_y, dtype=np.float64)
+    mx, ix0, my, iy0 = _grid_window_masses(cmap, c, ox, oy, sx, sy)
     windows = _windows(_padded(cmap, 0), my.shape[2], mx.shape[2])
     return cmap.outside_cost + (my @ windows[iy0, ix0]) @ np.swapaxes(mx, 1, 2)
+
+
+def _window_start(
+    cmap: CostMap, centre: FloatArray, offsets: FloatArray, sd: float, axis: int
+) -> tuple[NDArray[np.int64], int]:
+    """First cell (K,) and width of the window along ``axis`` that holds ±``WINDOW_SIGMAS``·sd
+    around every mean ``centre[k] + offsets[a]``, moved into the grid and cut to it (off the
+    grid ``M' = 0``, so the cells it gives up are off the grid)."""
+    r = cmap.resolution
+    n = cmap.shape[1 - axis]
+    o = cmap.origin[axis]
+    span = float(offsets.max() - offsets.min()) + 2 * WINDOW_SIGMAS * sd
+    width = min(int(np.ceil(span / r)) + 2, n)
+    start = np.floor((centre + offsets.min() - WINDOW_SIGMAS * sd - o) / r).astype(np.int64)
+    return np.clip(start, 0, n - width), width
+
+
+def _grid_window_masses(
+    cmap: CostMap, c: FloatArray, offsets_x: FloatArray, offsets_y: FloatArray, sx: float, sy: float
+) -> tuple[FloatArray, NDArray[np.int64], FloatArray, NDArray[np.int64]]:
+    """Cell masses (K, N, w) along x and along y of ``grid_expected_costs``, in the windows of
+    ``_window_start``.  Offsets within ``_TAYLOR_REACH`` s.d. of their midpoint take
+    ``_taylor_masses`` (one CDF per edge for all N offsets); wider ones direct CDFs, each
+    mean's row only within ±``WINDOW_SIGMAS`` s.d. (``axis_masses``), rows shared between
+    means and axes where they coincide.  Two identical axes (a centre on the diagonal of a
+    square grid, the same offsets and s.d.) are computed once."""
+    k = len(c)
+    ix0, wx = _window_start(cmap, c[:, 0], offsets_x, sx, 0)
+    iy0, wy = _window_start(cmap, c[:, 1], offsets_y, sy, 1)
+    same_axes = (
+        sx == sy
+        and cmap.origin[0] == cmap.origin[1]
+        and np.array_equal(offsets_x, offsets_y)
+        and np.array_equal(c[:, 0], c[:, 1])
+        and np.array_equal(ix0, iy0)
+        and wx == wy
+    )
+    taylor_x = _taylor_terms(0.5 * float(offsets_x.max() - offsets_x.min()) / sx)
+    taylor_y = _taylor_terms(0.5 * float(offsets_y.max() - offsets_y.min()) / sy)
+    if same_axes and taylor_x is not None:
+        mx = _taylor_masses(cmap, c[:, 0], offsets_x, sx, 0, ix0, wx, taylor_x)
+        return mx, ix0, mx, iy0
+    if taylor_x is not None and taylor_y is not None:
+        mx = _taylor_masses(cmap, c[:, 0], offsets_x, sx, 0, ix0, wx, taylor_x)
+        my = _taylor_masses(cmap, c[:, 1], offsets_y, sy, 1, iy0, wy, taylor_y)
+        return mx, ix0, my, iy0
+    r = cmap.resolution
+    x0, y0 = cmap.origin
+    # Means in cell units from each window's first cell.
+    tx = ((c[:, 0, None] + offsets_x[None, :] - x0) / r - ix0[:, None]).ravel()
+    ty = ((c[:, 1, None] + offsets_y[None, :] - y0) / r - iy0[:, None]).ravel()
+    t = np.concatenate([tx, ty])
+    s = np.concatenate([np.full(tx.size, sx / r), np.full(ty.size, sy / r)])
+    n = np.concatenate([np.full(tx.size, wx), np.full(ty.size, wy)]).astype(np.int64)
+    rows = shared_axis_masses(t, s, n, max(wx, wy), WINDOW_SIGMAS)
+    mx = rows[: tx.size, :wx].reshape(k, len(offsets_x), wx)
+    my = rows[tx.size :, :wy].reshape(k, len(offsets_y), wy)
+    return mx, ix0, my, iy0
+
+
+def _taylor_masses(
+    cmap: CostMap,
+    centre: FloatArray,
+    offsets: FloatArray,
+    sd: float,
+    axis: int,
+    start: NDArray[np.int64],
+    width: int,
+    terms: int,
+) -> FloatArray:
+    """Cell masses (K, N, width) along ``axis`` for the means ``centre[k] + offsets[a]`` in the
+    windows from cell ``start[k]``, by the Taylor expansion of ``_taylor_cdf`` around the
+    offsets' midpoint: the series is differenced over the edges first, and its sum over the
+    M terms is one matrix product for every centre and offset."""
+    r = cmap.resolution
+    o = cmap.origin[axis]
+    edges = o + r * (start[:, None] + np.arange(width + 1))
+    mid = 0.5 * float(offsets.max() + offsets.min())
+    z = (edges - (centre + mid)[:, None]) / sd  # (K, E)
+    phi = np.exp(-0.5 * z * z) / np.sqrt(2 * np.pi)
+    series = np.empty((terms, *z.shape))  # φ(z)·He_{m−1}(z), m = 1…M
+    he_prev, he = np.zeros_like(z), np.ones_like(z)  # He_{−1} := 0, He_0 = 1
+    for m in range(1, terms + 1):
+        np.multiply(he, phi, out=series[m - 1])
+        he_prev, he = he, z * he - (m - 1) * he_prev
+    powers = ((offsets - mid)[:, None] / sd) ** np.arange(1, terms + 1) / np.cumprod(
+        np.arange(1.0, terms + 1)
+    )  # (N, M): (t/sd)^m / m!
+    d_series = np.diff(series, axis=2).reshape(terms, -1)  # (M, K·w)
+    correction = (powers @ d_series).reshape(len(offsets), len(centre), width)
+    return np.asarray(
+        np.diff(ndtr(z), axis=1)[:, None, :] - correction.transpose(1, 0, 2), dtype=np.float64
+    )
 
 
 def _window_masses(

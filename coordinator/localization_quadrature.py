@@ -153,12 +153,28 @@ def lagrange_basis(n: int, x: FloatArray) -> FloatArray:
     """Values (n, len(x)) at x ∈ [−½, ½] of the Lagrange basis of ``chebyshev_nodes(n)``,
     written as ``ℓ_a = Σ_p c_pa T_p(2x)`` (the discrete cosine transform), which is
     stable and needs no division by ``x − ξ_a``."""
+    # T_p(y) by the three-term recurrence (multiply-adds instead of cos(p·arccos y); stable
+    # on [−1, 1], rounding grows like p·ε).
+    y = np.clip(2 * np.asarray(x, dtype=np.float64).ravel(), -1.0, 1.0)
+    t = np.empty((n, y.size))
+    t[0] = 1.0
+    if n > 1:
+        t[1] = y
+    for p in range(2, n):
+        np.multiply(2 * y, t[p - 1], out=t[p])
+        t[p] -= t[p - 2]
+    return np.asarray(_cosine_coefficients(n).T @ t, dtype=np.float64)
+
+
+@functools.lru_cache(maxsize=64)
+def _cosine_coefficients(n: int) -> FloatArray:
+    """``c[p, a]`` of ``lagrange_basis`` (cached, read-only)."""
     p = np.arange(n)[:, None]
     a = np.arange(n)[None, :]
     c = (2.0 / n) * np.cos(p * (2 * a + 1) * np.pi / (2 * n))
     c[0] *= 0.5
-    t = np.cos(p * np.arccos(np.clip(2 * x, -1.0, 1.0))[None, :])
-    return c.T @ t
+    c.setflags(write=False)
+    return np.asarray(c, dtype=np.float64)
 
 
 def _interpolation_error(n: int, sigma: float) -> float:

@@ -63,3 +63,23 @@ def test_many_diagonal_gaussians_match_oracle() -> None:
         for g in picks
     ]
     np.testing.assert_allclose(fast[picks], slow, rtol=1e-12, atol=1e-14)
+
+
+def test_grid_expected_costs_equal_single_gaussians() -> None:
+    # Offsets within half a s.d. (the Taylor rows), wider ones (direct rows), a centre on the
+    # diagonal (both axes shared), centres near the map edge.
+    from coordinator.gaussian_cost import expected_costs, grid_expected_costs
+
+    rng = np.random.default_rng(10)
+    cmap = CostMap(rng.random((25, 25)) - 0.5, origin=(0.0, 0.0), outside_cost=0.2)
+    centres = np.array([[7.3, 7.3], [1.2, 20.5], [23.9, 12.1]])
+    for offsets, sd in ((0.5 * np.cos(np.arange(6) * 0.6), 1.7), (np.linspace(-3, 3, 7), 0.6)):
+        grid = grid_expected_costs(cmap, centres, offsets, offsets, sd, sd * 1.0)
+        means = (
+            centres[:, None, None, :]
+            + np.stack(np.meshgrid(offsets, offsets, indexing="xy"), -1)[None]
+        )
+        single = expected_costs(
+            cmap, means.reshape(-1, 2), np.broadcast_to(sd**2 * np.eye(2), (means.size // 2, 2, 2))
+        ).reshape(grid.shape)
+        np.testing.assert_allclose(grid, single, rtol=1e-13, atol=1e-15)
