@@ -152,8 +152,6 @@ def _drone_linked(httpx: Any, api: str) -> bool:
 def _all_finished(httpx: Any, api: str, count: int) -> bool:
     """Every robot's belief is at the last step of its plan, no drone job is open and every
     completed decision has its final executed cost."""
-    from robots.motion import Plan
-
     try:
         robots = httpx.get(f"{api}/robots", timeout=1.0).json()["items"]
         busy = httpx.get(f"{api}/drone", timeout=1.0).json().get("job") is not None
@@ -164,15 +162,9 @@ def _all_finished(httpx: Any, api: str, count: int) -> bool:
         return False
     if busy or len(robots) < count:
         return False
-    if not all(d["record"].get("outcome", {}).get("finished") for d in done):
+    if not all((d.get("outcome") or {}).get("finished") for d in done):
         return False
-    for r in robots:
-        plan, belief = r.get("plan"), r.get("belief")
-        if plan is None or belief is None:
-            return False
-        if belief["step"] < Plan.from_waypoints(plan["waypoints"], plan["step_length"]).m:
-            return False
-    return True
+    return all(r.get("progress") is not None and r["progress"] >= 1.0 for r in robots)
 
 
 def unassisted_costs(count: int, seed: int) -> dict[str, float]:
@@ -203,7 +195,7 @@ def _comparison(httpx: Any, api: str, count: int, seed: int) -> str:
     final: dict[str, float] = {}
     unfinished = 0
     for d in sorted(page["items"], key=lambda d: d["created_at"]):
-        outcome = d["record"].get("outcome", {})
+        outcome = d.get("outcome") or {}
         predicted += float(outcome.get("predicted_voa") or 0.0)
         if outcome.get("finished"):
             final[d["robot_id"]] = float(outcome["executed_cost"])  # the last one counts

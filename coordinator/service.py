@@ -30,7 +30,6 @@ so such a restart cancels the decisions that were active (documented, accepted).
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import threading
 import time
@@ -164,7 +163,9 @@ class Service:
         #: Latest truth per robot and completed decisions awaiting their final cost
         #: (evaluation only: never read when deciding).
         self._truths: dict[str, Any] = {}
-        self._awaiting_outcome: dict[str, list[str]] = {}
+        #: Completed decisions (id, seq of the belief that showed the assist) per robot whose
+        #: outcome still waits for a truth (the one of that seq, or the final one).
+        self._awaiting_outcome: dict[str, list[_PendingOutcome]] = {}
         self.voa_seconds = Histogram()
         #: Belief received (callback entry) → VOA from it stored, per belief that got there.
         self.belief_latency = Summary()
@@ -316,7 +317,7 @@ class Service:
         self._wake.set()
 
     def _on_truth(self, sample: Any) -> None:
-        """Evaluation only: keep the latest truth; finish the outcome of a completed decision."""
+        """Evaluation only: keep the latest truth; complete the outcomes waiting for it."""
         from robots.protocol import ProtocolError, TruthMsg, decode
 
         try:
@@ -325,14 +326,19 @@ class Service:
             return
         with self._lock:
             self._truths[truth.robot_id] = truth
-            if not truth.finished or truth.robot_id not in self._awaiting_outcome:
-                return
-            for did in self._awaiting_outcome.pop(truth.robot_id):
-                d = self.store.set_outcome(
-                    did, {"executed_cost": truth.executed_cost, "finished": True}
-                )
-                if d is not None:
-                    self._publish(d)
+            waiting = self._awaiting_outcome.get(truth.robot_id, [])
+            for w in waiting:
+                outcome = w.update(truth)
+                if outcome:
+                    d = self.store.set_outcome(w.decision_id, outcome)
+                    if d is not None:
+                        self._publish(d)
+            if waiting:
+                still = [w for w in waiting if not w.done]
+                if still:
+                    self._awaiting_outcome[truth.robot_id] = still
+                else:
+                    del self._awaiting_outcome[truth.robot_id]
 
     # --- FleetLink: the dispatcher's view of the robots (any thread) -------------------------
 
@@ -407,19 +413,26 @@ class Service:
                     del self._active[d.robot_id]
 
     def _record_outcome(self, d: Decision) -> Decision:
-        """The realised result next to the prediction (caller holds the lock)."""
-        truth = self._truths.get(d.robot_id)
+        """The realised result next to the prediction (caller holds the lock).
+
+        The cost "at the assist" comes from the first truth at or after the belief that
+        showed the assist done (``seq``): a robot puts its truth right after its belief, so
+        the truth held here may be one step older, and then the outcome waits for the next."""
+        view = self.fleet.robot(d.robot_id)
+        at_seq = view.belief.seq if view is not None and view.belief is not None else 0
+        pending = _PendingOutcome(d.id, at_seq)
         outcome: dict[str, Any] = {
             "predicted_voa": d.record.get("choice", {}).get("voa"),
-            "executed_cost_at_assist": None if truth is None else truth.executed_cost,
-            "truth_step_at_assist": None if truth is None else truth.step,
+            "executed_cost_at_assist": None,
+            "truth_step_at_assist": None,
             "executed_cost": None,
             "finished": False,
         }
-        if truth is not None and truth.finished:
-            outcome |= {"executed_cost": truth.executed_cost, "finished": True}
-        else:
-            self._awaiting_outcome.setdefault(d.robot_id, []).append(d.id)
+        truth = self._truths.get(d.robot_id)
+        if truth is not None:
+            outcome |= pending.update(truth)
+        if not pending.done:
+            self._awaiting_outcome.setdefault(d.robot_id, []).append(pending)
         updated = self.store.set_outcome(d.id, outcome)
         if updated is not None:
             self._publish(updated)
@@ -438,8 +451,9 @@ class Service:
     def _publish(self, d: Decision) -> None:
         if self._publisher is None:
             return
-        doc = {"schema": DECISION_SCHEMA, **d.model_dump()}
-        self._publisher.put(json.dumps(doc).encode())
+        # pydantic's own serialiser: a decision among a thousand robots is a megabyte.
+        body = d.model_dump_json()
+        self._publisher.put(f'{{"schema":"{DECISION_SCHEMA}",{body[1:]}'.encode())
         self.published[d.status] += 1
 
     def _refresh_active(self, now: float) -> None:
@@ -458,6 +472,12 @@ class Service:
                 del self._active[rid]
 
     def _decide(self, now: float) -> Decision | None:
+        """Choose over the fleet's latest scores (spec §10) and record the choice.
+
+        Choosing happens under the lock; building the record (every robot considered: about
+        a megabyte with a thousand robots) and storing it happen outside, so ingest and REST
+        are not held up.  Only this thread decides, so nothing else can take the helper in
+        between; the chosen robot is checked again before its decision becomes active."""
         s = self.settings
         with self._lock:
             self._refresh_active(now)
@@ -479,52 +499,48 @@ class Service:
             choice = choose(candidates, s.threshold, self._active, 1 - len(self._active))
             if choice is None:
                 return None
-            # Built only now: with a thousand robots the records cost more than choosing.
-            considered = {v.robot_id: _robot_record(v, sc, c) for v, sc, c in inputs}
             chosen = self._scores[choice.robot_id]
             seq = int(chosen.belief["seq"])
             epoch = self.fleet.robot(choice.robot_id).last_change  # type: ignore[union-attr]
-            did = decision_id(choice.robot_id, chosen.plan_id, choice.kind, choice.step, seq, epoch)
-            record = {
-                "plan_id": chosen.plan_id,
-                "strategy": s.normalisation,
-                "threshold": s.threshold,
-                "map": s.map,
-                "map_version": self.cmap.version,
-                "model": {
-                    "kinds": list(s.kinds),
-                    "localization_method": s.localization_method,
-                    "max_candidates": s.max_candidates,
-                    "helper": {
-                        "home": list(s.helper_home),
-                        "speed": s.helper_speed,
-                        "range": s.helper_range,
-                    },
+        did = decision_id(choice.robot_id, chosen.plan_id, choice.kind, choice.step, seq, epoch)
+        record = {
+            "plan_id": chosen.plan_id,
+            "strategy": s.normalisation,
+            "threshold": s.threshold,
+            "map": s.map,
+            "map_version": self.cmap.version,
+            "model": {
+                "kinds": list(s.kinds),
+                "localization_method": s.localization_method,
+                "max_candidates": s.max_candidates,
+                "helper": {
+                    "home": list(s.helper_home),
+                    "speed": s.helper_speed,
+                    "range": s.helper_range,
                 },
-                "choice": {
-                    "robot_id": choice.robot_id,
-                    "kind": choice.kind,
-                    "step": choice.step,
-                    "voa": choice.voa,
-                    "score": choice.score,
-                },
-                "robots": considered,
-            }
-            d = Decision(
-                id=did,
-                robot_id=choice.robot_id,
-                kind=choice.kind,
-                step=choice.step,
-                status="proposed",
-                created_at=now,
-                updated_at=now,
-                record=record,
-                history=[StatusChange(status="proposed", at=now, reason="")],
-            )
-            if not self.store.add_decision(d):
-                return None  # already decided from these very inputs
-            self._active[d.robot_id] = d
-            self.decisions_made += 1
+            },
+            "choice": {
+                "robot_id": choice.robot_id,
+                "kind": choice.kind,
+                "step": choice.step,
+                "voa": choice.voa,
+                "score": choice.score,
+            },
+            "robots": {v.robot_id: _robot_record(v, sc, c) for v, sc, c in inputs},
+        }
+        d = Decision(
+            id=did,
+            robot_id=choice.robot_id,
+            kind=choice.kind,
+            step=choice.step,
+            status="proposed",
+            created_at=now,
+            updated_at=now,
+            record=record,
+            history=[StatusChange(status="proposed", at=now, reason="")],
+        )
+        if not self.store.add_decision(d):
+            return None  # already decided from these very inputs
         log.info(
             "decision %s: %s %s at step %d (score %.6g, voa %.6g)",
             d.id,
@@ -535,6 +551,16 @@ class Service:
             choice.voa,
         )
         self._publish(d)
+        with self._lock:
+            view = self.fleet.robot(d.robot_id)
+            plan_id = None if view is None or view.plan is None else view.plan.msg.plan_id
+            if view is None or not view.online or plan_id != chosen.plan_id:
+                # Its robot left or changed plan while the record was written.
+                reason = "plan changed" if view is not None and view.online else "robot offline"
+                self._set_status(d.id, "cancelled", reason, self._clock())
+                return None
+            self._active[d.robot_id] = d
+            self.decisions_made += 1
         if self.dispatcher is not None:
             self.dispatcher.dispatch(d, self.report)
         return d
@@ -659,6 +685,32 @@ class Service:
                 Counter(self.fleet.rejected),
                 self.fleet.online_count(),
             )
+
+
+@dataclass
+class _PendingOutcome:
+    """A completed decision's outcome, filled from the robot's truths as they come."""
+
+    decision_id: str
+    #: ``seq`` of the belief that showed the assist done.
+    at_seq: int
+    have_assist: bool = False
+    done: bool = False
+
+    def update(self, truth: Any) -> dict[str, Any]:
+        """What ``truth`` adds: the cost at the assist (once, from the first truth at or after
+        ``at_seq``) and, when the mission has finished, the final cost."""
+        out: dict[str, Any] = {}
+        if not self.have_assist and truth.seq >= self.at_seq:
+            self.have_assist = True
+            out |= {
+                "executed_cost_at_assist": truth.executed_cost,
+                "truth_step_at_assist": truth.step,
+            }
+        if truth.finished and self.have_assist:
+            self.done = True
+            out |= {"executed_cost": truth.executed_cost, "finished": True}
+        return out
 
 
 def _robot_record(view: RobotView, scores: RobotScores, current: int) -> dict[str, Any]:

@@ -18,10 +18,13 @@ import json
 import sqlite3
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Generic, Literal, TypeVar
 
+import orjson
 from pydantic import BaseModel, Field
 
 #: The drone's lifecycle is ``proposed → dispatched → en_route → assisting → completed |
@@ -153,6 +156,10 @@ class Store:
         self.path = str(path)
         self._db: sqlite3.Connection | None = None
         self._lock = threading.Lock()
+        # Readers get a connection per thread: in WAL mode they never wait for a writer,
+        # so a list request is not held up by a decision's fsync.
+        self._local = threading.local()
+        self._readers: list[sqlite3.Connection] = []
 
     # --- lifecycle ---------------------------------------------------------------------------
 
@@ -172,6 +179,10 @@ class Store:
             if self._db is not None:
                 self._db.close()
                 self._db = None
+            for reader in self._readers:
+                reader.close()
+            self._readers.clear()
+            self._local = threading.local()
 
     def __enter__(self) -> Store:
         return self.open()
@@ -189,6 +200,25 @@ class Store:
         if self._db is None:
             raise RuntimeError("store is closed")
         return self._db
+
+    @contextmanager
+    def _reading(self) -> Iterator[sqlite3.Connection]:
+        """A connection for queries: this thread's own, or the writer's (under its lock) for
+        an in-memory store, which other connections cannot see."""
+        if self.path == ":memory:":
+            with self._lock:
+                yield self._conn()
+            return
+        db = getattr(self._local, "db", None)
+        if db is None:
+            self._conn()  # refuse when closed
+            db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+            db.execute("PRAGMA query_only=ON")
+            db.execute("PRAGMA busy_timeout=5000")
+            self._local.db = db
+            with self._lock:
+                self._readers.append(db)
+        yield db
 
     def _migrate(self) -> None:
         db = self._conn()
@@ -240,7 +270,7 @@ class Store:
                     json.dumps([h.model_dump() for h in d.history]),
                     json.dumps(d.record.get("choice", {})),
                     None if outcome is None else json.dumps(outcome),
-                    json.dumps(record),
+                    _record_text(record),
                 ),
             )
         return cur.rowcount == 1
@@ -297,12 +327,12 @@ class Store:
             return self._get(decision_id)
 
     def get_decision(self, decision_id: str) -> Decision | None:
-        with self._lock:
-            return self._get(decision_id)
+        with self._reading() as db:
+            return self._get(decision_id, db)
 
-    def _get(self, decision_id: str) -> Decision | None:
+    def _get(self, decision_id: str, db: sqlite3.Connection | None = None) -> Decision | None:
         row = (
-            self._conn()
+            (db or self._conn())
             .execute(f"SELECT {_FULL_COLUMNS} FROM decisions WHERE id = ?", (decision_id,))
             .fetchone()
         )
@@ -331,8 +361,7 @@ class Store:
                 ("created_at < ?", until),
             ]
         )
-        with self._lock:
-            db = self._conn()
+        with self._reading() as db:
             total = db.execute(f"SELECT COUNT(*) FROM decisions{where}", args).fetchone()[0]
             columns = _FULL_COLUMNS if full else _SUMMARY_COLUMNS
             rows = db.execute(
@@ -359,12 +388,8 @@ class Store:
         return [_decision(r) for r in rows]
 
     def count_by_status(self) -> dict[str, int]:
-        with self._lock:
-            rows = (
-                self._conn()
-                .execute("SELECT status, COUNT(*) FROM decisions GROUP BY status")
-                .fetchall()
-            )
+        with self._reading() as db:
+            rows = db.execute("SELECT status, COUNT(*) FROM decisions GROUP BY status").fetchall()
         return {str(s): int(n) for s, n in rows}
 
     # --- robot events ------------------------------------------------------------------------
@@ -381,8 +406,7 @@ class Store:
         self, *, robot_id: str | None = None, limit: int = 50, offset: int = 0
     ) -> Page[RobotEvent]:
         where, args = _filters([("robot_id = ?", robot_id)])
-        with self._lock:
-            db = self._conn()
+        with self._reading() as db:
             total = db.execute(f"SELECT COUNT(*) FROM robot_events{where}", args).fetchone()[0]
             rows = db.execute(
                 f"SELECT id, robot_id, event, at, detail FROM robot_events{where} "
@@ -403,6 +427,13 @@ def _filters(pairs: list[tuple[str, object]]) -> tuple[str, list[object]]:
     return " WHERE " + " AND ".join(sql for sql, _ in used), [v for _, v in used]
 
 
+def _record_text(record: dict[str, Any]) -> str:
+    """A record as JSON text.  orjson, because a record of a thousand robots is a megabyte and
+    the standard library takes ~25 ms over it, all of it holding the interpreter lock that
+    ingest and REST are waiting for (orjson: ~2.5 ms)."""
+    return orjson.dumps(record).decode()
+
+
 def _summary(row: tuple[Any, ...]) -> DecisionSummary:
     did, robot_id, kind, step, status, created, updated, history, choice, outcome = row[:10]
     return DecisionSummary(
@@ -421,7 +452,7 @@ def _summary(row: tuple[Any, ...]) -> DecisionSummary:
 
 def _decision(row: tuple[Any, ...]) -> Decision:
     s = _summary(row)
-    record = json.loads(row[10])
+    record = orjson.loads(row[10])
     if s.outcome is not None:
         record["outcome"] = s.outcome
     return Decision(

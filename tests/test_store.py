@@ -118,3 +118,67 @@ def test_reopen_after_a_killed_writer(tmp_path: Path) -> None:
             )
         )
         assert s.list_decisions(limit=1000).total == 50
+
+
+def test_migration_2_moves_history_choice_and_outcome_out_of_old_records(tmp_path: Path) -> None:
+    """A store written before migration 2 (record and history in one JSON column) opens with
+    every decision intact, and its summaries come from the new columns."""
+    import json
+
+    path = tmp_path / "old.db"
+    db = sqlite3.connect(path, isolation_level=None)
+    db.execute("CREATE TABLE schema_migrations (version INTEGER PRIMARY KEY, applied_at REAL)")
+    db.executescript(MIGRATIONS[0])
+    db.execute("INSERT INTO schema_migrations VALUES (1, 0)")
+    history = [
+        {"status": "proposed", "at": 1.0, "reason": ""},
+        {"status": "completed", "at": 2.0, "reason": "done"},
+    ]
+    record = {"choice": {"step": 4, "voa": 0.5}, "outcome": {"executed_cost": 3.0}, "n": 1}
+    doc = json.dumps({"record": record, "history": history})
+    db.execute(
+        "INSERT INTO decisions VALUES ('d-old', 'r1', 'relocation', 4, 'completed', 1, 2, ?)",
+        (doc,),
+    )
+    db.close()
+    with Store(path) as s:
+        assert s.schema_version() == len(MIGRATIONS)
+        full = s.get_decision("d-old")
+        assert full is not None and full.record == record
+        assert [h.status for h in full.history] == ["proposed", "completed"]
+        summary = s.list_decisions().items[0]
+        assert summary.choice == record["choice"] and summary.outcome == record["outcome"]
+        assert not hasattr(summary, "record")
+        # Later changes go to the new columns and leave the record alone.
+        s.set_outcome("d-old", {"finished": True})
+        again = s.get_decision("d-old")
+        assert again is not None and again.record["outcome"] == {
+            "executed_cost": 3.0,
+            "finished": True,
+        }
+        assert again.record["n"] == 1
+
+
+def test_readers_see_every_commit_while_a_writer_works(store: Store) -> None:
+    """Queries run on per-thread connections (WAL readers): each sees the writes committed
+    before it, from any thread."""
+    import threading
+
+    seen: list[list[int]] = [[], [], []]
+
+    def reader(mine: list[int]) -> None:
+        for _ in range(20):
+            mine.append(store.list_decisions(limit=1000).total)
+
+    threads = [threading.Thread(target=reader, args=(mine,)) for mine in seen]
+    for t in threads:
+        t.start()
+    for i in range(10, 30):
+        assert store.add_decision(decision(i))
+    for t in threads:
+        t.join()
+    assert store.list_decisions(limit=1000).total == 30
+    for mine in seen:  # a thread never sees the count go back
+        assert len(mine) == 20 and mine == sorted(mine) and 10 <= mine[0] and mine[-1] <= 30
+    d = store.get_decision("d-29")
+    assert d is not None and d.step == 39

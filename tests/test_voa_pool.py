@@ -1,0 +1,120 @@
+"""VOA in worker processes: the same scores as in-process, refusals reported per job, and a
+worker that dies costs its jobs (reported, retried by the service), not the pool."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from coordinator.costmap import CostMap
+from coordinator.scoring import ScoreJob, score_job
+from coordinator.settings import CoordinatorSettings
+from coordinator.voa_pool import VoaPool
+from robots.motion import MotionNoise, Plan
+
+SETTINGS = CoordinatorSettings(
+    kinds=["relocation", "localization"], max_candidates=4, helper_home=(8.0, 8.0)
+)
+CMAP = CostMap(np.random.default_rng(3).random((20, 20)))
+
+
+def job(i: int, step: int = 2, cov: float = 0.4) -> ScoreJob:
+    plan = Plan.from_waypoints([[2.0 + i % 3, 2.0], [14.0, 12.0 + i % 2]])
+    c = ((cov, 0.0), (0.0, cov))
+    return ScoreJob(f"r{i}", f"p{i}", plan, MotionNoise.isotropic(0.2), 1.0, step, c)
+
+
+def test_workers_score_exactly_what_the_service_would_in_process() -> None:
+    jobs = [job(i, step=1 + i % 4) for i in range(40)]
+    inline = {r.robot_id: r for r in VoaPool(SETTINGS, CMAP, workers=0).score(jobs)}
+    pool = VoaPool(SETTINGS, CMAP, workers=2)
+    try:
+        pooled = list(pool.score(jobs))
+    finally:
+        pool.close()
+    assert sorted(r.robot_id for r in pooled) == sorted(inline)  # one result per job
+    for r in pooled:
+        want = inline[r.robot_id]
+        assert r.error is None and r.kinds is not None and want.kinds is not None
+        assert set(r.kinds) == {"relocation", "localization"}
+        for kind, ks in r.kinds.items():
+            assert ks.steps == want.kinds[kind].steps and ks.steps
+            assert ks.voa == want.kinds[kind].voa  # bit for bit: the same engine
+        assert len(r.seconds) == 2 and all(s > 0 for s in r.seconds)
+
+
+def test_a_refused_input_is_an_error_result_and_the_rest_go_on() -> None:
+    bad = job(1, cov=-1.0)  # the wire schema refuses this; the engine must too
+    pool = VoaPool(SETTINGS, CMAP, workers=1)
+    try:
+        results = {r.robot_id: r for r in pool.score([job(0), bad, job(2)])}
+    finally:
+        pool.close()
+    assert results["r1"].kinds is None and results["r1"].error and not results["r1"].worker_died
+    assert results["r0"].kinds is not None and results["r2"].kinds is not None
+    assert "positive semi-definite" in str(results["r1"].error)
+    assert score_job(SETTINGS, CMAP, bad).error == results["r1"].error
+
+
+@pytest.mark.timeout(60)
+def test_a_killed_worker_fails_its_jobs_and_the_pool_comes_back() -> None:
+    pool = VoaPool(SETTINGS, CMAP, workers=1)
+    try:
+        assert all(r.kinds for r in pool.score([job(0)]))
+        (pid,) = pool.pids()
+        os.kill(pid, signal.SIGKILL)
+        time.sleep(0.5)
+        died = list(pool.score([job(i) for i in range(5)]))
+        assert len(died) == 5 and all(r.worker_died and r.kinds is None for r in died)
+        assert pool.restarts == 1
+        again = list(pool.score([job(i) for i in range(5)]))
+        assert len(again) == 5 and all(r.kinds for r in again)
+        assert pool.pids() and pool.pids() != [pid]
+    finally:
+        pool.close()
+
+
+@pytest.mark.timeout(60)
+def test_workers_end_when_the_service_is_killed(tmp_path: object) -> None:
+    """A SIGKILLed service leaves no worker behind (they watch their parent)."""
+    import subprocess
+    import sys
+    import textwrap
+
+    script = textwrap.dedent(
+        """
+        import numpy as np
+        from coordinator.costmap import CostMap
+        from coordinator.settings import CoordinatorSettings
+        from coordinator.voa_pool import VoaPool
+        pool = VoaPool(CoordinatorSettings(), CostMap(np.zeros((4, 4))), workers=2)
+        import time
+        time.sleep(2.0)  # let both warm up
+        print(*pool.pids(), flush=True)
+        time.sleep(60)
+        """
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        pids = [int(p) for p in proc.stdout.readline().split()]
+        assert len(pids) == 2 and all(_alive(p) for p in pids)
+    finally:
+        proc.kill()
+        proc.wait(10)
+    deadline = time.monotonic() + 5
+    while any(_alive(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(_alive(p) for p in pids)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
