@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.special import ndtr
 
-from coordinator.axis_masses import shared_axis_masses
+from coordinator.axis_masses import axis_masses, shared_axis_masses
 from coordinator.costmap import CostMap
 
 FloatArray = NDArray[np.float64]
@@ -47,6 +47,9 @@ DIAGONAL_RHO = 1e-14
 RANK_ONE_DET = 1e-12
 #: Largest gathered window (elements) per batch, to bound memory.
 _CHUNK_ELEMENTS = 1 << 22
+#: Dense batches hold their per-axis rows in about this many elements (a few MB: the rows
+#: stay in cache between being built and being multiplied).
+_DENSE_CHUNK_ELEMENTS = 1 << 19
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(12)
 
 
@@ -120,7 +123,17 @@ def _separable(cmap: CostMap, mu: FloatArray, sx: FloatArray, sy: FloatArray) ->
     for group in groups:
         kx, ky = int(wx[group[0]]), int(wy[group[0]])
         window_cost = _WINDOW_BATCH_NS + len(group) * _WINDOW_NS_PER_CELL * kx * ky
-        if kx >= nx or ky >= ny or len(group) * dense_cost <= window_cost:
+        tile_cells = (kx + _TILE) * (ky + _TILE)
+        if kx >= nx or ky >= ny:
+            dense.append(group)
+        elif len(group) >= _TILED_MIN and 2 * tile_cells < nx * ny:
+            step = max(1, _DENSE_CHUNK_ELEMENTS // (kx + ky + 2 * _TILE))
+            for s in range(0, len(group), step):
+                part = group[s : s + step]
+                result[part] = _separable_tiled(
+                    cmap, mu[part], sx[part], sy[part], kx // 2, ky // 2
+                )
+        elif len(group) * dense_cost <= window_cost:
             dense.append(group)
         else:
             windowed.append(group)
@@ -143,6 +156,62 @@ _WINDOW_NS_PER_CELL = 2.0
 _WINDOW_BATCH_NS = 25_000.0
 
 
+#: Side (cells) of the tiles of ``_separable_tiled``, and the fewest Gaussians of one window
+#: shape that take it.
+_TILE = 8
+_TILED_MIN = 64
+_SLOT = 32
+
+
+def _separable_tiled(
+    cmap: CostMap, mu: FloatArray, sx: FloatArray, sy: FloatArray, hx: int, hy: int
+) -> FloatArray:
+    """Diagonal Gaussians of one window shape (half-widths hx, hy cells around the cell of
+    the mean), many of them: the means are binned into tiles of ``_TILE``² cells, and each
+    tile's Gaussians are contracted with the one map window that covers all their windows
+    (``_TILE + 2h`` cells a side) by a matrix product — BLAS speed on a window a little
+    wider than each Gaussian's, and one window copy per tile instead of one per Gaussian.
+    Tiles are cut into slots of ``_SLOT`` Gaussians, padded, and go through one batched
+    product."""
+    r = cmap.resolution
+    ny, nx = cmap.shape
+    ox, oy = cmap.origin
+    g = len(mu)
+    tx = (np.floor((mu[:, 0] - ox) / r).astype(np.int64) // _TILE).clip(-1, nx // _TILE + 1)
+    ty = (np.floor((mu[:, 1] - oy) / r).astype(np.int64) // _TILE).clip(-1, ny // _TILE + 1)
+    # First cell of each Gaussian's tile window, and the window's width.
+    x0, y0 = tx * _TILE - hx, ty * _TILE - hy
+    wx, wy = _TILE + 2 * hx + 1, _TILE + 2 * hy + 1
+    ax = axis_masses((mu[:, 0] - ox) / r - x0, sx / r, np.clip(nx - x0, 0, wx), wx, WINDOW_SIGMAS)
+    ay = axis_masses((mu[:, 1] - oy) / r - y0, sy / r, np.clip(ny - y0, 0, wy), wy, WINDOW_SIGMAS)
+    # Slots of at most _SLOT Gaussians of one tile (tiles are filled unevenly — where the
+    # candidates' discs overlap — so padding every tile to the fullest would waste work):
+    # sort by tile, cut each tile's run into slots, give each Gaussian its rank in its slot.
+    key = (ty + 1) * (nx // _TILE + 3) + (tx + 1)
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    start = np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1]])
+    in_tile = np.arange(g) - np.repeat(start, np.diff(np.r_[start, g]))
+    new_slot = (in_tile % _SLOT) == 0
+    first = np.flatnonzero(new_slot)
+    sizes = np.diff(np.r_[first, g])
+    tile_of = np.repeat(np.arange(len(first)), sizes)
+    rank = in_tile % _SLOT
+    k, most = len(first), int(sizes.max())
+    by = np.zeros((k, most, wy))
+    bx = np.zeros((k, most, wx))
+    by[tile_of, rank] = ay[order]
+    bx[tile_of, rank] = ax[order]
+    # Map windows per tile from the zero-padded grid (off the grid M' = 0).
+    pad = max(ny, nx) + max(wx, wy)
+    lead = order[first]
+    window = _windows(_padded(cmap, pad), wy, wx)[y0[lead] + pad, x0[lead] + pad]
+    values = np.einsum("kgx,kgx->kg", by @ window, bx)
+    out = np.empty(g)
+    out[order] = values[tile_of, rank]
+    return cmap.outside_cost + out
+
+
 def _rounded_half_width(reach: FloatArray) -> NDArray[np.int64]:
     h = np.ceil(reach).astype(np.int64) + 1
     q = np.maximum(1, h // 4)
@@ -158,7 +227,7 @@ def _separable_dense_chunked(
     result: FloatArray,
 ) -> FloatArray:
     """``result[sel]`` by ``_separable_dense`` in pieces of bounded memory."""
-    step = max(1, _CHUNK_ELEMENTS // sum(cmap.shape))
+    step = max(1, 4096)
     if len(sel) <= step:
         result[sel] = _separable_dense(cmap, mu[sel], sx[sel], sy[sel])
         return result

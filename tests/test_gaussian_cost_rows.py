@@ -83,3 +83,24 @@ def test_grid_expected_costs_equal_single_gaussians() -> None:
             cmap, means.reshape(-1, 2), np.broadcast_to(sd**2 * np.eye(2), (means.size // 2, 2, 2))
         ).reshape(grid.shape)
         np.testing.assert_allclose(grid, single, rtol=1e-13, atol=1e-15)
+
+
+def test_tiled_batches_match_oracle() -> None:
+    # Enough Gaussians of one window shape for the tiled batches: crowded in one tile (more
+    # than one slot), spread over the map, past its edges, with a non-zero outside cost.
+    from coordinator.gaussian_cost import _TILED_MIN
+
+    rng = np.random.default_rng(11)
+    cmap = CostMap(rng.random((60, 50)) - 0.3, resolution=0.8, origin=(1.0, -2.0), outside_cost=0.4)
+    n = 3 * _TILED_MIN
+    means = np.concatenate(
+        [
+            rng.uniform([3.0, 3.0], [5.0, 5.0], (n, 2)),
+            rng.uniform([-4.0, -6.0], [46.0, 50.0], (n, 2)),
+        ]
+    )
+    sd = np.full(len(means), 0.9)
+    fast = diagonal_expected_costs(cmap, means, sd, sd)
+    picks = list(range(0, len(means), 23))
+    slow = [oracle.oracle_expected_cost(cmap, means[g], 0.81 * np.eye(2)) for g in picks]
+    np.testing.assert_allclose(fast[picks], slow, rtol=1e-12, atol=1e-14)
