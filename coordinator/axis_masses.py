@@ -18,6 +18,8 @@ every row, whatever its window width.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 from scipy.special import ndtr
@@ -74,3 +76,55 @@ def shared_axis_masses(
     if len(first) == len(t):
         return axis_masses(t, s, n, width, reach)
     return axis_masses(t[first], s[first], n[first], width, reach)[inverse.ravel()]
+
+
+#: ``shared_rows_of_one_sd`` expands around references at most this many s.d. from a mean.
+TAYLOR_REACH = 0.5
+
+
+def shared_rows_of_one_sd(t: FloatArray, s: float, h: int) -> FloatArray:
+    """Cell masses (G, 2h + 1) of N(t_g, s²) — one s.d. for all rows, in cell units — over
+    the cells ``floor(t_g) − h … floor(t_g) + h`` (which must hold ±``reach``·s around t_g),
+    without a CDF per row.
+
+    A row depends on the mean only through its fraction f = t − floor(t) ∈ [0, 1).  Around
+    a few reference fractions f_q (spaced so that |f − f_q| ≤ ``TAYLOR_REACH``·s) the CDF at
+    the edges k is expanded in the shift τ = f − f_q (probabilists' Hermite polynomials He):
+    ``Φ((k − f_q − τ)/s) = Φ(z_k) − φ(z_k)·Σ_{m≥1} (τ/s)^m/m!·He_{m−1}(z_k)``; the
+    remainder after M terms is below ``(τ/s)^M/√(M!)`` (|He_{m−1}·φ| ≤ √((m−1)!)), taken
+    ≤ 1e-17.  So each reference costs 2h + 2 CDFs and densities, and each row one matrix
+    product of M terms — the same masses as direct CDF differences to ~1e-16."""
+    g = len(t)
+    out = np.empty((g, 2 * h + 1))
+    n_ref = max(1, math.ceil(1.0 / (2 * TAYLOR_REACH * s)))
+    reach = 1.0 / (2 * n_ref * s)
+    terms = _terms_for(reach)
+    base = np.floor(t)
+    frac = t - base
+    which = np.minimum((frac * n_ref).astype(np.int64), n_ref - 1)
+    k = np.arange(-h, h + 2, dtype=np.float64)  # edges relative to floor(t)
+    factorial = np.cumprod(np.arange(1.0, terms + 1))
+    for q in range(n_ref):
+        sel = np.flatnonzero(which == q)
+        if len(sel) == 0:
+            continue
+        f_ref = (q + 0.5) / n_ref
+        z = (k - f_ref) / s
+        phi = np.exp(-0.5 * z * z) / math.sqrt(2 * math.pi)
+        series = np.empty((terms, z.size))  # φ·He_{m−1}, m = 1…M
+        he_prev, he = np.zeros_like(z), np.ones_like(z)
+        for m in range(1, terms + 1):
+            series[m - 1] = he * phi
+            he_prev, he = he, z * he - (m - 1) * he_prev
+        ratio = (frac[sel] - f_ref) / s
+        powers = np.cumprod(np.repeat(ratio[:, None], terms, axis=1), axis=1) / factorial
+        out[sel] = np.diff(ndtr(z)) - powers @ np.diff(series, axis=1)
+    return out
+
+
+def _terms_for(reach: float) -> int:
+    """Terms M with ``reach^M / √(M!) ≤ 1e-17`` (see ``shared_rows_of_one_sd``)."""
+    m = 1
+    while m < 80 and m * math.log(max(reach, 1e-300)) - 0.5 * math.lgamma(m + 1) > -39.1:
+        m += 1  # e^−39.1 ≈ 1e-17
+    return m

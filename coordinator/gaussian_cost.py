@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.special import ndtr
 
-from coordinator.axis_masses import axis_masses, shared_axis_masses
+from coordinator.axis_masses import axis_masses, shared_axis_masses, shared_rows_of_one_sd
 from coordinator.costmap import CostMap
 
 FloatArray = NDArray[np.float64]
@@ -126,7 +126,11 @@ def _separable(cmap: CostMap, mu: FloatArray, sx: FloatArray, sy: FloatArray) ->
         tile_cells = (kx + _TILE) * (ky + _TILE)
         if kx >= nx or ky >= ny:
             dense.append(group)
-        elif len(group) >= _TILED_MIN and 2 * tile_cells < nx * ny:
+        elif (
+            len(group) >= _TILED_MIN
+            and 2 * tile_cells < nx * ny
+            and len(group) >= _TILE_FILL * _tiles_used(cmap, mu[group])
+        ):
             step = max(1, _DENSE_CHUNK_ELEMENTS // (kx + ky + 2 * _TILE))
             for s in range(0, len(group), step):
                 part = group[s : s + step]
@@ -160,6 +164,9 @@ _WINDOW_BATCH_NS = 25_000.0
 #: shape that take it.
 _TILE = 8
 _TILED_MIN = 64
+#: ... and that fill its tiles with at least this many Gaussians each on average (sparse
+#: tiles copy a window for few Gaussians: then dense products are cheaper).
+_TILE_FILL = 24
 _SLOT = 32
 
 
@@ -182,8 +189,8 @@ def _separable_tiled(
     # First cell of each Gaussian's tile window, and the window's width.
     x0, y0 = tx * _TILE - hx, ty * _TILE - hy
     wx, wy = _TILE + 2 * hx + 1, _TILE + 2 * hy + 1
-    ax = axis_masses((mu[:, 0] - ox) / r - x0, sx / r, np.clip(nx - x0, 0, wx), wx, WINDOW_SIGMAS)
-    ay = axis_masses((mu[:, 1] - oy) / r - y0, sy / r, np.clip(ny - y0, 0, wy), wy, WINDOW_SIGMAS)
+    ax = _tile_rows((mu[:, 0] - ox) / r, sx / r, hx, x0, nx, wx)
+    ay = _tile_rows((mu[:, 1] - oy) / r, sy / r, hy, y0, ny, wy)
     # Slots of at most _SLOT Gaussians of one tile (tiles are filled unevenly — where the
     # candidates' discs overlap — so padding every tile to the fullest would waste work):
     # sort by tile, cut each tile's run into slots, give each Gaussian its rank in its slot.
@@ -210,6 +217,42 @@ def _separable_tiled(
     out = np.empty(g)
     out[order] = values[tile_of, rank]
     return cmap.outside_cost + out
+
+
+def _tiles_used(cmap: CostMap, mu: FloatArray) -> int:
+    """How many of ``_separable_tiled``'s tiles hold the means ``mu``."""
+    cell = np.floor((mu - np.asarray(cmap.origin)) / cmap.resolution).astype(np.int64) // _TILE
+    return len(np.unique(cell[:, 1] * (cmap.shape[1] // _TILE + 3) + cell[:, 0]))
+
+
+#: A standard deviation shared by at least this many rows of a tiled batch gets its rows
+#: from ``shared_rows_of_one_sd`` (a few CDFs for all of them) instead of CDFs per row.
+_SHARED_SD_ROWS = 32
+
+
+def _tile_rows(
+    t: FloatArray, s: FloatArray, h: int, t0: NDArray[np.int64], n: int, width: int
+) -> FloatArray:
+    """Per-axis masses (G, width) of ``_separable_tiled`` in the tile windows starting at
+    cell ``t0`` (means t and s.d. s in cell units, windows of half-width h around each
+    mean's cell).  Rows whose s.d. many others share, and whose own window lies inside
+    their tile window, come from ``shared_rows_of_one_sd`` shifted into place; the rest
+    from ``axis_masses`` (cut to the grid; beyond it M' = 0 either way)."""
+    rows = np.zeros((len(t), width))
+    offset = np.floor(t).astype(np.int64) - h - t0  # own window's first cell in the tile's
+    rest = (offset < 0) | (offset + 2 * h + 1 > width)
+    values, counts = np.unique(s[~rest], return_counts=True)
+    for sd in values[counts >= _SHARED_SD_ROWS]:
+        sel = np.flatnonzero(~rest & (s == sd))
+        flat = (sel * width + offset[sel])[:, None] + np.arange(2 * h + 1)
+        rows.ravel()[flat] = shared_rows_of_one_sd(t[sel], float(sd), h)
+    rest |= ~np.isin(s, values[counts >= _SHARED_SD_ROWS])
+    if rest.any():
+        sel = np.flatnonzero(rest)
+        rows[sel] = axis_masses(
+            t[sel] - t0[sel], s[sel], np.clip(n - t0[sel], 0, width), width, WINDOW_SIGMAS
+        )
+    return rows
 
 
 def _rounded_half_width(reach: FloatArray) -> NDArray[np.int64]:

@@ -104,3 +104,17 @@ def test_tiled_batches_match_oracle() -> None:
     picks = list(range(0, len(means), 23))
     slow = [oracle.oracle_expected_cost(cmap, means[g], 0.81 * np.eye(2)) for g in picks]
     np.testing.assert_allclose(fast[picks], slow, rtol=1e-12, atol=1e-14)
+
+
+def test_rows_of_one_sd_equal_cdf_differences() -> None:
+    from coordinator.axis_masses import shared_rows_of_one_sd
+
+    rng = np.random.default_rng(12)
+    for s in (0.2, 0.45, 1.0, 3.3):
+        h = int(np.ceil(WINDOW_SIGMAS * s)) + 1
+        t = np.concatenate([rng.uniform(-5.0, 40.0, 300), [3.0, 7.999999, -2.5]])
+        rows = shared_rows_of_one_sd(t, s, h)
+        first = np.floor(t) - h
+        width = 2 * h + 1
+        direct = direct_rows(t - first, np.full(len(t), s), np.full(len(t), width), width)
+        np.testing.assert_allclose(rows, direct, rtol=0, atol=1e-15)
