@@ -42,6 +42,8 @@ def axis_masses(t: FloatArray, s: FloatArray, n: IntArray, width: int, reach: fl
     hi = np.clip(np.floor(t + reach * s) + 1, 0, n).astype(np.int64)
     counts = hi - lo + 1
     total = int(counts.sum())
+    if 2 * total >= g * (width + 1):
+        return _rectangular_masses(t, s, n, width)
     ends = np.cumsum(counts)
     # Edge index of every flat entry: lo of its row plus its position within the row.
     edge = np.arange(total) - np.repeat(ends - counts - lo, counts)
@@ -61,6 +63,22 @@ def axis_masses(t: FloatArray, s: FloatArray, n: IntArray, width: int, reach: fl
     flat = np.zeros(g * width + 1)
     flat[target] = cdf[1:] - cdf[:-1]
     return flat[:-1].reshape(g, width)
+
+
+def _rectangular_masses(t: FloatArray, s: FloatArray, n: IntArray, width: int) -> FloatArray:
+    """``axis_masses`` with every edge of every row evaluated: cheaper than the ragged
+    layout when the windows cover most of the axis (short axes, wide Gaussians)."""
+    diff = np.arange(width + 1, dtype=np.float64) - t[:, None]
+    point = s == 0
+    if point.any():
+        inv = np.where(point, 0.0, 1.0 / np.where(point, 1.0, s))
+        cdf = ndtr(diff * inv[:, None])
+        cdf[point] = diff[point] > 0
+    else:
+        cdf = ndtr(diff * (1.0 / s)[:, None])
+    masses = np.diff(cdf, axis=1)
+    masses[np.arange(width) >= n[:, None]] = 0.0
+    return masses
 
 
 def shared_axis_masses(

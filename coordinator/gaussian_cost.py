@@ -282,17 +282,29 @@ def _separable_dense_chunked(
 
 def _separable_dense(cmap: CostMap, mu: FloatArray, sx: FloatArray, sy: FloatArray) -> FloatArray:
     """Diagonal Gaussians by one dense product ``A_y M' A_xᵀ`` over the whole grid, with the
-    per-axis masses of ``axis_masses`` (windowed CDFs, each distinct row once: rows of the
-    two axes are pooled, so a Gaussian on the diagonal of a square grid costs one row)."""
+    per-axis masses of ``axis_masses`` (windowed CDFs).  A Gaussian whose two rows coincide
+    (on the diagonal of a square grid, e.g. every step of a diagonal path) computes one."""
     r = cmap.resolution
     ny, nx = cmap.shape
     ox, oy = cmap.origin
     g = len(mu)
-    t = np.concatenate([(mu[:, 0] - ox) / r, (mu[:, 1] - oy) / r])
-    s = np.concatenate([sx, sy]) / r
-    n = np.repeat(np.array([nx, ny], dtype=np.int64), g)
-    rows = shared_axis_masses(t, s, n, max(nx, ny), WINDOW_SIGMAS)
-    ax, ay = rows[:g, :nx], rows[g:, :ny]
+    tx, ty = (mu[:, 0] - ox) / r, (mu[:, 1] - oy) / r
+    sxr, syr = sx / r, sy / r
+    if nx == ny and ox == oy:
+        other = np.flatnonzero((tx != ty) | (sxr != syr))
+    else:
+        other = np.arange(g)
+    # One call for the x rows and the y rows that differ from them.
+    t = np.concatenate([tx, ty[other]])
+    s = np.concatenate([sxr, syr[other]])
+    n = np.concatenate([np.full(g, nx), np.full(len(other), ny)])
+    rows = axis_masses(t, s, n, max(nx, ny), WINDOW_SIGMAS)
+    ax = rows[:g, :nx]
+    if len(other) == g:
+        ay = rows[g:, :ny]
+    else:
+        ay = ax.copy()
+        ay[other] = rows[g:, :ny]
     return cmap.outside_cost + np.einsum("gx,gx->g", ay @ _padded(cmap, 0), ax)
 
 
