@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from coordinator.costmap import CostMap
 from coordinator.gaussian_cost import expected_costs
-from coordinator.localization_quadrature import expected_after, outer_density
+from coordinator.localization_quadrature import TableCache, expected_after, outer_density
 from robots.motion import (
     MotionNoise,
     Plan,
@@ -232,11 +232,12 @@ def _localization_exact(
         ]
         remaining = np.array([_remaining(s, steps[i]) for i in fast])
         active = np.arange(len(fast))
-        prev_fast = remaining - expected_after(s.cmap, s.plan.points, q, outers, 0)
+        tables: TableCache = {}
+        prev_fast = remaining - expected_after(s.cmap, s.plan.points, q, outers, 0, tables)
         level = 1
         while len(active):
             cur_fast = remaining[active] - expected_after(
-                s.cmap, s.plan.points, q, [outers[a] for a in active], level
+                s.cmap, s.plan.points, q, [outers[a] for a in active], level, tables
             )
             done = np.abs(cur_fast - prev_fast[active]) <= rtol * np.maximum(
                 np.abs(cur_fast), floor

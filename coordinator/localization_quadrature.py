@@ -121,8 +121,13 @@ def expected_after(
     q: tuple[float, float],
     outers: list[OuterDensity],
     level: int,
+    tables: TableCache | None = None,
 ) -> FloatArray:
     """``E_{x_l}[G(x_l)]`` of §6 (corrective path plus resumed plan) per candidate.
+
+    ``tables`` (optional, a fresh dict per map, plan and noise) keeps the resumed-plan
+    tables between calls: a kernel whose table size is the same at two levels (large
+    kernels) has the very same table at both, so a refinement reuses it.
 
     Isotropic outer densities (Σ_l ∝ I, e.g. the paper's setting) take the circle-integral
     rules ``_corrective_isotropic`` and ``_resumed_isotropic``; the others the polar rules
@@ -133,11 +138,13 @@ def expected_after(
     if iso:
         sel = [outers[c] for c in iso]
         out[iso] = _corrective_isotropic(cmap, q, sel, level) + _resumed_isotropic(
-            cmap, points, q, sel, level
+            cmap, points, q, sel, level, tables
         )
     if other:
         sel = [outers[c] for c in other]
-        out[other] = _corrective(cmap, q, sel, level) + _resumed(cmap, points, q, sel, level)
+        out[other] = _corrective(cmap, q, sel, level) + _resumed(
+            cmap, points, q, sel, level, tables
+        )
     return out
 
 
@@ -198,13 +205,14 @@ def _resumed(
     q: tuple[float, float],
     outers: list[OuterDensity],
     level: int,
+    tables: TableCache | None = None,
 ) -> FloatArray:
     """``Σ_j E[S_{(m'+j)Q}(p_{l+j} + y_{m'} − p_l)]`` per candidate, with ``S_K`` on the
     square around ``p_k`` replaced by its N×N Chebyshev interpolant (module docstring)."""
     terms = _resumed_terms(points, outers, min(q), level)
     weights = {size: _annulus_weights(outers, size, level) for size in set(terms.sizes.values())}
     total = np.zeros(len(outers))
-    for size, group, table, inverse in _resumed_tables(cmap, points, q, terms):
+    for size, group, table, inverse in _resumed_tables(cmap, points, q, terms, tables):
         w = weights[size][terms.cand[group], terms.annulus[group]]  # (G, N_y, N_x)
         contrib = np.einsum("gab,gab->g", w, table[inverse])
         total += np.bincount(terms.cand[group], weights=contrib, minlength=len(outers))
@@ -243,8 +251,16 @@ def _resumed_terms(
     return _ResumedTerms(c_all, n_all, k_all, kern, sizes)
 
 
+#: Resumed-plan tables by (kernel K, table size, points): see ``expected_after``.
+TableCache = dict[tuple[int, int, bytes], FloatArray]
+
+
 def _resumed_tables(
-    cmap: CostMap, points: FloatArray, q: tuple[float, float], terms: _ResumedTerms
+    cmap: CostMap,
+    points: FloatArray,
+    q: tuple[float, float],
+    terms: _ResumedTerms,
+    tables: TableCache | None = None,
 ) -> Iterator[tuple[int, NDArray[np.int64], FloatArray, NDArray[np.int64]]]:
     """Per kernel K: its table size, the terms using it, ``S_K`` on the Chebyshev grid of
     each distinct point's square (P, N, N), and each term's index into those tables."""
@@ -255,9 +271,15 @@ def _resumed_tables(
         size = terms.sizes[kk]
         nodes = chebyshev_nodes(size)
         pts, inverse = np.unique(terms.point[group], return_inverse=True)
-        table = grid_expected_costs(
-            cmap, points[pts], nodes, nodes, math.sqrt(kk * q[0]), math.sqrt(kk * q[1])
-        )
+        key = (kk, size, pts.tobytes())
+        if tables is not None and key in tables:
+            table = tables[key]
+        else:
+            table = grid_expected_costs(
+                cmap, points[pts], nodes, nodes, math.sqrt(kk * q[0]), math.sqrt(kk * q[1])
+            )
+            if tables is not None:
+                tables[key] = table
         yield size, group, table, inverse
 
 
@@ -422,6 +444,7 @@ def _resumed_isotropic(
     q: tuple[float, float],
     outers: list[OuterDensity],
     level: int,
+    tables: TableCache | None = None,
 ) -> FloatArray:
     """``_resumed`` for isotropic outer densities: the same tables ``S_K`` on the unit square
     around ``p_k`` and the same interpolation error, but the outer expectation over annulus
@@ -431,7 +454,7 @@ def _resumed_isotropic(
     terms = _resumed_terms(points, outers, min(q), level)
     moments = {size: _annulus_moments(outers, size, level) for size in set(terms.sizes.values())}
     total = np.zeros(len(outers))
-    for size, group, table, inverse in _resumed_tables(cmap, points, q, terms):
+    for size, group, table, inverse in _resumed_tables(cmap, points, q, terms, tables):
         circles = _circle_integrals(table)  # (P, N)
         mu = moments[size][terms.cand[group], terms.annulus[group]]  # (G, N)
         contrib = np.einsum("gi,gi->g", mu, circles[inverse])
@@ -538,11 +561,17 @@ def _corrective_isotropic(
             )
             dx = xs[cx] - o.centre[0]
             dy = ys[cy] - o.centre[1]
-            rho = np.sqrt(dy[:, None] ** 2 + dx[None, :] ** 2)
+            rho = np.add.outer(dy * dy, dx * dx)
+            np.sqrt(rho, out=rho)
             r = rho + j
             # w(ρ)/ρ = φ(j + ρ)(j + ρ)/ρ, cut at ρ = R − j; φ's constant factor at the end.
-            w = np.exp((-0.5 / o.lam[1]) * r * r) * r / np.maximum(rho, 1e-300)
-            w[rho > reach] = 0.0
+            # (in place: these arrays are the bulk of the far rule's work)
+            w = np.multiply(r, r)
+            w *= -0.5 / o.lam[1]
+            np.exp(w, out=w)
+            w *= r
+            w /= np.maximum(rho, 1e-300, out=r)
+            np.copyto(w, 0.0, where=rho > reach)
             # The ramp differs from 1 (by more than ε) only in the square |Δ| < a.
             ry = slice(int(np.searchsorted(dy, -a)), int(np.searchsorted(dy, a)))
             rx = slice(int(np.searchsorted(dx, -a)), int(np.searchsorted(dx, a)))
