@@ -169,8 +169,12 @@ class _RobotJson:
 
 
 def _routes(app: FastAPI) -> None:
+    # Handlers that only read the service's memory (a lock held for microseconds) are
+    # ``async``: they run on the event loop, skipping the thread-pool hop that is most of a
+    # request's cost at hundreds of requests per second.  Those that query SQLite stay plain
+    # functions, run in the thread pool.
     @app.get("/health", responses={503: {"model": Health, "description": "not healthy"}})
-    def health(request: Request, response: Response) -> Health:
+    async def health(request: Request, response: Response) -> Health:
         """200 when the bus reaches a router and the store is open, else 503 (same body)."""
         service, store = _service(request), _store(request)
         ok = service.connected and store.is_open
@@ -186,7 +190,7 @@ def _routes(app: FastAPI) -> None:
     robot_json = _RobotJson()
 
     @app.get("/robots", response_model=Page[RobotSummary])
-    def robots(
+    async def robots(
         request: Request,
         online: bool | None = None,
         limit: Annotated[int, Query(ge=1, le=1000)] = 100,
@@ -197,7 +201,7 @@ def _routes(app: FastAPI) -> None:
         return Response(robot_json.page(total, rows), media_type="application/json")
 
     @app.get("/robots/{robot_id}", responses={404: {"description": "unknown robot"}})
-    def robot(request: Request, robot_id: RobotIdPath) -> Robot:
+    async def robot(request: Request, robot_id: RobotIdPath) -> Robot:
         service = _service(request)
         view = service.robot(robot_id)
         if view is None:
@@ -205,7 +209,7 @@ def _routes(app: FastAPI) -> None:
         return _robot(view, service.active())
 
     @app.get("/robots/{robot_id}/voa", responses={404: {"description": "unknown robot"}})
-    def robot_voa(request: Request, robot_id: RobotIdPath) -> RobotVoa:
+    async def robot_voa(request: Request, robot_id: RobotIdPath) -> RobotVoa:
         service = _service(request)
         if service.robot(robot_id) is None:
             raise HTTPException(404, f"unknown robot {robot_id!r}")

@@ -120,7 +120,7 @@ class Scored:
     score: float | None
 
 
-def _key(c: Scored) -> tuple[float, str, int, str]:
+def choice_key(c: Scored) -> tuple[float, str, int, str]:
     # Highest score first; ties to the lowest robot id (string order: ids are opaque), then
     # the earliest step, then the kind name so the choice never depends on input order.
     assert c.score is not None
@@ -146,4 +146,4 @@ def choose(
         and math.isfinite(c.score)
         and c.score > threshold
     ]
-    return min(eligible, key=_key) if eligible else None
+    return min(eligible, key=choice_key) if eligible else None

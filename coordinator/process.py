@@ -128,6 +128,10 @@ def run(args: argparse.Namespace) -> int:
         timeout_graceful_shutdown=int(max(1, settings.shutdown_timeout_s)),
         lifespan="on",
     )
+    # Ingest callbacks, the VOA feeder and the REST loop share one interpreter lock; the
+    # default 5 ms switch interval lets one of them keep a request waiting that long at every
+    # hand-over, a 1 ms one bounds the wait at little cost.
+    sys.setswitchinterval(0.001)
     server = uvicorn.Server(config)
     logging.getLogger("voa.coordinator").info(
         "REST on http://%s:%d (db %s)", settings.api_host, settings.api_port, settings.db

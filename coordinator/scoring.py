@@ -10,8 +10,10 @@ with the belief they came from.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -22,6 +24,7 @@ from coordinator.normalise import (
     Helper,
     Intercept,
     Scored,
+    choice_key,
     drone_intercepts,
     feasible_intercepts,
     normalise,
@@ -48,6 +51,20 @@ class RobotScores:
     belief: dict[str, Any]
     computed_at: float
     kinds: dict[str, KindScores]
+    #: This robot's part of a decision record, as JSON (``coordinator/records.py``).
+    fragment: bytes = b""
+
+    @cached_property
+    def ranked(self) -> tuple[Scored, ...]:
+        """Every candidate with a finite score, best first in the order of
+        :func:`coordinator.normalise.choose` (score, then robot id, step, kind)."""
+        out = [
+            Scored(self.robot_id, kind, step, v, sc)
+            for kind, ks in self.kinds.items()
+            for step, v, sc in zip(ks.steps, ks.voa, ks.score, strict=True)
+            if sc is not None and math.isfinite(sc)
+        ]
+        return tuple(sorted(out, key=choice_key))
 
 
 @dataclass(frozen=True)
@@ -179,11 +196,12 @@ def same_inputs(scores: RobotScores, view: RobotView) -> bool:
     )
 
 
-def scored_candidates(scores: RobotScores, current_step: int) -> list[Scored]:
-    """The candidates a decision may pick: those still ahead of the robot."""
-    out = []
-    for kind, ks in scores.kinds.items():
-        for step, v, s in zip(ks.steps, ks.voa, ks.score, strict=True):
-            if step > current_step:
-                out.append(Scored(scores.robot_id, kind, step, v, s))
-    return out
+def best_candidate(scores: RobotScores, current_step: int, threshold: float) -> Scored | None:
+    """The robot's candidate a decision would pick: the best one still ahead of it and
+    strictly above ``threshold`` (what ``choose`` finds among this robot's candidates)."""
+    for c in scores.ranked:
+        if c.score is None or not c.score > threshold:
+            return None  # ranked by score: none after this one is above it either
+        if c.step > current_step:
+            return c
+    return None

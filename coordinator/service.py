@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import queue
 import threading
 import time
 from collections import Counter, deque
@@ -42,9 +43,18 @@ from typing import Any, Protocol
 from coordinator.costmap import CostMap
 from coordinator.fleet import FleetState, MsgKind, RobotView
 from coordinator.normalise import Scored, choose
-from coordinator.scoring import RobotScores, job_of, same_inputs, scored_candidates
+from coordinator.records import record_json, robot_fragment, robots_json
+from coordinator.scoring import KindScores, RobotScores, best_candidate, job_of, same_inputs
 from coordinator.settings import CoordinatorSettings
-from coordinator.store import ACTIVE, Decision, DecisionStatus, RobotEvent, StatusChange, Store
+from coordinator.store import (
+    ACTIVE,
+    Decision,
+    DecisionStatus,
+    RobotEvent,
+    StatusChange,
+    Store,
+    decision_json,
+)
 from coordinator.voa_pool import VoaPool
 from drone.feasibility import Helper as DroneHelper
 
@@ -151,9 +161,16 @@ class Service:
         self._scores: dict[str, RobotScores] = {}
         self._active: dict[str, Decision] = {}
         self._plan_asked: dict[str, float] = {}
+        #: Each robot's current plan as recorded in decisions: (plan id, document).
+        self._plan_docs: dict[str, tuple[str, dict[str, Any]]] = {}
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
+        #: Decisions chosen but not stored yet → the reason of a cancellation that reached
+        #: them meanwhile (None: none did); the recorder thread stores them in order.
+        self._unrecorded: dict[str, str | None] = {}
+        self._to_record: queue.Queue[tuple[Decision, Any] | None] = queue.Queue()
+        self._recorder: threading.Thread | None = None
         self._pool: VoaPool | None = None
         self._bus: Any = None
         self._bus_cm: Any = None
@@ -201,7 +218,11 @@ class Service:
             raise
         self._pool = VoaPool(self.settings, self.cmap, self.settings.workers)
         self._worker = threading.Thread(target=self._run, name="voa-worker", daemon=True)
+        self._recorder = threading.Thread(
+            target=self._record_loop, name="voa-recorder", daemon=True
+        )
         self._worker.start()
+        self._recorder.start()
         # A drone dispatcher flies through this service's view of the fleet.
         bind = getattr(self.dispatcher, "bind", None)
         if bind is not None:
@@ -236,6 +257,9 @@ class Service:
         self._wake.set()
         if self._worker is not None:
             self._worker.join(timeout=15)
+        if self._recorder is not None:  # what was chosen is stored before the bus closes
+            self._to_record.put(None)
+            self._recorder.join(timeout=15)
         if self._pool is not None:
             self._pool.close()
         close = getattr(self.dispatcher, "close", None)
@@ -393,6 +417,9 @@ class Service:
         d = self._active.pop(rid, None)
         if d is None:
             return
+        if d.id in self._unrecorded:  # not stored yet: the recorder cancels it once it is
+            self._unrecorded[d.id] = reason
+            return
         self._set_status(d.id, "cancelled", reason, now)
         if self.dispatcher is not None:
             self.dispatcher.cancel(d.id, reason)
@@ -448,12 +475,10 @@ class Service:
             self._publish(d)
         return d
 
-    def _publish(self, d: Decision) -> None:
+    def _publish(self, d: Decision, record_json: bytes | None = None) -> None:
         if self._publisher is None:
             return
-        # pydantic's own serialiser: a decision among a thousand robots is a megabyte.
-        body = d.model_dump_json()
-        self._publisher.put(f'{{"schema":"{DECISION_SCHEMA}",{body[1:]}'.encode())
+        self._publisher.put(decision_json(d, DECISION_SCHEMA, record_json))
         self.published[d.status] += 1
 
     def _refresh_active(self, now: float) -> None:
@@ -472,12 +497,13 @@ class Service:
                 del self._active[rid]
 
     def _decide(self, now: float) -> Decision | None:
-        """Choose over the fleet's latest scores (spec §10) and record the choice.
+        """Choose over the fleet's latest scores (spec §10); the recorder thread records it.
 
-        Choosing happens under the lock; building the record (every robot considered: about
-        a megabyte with a thousand robots) and storing it happen outside, so ingest and REST
-        are not held up.  Only this thread decides, so nothing else can take the helper in
-        between; the chosen robot is checked again before its decision becomes active."""
+        Only choosing happens here, under the lock: with a thousand robots the record (every
+        robot considered, about a megabyte), its fsync and its publication take tens of
+        milliseconds, which would hold up the VOA of every belief behind them.  The decision
+        holds its robot and the helper from now on; it is stored before it is published or
+        dispatched (``_record``)."""
         s = self.settings
         with self._lock:
             self._refresh_active(now)
@@ -494,7 +520,9 @@ class Service:
                 if view.belief.plan_id != scores.plan_id:
                     continue
                 current = view.belief.step
-                candidates.extend(scored_candidates(scores, current))
+                best = best_candidate(scores, current, s.threshold)
+                if best is not None:
+                    candidates.append(best)
                 inputs.append((view, scores, current))
             choice = choose(candidates, s.threshold, self._active, 1 - len(self._active))
             if choice is None:
@@ -502,68 +530,92 @@ class Service:
             chosen = self._scores[choice.robot_id]
             seq = int(chosen.belief["seq"])
             epoch = self.fleet.robot(choice.robot_id).last_change  # type: ignore[union-attr]
-        did = decision_id(choice.robot_id, chosen.plan_id, choice.kind, choice.step, seq, epoch)
-        record = {
-            "plan_id": chosen.plan_id,
-            "strategy": s.normalisation,
-            "threshold": s.threshold,
-            "map": s.map,
-            "map_version": self.cmap.version,
-            "model": {
-                "kinds": list(s.kinds),
-                "localization_method": s.localization_method,
-                "max_candidates": s.max_candidates,
-                "helper": {
-                    "home": list(s.helper_home),
-                    "speed": s.helper_speed,
-                    "range": s.helper_range,
+            did = decision_id(choice.robot_id, chosen.plan_id, choice.kind, choice.step, seq, epoch)
+            record = {
+                "plan_id": chosen.plan_id,
+                "strategy": s.normalisation,
+                "threshold": s.threshold,
+                "map": s.map,
+                "map_version": self.cmap.version,
+                "model": {
+                    "kinds": list(s.kinds),
+                    "localization_method": s.localization_method,
+                    "max_candidates": s.max_candidates,
+                    "helper": {
+                        "home": list(s.helper_home),
+                        "speed": s.helper_speed,
+                        "range": s.helper_range,
+                    },
                 },
-            },
-            "choice": {
-                "robot_id": choice.robot_id,
-                "kind": choice.kind,
-                "step": choice.step,
-                "voa": choice.voa,
-                "score": choice.score,
-            },
-            "robots": {v.robot_id: _robot_record(v, sc, c) for v, sc, c in inputs},
-        }
-        d = Decision(
-            id=did,
-            robot_id=choice.robot_id,
-            kind=choice.kind,
-            step=choice.step,
-            status="proposed",
-            created_at=now,
-            updated_at=now,
-            record=record,
-            history=[StatusChange(status="proposed", at=now, reason="")],
-        )
-        if not self.store.add_decision(d):
-            return None  # already decided from these very inputs
+                "choice": {
+                    "robot_id": choice.robot_id,
+                    "kind": choice.kind,
+                    "step": choice.step,
+                    "voa": choice.voa,
+                    "score": choice.score,
+                },
+            }
+            d = Decision(
+                id=did,
+                robot_id=choice.robot_id,
+                kind=choice.kind,
+                step=choice.step,
+                status="proposed",
+                created_at=now,
+                updated_at=now,
+                record=record,
+                history=[StatusChange(status="proposed", at=now, reason="")],
+            )
+            self._active[d.robot_id] = d
+            self._unrecorded[d.id] = None
+        self._to_record.put((d, inputs))
+        return d
+
+    def _record_loop(self) -> None:
+        while True:
+            item = self._to_record.get()
+            if item is None:
+                return
+            try:
+                self._record(*item)
+            except Exception:  # one bad record must not end the service
+                log.exception("recording decision %s failed", item[0].id)
+                with self._lock:
+                    self._unrecorded.pop(item[0].id, None)
+                    if self._active.get(item[0].robot_id) is item[0]:
+                        del self._active[item[0].robot_id]
+
+    def _record(self, d: Decision, inputs: list[tuple[RobotView, RobotScores, int]]) -> None:
+        """Complete ``d``'s record, store it, publish it, then dispatch it — or apply the
+        cancellation that reached it while it was being written."""
+        robots = robots_json((v.robot_id, sc.fragment, c) for v, sc, c in inputs)
+        full = record_json(d.record, robots)
+        if not self.store.add_decision(d, full):  # already decided from these very inputs
+            with self._lock:
+                self._unrecorded.pop(d.id, None)
+                if self._active.get(d.robot_id) is d:
+                    del self._active[d.robot_id]
+            return
         log.info(
             "decision %s: %s %s at step %d (score %.6g, voa %.6g)",
             d.id,
             d.robot_id,
             d.kind,
             d.step,
-            choice.score or 0.0,
-            choice.voa,
+            d.record["choice"]["score"] or 0.0,
+            d.record["choice"]["voa"],
         )
-        self._publish(d)
+        self._publish(d, full)
         with self._lock:
-            view = self.fleet.robot(d.robot_id)
-            plan_id = None if view is None or view.plan is None else view.plan.msg.plan_id
-            if view is None or not view.online or plan_id != chosen.plan_id:
-                # Its robot left or changed plan while the record was written.
-                reason = "plan changed" if view is not None and view.online else "robot offline"
-                self._set_status(d.id, "cancelled", reason, self._clock())
-                return None
-            self._active[d.robot_id] = d
             self.decisions_made += 1
+            reason = self._unrecorded.pop(d.id, None)
+            if reason is not None:
+                self._set_status(d.id, "cancelled", reason, self._clock())
+                return
+            if self._active.get(d.robot_id) is not d:
+                return  # no longer holds its robot (it passed the step): nothing to fly
         if self.dispatcher is not None:
             self.dispatcher.dispatch(d, self.report)
-        return d
 
     # --- the worker --------------------------------------------------------------------------
 
@@ -586,7 +638,7 @@ class Service:
             held = {v.robot_id: self._scores.get(v.robot_id) for v in views}
         drone = self._drone_state()
         needs_drone = hasattr(self.dispatcher, "helper_state")
-        jobs, beliefs = [], {}
+        jobs, by_id = [], {}
         for view in views:
             if not view.online or view.belief is None or view.belief.correcting:
                 continue
@@ -597,13 +649,15 @@ class Service:
             before = held[view.robot_id]
             if before is not None and same_inputs(before, view) and drone is None:
                 # The same plan, step and covariance give the same VOA: record the new belief.
-                self._store_scores(replace(before, belief=view.belief.model_dump(by_alias=True)))
+                belief = view.belief.model_dump(by_alias=True)
+                fragment = self._fragment(view, belief, before.kinds)
+                self._store_scores(replace(before, belief=belief, fragment=fragment))
                 self.voa_reused += 1
                 continue
             job = job_of(view, drone)
             if job is not None:
                 jobs.append(job)
-                beliefs[view.robot_id] = view.belief
+                by_id[view.robot_id] = view
         assert self._pool is not None, "the service is not running"
         for result in self._pool.score(jobs):
             if self._stop.is_set():
@@ -618,9 +672,11 @@ class Service:
                         self._dirty.add(result.robot_id)
                         self._wake.set()
                 continue
-            belief = beliefs[result.robot_id].model_dump(by_alias=True)
+            view = by_id[result.robot_id]
+            belief = view.belief.model_dump(by_alias=True)  # type: ignore[union-attr]
+            fragment = self._fragment(view, belief, result.kinds)
             self._store_scores(
-                RobotScores(result.robot_id, result.plan_id, belief, now, result.kinds)
+                RobotScores(result.robot_id, result.plan_id, belief, now, result.kinds, fragment)
             )
         self._decide(self._clock())
 
@@ -635,6 +691,18 @@ class Service:
             if pending is not None and pending[0] == scores.belief.get("seq"):
                 del self._pending[scores.robot_id]
                 self.belief_latency.observe(time.perf_counter() - pending[1])
+
+    def _fragment(
+        self, view: RobotView, belief: dict[str, Any], kinds: dict[str, KindScores]
+    ) -> bytes:
+        """This robot's part of a decision record, serialised now rather than at decision time
+        (``coordinator/records.py``).  Plans are immutable under their id: each dumped once."""
+        assert view.plan is not None
+        plan = view.plan.msg
+        held = self._plan_docs.get(view.robot_id)
+        if held is None or held[0] != plan.plan_id:
+            held = self._plan_docs[view.robot_id] = (plan.plan_id, plan.model_dump(by_alias=True))
+        return robot_fragment(held[1], belief, view.last_change, kinds)
 
     def _drone_state(self) -> DroneHelper | None:
         source = getattr(self.dispatcher, "helper_state", None)
@@ -711,25 +779,3 @@ class _PendingOutcome:
             self.done = True
             out |= {"executed_cost": truth.executed_cost, "finished": True}
         return out
-
-
-def _robot_record(view: RobotView, scores: RobotScores, current: int) -> dict[str, Any]:
-    """One robot's inputs and scores as they enter a decision (enough to recompute it)."""
-    assert view.plan is not None
-    return {
-        "plan": view.plan.msg.model_dump(by_alias=True),
-        "belief": scores.belief,
-        "current_step": current,
-        "online_since": view.last_change,
-        "kinds": {
-            kind: {
-                "expected_cost": ks.expected_cost,
-                "path_length": ks.path_length,
-                "candidates": [
-                    {"step": st, "flight_s": f, "voa": v, "score": sc, "eligible": st > current}
-                    for st, f, v, sc in zip(ks.steps, ks.flight_s, ks.voa, ks.score, strict=True)
-                ],
-            }
-            for kind, ks in scores.kinds.items()
-        },
-    }

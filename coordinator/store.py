@@ -251,8 +251,10 @@ class Store:
 
     # --- decisions ---------------------------------------------------------------------------
 
-    def add_decision(self, d: Decision) -> bool:
-        """Insert ``d``; False (and nothing written) if its id is already stored."""
+    def add_decision(self, d: Decision, record_json: bytes | None = None) -> bool:
+        """Insert ``d``; False (and nothing written) if its id is already stored.
+        ``record_json``, when given, is the record as JSON (without ``outcome``) and is stored
+        instead of ``d.record``'s serialisation (which it may extend)."""
         record = {k: v for k, v in d.record.items() if k != "outcome"}
         outcome = d.record.get("outcome")
         with self._lock:
@@ -270,7 +272,7 @@ class Store:
                     json.dumps([h.model_dump() for h in d.history]),
                     json.dumps(d.record.get("choice", {})),
                     None if outcome is None else json.dumps(outcome),
-                    _record_text(record),
+                    _record_text(record) if record_json is None else record_json.decode(),
                 ),
             )
         return cur.rowcount == 1
@@ -425,6 +427,28 @@ def _filters(pairs: list[tuple[str, object]]) -> tuple[str, list[object]]:
     if not used:
         return "", []
     return " WHERE " + " AND ".join(sql for sql, _ in used), [v for _, v in used]
+
+
+def decision_json(d: Decision, schema: str, record_json: bytes | None = None) -> bytes:
+    """``d`` as one JSON object with ``schema`` first — the message of the ``decisions`` key.
+    Built by hand for orjson: pydantic's own serialiser takes ~15 ms over a megabyte record.
+    ``record_json`` replaces ``d.record`` (see ``Store.add_decision``)."""
+    if record_json is not None:
+        head = decision_json(d.model_copy(update={"record": {}}), schema)
+        return head.replace(b'"record":{}', b'"record":' + record_json, 1)
+    doc = {
+        "schema": schema,
+        "id": d.id,
+        "robot_id": d.robot_id,
+        "kind": d.kind,
+        "step": d.step,
+        "status": d.status,
+        "created_at": d.created_at,
+        "updated_at": d.updated_at,
+        "record": d.record,
+        "history": [h.model_dump() for h in d.history],
+    }
+    return orjson.dumps(doc)
 
 
 def _record_text(record: dict[str, Any]) -> str:

@@ -43,7 +43,8 @@ def test_workers_score_exactly_what_the_service_would_in_process() -> None:
         assert set(r.kinds) == {"relocation", "localization"}
         for kind, ks in r.kinds.items():
             assert ks.steps == want.kinds[kind].steps and ks.steps
-            assert ks.voa == want.kinds[kind].voa  # bit for bit: the same engine
+            # The same engine on the same inputs (to rounding: its batching may differ).
+            np.testing.assert_allclose(ks.voa, want.kinds[kind].voa, rtol=1e-13, atol=1e-15)
         assert len(r.seconds) == 2 and all(s > 0 for s in r.seconds)
 
 

@@ -1,0 +1,51 @@
+"""Decision records assembled from per-robot JSON fragments equal the records built whole."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from coordinator.records import record_json, robot_fragment, robots_json
+from coordinator.scoring import KindScores
+
+PLAN = {"plan_id": "p1", "waypoints": [[0.0, 0.0], [5.0, 0.0]], "speed": 1.0}
+BELIEF = {"seq": 3, "step": 2, "cov": [[0.4, 0.0], [0.0, 0.4]]}
+KINDS = {
+    "relocation": KindScores(4.5, 5.0, [3, 4], [1.5, 2.0], [0.25, 0.5], [0.05, 0.1]),
+    "localization": KindScores(4.5, 5.0, [], [], [], []),
+}
+
+
+def test_a_record_is_its_header_plus_every_robot_with_its_current_step() -> None:
+    frag = robot_fragment(PLAN, BELIEF, 12.5, KINDS)
+    robots = robots_json([("r1", frag, 2), ("r2", frag, 3)])
+    header = {"plan_id": "p1", "choice": {"robot_id": "r1", "step": 4, "score": None}}
+    doc = json.loads(record_json(header, robots))
+    one = {
+        "plan": PLAN,
+        "belief": BELIEF,
+        "online_since": 12.5,
+        "kinds": {
+            "relocation": {
+                "expected_cost": 4.5,
+                "path_length": 5.0,
+                "candidates": [
+                    {"step": 3, "flight_s": 1.5, "voa": 0.25, "score": 0.05},
+                    {"step": 4, "flight_s": 2.0, "voa": 0.5, "score": 0.1},
+                ],
+            },
+            "localization": {"expected_cost": 4.5, "path_length": 5.0, "candidates": []},
+        },
+    }
+    assert doc == header | {
+        "robots": {"r1": one | {"current_step": 2}, "r2": one | {"current_step": 3}}
+    }
+    assert json.loads(record_json({}, robots_json([]))) == {"robots": {}}
+
+
+def test_bad_assembly_is_refused() -> None:
+    with pytest.raises(ValueError, match="already holds robots"):
+        record_json({"robots": {}}, b"{}")
+    with pytest.raises(ValueError, match="r9: no record fragment"):
+        robots_json([("r9", b"", 1)])
