@@ -2,7 +2,10 @@
 measured in the same run.
 
 Setting: 100×100 paper random map (seed 0), straight paper path (10, 10) → (70, 70),
-ΔΣ = 0.2, the 15 paper candidates.  Fast figures are medians of repeated runs.  The oracle
+ΔΣ = 0.2, the 15 paper candidates.  ``relocation_small`` is the per-call cost the live
+coordinator pays per robot in the load benchmark's setting: a 16×16 random map, a straight
+20-step plan, a robot at step 3 with Σ_3 = 0.6·I and 5 candidates.  Fast figures are
+medians of repeated runs.  The oracle
 is far too slow to run whole (hours for localization), so its figure is its measured time
 per Gaussian (it sums every cell) times the number of Gaussians the direct formula needs
 for the job; the AECD oracle is a step-by-step simulator timed on a sample of runs.
@@ -42,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
     from coordinator import oracle
     from coordinator.aecd import run_aecd
     from coordinator.costmap import CostMap
-    from coordinator.engine import OUTER_SIGMAS, compute_voa
+    from coordinator.engine import OUTER_SIGMAS, Belief, compute_voa
     from coordinator.mapgen import paper_random_map
     from robots.motion import MotionNoise, Plan, belief_covariances, paper_candidates
 
@@ -59,6 +62,11 @@ def run(args: argparse.Namespace) -> int:
     def log(msg: str) -> None:
         print(f"bench: {msg}", file=sys.stderr, flush=True)
 
+    small_map = CostMap(np.random.default_rng(0).random((16, 16)))
+    small_plan = Plan.from_waypoints([[2.0, 2.0], [14.0, 18.0]])
+    small_steps = [5, 8, 11, 14, 17]
+    small_belief = Belief(3, 0.6 * np.eye(2))
+
     fast: dict[str, float] = {}
     jobs: dict[str, Callable[[], object]] = {
         "relocation": lambda: compute_voa(cmap, plan, noise, "relocation", steps),
@@ -71,16 +79,24 @@ def run(args: argparse.Namespace) -> int:
         "aecd_1000_runs": lambda: run_aecd(
             cmap, plan, noise, "relocation", [steps[7]], runs=1000, seed=1
         ),
+        "relocation_small": lambda: compute_voa(
+            small_map, small_plan, noise, "relocation", small_steps, belief=small_belief
+        ),
     }
+    # Short jobs get more repeats: their medians are otherwise at the mercy of one pause.
+    repeats = {"relocation_small": 20 * args.repeats}
     for name, job in jobs.items():
         log(f"timing {name} ({args.repeats} repeats)")
-        fast[name] = _median_ms(job, args.repeats)
+        fast[name] = _median_ms(job, repeats.get(name, args.repeats))
 
     log("timing the oracle per Gaussian")
     probe = [(plan.points[k], sigma[k]) for k in (10, 40, 80)]
 
+    def oracle_call_on(m: CostMap, mu: np.ndarray, cov: np.ndarray) -> Callable[[], float]:
+        return lambda: oracle.oracle_expected_cost(m, mu, cov)
+
     def oracle_call(mu: np.ndarray, cov: np.ndarray) -> Callable[[], float]:
-        return lambda: oracle.oracle_expected_cost(cmap, mu, cov)
+        return oracle_call_on(cmap, mu, cov)
 
     per_gaussian_ms = statistics.median(_median_ms(oracle_call(mu, c), 2) for mu, c in probe)
     counts = {
@@ -89,6 +105,13 @@ def run(args: argparse.Namespace) -> int:
         "localization_exact": sum(_exact_count(plan, sigma[l], l, OUTER_SIGMAS) for l in steps),
     }
     oracle_ms = {name: n * per_gaussian_ms for name, n in counts.items()}
+    small_sigma = belief_covariances(small_plan, noise, 3, small_belief.cov)
+    small_probe = [(small_plan.points[k], small_sigma[k]) for k in (6, 12, 18)]
+    small_per_gaussian_ms = statistics.median(
+        _median_ms(oracle_call_on(small_map, mu, c), 5) for mu, c in small_probe
+    )
+    small_count = sum(2 * (small_plan.m - l + 1) for l in small_steps)
+    oracle_ms["relocation_small"] = small_count * small_per_gaussian_ms
     log("timing the step-by-step AECD simulator")
     rng = np.random.default_rng(1)
     sample = 50
@@ -102,7 +125,9 @@ def run(args: argparse.Namespace) -> int:
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, "
         f"Python {platform.python_version()}",
         "oracle_per_gaussian_ms": per_gaussian_ms,
-        "oracle_gaussians": counts,
+        "oracle_gaussians": {**counts, "relocation_small": small_count},
+        "small_setting": "16x16 random map (seed 0), path (2,2)->(14,18), m=20, belief step 3, "
+        "5 candidates",
     }
     for name in jobs:
         doc[f"{name}_ms"] = fast[name]
@@ -115,10 +140,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"{'figure':<22}{'engine ms':>12}{'oracle ms':>16}{'speed-up':>12}")
         for name in jobs:
             print(
-                f"{name:<22}{fast[name]:>12.2f}{oracle_ms[name]:>16.0f}"
+                f"{name:<22}{fast[name]:>12.3f}{oracle_ms[name]:>16.0f}"
                 f"{oracle_ms[name] / fast[name]:>11.0f}×"
             )
         print("(oracle: per-Gaussian time × Gaussians of the direct formula; AECD: sampled runs)")
+        print(f"(relocation_small: {doc['small_setting']})")
     return 0
 
 
