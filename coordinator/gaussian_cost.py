@@ -9,7 +9,13 @@ Methods, chosen per Gaussian:
 * **separable** (diagonal Σ, including zero variances): per axis the cell masses are
   differences of the normal CDF at the cell edges (a zero variance is a step).  Only a
   window of ±``WINDOW_SIGMAS`` standard deviations is summed; the neglected mass is at most
-  ``4·Φ(−8.5) ≈ 4e-17`` of ``max|M'|``.
+  ``4·Φ(−8.5) ≈ 4e-17`` of ``max|M'|``.  The per-axis masses come from
+  ``axis_masses`` (CDFs only inside each window and the grid; rows of one shared s.d. by
+  a Taylor expansion around a few reference rows).  The contraction with ``M'`` is batched
+  three ways by a cost model (``_separable``): one dense BLAS product over the whole grid
+  (small grids, wide windows, rare window shapes), one product per 8×8-cell tile of means
+  (many Gaussians of one window shape, e.g. the paper recipe's corrective steps), or a
+  gathered window per Gaussian.
 * **conditional** (full-rank correlated Σ): ``P(cell) = ∫ φ_x(x)·[Φ((y₁−m(x))/s) −
   Φ((y₀−m(x))/s)] dx`` with the conditional mean ``m(x)`` and std ``s``; the x integral
   is composite Gauss–Legendre on sub-intervals no wider than half the smallest length
