@@ -75,25 +75,44 @@ MIGRATIONS: list[str] = [
     );
     CREATE INDEX robot_events_robot ON robot_events (robot_id, at);
     """,
-    # 2: history, choice and outcome in columns of their own, so that a status change or a
-    # list of decisions never reads or rewrites the record (a decision among a thousand
-    # robots records all of them: about a megabyte).
+    # 2: the record in a table of its own, and history, choice and outcome in columns, so a
+    # status change or a list of decisions never reads or rewrites a record (a decision
+    # among a thousand robots records all of them: about a megabyte, which SQLite keeps in
+    # overflow pages that a query for any later column of the row would walk).
     """
-    ALTER TABLE decisions ADD COLUMN history TEXT NOT NULL DEFAULT '[]';
-    ALTER TABLE decisions ADD COLUMN choice TEXT NOT NULL DEFAULT '{}';
-    ALTER TABLE decisions ADD COLUMN outcome TEXT;
-    UPDATE decisions SET
-        history = COALESCE(json_extract(record, '$.history'), '[]'),
-        choice = COALESCE(json_extract(record, '$.record.choice'), '{}'),
-        outcome = json_extract(record, '$.record.outcome'),
-        record = json_remove(json_extract(record, '$.record'), '$.outcome')
+    CREATE TABLE decision_records (id TEXT PRIMARY KEY, record TEXT NOT NULL);
+    INSERT INTO decision_records
+        SELECT id, json_remove(json_extract(record, '$.record'), '$.outcome') FROM decisions;
+    CREATE TABLE decisions_2 (
+        id TEXT PRIMARY KEY,
+        robot_id TEXT NOT NULL,
+        kind TEXT NOT NULL,
+        step INTEGER NOT NULL,
+        status TEXT NOT NULL,
+        created_at REAL NOT NULL,
+        updated_at REAL NOT NULL,
+        history TEXT NOT NULL,
+        choice TEXT NOT NULL,
+        outcome TEXT
+    );
+    INSERT INTO decisions_2
+        SELECT id, robot_id, kind, step, status, created_at, updated_at,
+               COALESCE(json_extract(record, '$.history'), '[]'),
+               COALESCE(json_extract(record, '$.record.choice'), '{}'),
+               json_extract(record, '$.record.outcome')
+        FROM decisions;
+    DROP TABLE decisions;
+    ALTER TABLE decisions_2 RENAME TO decisions;
+    CREATE INDEX decisions_robot ON decisions (robot_id, created_at);
+    CREATE INDEX decisions_status ON decisions (status, created_at);
+    CREATE INDEX decisions_created ON decisions (created_at)
     """,
 ]
 
 _SUMMARY_COLUMNS = (
     "id, robot_id, kind, step, status, created_at, updated_at, history, choice, outcome"
 )
-_FULL_COLUMNS = f"{_SUMMARY_COLUMNS}, record"
+_FULL_FROM = "decisions JOIN decision_records USING (id)"
 
 
 class StatusChange(BaseModel):
@@ -258,24 +277,34 @@ class Store:
         record = {k: v for k, v in d.record.items() if k != "outcome"}
         outcome = d.record.get("outcome")
         with self._lock:
-            cur = self._conn().execute(
-                f"INSERT OR IGNORE INTO decisions ({_FULL_COLUMNS}) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (
-                    d.id,
-                    d.robot_id,
-                    d.kind,
-                    d.step,
-                    d.status,
-                    d.created_at,
-                    d.updated_at,
-                    json.dumps([h.model_dump() for h in d.history]),
-                    json.dumps(d.record.get("choice", {})),
-                    None if outcome is None else json.dumps(outcome),
-                    _record_text(record) if record_json is None else record_json.decode(),
-                ),
-            )
-        return cur.rowcount == 1
+            db = self._conn()
+            db.execute("BEGIN IMMEDIATE")
+            try:
+                cur = db.execute(
+                    f"INSERT OR IGNORE INTO decisions ({_SUMMARY_COLUMNS}) "
+                    "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    (
+                        d.id,
+                        d.robot_id,
+                        d.kind,
+                        d.step,
+                        d.status,
+                        d.created_at,
+                        d.updated_at,
+                        json.dumps([h.model_dump() for h in d.history]),
+                        json.dumps(d.record.get("choice", {})),
+                        None if outcome is None else json.dumps(outcome),
+                    ),
+                )
+                added = cur.rowcount == 1
+                if added:
+                    text = _record_text(record) if record_json is None else record_json.decode()
+                    db.execute("INSERT INTO decision_records VALUES (?, ?)", (d.id, text))
+                db.execute("COMMIT")
+            except BaseException:
+                db.execute("ROLLBACK")
+                raise
+        return added
 
     def set_status(
         self, decision_id: str, status: DecisionStatus, at: float, reason: str = ""
@@ -335,7 +364,10 @@ class Store:
     def _get(self, decision_id: str, db: sqlite3.Connection | None = None) -> Decision | None:
         row = (
             (db or self._conn())
-            .execute(f"SELECT {_FULL_COLUMNS} FROM decisions WHERE id = ?", (decision_id,))
+            .execute(
+                f"SELECT {_SUMMARY_COLUMNS}, record FROM {_FULL_FROM} WHERE id = ?",
+                (decision_id,),
+            )
             .fetchone()
         )
         return _decision(row) if row else None
@@ -365,10 +397,13 @@ class Store:
         )
         with self._reading() as db:
             total = db.execute(f"SELECT COUNT(*) FROM decisions{where}", args).fetchone()[0]
-            columns = _FULL_COLUMNS if full else _SUMMARY_COLUMNS
+            source = (
+                f"{_SUMMARY_COLUMNS}, record FROM {_FULL_FROM}"
+                if full
+                else (f"{_SUMMARY_COLUMNS} FROM decisions")
+            )
             rows = db.execute(
-                f"SELECT {columns} FROM decisions{where} "
-                "ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
+                f"SELECT {source}{where} ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
                 [*args, limit, offset],
             ).fetchall()
         if full:
@@ -381,7 +416,8 @@ class Store:
             rows = (
                 self._conn()
                 .execute(
-                    f"SELECT {_FULL_COLUMNS} FROM decisions WHERE status IN ({marks}) "
+                    f"SELECT {_SUMMARY_COLUMNS}, record FROM {_FULL_FROM} "
+                    f"WHERE status IN ({marks}) "
                     "ORDER BY created_at",
                     ACTIVE,
                 )
