@@ -153,18 +153,20 @@ class _RobotJson:
         self._lock = threading.Lock()
         self._cache: dict[str, tuple[tuple[int, str | None], bytes]] = {}
 
-    def page(self, total: int, rows: list[tuple[RobotView, str | None]]) -> bytes:
+    def page(self, service: Service, total: int, rows: list[tuple[str, int, str | None]]) -> bytes:
         parts = []
-        for view, active_id in rows:
-            key = (view.version, active_id)
-            hit = self._cache.get(view.robot_id)
-            if hit is None or hit[0] != key:
-                body = _summary(view, active_id).model_dump_json().encode()
-                with self._lock:
-                    self._cache[view.robot_id] = (key, body)
-                parts.append(body)
-            else:
+        for rid, version, active_id in rows:
+            hit = self._cache.get(rid)
+            if hit is not None and hit[0] == (version, active_id):
                 parts.append(hit[1])
+                continue
+            view = service.robot(rid)
+            if view is None:
+                continue  # cannot happen: robots are never forgotten
+            body = _summary(view, active_id).model_dump_json().encode()
+            with self._lock:
+                self._cache[rid] = ((view.version, active_id), body)
+            parts.append(body)
         return b'{"items":[' + b",".join(parts) + b'],"total":%d}' % total
 
 
@@ -184,7 +186,7 @@ def _routes(app: FastAPI) -> None:
             ok=ok,
             bus_connected=service.connected,
             store_open=store.is_open,
-            robots_online=service.counters()[2],
+            robots_online=service.online_count(),
         )
 
     robot_json = _RobotJson()
@@ -197,8 +199,9 @@ def _routes(app: FastAPI) -> None:
         offset: Annotated[int, Query(ge=0, le=10**9)] = 0,
     ) -> Response:
         """Robots in id order (``online`` filters by presence); ``/robots/{id}`` adds the plan."""
-        total, rows = _service(request).robot_page(online, limit, offset)
-        return Response(robot_json.page(total, rows), media_type="application/json")
+        service = _service(request)
+        total, rows = service.robot_page(online, limit, offset)
+        return Response(robot_json.page(service, total, rows), media_type="application/json")
 
     @app.get("/robots/{robot_id}", responses={404: {"description": "unknown robot"}})
     async def robot(request: Request, robot_id: RobotIdPath) -> Robot:

@@ -178,6 +178,10 @@ class FleetState:
             self._version[robot_id],
         )
 
+    def version(self, robot_id: str) -> int:
+        """Grows with every change of ``robot(robot_id)`` (0 for an unknown robot)."""
+        return self._version[robot_id]
+
     def robot_ids(self) -> list[str]:
         """Every robot known by plan or presence, sorted (kept until a new robot appears)."""
         if self._ids is None:

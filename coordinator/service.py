@@ -682,6 +682,7 @@ class Service:
 
     def _store_scores(self, scores: RobotScores) -> None:
         """Keep ``scores`` if its robot is still online; time the belief it answers."""
+        scores.ranked  # noqa: B018 -- rank now, not under the lock when deciding
         with self._lock:
             current = self.fleet.robot(scores.robot_id)
             if current is None or not current.online:
@@ -720,19 +721,22 @@ class Service:
 
     def robot_page(
         self, online: bool | None, limit: int, offset: int
-    ) -> tuple[int, list[tuple[RobotView, str | None]]]:
-        """One page of robots in id order (with their active decision's id) and the total."""
+    ) -> tuple[int, list[tuple[str, int, str | None]]]:
+        """One page of robots in id order as (id, view version, active decision id), and the
+        total; ``robot(id)`` gives the view (readers cache by version: most are unchanged)."""
         with self._lock:
             ids = self.fleet.robot_ids()
             if online is not None:
                 ids = [r for r in ids if self.fleet.is_online(r) == online]
             page = []
             for rid in ids[offset : offset + limit]:
-                view = self.fleet.robot(rid)
-                if view is not None:
-                    d = self._active.get(rid)
-                    page.append((view, None if d is None else d.id))
+                d = self._active.get(rid)
+                page.append((rid, self.fleet.version(rid), None if d is None else d.id))
             return len(ids), page
+
+    def online_count(self) -> int:
+        with self._lock:
+            return self.fleet.online_count()
 
     def robot(self, rid: str) -> RobotView | None:
         with self._lock:

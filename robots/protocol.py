@@ -24,10 +24,10 @@ shaped or non-PSD messages raise :class:`ProtocolError` with a short machine-rea
 from __future__ import annotations
 
 import json
+import math
 import re
 from typing import Annotated, Any, Literal, TypeVar
 
-import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from robots.motion import PSD_TOLERANCE
@@ -53,11 +53,14 @@ class ProtocolError(ValueError):
 
 
 def _psd(matrix: Matrix, name: str) -> Matrix:
-    a = np.asarray(matrix, dtype=np.float64)
-    scale = max(float(np.abs(a).max()), 1e-300)
-    if abs(a[0, 1] - a[1, 0]) > PSD_TOLERANCE * scale:
+    # Closed form for 2×2 (every belief passes here: numpy's eigvalsh costs ~10× more).
+    (a, b1), (b2, c) = matrix
+    scale = max(abs(a), abs(b1), abs(b2), abs(c), 1e-300)
+    if abs(b1 - b2) > PSD_TOLERANCE * scale:
         raise ValueError(f"{name} is not symmetric")
-    if np.linalg.eigvalsh(0.5 * (a + a.T))[0] < -PSD_TOLERANCE * scale:
+    b = 0.5 * (b1 + b2)
+    smallest = 0.5 * (a + c) - math.hypot(0.5 * (a - c), b)
+    if smallest < -PSD_TOLERANCE * scale:
         raise ValueError(f"{name} is not positive semi-definite")
     return matrix
 
