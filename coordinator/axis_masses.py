@@ -113,30 +113,34 @@ def shared_rows_of_one_sd(t: FloatArray, s: float, h: int) -> FloatArray:
     ≤ 1e-17.  So each reference costs 2h + 2 CDFs and densities, and each row one matrix
     product of M terms — the same masses as direct CDF differences to ~1e-16."""
     g = len(t)
-    out = np.empty((g, 2 * h + 1))
     n_ref = max(1, math.ceil(1.0 / (2 * TAYLOR_REACH * s)))
     reach = 1.0 / (2 * n_ref * s)
     terms = _terms_for(reach)
-    base = np.floor(t)
-    frac = t - base
+    frac = t - np.floor(t)
     which = np.minimum((frac * n_ref).astype(np.int64), n_ref - 1)
     k = np.arange(-h, h + 2, dtype=np.float64)  # edges relative to floor(t)
     factorial = np.cumprod(np.arange(1.0, terms + 1))
+    out = np.empty((g, 2 * h + 1)) if n_ref > 1 else None
     for q in range(n_ref):
-        sel = np.flatnonzero(which == q)
-        if len(sel) == 0:
-            continue
         f_ref = (q + 0.5) / n_ref
         z = (k - f_ref) / s
         phi = np.exp(-0.5 * z * z) / math.sqrt(2 * math.pi)
-        series = np.empty((terms, z.size))  # φ·He_{m−1}, m = 1…M
+        # Rows of the expansion's coefficients: the reference masses, then −ΔφHe_{m−1}/m!
+        # (Δ: difference over consecutive edges), so that a row is one product with the
+        # powers (1, τ/s, (τ/s)², …).
+        coef = np.empty((terms + 1, z.size))
+        coef[0] = ndtr(z)
         he_prev, he = np.zeros_like(z), np.ones_like(z)
         for m in range(1, terms + 1):
-            series[m - 1] = he * phi
+            coef[m] = he * phi * (-1.0 / factorial[m - 1])
             he_prev, he = he, z * he - (m - 1) * he_prev
-        ratio = (frac[sel] - f_ref) / s
-        powers = np.cumprod(np.repeat(ratio[:, None], terms, axis=1), axis=1) / factorial
-        out[sel] = np.diff(ndtr(z)) - powers @ np.diff(series, axis=1)
+        coef = np.diff(coef, axis=1)
+        if out is None:
+            return np.asarray(np.vander((frac - f_ref) / s, terms + 1, increasing=True) @ coef)
+        sel = np.flatnonzero(which == q)
+        if len(sel):
+            out[sel] = np.vander((frac[sel] - f_ref) / s, terms + 1, increasing=True) @ coef
+    assert out is not None
     return out
 
 
