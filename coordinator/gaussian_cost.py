@@ -441,9 +441,11 @@ def _taylor_masses(
     terms: int,
 ) -> FloatArray:
     """Cell masses (K, N, width) along ``axis`` for the means ``centre[k] + offsets[a]`` in the
-    windows from cell ``start[k]``, by the Taylor expansion of ``_taylor_cdf`` around the
-    offsets' midpoint: the series is differenced over the edges first, and its sum over the
-    M terms is one matrix product for every centre and offset."""
+    windows from cell ``start[k]``, by a Taylor expansion in the offset t around the offsets'
+    midpoint: ``Φ(z − t/sd) = Φ(z) − φ(z)·Σ_{m≥1} (t/sd)^m/m!·He_{m−1}(z)`` (He:
+    probabilists' Hermite polynomials), so one CDF and one density per edge serve all N
+    offsets.  The series is differenced over the edges first, and its sum over the M terms
+    is one matrix product for every centre and offset."""
     r = cmap.resolution
     o = cmap.origin[axis]
     edges = o + r * (start[:, None] + np.arange(width + 1))
@@ -465,37 +467,12 @@ def _taylor_masses(
     )
 
 
-def _window_masses(
-    cmap: CostMap, centre: FloatArray, offsets: FloatArray, sd: float, axis: int
-) -> tuple[FloatArray, NDArray[np.int64]]:
-    """Cell masses (K, N, w) along ``axis`` for the means ``centre[k] + offsets[a]``, in one
-    window of w cells per centre (starting at the returned cell index), wide enough to hold
-    ±``WINDOW_SIGMAS``·sd around every mean.  Off the grid ``M' = 0``, so every window is
-    moved into the grid (and cut to it): the cells it gives up are off the grid."""
-    r = cmap.resolution
-    n = cmap.shape[1 - axis]
-    o = cmap.origin[axis]
-    span = float(offsets.max() - offsets.min()) + 2 * WINDOW_SIGMAS * sd
-    width = min(int(np.ceil(span / r)) + 2, n)
-    start = np.floor((centre + offsets.min() - WINDOW_SIGMAS * sd - o) / r).astype(np.int64)
-    start = np.clip(start, 0, n - width)
-    edges = o + r * (start[:, None] + np.arange(width + 1))
-    mid = 0.5 * float(offsets.max() + offsets.min())
-    terms = _taylor_terms(0.5 * float(offsets.max() - offsets.min()) / sd)
-    if terms is None:
-        mu = centre[:, None] + offsets[None, :]
-        cdf = ndtr((edges[:, None, :] - mu[:, :, None]) / sd)
-    else:
-        cdf = _taylor_cdf(edges, centre + mid, offsets - mid, sd, terms)
-    return np.diff(cdf, axis=2), start
-
-
-#: Offsets within this many s.d. of their midpoint take ``_taylor_cdf``.
+#: Offsets within this many s.d. of their midpoint take ``_taylor_masses``.
 _TAYLOR_REACH = 0.5
 
 
 def _taylor_terms(reach: float) -> int | None:
-    """Terms M of ``_taylor_cdf`` for offsets within ``reach`` s.d.: the remainder after M
+    """Terms M of ``_taylor_masses`` for offsets within ``reach`` s.d.: the remainder after M
     terms is below ``reach^M / √(M!)`` (|He_{M−1}(z)·φ(z)| ≤ √((M−1)!)), taken ≤ 1e-17."""
     if reach > _TAYLOR_REACH:
         return None
@@ -503,26 +480,6 @@ def _taylor_terms(reach: float) -> int | None:
     while m < 60 and m * math.log(max(reach, 1e-300)) - 0.5 * math.lgamma(m + 1) > -39.1:
         m += 1  # e^−39.1 ≈ 1e-17
     return m
-
-
-def _taylor_cdf(
-    edges: FloatArray, mean: FloatArray, shifts: FloatArray, sd: float, terms: int
-) -> FloatArray:
-    """``Φ((e − mean_k − t_a)/sd)`` (K, N, E) for small shifts t_a by Taylor expansion in t:
-    ``Φ(z − t/sd) = Φ(z) − φ(z)·Σ_{m≥1} (t/sd)^m/m!·He_{m−1}(z)`` (He: probabilists'
-    Hermite polynomials), so one CDF and one density per edge serve all N shifts."""
-    z = (edges - mean[:, None]) / sd  # (K, E)
-    phi = np.exp(-0.5 * z * z) / np.sqrt(2 * np.pi)
-    he_prev, he = np.zeros_like(z), np.ones_like(z)  # He_{−1} := 0, He_0 = 1
-    series = np.empty((terms, *z.shape))
-    for m in range(1, terms + 1):
-        series[m - 1] = he  # He_{m−1}
-        he_prev, he = he, z * he - (m - 1) * he_prev
-    powers = (shifts[:, None] / sd) ** np.arange(1, terms + 1) / np.cumprod(
-        np.arange(1.0, terms + 1)
-    )  # (N, M): (t/sd)^m / m!
-    correction = np.einsum("am,mke->kae", powers, series) * phi[:, None, :]
-    return np.asarray(ndtr(z)[:, None, :] - correction, dtype=np.float64)
 
 
 def _line(cmap: CostMap, mu: FloatArray, cov: FloatArray) -> float:
