@@ -15,6 +15,7 @@ from contextlib import asynccontextmanager
 from typing import Annotated, Any
 
 from fastapi import FastAPI, HTTPException, Path, Query, Request, Response
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import PlainTextResponse
 from pydantic import BaseModel
 
@@ -260,8 +261,8 @@ def _routes(app: FastAPI) -> None:
             raise HTTPException(404, f"unknown robot {robot_id!r}")
         return page
 
-    @app.get("/decisions")
-    def decisions(
+    @app.get("/decisions", response_model=Page[DecisionSummary] | Page[Decision])
+    async def decisions(
         request: Request,
         robot: Annotated[str | None, Query(pattern=r"^[A-Za-z0-9_-]{1,64}$")] = None,
         status: DecisionStatus | None = None,
@@ -273,21 +274,33 @@ def _routes(app: FastAPI) -> None:
         full: Annotated[
             bool, Query(description="whole records (heavy: each holds every robot considered)")
         ] = False,
-    ) -> Page[DecisionSummary] | Page[Decision]:
+    ) -> Response:
         """Newest first.  Summaries (choice, history, outcome) unless ``full``; one decision's
         whole record is ``/decisions/{id}``."""
         if since is not None and until is not None and until < since:
             raise HTTPException(422, "until must not be before since")
-        return _store(request).list_decisions(
-            robot_id=robot,
-            status=status,
-            kind=kind,
-            since=since,
-            until=until,
-            limit=limit,
-            offset=offset,
-            full=full,
-        )
+
+        def page() -> bytes:
+            return (
+                _store(request)
+                .list_decisions(
+                    robot_id=robot,
+                    status=status,
+                    kind=kind,
+                    since=since,
+                    until=until,
+                    limit=limit,
+                    offset=offset,
+                    full=full,
+                )
+                .model_dump_json()
+                .encode()
+            )
+
+        # A page of summaries is a sub-millisecond query on this thread's WAL reader; whole
+        # records (a megabyte each with a large fleet) are read in the thread pool.
+        body = await run_in_threadpool(page) if full else page()
+        return Response(body, media_type="application/json")
 
     @app.get("/decisions/{decision_id}", responses={404: {"description": "unknown decision"}})
     def decision(request: Request, decision_id: Annotated[str, Path(max_length=64)]) -> Decision:

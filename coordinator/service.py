@@ -30,6 +30,7 @@ so such a restart cancels the decisions that were active (documented, accepted).
 from __future__ import annotations
 
 import hashlib
+import itertools
 import logging
 import queue
 import threading
@@ -55,7 +56,7 @@ from coordinator.store import (
     Store,
     decision_json,
 )
-from coordinator.voa_pool import VoaPool
+from coordinator.voa_pool import MAX_CHUNK, VoaPool
 from drone.feasibility import Helper as DroneHelper
 
 log = logging.getLogger("voa.coordinator")
@@ -157,7 +158,8 @@ class Service:
         self.keys = Keys(settings.fleet)
         self.fleet = FleetState(self.keys)
         self._lock = threading.RLock()
-        self._dirty: set[str] = set()
+        #: Robots whose VOA inputs changed, oldest first (a dict as an ordered set).
+        self._dirty: dict[str, None] = {}
         self._scores: dict[str, RobotScores] = {}
         self._active: dict[str, Decision] = {}
         self._plan_asked: dict[str, float] = {}
@@ -291,7 +293,7 @@ class Service:
             verdict = self.fleet.ingest(kind, key, payload, now)
             rid = verdict.robot_id
             if verdict.accepted and rid is not None:
-                self._dirty.add(rid)
+                self._dirty.setdefault(rid)
                 if kind == "belief":
                     b = self.fleet.robot(rid).belief  # type: ignore[union-attr]
                     if self._pending.get(rid) is not None:
@@ -330,9 +332,9 @@ class Service:
                 self._cancel(rid, "robot offline", now)
                 self._scores.pop(rid, None)
                 self._pending.pop(rid, None)
-                self._dirty.discard(rid)
+                self._dirty.pop(rid, None)
             else:
-                self._dirty.add(rid)
+                self._dirty.setdefault(rid)
         if changed:
             log.info("robot %s %s", rid, "online" if online else "offline")
             self._event(rid, "online" if online else "offline", now, {})
@@ -620,21 +622,32 @@ class Service:
     # --- the worker --------------------------------------------------------------------------
 
     def _run(self) -> None:
+        backlog = False
         while not self._stop.is_set():
-            self._wake.wait(timeout=0.5)
-            if self._stop.wait(self.settings.debounce_s):
-                return
-            self._wake.clear()
+            if not backlog:  # a backlog goes on at once; fresh work waits out the debounce
+                self._wake.wait(timeout=0.5)
+                if self._stop.wait(self.settings.debounce_s):
+                    return
+                self._wake.clear()
             try:
-                self._cycle()
+                backlog = self._cycle()
             except Exception:  # one bad cycle must not end the service
                 log.exception("worker cycle failed")
+                backlog = False
 
-    def _cycle(self) -> None:
+    def _cycle(self) -> bool:
+        """Score the robots dirty longest (two chunks per VOA worker), then decide; whether
+        more are waiting.  Bounded cycles keep a backlog after a stall from delaying every
+        robot behind it by the whole backlog: the oldest go first, and decisions are made
+        between batches."""
         now = self._clock()
         with self._lock:
-            dirty, self._dirty = self._dirty, set()
-            views = [v for v in (self.fleet.robot(r) for r in sorted(dirty)) if v is not None]
+            limit = 2 * MAX_CHUNK * max(1, self.settings.workers)
+            dirty = list(itertools.islice(self._dirty, limit))
+            for rid in dirty:
+                del self._dirty[rid]
+            backlog = bool(self._dirty)
+            views = [v for v in (self.fleet.robot(r) for r in dirty) if v is not None]
             held = {v.robot_id: self._scores.get(v.robot_id) for v in views}
         drone = self._drone_state()
         needs_drone = hasattr(self.dispatcher, "helper_state")
@@ -661,7 +674,7 @@ class Service:
         assert self._pool is not None, "the service is not running"
         for result in self._pool.score(jobs):
             if self._stop.is_set():
-                return
+                return False
             for seconds in result.seconds:
                 self._observe(seconds)
             if result.kinds is None:
@@ -669,7 +682,7 @@ class Service:
                 log.warning("robot %s: VOA failed: %s", result.robot_id, result.error)
                 if result.worker_died:
                     with self._lock:  # its belief is still held: score it again next cycle
-                        self._dirty.add(result.robot_id)
+                        self._dirty.setdefault(result.robot_id)
                         self._wake.set()
                 continue
             view = by_id[result.robot_id]
@@ -679,6 +692,7 @@ class Service:
                 RobotScores(result.robot_id, result.plan_id, belief, now, result.kinds, fragment)
             )
         self._decide(self._clock())
+        return backlog
 
     def _store_scores(self, scores: RobotScores) -> None:
         """Keep ``scores`` if its robot is still online; time the belief it answers."""
