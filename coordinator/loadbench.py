@@ -78,6 +78,19 @@ def _metrics(url: str, timeout: float = 5.0) -> dict[str, float]:
     return out
 
 
+def _children(pid: int) -> list[int]:
+    """Direct children of ``pid`` (the coordinator's VOA workers), from /proc."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                    out.append(int(entry.name))
+            except (OSError, IndexError, ValueError):
+                continue
+    return out
+
+
 def _cpu_s(pid: int) -> float:
     """User + system CPU seconds of a process so far (Linux /proc)."""
     try:
@@ -298,7 +311,18 @@ def _run(args: argparse.Namespace, tmp: Path) -> int:
                         if f"r{i}" in probes:
                             rest.probe(f"r{i}", seq, t_sent)
 
-                cpu0 = {"coordinator": _cpu_s(coord.proc.pid), "router": _cpu_s(router.proc.pid)}
+                workers = _children(coord.proc.pid)
+
+                def cpu() -> dict[str, float]:
+                    return {
+                        "coordinator": _cpu_s(coord.proc.pid),
+                        "voa_workers": sum(_cpu_s(w) for w in workers),
+                        "router": _cpu_s(router.proc.pid),
+                        "load_bench": _cpu_s(os.getpid()),
+                        "rest_client": _cpu_s(rest.pid),
+                    }
+
+                cpu0 = cpu()
                 wall0 = time.perf_counter()
                 log(f"publishing {total} beliefs over {args.duration:g} s")
                 pub_thread = threading.Thread(target=publish, name="beliefs", daemon=True)
@@ -316,7 +340,7 @@ def _run(args: argparse.Namespace, tmp: Path) -> int:
                     rest_res[name] = rest.load(path, args.rest_rps, window)
                 pub_thread.join()
                 load_wall = time.perf_counter() - wall0
-                cpu1 = {"coordinator": _cpu_s(coord.proc.pid), "router": _cpu_s(router.proc.pid)}
+                cpu1 = cpu()
                 probe_lat, probe_missed = rest.probes(PROBE_TIMEOUT_S + 1)
                 sent = stats["sent"]
 

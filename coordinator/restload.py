@@ -55,6 +55,10 @@ class RestLoad:
         if self._proc.is_alive():
             self._proc.kill()
 
+    @property
+    def pid(self) -> int:
+        return int(self._proc.pid)
+
     def _send(self, msg: tuple[Any, ...]) -> None:
         assert self._conn is not None
         with self._lock:
