@@ -53,7 +53,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--map-size", type=int, default=16, help="cells per side of the map (16)")
     p.add_argument("--path-steps", type=int, default=10, help="steps of each robot's path (10)")
     p.add_argument("--candidates", type=int, default=5, help="VOA_MAX_CANDIDATES (5)")
-    p.add_argument("--debounce", type=float, default=0.01, help="VOA_DEBOUNCE_S (0.01)")
+    p.add_argument(
+        "--debounce", type=float, default=0.02, help="VOA_DEBOUNCE_S (0.02, the service default)"
+    )
     p.add_argument("--probes", type=int, default=5, help="robots probed end to end (5)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--verbose", action="store_true", help="echo the children's logs")

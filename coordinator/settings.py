@@ -16,7 +16,7 @@ variable                    default                         meaning
 ``VOA_NORMALISATION``       ``path_length``                 none, path_length, remaining_cost,
                                                             per_flight_second (spec §10)
 ``VOA_THRESHOLD``           ``0``                           a score must be strictly above it
-``VOA_DEBOUNCE_S``          ``0.2``                         wait this long after a belief
+``VOA_DEBOUNCE_S``          ``0.02``                        wait this long after a belief
 ``VOA_KINDS``               ``relocation,localization``     assistance kinds considered
 ``VOA_LOCALIZATION_METHOD`` ``paper``                       engine method for localization
 ``VOA_MAX_CANDIDATES``      ``15``                          evenly spaced feasible steps per robot
@@ -67,7 +67,9 @@ class CoordinatorSettings(BaseSettings):
     map: str = "paper:0"
     normalisation: Strategy = "path_length"
     threshold: float = 0.0
-    debounce_s: Annotated[float, Field(ge=0, le=60)] = 0.2
+    #: Long enough to gather a burst (each robot is scored once per cycle however many of its
+    #: beliefs came), short beside the 100 ms a decision may lag a belief.
+    debounce_s: Annotated[float, Field(ge=0, le=60)] = 0.02
     kinds: Annotated[list[KindName], NoDecode] = Field(
         default_factory=lambda: list[KindName](["relocation", "localization"])
     )
