@@ -261,6 +261,8 @@ def _routes(app: FastAPI) -> None:
             raise HTTPException(404, f"unknown robot {robot_id!r}")
         return page
 
+    decision_pages: dict[tuple[Any, ...], tuple[int, bytes]] = {}
+
     @app.get("/decisions", response_model=Page[DecisionSummary] | Page[Decision])
     async def decisions(
         request: Request,
@@ -297,9 +299,23 @@ def _routes(app: FastAPI) -> None:
                 .encode()
             )
 
-        # A page of summaries is a sub-millisecond query on this thread's WAL reader; whole
-        # records (a megabyte each with a large fleet) are read in the thread pool.
-        body = await run_in_threadpool(page) if full else page()
+        # Whole records (a megabyte each with a large fleet) are read in the thread pool.  A
+        # page of summaries is a sub-millisecond query on this thread's WAL reader, and is
+        # asked for far more often than decisions change: answers are kept until the next
+        # write (the count is read before the query, so a cached answer is never older).
+        if full:
+            body = await run_in_threadpool(page)
+        else:
+            key = (robot, status, kind, since, until, limit, offset)
+            writes = _store(request).decision_writes
+            hit = decision_pages.get(key)
+            if hit is not None and hit[0] == writes:
+                body = hit[1]
+            else:
+                body = page()
+                if len(decision_pages) >= 256:
+                    decision_pages.clear()
+                decision_pages[key] = (writes, body)
         return Response(body, media_type="application/json")
 
     @app.get("/decisions/{decision_id}", responses={404: {"description": "unknown decision"}})

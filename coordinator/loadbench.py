@@ -56,6 +56,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--debounce", type=float, default=0.02, help="VOA_DEBOUNCE_S (0.02, the service default)"
     )
+    p.add_argument("--workers", type=int, default=1, help="VOA_WORKERS (1, the service default)")
     p.add_argument("--probes", type=int, default=5, help="robots probed end to end (5)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--verbose", action="store_true", help="echo the children's logs")
@@ -169,6 +170,7 @@ def _run(args: argparse.Namespace, tmp: Path) -> int:
     env = {
         "VOA_MAX_CANDIDATES": str(args.candidates),
         "VOA_DEBOUNCE_S": str(args.debounce),
+        "VOA_WORKERS": str(args.workers),
         "VOA_HELPER_HOME": f"{size / 2},{size / 2}",
         "VOA_HELPER_SPEED": "10",
         "VOA_THRESHOLD": "0",
@@ -177,7 +179,7 @@ def _run(args: argparse.Namespace, tmp: Path) -> int:
     setting = (
         f"{n} robots at {rate:g} Hz for {args.duration:g} s; map {size}x{size} random (seed 0), "
         f"paths of {m} steps, VOA_KINDS=relocation, VOA_MAX_CANDIDATES={args.candidates}, "
-        f"VOA_DEBOUNCE_S={args.debounce:g}; REST {args.rest_rps:g} rps"
+        f"VOA_DEBOUNCE_S={args.debounce:g}, VOA_WORKERS={args.workers}; REST {args.rest_rps:g} rps"
     )
 
     # Plans: straight lines of m one-metre steps from 16 start points, all inside the map.

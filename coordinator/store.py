@@ -179,6 +179,9 @@ class Store:
         # so a list request is not held up by a decision's fsync.
         self._local = threading.local()
         self._readers: list[sqlite3.Connection] = []
+        #: Committed changes to decisions by this store (read it before a query: answers
+        #: cached under an older count are stale).
+        self.decision_writes = 0
 
     # --- lifecycle ---------------------------------------------------------------------------
 
@@ -304,6 +307,7 @@ class Store:
             except BaseException:
                 db.execute("ROLLBACK")
                 raise
+            self.decision_writes += added
         return added
 
     def set_status(
@@ -331,6 +335,7 @@ class Store:
             except BaseException:
                 db.execute("ROLLBACK")
                 raise
+            self.decision_writes += 1
             return self._get(decision_id), True
 
     def set_outcome(self, decision_id: str, outcome: dict[str, Any]) -> Decision | None:
@@ -355,6 +360,7 @@ class Store:
             except BaseException:
                 db.execute("ROLLBACK")
                 raise
+            self.decision_writes += 1
             return self._get(decision_id)
 
     def get_decision(self, decision_id: str) -> Decision | None:

@@ -182,3 +182,21 @@ def test_readers_see_every_commit_while_a_writer_works(store: Store) -> None:
         assert len(mine) == 20 and mine == sorted(mine) and 10 <= mine[0] and mine[-1] <= 30
     d = store.get_decision("d-29")
     assert d is not None and d.step == 39
+
+
+def test_every_committed_decision_change_counts_as_a_write(store: Store) -> None:
+    """``decision_writes`` is what REST answers are cached under: it must move on every change
+    of a decision, and only then."""
+    before = store.decision_writes
+    assert store.add_decision(decision(42))
+    assert store.decision_writes == before + 1
+    assert not store.add_decision(decision(42))  # a replay writes nothing
+    assert store.decision_writes == before + 1
+    store.set_status("d-42", "cancelled", 200.0, "x")
+    store.set_status("d-42", "cancelled", 201.0, "x")  # no change
+    assert store.decision_writes == before + 2
+    store.set_outcome("d-42", {"finished": True})
+    assert store.decision_writes == before + 3
+    store.list_decisions()
+    store.get_decision("d-42")
+    assert store.decision_writes == before + 3
