@@ -195,8 +195,6 @@ def _separable_tiled(
     # First cell of each Gaussian's tile window, and the window's width.
     x0, y0 = tx * _TILE - hx, ty * _TILE - hy
     wx, wy = _TILE + 2 * hx + 1, _TILE + 2 * hy + 1
-    ax = _tile_rows((mu[:, 0] - ox) / r, sx / r, hx, x0, nx, wx)
-    ay = _tile_rows((mu[:, 1] - oy) / r, sy / r, hy, y0, ny, wy)
     # Slots of at most _SLOT Gaussians of one tile (tiles are filled unevenly — where the
     # candidates' discs overlap — so padding every tile to the fullest would waste work):
     # sort by tile, cut each tile's run into slots, give each Gaussian its rank in its slot.
@@ -205,23 +203,32 @@ def _separable_tiled(
     sorted_key = key[order]
     start = np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1]])
     in_tile = np.arange(g) - np.repeat(start, np.diff(np.r_[start, g]))
-    new_slot = (in_tile % _SLOT) == 0
-    first = np.flatnonzero(new_slot)
+    first = np.flatnonzero(in_tile % _SLOT == 0)
     sizes = np.diff(np.r_[first, g])
-    tile_of = np.repeat(np.arange(len(first)), sizes)
-    rank = in_tile % _SLOT
     k, most = len(first), int(sizes.max())
-    by = np.zeros((k, most, wy))
-    bx = np.zeros((k, most, wx))
-    by[tile_of, rank] = ay[order]
-    bx[tile_of, rank] = ax[order]
-    # Map windows per tile from the zero-padded grid (off the grid M' = 0).
-    pad = max(ny, nx) + max(wx, wy)
+    # The rows are built straight in the padded (slot, rank) layout: padding entries get a
+    # mean far off the grid, hence zero rows.
+    src = np.full(k * most, -1)
+    src[np.repeat(np.arange(k), sizes) * most + in_tile % _SLOT] = order
+    valid = src >= 0
+    pick = np.where(valid, src, 0)
     lead = order[first]
+    far = -1e9
+
+    def rows(
+        t: FloatArray, sd: FloatArray, h: int, t0: NDArray[np.int64], n: int, w: int
+    ) -> FloatArray:
+        t_pad = np.where(valid, t[pick], far)
+        return _tile_rows(t_pad, sd[pick], h, np.repeat(t0[lead], most), n, w).reshape(k, most, w)
+
+    bx = rows((mu[:, 0] - ox) / r, sx / r, hx, x0, nx, wx)
+    by = rows((mu[:, 1] - oy) / r, sy / r, hy, y0, ny, wy)
+    # Map windows per slot from the zero-padded grid (off the grid M' = 0).
+    pad = max(ny, nx) + max(wx, wy)
     window = _windows(_padded(cmap, pad), wy, wx)[y0[lead] + pad, x0[lead] + pad]
-    values = np.einsum("kgx,kgx->kg", by @ window, bx)
+    values = np.einsum("kgx,kgx->kg", by @ window, bx).ravel()
     out = np.empty(g)
-    out[order] = values[tile_of, rank]
+    out[src[valid]] = values[valid]
     return cmap.outside_cost + out
 
 
