@@ -233,8 +233,13 @@ def _separable_tiled(
 
 
 def _tiles_used(cmap: CostMap, mu: FloatArray) -> int:
-    """How many of ``_separable_tiled``'s tiles hold the means ``mu``."""
+    """How many of ``_separable_tiled``'s tiles hold the means ``mu`` — or a lower bound
+    (the tiles a line across the means' extent needs) when that already shows them too
+    sparse to fill ``_TILE_FILL`` per tile."""
     cell = np.floor((mu - np.asarray(cmap.origin)) / cmap.resolution).astype(np.int64) // _TILE
+    extent = cell.max(axis=0) - cell.min(axis=0) + 1
+    if len(mu) < _TILE_FILL * int(extent.max()):
+        return int(extent.max())
     return len(np.unique(cell[:, 1] * (cmap.shape[1] // _TILE + 3) + cell[:, 0]))
 
 
