@@ -117,7 +117,13 @@ def _separable(cmap: CostMap, mu: FloatArray, sx: FloatArray, sy: FloatArray) ->
     # more than one dense product over the whole grid per Gaussian goes dense instead (see
     # ``_DENSE_NS_PER_CELL``): large windows, and the few Gaussians of a rare shape.
     dense_cost = _DENSE_NS_PER_CELL * nx * ny
-    if dense_cost <= _WINDOW_NS_PER_CELL * int((wx * wy).min()):  # small grids: all dense
+    smallest = int((wx * wy).min())
+    # Tiles only pay for many Gaussians whose tile windows are well inside the grid (point
+    # masses, the narrowest windows, never need them).
+    spread = (sx > 0) | (sy > 0)
+    tile_side = int(np.minimum(wx, wy)[spread].min(initial=max(nx, ny))) + _TILE
+    no_tiles = len(mu) < _TILED_MIN or 2 * tile_side * tile_side >= nx * ny
+    if no_tiles and dense_cost <= _WINDOW_NS_PER_CELL * smallest:  # small grids: all dense
         return _separable_dense_chunked(cmap, mu, sx, sy, np.arange(len(mu)), np.empty(len(mu)))
     keys = wx * (ny + nx + 2) + wy
     order = np.argsort(keys, kind="stable")

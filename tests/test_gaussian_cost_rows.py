@@ -4,6 +4,7 @@ against the plain CDF differences they stand for, and the dense/windowed choice.
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.special import ndtr
 
 from coordinator import oracle
@@ -118,3 +119,28 @@ def test_rows_of_one_sd_equal_cdf_differences() -> None:
         width = 2 * h + 1
         direct = direct_rows(t - first, np.full(len(t), s), np.full(len(t), width), width)
         np.testing.assert_allclose(rows, direct, rtol=0, atol=1e-15)
+
+
+def test_tiled_batches_far_off_the_grid(monkeypatch: pytest.MonkeyPatch) -> None:
+    # Means many tiles off the grid (their tiles are clamped to the one next to the grid)
+    # whose wide Gaussians still reach it, beside a crowd that makes the batch tiled.
+    from coordinator import gaussian_cost
+
+    tiled = []
+    real = gaussian_cost._separable_tiled
+    monkeypatch.setattr(gaussian_cost, "_separable_tiled", lambda *a: tiled.append(1) or real(*a))
+    rng = np.random.default_rng(13)
+    cmap = CostMap(rng.random((120, 110)) - 0.5, origin=(0.0, 0.0), outside_cost=0.3)
+    means = np.concatenate(
+        [
+            rng.uniform([40.0, 40.0], [56.0, 56.0], (1500, 2)),
+            np.column_stack([rng.uniform(-12.0, -8.5, 40), rng.uniform(20.0, 60.0, 40)]),
+            np.column_stack([rng.uniform(20.0, 60.0, 40), rng.uniform(128.5, 132.0, 40)]),
+        ]
+    )
+    sd = np.full(len(means), 1.2)
+    fast = diagonal_expected_costs(cmap, means, sd, sd)
+    assert tiled
+    picks = [0, 1, 1500, 1501, 1502, 1540, 1541, 1542]
+    slow = [oracle.oracle_expected_cost(cmap, means[g], 1.44 * np.eye(2)) for g in picks]
+    np.testing.assert_allclose(fast[picks], slow, rtol=1e-12, atol=1e-16)
