@@ -30,7 +30,6 @@ so such a restart cancels the decisions that were active (documented, accepted).
 from __future__ import annotations
 
 import hashlib
-import itertools
 import logging
 import queue
 import threading
@@ -45,7 +44,14 @@ from coordinator.costmap import CostMap
 from coordinator.fleet import FleetState, MsgKind, RobotView
 from coordinator.normalise import Scored, choose
 from coordinator.records import record_json, robot_fragment, robots_json
-from coordinator.scoring import KindScores, RobotScores, best_candidate, job_of, same_inputs
+from coordinator.scoring import (
+    KindScores,
+    RobotScores,
+    ScoreResult,
+    best_candidate,
+    job_of,
+    same_inputs,
+)
 from coordinator.settings import CoordinatorSettings
 from coordinator.store import (
     ACTIVE,
@@ -66,6 +72,10 @@ DECISION_SCHEMA = "voa.decision/1"
 BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
 #: The belief → VOA latency summary keeps this many of the most recent samples.
 LATENCY_SAMPLES = 100_000
+#: Decisions are taken at most this often while scores change, and at least this often
+#: otherwise (active decisions are released as their robots pass their step).
+DECIDE_INTERVAL_S = 0.02
+IDLE_DECIDE_S = 0.5
 #: A plan query is sent at most this often per robot (beliefs of an unknown robot trigger it).
 PLAN_QUERY_INTERVAL_S = 1.0
 #: After a restart, reloaded decisions of robots not seen online within this time are dropped.
@@ -158,8 +168,15 @@ class Service:
         self.keys = Keys(settings.fleet)
         self.fleet = FleetState(self.keys)
         self._lock = threading.RLock()
-        #: Robots whose VOA inputs changed, oldest first (a dict as an ordered set).
-        self._dirty: dict[str, None] = {}
+        #: Robots whose VOA inputs changed → when they first did (monotonic s), oldest first.
+        self._dirty: dict[str, float] = {}
+        #: Robots with a job in the pool → the view it was made from (VOA thread only).
+        self._in_flight: dict[str, RobotView] = {}
+        self._chunks_out = 0
+        self._max_chunks = 2 * max(1, settings.workers)
+        self._results: queue.SimpleQueue[list[ScoreResult]] = queue.SimpleQueue()
+        self._last_decide = 0.0
+        self._scored_since_decide = False
         self._scores: dict[str, RobotScores] = {}
         self._active: dict[str, Decision] = {}
         self._plan_asked: dict[str, float] = {}
@@ -293,7 +310,7 @@ class Service:
             verdict = self.fleet.ingest(kind, key, payload, now)
             rid = verdict.robot_id
             if verdict.accepted and rid is not None:
-                self._dirty.setdefault(rid)
+                self._dirty.setdefault(rid, time.monotonic())
                 if kind == "belief":
                     b = self.fleet.robot(rid).belief  # type: ignore[union-attr]
                     if self._pending.get(rid) is not None:
@@ -334,7 +351,7 @@ class Service:
                 self._pending.pop(rid, None)
                 self._dirty.pop(rid, None)
             else:
-                self._dirty.setdefault(rid)
+                self._dirty.setdefault(rid, time.monotonic())
         if changed:
             log.info("robot %s %s", rid, "online" if online else "offline")
             self._event(rid, "online" if online else "offline", now, {})
@@ -507,6 +524,7 @@ class Service:
         holds its robot and the helper from now on; it is stored before it is published or
         dispatched (``_record``)."""
         s = self.settings
+        self._scored_since_decide = False
         with self._lock:
             self._refresh_active(now)
             if len(self._active) >= 1:  # the one helper is taken: nothing to choose
@@ -622,36 +640,68 @@ class Service:
     # --- the worker --------------------------------------------------------------------------
 
     def _run(self) -> None:
-        backlog = False
-        while not self._stop.is_set():
-            if not backlog:  # a backlog goes on at once; fresh work waits out the debounce
-                self._wake.wait(timeout=0.5)
-                if self._stop.wait(self.settings.debounce_s):
-                    return
-                self._wake.clear()
-            try:
-                backlog = self._cycle()
-            except Exception:  # one bad cycle must not end the service
-                log.exception("worker cycle failed")
-                backlog = False
+        """The VOA thread: hands due robots to the pool, takes its results, decides.
 
-    def _cycle(self) -> bool:
-        """Score the robots dirty longest (two chunks per VOA worker), then decide; whether
-        more are waiting.  Bounded cycles keep a backlog after a stall from delaying every
-        robot behind it by the whole backlog: the oldest go first, and decisions are made
-        between batches."""
-        now = self._clock()
+        The pool is fed as a pipeline — up to two chunks per worker out at any time, the next
+        submitted as soon as one comes back — so the engine never waits for this process (a
+        busy interpreter or a loaded machine used to leave it idle between rounds, and every
+        such pause turned into a backlog).  A robot is due ``debounce_s`` after its inputs
+        first changed (a burst of beliefs costs one computation: its latest), oldest first,
+        and never while a job of it is out."""
+        while not self._stop.is_set():
+            self._wake.wait(timeout=self._next_due())
+            self._wake.clear()
+            if self._stop.is_set():
+                return
+            try:
+                changed = self._take_results()
+                self._dispatch()
+                now = time.monotonic()
+                if now - self._last_decide >= (DECIDE_INTERVAL_S if changed else IDLE_DECIDE_S):
+                    self._last_decide = now
+                    self._decide(self._clock())
+            except Exception:  # one bad round must not end the service
+                log.exception("VOA round failed")
+
+    def _next_due(self) -> float:
+        """Seconds until there is something to do without being woken."""
+        now = time.monotonic()
+        wait = self._last_decide + IDLE_DECIDE_S - now
+        if self._scored_since_decide:
+            wait = min(wait, self._last_decide + DECIDE_INTERVAL_S - now)
+        if self._chunks_out == 0:  # busy, it wakes this thread when a chunk comes back
+            with self._lock:
+                first = next((t for r, t in self._dirty.items() if r not in self._in_flight), None)
+            if first is not None:
+                wait = min(wait, first + self.settings.debounce_s - now)
+        return max(0.0, wait)
+
+    def _dispatch(self) -> None:
+        """Submit the due robots, oldest first, while the pool has room: everything due when
+        it is idle, only full chunks while it is busy (a chunk's round trip costs about as
+        much as scoring a robot, so trickling single robots would halve the throughput)."""
+        room = (self._max_chunks - self._chunks_out) * MAX_CHUNK
+        if room <= 0:
+            return
+        due_before = time.monotonic() - self.settings.debounce_s
         with self._lock:
-            limit = 2 * MAX_CHUNK * max(1, self.settings.workers)
-            dirty = list(itertools.islice(self._dirty, limit))
-            for rid in dirty:
+            taken: list[str] = []
+            for rid, since in self._dirty.items():
+                if since > due_before or len(taken) >= room:
+                    break
+                if rid not in self._in_flight:
+                    taken.append(rid)
+            if self._chunks_out:
+                taken = taken[: len(taken) // MAX_CHUNK * MAX_CHUNK]
+            for rid in taken:
                 del self._dirty[rid]
-            backlog = bool(self._dirty)
-            views = [v for v in (self.fleet.robot(r) for r in dirty) if v is not None]
+            views = [v for v in (self.fleet.robot(r) for r in taken) if v is not None]
             held = {v.robot_id: self._scores.get(v.robot_id) for v in views}
+        if not views:
+            return
         drone = self._drone_state()
         needs_drone = hasattr(self.dispatcher, "helper_state")
-        jobs, by_id = [], {}
+        jobs = []
         for view in views:
             if not view.online or view.belief is None or view.belief.correcting:
                 continue
@@ -670,29 +720,50 @@ class Service:
             job = job_of(view, drone)
             if job is not None:
                 jobs.append(job)
-                by_id[view.robot_id] = view
+                self._in_flight[view.robot_id] = view
         assert self._pool is not None, "the service is not running"
-        for result in self._pool.score(jobs):
-            if self._stop.is_set():
-                return False
-            for seconds in result.seconds:
-                self._observe(seconds)
-            if result.kinds is None:
-                self.compute_errors += 1
-                log.warning("robot %s: VOA failed: %s", result.robot_id, result.error)
-                if result.worker_died:
-                    with self._lock:  # its belief is still held: score it again next cycle
-                        self._dirty.setdefault(result.robot_id)
-                        self._wake.set()
-                continue
-            view = by_id[result.robot_id]
-            belief = view.belief.model_dump(by_alias=True)  # type: ignore[union-attr]
-            fragment = self._fragment(view, belief, result.kinds)
-            self._store_scores(
-                RobotScores(result.robot_id, result.plan_id, belief, now, result.kinds, fragment)
-            )
-        self._decide(self._clock())
-        return backlog
+        for i in range(0, len(jobs), MAX_CHUNK):
+            self._chunks_out += 1
+            self._pool.submit(jobs[i : i + MAX_CHUNK], self._on_results)
+
+    def _on_results(self, results: list[ScoreResult]) -> None:
+        """From the pool's thread: hand the results to the VOA thread."""
+        self._results.put(results)
+        self._wake.set()
+
+    def _take_results(self) -> bool:
+        """Store the scores that came back; whether any did."""
+        changed = False
+        while True:
+            try:
+                batch = self._results.get_nowait()
+            except queue.Empty:
+                break
+            self._chunks_out -= 1
+            now = self._clock()
+            for result in batch:
+                view = self._in_flight.pop(result.robot_id, None)
+                if view is None:
+                    continue  # cannot happen: one job per robot at a time
+                for seconds in result.seconds:
+                    self._observe(seconds)
+                if result.kinds is None:
+                    self.compute_errors += 1
+                    log.warning("robot %s: VOA failed: %s", result.robot_id, result.error)
+                    if result.worker_died:  # its belief is still held: score it again
+                        with self._lock:
+                            self._dirty.setdefault(result.robot_id, time.monotonic())
+                    continue
+                belief = view.belief.model_dump(by_alias=True)  # type: ignore[union-attr]
+                fragment = self._fragment(view, belief, result.kinds)
+                self._store_scores(
+                    RobotScores(
+                        result.robot_id, result.plan_id, belief, now, result.kinds, fragment
+                    )
+                )
+                changed = True
+        self._scored_since_decide = changed or self._scored_since_decide
+        return self._scored_since_decide
 
     def _store_scores(self, scores: RobotScores) -> None:
         """Keep ``scores`` if its robot is still online; time the belief it answers."""

@@ -18,7 +18,7 @@ import logging
 import multiprocessing
 import os
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 
@@ -78,6 +78,7 @@ class VoaPool:
             raise ValueError(f"workers must be >= 0, got {workers}")
         self.settings, self.cmap, self.workers = settings, cmap, workers
         self.restarts = 0
+        self._broken = False
         self._pool: ProcessPoolExecutor | None = None
         if workers:
             self._pool = self._start()
@@ -119,6 +120,36 @@ class VoaPool:
         yield from (_failed(j, "VOA worker process died") for j in unsent)
         if broken or unsent:
             self._restart()
+
+    def submit(self, jobs: Sequence[ScoreJob], done: Callable[[list[ScoreResult]], None]) -> None:
+        """Score ``jobs`` (one chunk) without waiting; ``done`` receives their results, from
+        the pool's own thread (or at once, in-process).  A broken pool is rebuilt at the next
+        submission: the jobs it held come back as ``worker_died``."""
+        if self._pool is None:
+            done([score_job(self.settings, self.cmap, job) for job in jobs])
+            return
+        if self._broken:
+            self._broken = False
+            self._restart()
+        chunk = list(jobs)
+        try:
+            future = self._pool.submit(_score_chunk, chunk)
+        except BrokenProcessPool:
+            self._broken = True
+            done([_failed(j, "VOA worker process died") for j in chunk])
+            return
+
+        def finished(f: Future[list[ScoreResult]]) -> None:
+            try:
+                results = f.result()
+            except BrokenProcessPool:
+                self._broken = True  # rebuilt by the next submit, not from the pool's thread
+                results = [_failed(j, "VOA worker process died") for j in chunk]
+            except Exception as exc:  # e.g. a result that could not be pickled
+                results = [_failed(j, f"VOA worker failed: {exc}") for j in chunk]
+            done(results)
+
+        future.add_done_callback(finished)
 
     def _restart(self) -> None:
         self.restarts += 1

@@ -119,3 +119,32 @@ def _alive(pid: int) -> bool:
             return f.read().rsplit(")", 1)[1].split()[0] != "Z"
     except FileNotFoundError:
         return False
+
+
+@pytest.mark.timeout(60)
+def test_submitted_chunks_come_back_through_the_callback_even_when_a_worker_dies() -> None:
+    import queue
+
+    got: queue.Queue[list] = queue.Queue()
+    pool = VoaPool(SETTINGS, CMAP, workers=1)
+    try:
+        pool.submit([job(0), job(1)], got.put)
+        first = got.get(timeout=30)
+        assert sorted(r.robot_id for r in first) == ["r0", "r1"] and all(r.kinds for r in first)
+        (pid,) = pool.pids()
+        os.kill(pid, signal.SIGKILL)
+        time.sleep(0.5)
+        pool.submit([job(2)], got.put)
+        (lost,) = got.get(timeout=30)
+        assert lost.robot_id == "r2" and lost.worker_died and lost.kinds is None
+        pool.submit([job(3)], got.put)  # the pool is rebuilt by this submission
+        (again,) = got.get(timeout=30)
+        assert again.kinds and pool.restarts == 1
+    finally:
+        pool.close()
+
+
+def test_in_process_submit_answers_at_once() -> None:
+    got: list = []
+    VoaPool(SETTINGS, CMAP, workers=0).submit([job(0)], got.extend)
+    assert len(got) == 1 and got[0].kinds
