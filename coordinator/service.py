@@ -5,10 +5,14 @@ Threads and what they own:
 - zenoh callback threads (plans, beliefs, liveliness, plan replies) only update
   :class:`~coordinator.fleet.FleetState` under ``self._lock``, mark robots dirty and wake the
   worker; they never compute VOA (a slow callback blocks zenoh's receive thread);
-- one worker thread waits ``debounce_s`` after a wake-up (so a burst of beliefs costs one
-  computation), recomputes VOA for the dirty robots from their latest belief, and decides;
-- the REST handlers read snapshots under the same lock.  Nothing is handed to asyncio: the
-  handlers are plain functions run in FastAPI's thread pool, so no loop is involved.
+- the VOA thread hands robots whose inputs changed (``debounce_s`` after they first did, so a
+  burst of beliefs costs one computation) to the worker processes of
+  :class:`~coordinator.voa_pool.VoaPool` as a pipeline, stores the scores that come back,
+  and chooses (``_decide``, a millisecond under the lock);
+- the recorder thread completes each chosen decision's record, stores it, and only then
+  publishes and dispatches it (``_record``);
+- the REST handlers read snapshots under the same lock, on the event loop (memory and
+  sub-millisecond SQLite reads) or in FastAPI's thread pool (whole records).
 
 A decision is *active* while its status is in ``store.ACTIVE`` and its robot is online on
 the decision's plan.  An active decision holds its robot (one decision per robot) and the
