@@ -162,6 +162,9 @@ class FleetState:
 
     # --- views -------------------------------------------------------------------------------
 
+    def belief_of(self, robot_id: str) -> BeliefMsg | None:
+        return self._beliefs.get(robot_id)
+
     def is_online(self, robot_id: str) -> bool:
         return self._online.get(robot_id, False)
 

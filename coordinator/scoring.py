@@ -66,6 +66,12 @@ class RobotScores:
         ]
         return tuple(sorted(out, key=choice_key))
 
+    @cached_property
+    def best_ahead(self) -> Scored | None:
+        """The best-ranked candidate beyond the step these scores were computed at."""
+        step = self.belief.get("step", -1)
+        return next((c for c in self.ranked if c.step > step), None)
+
 
 @dataclass(frozen=True)
 class ScoreJob:
@@ -199,9 +205,11 @@ def same_inputs(scores: RobotScores, view: RobotView) -> bool:
 def best_candidate(scores: RobotScores, current_step: int, threshold: float) -> Scored | None:
     """The robot's candidate a decision would pick: the best one still ahead of it and
     strictly above ``threshold`` (what ``choose`` finds among this robot's candidates)."""
-    for c in scores.ranked:
-        if c.score is None or not c.score > threshold:
-            return None  # ranked by score: none after this one is above it either
-        if c.step > current_step:
-            return c
-    return None
+    if current_step == scores.belief.get("step"):
+        best = scores.best_ahead  # the usual case: scored from the robot's latest step
+    else:
+        best = next((c for c in scores.ranked if c.step > current_step), None)
+    # Ranked by score: the first candidate ahead is the best one ahead.
+    if best is None or best.score is None or not best.score > threshold:
+        return None
+    return best

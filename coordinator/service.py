@@ -533,21 +533,19 @@ class Service:
             self._refresh_active(now)
             if len(self._active) >= 1:  # the one helper is taken: nothing to choose
                 return None
-            inputs: list[tuple[RobotView, RobotScores, int]] = []
+            inputs: list[tuple[str, bytes, int]] = []
             candidates: list[Scored] = []
+            fleet = self.fleet
             for rid, scores in self._scores.items():
-                view = self.fleet.robot(rid)
-                if view is None or not view.online or view.belief is None:
+                belief = fleet.belief_of(rid)
+                if belief is None or not fleet.is_online(rid):
                     continue
-                if rid in self._active or view.belief.correcting:
+                if rid in self._active or belief.correcting or belief.plan_id != scores.plan_id:
                     continue
-                if view.belief.plan_id != scores.plan_id:
-                    continue
-                current = view.belief.step
-                best = best_candidate(scores, current, s.threshold)
+                best = best_candidate(scores, belief.step, s.threshold)
                 if best is not None:
                     candidates.append(best)
-                inputs.append((view, scores, current))
+                inputs.append((rid, scores.fragment, belief.step))
             choice = choose(candidates, s.threshold, self._active, 1 - len(self._active))
             if choice is None:
                 return None
@@ -609,10 +607,11 @@ class Service:
                     if self._active.get(item[0].robot_id) is item[0]:
                         del self._active[item[0].robot_id]
 
-    def _record(self, d: Decision, inputs: list[tuple[RobotView, RobotScores, int]]) -> None:
-        """Complete ``d``'s record, store it, publish it, then dispatch it — or apply the
-        cancellation that reached it while it was being written."""
-        robots = robots_json((v.robot_id, sc.fragment, c) for v, sc, c in inputs)
+    def _record(self, d: Decision, inputs: list[tuple[str, bytes, int]]) -> None:
+        """Complete ``d``'s record from (robot, record fragment, current step) of every robot
+        considered, store it, publish it, then dispatch it — or apply the cancellation that
+        reached it while it was being written."""
+        robots = robots_json(inputs)
         full = record_json(d.record, robots)
         if not self.store.add_decision(d, full):  # already decided from these very inputs
             with self._lock:
@@ -771,7 +770,7 @@ class Service:
 
     def _store_scores(self, scores: RobotScores) -> None:
         """Keep ``scores`` if its robot is still online; time the belief it answers."""
-        scores.ranked  # noqa: B018 -- rank now, not under the lock when deciding
+        scores.best_ahead  # noqa: B018 -- rank now, not under the lock when deciding
         with self._lock:
             current = self.fleet.robot(scores.robot_id)
             if current is None or not current.online:
