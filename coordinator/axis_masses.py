@@ -45,23 +45,31 @@ def axis_masses(t: FloatArray, s: FloatArray, n: IntArray, width: int, reach: fl
     if 2 * total >= g * (width + 1):
         return _rectangular_masses(t, s, n, width)
     ends = np.cumsum(counts)
+    # (In place where it can be: in relocation-sized batches these arrays are a few hundred
+    # kB each, and every fresh one costs page faults.)
     # Edge index of every flat entry: lo of its row plus its position within the row.
-    edge = np.arange(total) - np.repeat(ends - counts - lo, counts)
-    diff = edge - np.repeat(t, counts)
+    edge = np.repeat(lo - (ends - counts), counts)
+    edge += np.arange(total)
+    diff = np.repeat(t, counts)
+    np.subtract(edge, diff, out=diff)  # edge − t
     point = s == 0
     if point.any():
         inv = np.where(point, 0.0, 1.0 / np.where(point, 1.0, s))
-        cdf = ndtr(diff * np.repeat(inv, counts))
         at_point = np.repeat(point, counts)
-        cdf[at_point] = diff[at_point] > 0
+        above = diff[at_point] > 0
+        diff *= np.repeat(inv, counts)
+        cdf = ndtr(diff, out=diff)
+        cdf[at_point] = above
     else:
-        cdf = ndtr(diff * np.repeat(1.0 / s, counts))
+        diff *= np.repeat(1.0 / s, counts)
+        cdf = ndtr(diff, out=diff)
     # The mass of cell ``edge`` is the next entry's CDF minus this one's, except at the
     # last edge of a row (its "cell" is the next row's first edge): those go to a spare slot.
-    target = edge[:-1] + np.repeat(np.arange(0, g * width, width), counts)[:-1]
-    target[ends[:-1] - 1] = g * width
+    target = np.repeat(np.arange(0, g * width, width), counts)
+    target += edge
+    target[ends - 1] = g * width
     flat = np.zeros(g * width + 1)
-    flat[target] = cdf[1:] - cdf[:-1]
+    flat[target[:-1]] = cdf[1:] - cdf[:-1]
     return flat[:-1].reshape(g, width)
 
 

@@ -326,6 +326,8 @@ def _separable_dense(cmap: CostMap, mu: FloatArray, sx: FloatArray, sy: FloatArr
     ax = rows[:g, :nx]
     if len(other) == g:
         ay = rows[g:, :ny]
+    elif len(other) == 0:
+        ay = ax
     else:
         ay = ax.copy()
         ay[other] = rows[g:, :ny]
