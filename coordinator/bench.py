@@ -5,10 +5,26 @@ Setting: 100×100 paper random map (seed 0), straight paper path (10, 10) → (7
 ΔΣ = 0.2, the 15 paper candidates.  ``relocation_small`` is the per-call cost the live
 coordinator pays per robot in the load benchmark's setting: a 16×16 random map, a straight
 20-step plan, a robot at step 3 with Σ_3 = 0.6·I and 5 candidates.  Fast figures are
-medians of repeated runs.  The oracle
-is far too slow to run whole (hours for localization), so its figure is its measured time
-per Gaussian (it sums every cell) times the number of Gaussians the direct formula needs
-for the job; the AECD oracle is a step-by-step simulator timed on a sample of runs.
+medians of repeated runs, each job in a process that has run only the jobs before it (a
+long-running coordinator is faster still: its allocator no longer hands out fresh pages).
+The oracle is far too slow to run whole (hours for localization), so its figure is its
+measured time per Gaussian (it sums every cell) times the number of Gaussians the direct
+formula needs for the job; the AECD oracle is a step-by-step simulator timed on a sample
+of runs.
+
+Where the time goes (one core): the engine is numpy/scipy only.  Its dominant costs are
+the normal CDF (``scipy.special.ndtr``, ~15 ns a value; libm's ``erfc`` compiled by
+Numba measured the same, 16.5 ns, so a JIT compiler would not move it) and small matrix
+products that already run in BLAS; no compiler library is used.  ``localization_paper``
+sums 333 284 corrective Gaussians (m' per lattice cell), each a distinct mean, whose
+per-Gaussian windows alone hold ~234 M multiply-adds and, by direct CDFs, 17.5 M CDF
+values (~260 ms): the engine replaces the CDFs by Taylor rows around shared references
+(``axis_masses``) and batches the contractions per tile, and what is left is a few
+hundred ns per Gaussian.  Its 10 ms target (30 ns per Gaussian) is below the cost of one
+window contraction at the throughput numpy reaches on matrices this small.
+``localization_exact`` evaluates two refinement levels (spec §6: refine until two agree),
+each ~1.2 M windowed CDFs for the near tables and far lattices, ~2.5 M far-lattice
+weights and ~80 resumed-plan kernels of Chebyshev tables.
 """
 
 from __future__ import annotations
