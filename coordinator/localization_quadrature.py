@@ -525,20 +525,7 @@ def _corrective_isotropic(
         centres = np.array([outers[c].centre for c in live])
         circles = _circle_integrals(grid_expected_costs(cmap, centres, nodes, nodes, sx, sy))
         far = [c for c in live if outers[c].radius - j > a]
-        rho, w, owner = [], [], []
-        for row, c in enumerate(live):
-            ramp = (s_c, delta) if c in far else None
-            r_c, w_c = _near_weights(outers[c], j, a, size, ramp, level)
-            rho.append(r_c)
-            w.append(w_c)
-            owner.append(np.full(r_c.size, row))
-        # Σ_nodes w·A_interp(ρ) with A_interp(ρ) = Σ_i A(ρ_i)·L_i((ρ/2a)²).
-        # Most candidates share the nodes: the basis is evaluated once per distinct ρ.
-        uniq, inverse = np.unique(np.concatenate(rho), return_inverse=True)
-        basis = _u_basis(size, (uniq / (2 * a)) ** 2)[:, inverse]  # (N, P)
-        per_node = np.einsum("ip,pi->p", basis, circles[np.concatenate(owner)])
-        near = np.bincount(np.concatenate(owner), weights=np.concatenate(w) * per_node)
-        total[live] += near
+        total[live] += _near_sums([outers[c] for c in live], j, a, size, s_c, delta, circles, level)
         if not far:
             continue
         h = 2 * math.pi / math.sqrt(2 * big_l * (1 / sigma**2 + 2 / delta**2))
@@ -598,33 +585,50 @@ def _box_size(sigma: float, eps: float) -> int:
     return n
 
 
-def _near_weights(
-    o: OuterDensity,
+def _near_sums(
+    outers: list[OuterDensity],
     j: int,
     a: float,
     size: int,
-    ramp: tuple[float, float] | None,
+    s_c: float,
+    delta: float,
+    circles: FloatArray,
     level: int,
-) -> tuple[FloatArray, FloatArray]:
-    """Nodes ρ and weights of ``∫ w_near(ρ)·A(ρ) dρ`` for the near corrective weight
-    (wrapped part plus main branch times 1 − χ), by Gauss–Legendre: [0, ½] for the wrapped
-    part and [0, min(a, R − j)] for the main branch.  With A the circle integral of an
-    N×N interpolant the integrand is a polynomial of degree 2N − 2 in ρ times smooth
-    factors (φ on the scale σ_l, the ramp on δ = a/(2τ)); N + 24 + 4·level nodes."""
+) -> FloatArray:
+    """``∫ w_near(ρ)·A(ρ) dρ`` per candidate (rows of ``circles``, the circle integrals of
+    each one's interpolant at the nodes of ``_circle_basis``), for all candidates at once,
+    with ``A_interp(ρ) = Σ_i A(ρ_i)·L_i((ρ/2a)²)``: Gauss–Legendre on [0, ½] for the
+    wrapped part and on [0, min(a, R − j)] for the main branch times 1 − χ.  With A the
+    circle integral of an N×N interpolant the integrand is a polynomial of degree 2N − 2
+    in ρ times smooth factors (φ on the scale σ_l, the ramp on δ = a/(2τ)); N + 24 +
+    4·level nodes.  The wrapped
+    part's nodes are the same for every candidate, and so are the main branch's wherever
+    it reaches the square's half-side a (all but the last steps): the basis is evaluated
+    once per distinct set of nodes."""
     gx, gw = _gauss_legendre(size + 24 + 4 * level)
-    parts = []
-    weights = []
+    norm = np.array([o.norm for o in outers])[:, None]
+    lam = np.array([o.lam[1] for o in outers])[:, None]
+    reach = np.array([o.radius for o in outers]) - j
     # Wrapped part of annulus j: r = j − ρ, ρ ∈ [0, ½] (annulus j always reaches r = j).
     rho = 0.25 * (gx + 1)
-    parts.append(rho)
-    weights.append(0.25 * gw * _radial_density(o, j - rho) * (j - rho))
-    top = min(a, o.radius - j)
-    if top > 0:
-        rho = 0.5 * top * (gx + 1)
-        w = 0.5 * top * gw * _radial_density(o, j + rho) * (j + rho)
-        if ramp is not None:
-            s_c, delta = ramp
-            w = w * (1.0 - 0.5 * erfc((s_c - rho) / delta))
-        parts.append(rho)
-        weights.append(w)
-    return np.concatenate(parts), np.concatenate(weights)
+    r = j - rho
+    w = 0.25 * gw * norm * np.exp(-0.5 * r * r / lam) * r  # (C, n)
+    out = np.einsum("cn,cn->c", w, circles @ _u_basis(size, (rho / (2 * a)) ** 2))
+    # Main branch ρ ∈ [0, min(a, R − j)], times 1 − χ where the far rule takes the rest.
+    sel = np.flatnonzero(reach > 0)
+    if len(sel) == 0:
+        return np.asarray(out, dtype=np.float64)
+    top = np.minimum(a, reach[sel])[:, None]
+    rho = 0.5 * top * (gx + 1)  # (S, n)
+    r = j + rho
+    w = 0.5 * top * gw * norm[sel] * np.exp(-0.5 * r * r / lam[sel]) * r
+    ramped = reach[sel] > a
+    if ramped.any():
+        w[ramped] *= 1.0 - 0.5 * erfc((s_c - rho[ramped]) / delta)
+    # The basis once per distinct set of nodes (those reaching a all share one).
+    rows, inverse = np.unique(top[:, 0], return_inverse=True)
+    nodes = 0.5 * rows[:, None] * (gx + 1)
+    basis = _u_basis(size, ((nodes / (2 * a)) ** 2).ravel()).reshape(size, len(rows), -1)
+    per_node = np.einsum("ci,icn->cn", circles[sel], basis[:, inverse.ravel()])
+    out[sel] += np.einsum("cn,cn->c", w, per_node)
+    return np.asarray(out, dtype=np.float64)
