@@ -191,6 +191,9 @@ class Progress:
 
 
 def run(args: argparse.Namespace) -> int:
+    # A shell that starts a job in the background has it ignore SIGINT, and Python keeps an
+    # ignored SIGINT ignored; interrupt-and-resume must work however the run was started.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         config = config_from_args(args)
     except ValueError as exc:
