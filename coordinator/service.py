@@ -515,8 +515,13 @@ class Service:
                 elif view.belief.step >= d.step and self.dispatcher is None:
                     del self._active[rid]
                     log.info("decision %s: robot %s reached step %d", d.id, rid, d.step)
-            elif d.id in self._reloaded and now - self._started > RELOAD_GRACE_S:
-                # Its robot never came back after our restart: nothing holds it any more.
+            elif (
+                d.id in self._reloaded
+                and (view is None or not view.online)
+                and now - self._started > RELOAD_GRACE_S
+            ):
+                # Its robot never came back after our restart: nothing holds it any more.  (One
+                # that is back but has not sent a belief yet still holds it.)
                 del self._active[rid]
 
     def _decide(self, now: float) -> Decision | None:
