@@ -521,14 +521,4 @@ def _decision(row: tuple[Any, ...]) -> Decision:
     record = orjson.loads(row[10])
     if s.outcome is not None:
         record["outcome"] = s.outcome
-    return Decision(
-        id=s.id,
-        robot_id=s.robot_id,
-        kind=s.kind,
-        step=s.step,
-        status=s.status,
-        created_at=s.created_at,
-        updated_at=s.updated_at,
-        record=record,
-        history=s.history,
-    )
+    return Decision(**s.model_dump(exclude={"choice", "outcome"}), record=record)
