@@ -18,6 +18,7 @@ from typing import Any
 import orjson
 
 from coordinator.scoring import KindScores
+from coordinator.store import Decision
 
 
 def robot_fragment(
@@ -58,7 +59,33 @@ def robots_json(entries: Iterable[tuple[str, bytes, int]]) -> bytes:
 
 def record_json(record: dict[str, Any], robots: bytes) -> bytes:
     """``record`` (which must not hold ``robots``) with the robots' JSON spliced in."""
-    if "robots" in record:
-        raise ValueError("record already holds robots")
-    head = orjson.dumps(record)
-    return head[:-1] + (b',"robots":' if len(head) > 2 else b'"robots":') + robots + b"}"
+    return _with_raw(record, "robots", robots)
+
+
+def decision_json(d: Decision, schema: str, record: bytes | None = None) -> bytes:
+    """``d`` as one JSON object with ``schema`` first — the message of the ``decisions`` key —
+    and ``record`` (its record as JSON, from :func:`record_json`) in place of ``d.record``.
+    orjson by hand: pydantic's own serialiser takes ~15 ms over a megabyte record."""
+    doc = {
+        "schema": schema,
+        "id": d.id,
+        "robot_id": d.robot_id,
+        "kind": d.kind,
+        "step": d.step,
+        "status": d.status,
+        "created_at": d.created_at,
+        "updated_at": d.updated_at,
+        "history": [h.model_dump() for h in d.history],
+    }
+    if record is None:
+        return orjson.dumps(doc | {"record": d.record})
+    return _with_raw(doc, "record", record)
+
+
+def _with_raw(doc: dict[str, Any], key: str, raw: bytes) -> bytes:
+    """``doc`` as JSON with ``key`` set to ``raw``, JSON already serialised, last."""
+    if key in doc:
+        raise ValueError(f"record already holds {key}")
+    head = orjson.dumps(doc)
+    key_json = orjson.dumps(key) + b":"
+    return head[:-1] + (b"," if len(head) > 2 else b"") + key_json + raw + b"}"

@@ -170,26 +170,6 @@ def score_job(settings: CoordinatorSettings, cmap: CostMap, job: ScoreJob) -> Sc
     return ScoreResult(job.robot_id, job.plan_id, job.step, kinds, tuple(seconds))
 
 
-def robot_scores(
-    settings: CoordinatorSettings,
-    cmap: CostMap,
-    view: RobotView,
-    computed_at: float,
-    drone: DroneHelper | None = None,
-) -> RobotScores | None:
-    """``score_job`` for a robot's latest belief, in this process (None without a plan or a
-    belief; ValueError when the engine refuses the inputs)."""
-    job = job_of(view, drone)
-    if job is None or view.belief is None:
-        return None
-    result = score_job(settings, cmap, job)
-    if result.kinds is None:
-        raise ValueError(result.error)
-    return RobotScores(
-        view.robot_id, job.plan_id, view.belief.model_dump(by_alias=True), computed_at, result.kinds
-    )
-
-
 def same_inputs(scores: RobotScores, view: RobotView) -> bool:
     """Whether ``view``'s belief gives the very VOA ``scores`` holds: same plan, step and
     covariance (the mean, seq and stamp do not enter the VOA)."""

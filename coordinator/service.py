@@ -47,7 +47,7 @@ from typing import Any, Protocol
 from coordinator.costmap import CostMap
 from coordinator.fleet import FleetState, MsgKind, RobotView
 from coordinator.normalise import Scored, choose
-from coordinator.records import record_json, robot_fragment, robots_json
+from coordinator.records import decision_json, record_json, robot_fragment, robots_json
 from coordinator.scoring import (
     KindScores,
     RobotScores,
@@ -64,7 +64,6 @@ from coordinator.store import (
     RobotEvent,
     StatusChange,
     Store,
-    decision_json,
 )
 from coordinator.voa_pool import MAX_CHUNK, VoaPool
 from drone.feasibility import Helper as DroneHelper
@@ -662,10 +661,11 @@ class Service:
             if self._stop.is_set():
                 return
             try:
-                changed = self._take_results()
+                self._take_results()
                 self._dispatch()
                 now = time.monotonic()
-                if now - self._last_decide >= (DECIDE_INTERVAL_S if changed else IDLE_DECIDE_S):
+                due = DECIDE_INTERVAL_S if self._scored_since_decide else IDLE_DECIDE_S
+                if now - self._last_decide >= due:
                     self._last_decide = now
                     self._decide(self._clock())
             except Exception:  # one bad round must not end the service
@@ -739,9 +739,8 @@ class Service:
         self._results.put(results)
         self._wake.set()
 
-    def _take_results(self) -> bool:
-        """Store the scores that came back; whether any did."""
-        changed = False
+    def _take_results(self) -> None:
+        """Store the scores that came back."""
         while True:
             try:
                 batch = self._results.get_nowait()
@@ -769,9 +768,7 @@ class Service:
                         result.robot_id, result.plan_id, belief, now, result.kinds, fragment
                     )
                 )
-                changed = True
-        self._scored_since_decide = changed or self._scored_since_decide
-        return self._scored_since_decide
+                self._scored_since_decide = True
 
     def _store_scores(self, scores: RobotScores) -> None:
         """Keep ``scores`` if its robot is still online; time the belief it answers."""

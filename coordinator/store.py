@@ -471,28 +471,6 @@ def _filters(pairs: list[tuple[str, object]]) -> tuple[str, list[object]]:
     return " WHERE " + " AND ".join(sql for sql, _ in used), [v for _, v in used]
 
 
-def decision_json(d: Decision, schema: str, record_json: bytes | None = None) -> bytes:
-    """``d`` as one JSON object with ``schema`` first — the message of the ``decisions`` key.
-    Built by hand for orjson: pydantic's own serialiser takes ~15 ms over a megabyte record.
-    ``record_json`` replaces ``d.record`` (see ``Store.add_decision``)."""
-    if record_json is not None:
-        head = decision_json(d.model_copy(update={"record": {}}), schema)
-        return head.replace(b'"record":{}', b'"record":' + record_json, 1)
-    doc = {
-        "schema": schema,
-        "id": d.id,
-        "robot_id": d.robot_id,
-        "kind": d.kind,
-        "step": d.step,
-        "status": d.status,
-        "created_at": d.created_at,
-        "updated_at": d.updated_at,
-        "record": d.record,
-        "history": [h.model_dump() for h in d.history],
-    }
-    return orjson.dumps(doc)
-
-
 def _record_text(record: dict[str, Any]) -> str:
     """A record as JSON text.  orjson, because a record of a thousand robots is a megabyte and
     the standard library takes ~25 ms over it, all of it holding the interpreter lock that

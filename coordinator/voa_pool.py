@@ -8,8 +8,8 @@ to ``workers`` spawned processes in chunks, and results come back as each chunk 
 ``workers=0`` scores in the calling thread (tests of the pure logic, tiny deployments).
 
 Each worker loads the settings and the map once, at start-up.  A worker that dies (killed,
-out of memory) breaks the pool: the jobs it held come back as errors, the pool is rebuilt,
-and the next cycle goes on.
+out of memory) breaks the pool: the jobs it held come back as ``worker_died`` results, and
+the next submission rebuilds the pool.
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ import logging
 import multiprocessing
 import os
 import time
-from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
 from coordinator.costmap import CostMap
@@ -71,7 +71,8 @@ def _score_chunk(jobs: Sequence[ScoreJob]) -> list[ScoreResult]:
 
 
 class VoaPool:
-    """``score(jobs)`` yields one :class:`ScoreResult` per job, in completion order."""
+    """``submit(chunk, done)`` scores a chunk of jobs; ``done`` gets one
+    :class:`ScoreResult` per job."""
 
     def __init__(self, settings: CoordinatorSettings, cmap: CostMap, workers: int) -> None:
         if workers < 0:
@@ -93,33 +94,6 @@ class VoaPool:
         for _ in range(self.workers):
             pool.submit(_warm)
         return pool
-
-    def score(self, jobs: Sequence[ScoreJob]) -> Iterator[ScoreResult]:
-        if not jobs:
-            return
-        if self._pool is None:
-            for job in jobs:
-                yield score_job(self.settings, self.cmap, job)
-            return
-        size = max(1, min(MAX_CHUNK, -(-len(jobs) // self.workers)))
-        chunks = [list(jobs[i : i + size]) for i in range(0, len(jobs), size)]
-        futures: dict[Future[list[ScoreResult]], list[ScoreJob]] = {}
-        try:
-            for chunk in chunks:
-                futures[self._pool.submit(_score_chunk, chunk)] = chunk
-        except BrokenProcessPool:
-            pass  # reported below, per job, like the chunks already submitted
-        broken = False
-        for future in as_completed(futures):
-            try:
-                yield from future.result()
-            except BrokenProcessPool:
-                broken = True
-                yield from (_failed(j, "VOA worker process died") for j in futures[future])
-        unsent = [j for c in chunks[len(futures) :] for j in c]
-        yield from (_failed(j, "VOA worker process died") for j in unsent)
-        if broken or unsent:
-            self._restart()
 
     def submit(self, jobs: Sequence[ScoreJob], done: Callable[[list[ScoreResult]], None]) -> None:
         """Score ``jobs`` (one chunk) without waiting; ``done`` receives their results, from
@@ -145,8 +119,8 @@ class VoaPool:
             except BrokenProcessPool:
                 self._broken = True  # rebuilt by the next submit, not from the pool's thread
                 results = [_failed(j, "VOA worker process died") for j in chunk]
-            except Exception as exc:  # e.g. a result that could not be pickled
-                results = [_failed(j, f"VOA worker failed: {exc}") for j in chunk]
+            except Exception as exc:  # e.g. a result that could not be pickled: not retried
+                results = [_failed(j, f"VOA worker failed: {exc}", died=False) for j in chunk]
             done(results)
 
         future.add_done_callback(finished)
@@ -170,5 +144,5 @@ class VoaPool:
             self._pool = None
 
 
-def _failed(job: ScoreJob, reason: str) -> ScoreResult:
-    return ScoreResult(job.robot_id, job.plan_id, job.step, None, (), reason, worker_died=True)
+def _failed(job: ScoreJob, reason: str, died: bool = True) -> ScoreResult:
+    return ScoreResult(job.robot_id, job.plan_id, job.step, None, (), reason, worker_died=died)

@@ -49,3 +49,30 @@ def test_bad_assembly_is_refused() -> None:
         record_json({"robots": {}}, b"{}")
     with pytest.raises(ValueError, match="r9: no record fragment"):
         robots_json([("r9", b"", 1)])
+
+
+def test_a_decision_message_with_its_record_spliced_in_equals_the_one_built_whole() -> None:
+    from coordinator.records import decision_json
+    from coordinator.store import Decision, StatusChange
+
+    frag = robot_fragment(PLAN, BELIEF, 1.0, KINDS)
+    header = {"plan_id": "p1", "choice": {"step": 4}}
+    raw = record_json(header, robots_json([("r1", frag, 2)]))
+    d = Decision(
+        id="d-1",
+        robot_id="r1",
+        kind="relocation",
+        step=4,
+        status="proposed",
+        created_at=5.0,
+        updated_at=5.0,
+        record=header,
+        history=[StatusChange(status="proposed", at=5.0)],
+    )
+    spliced = json.loads(decision_json(d, "voa.decision/1", raw))
+    whole = json.loads(
+        decision_json(d.model_copy(update={"record": json.loads(raw)}), "voa.decision/1")
+    )
+    assert spliced == whole and spliced["schema"] == "voa.decision/1"
+    assert spliced["record"]["robots"]["r1"]["current_step"] == 2
+    assert next(iter(spliced)) == "schema"

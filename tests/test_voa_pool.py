@@ -4,6 +4,7 @@ worker that dies costs its jobs (reported, retried by the service), not the pool
 from __future__ import annotations
 
 import os
+import queue
 import signal
 import time
 
@@ -11,15 +12,24 @@ import numpy as np
 import pytest
 
 from coordinator.costmap import CostMap
-from coordinator.scoring import ScoreJob, score_job
+from coordinator.scoring import ScoreJob, ScoreResult, score_job
 from coordinator.settings import CoordinatorSettings
-from coordinator.voa_pool import VoaPool
+from coordinator.voa_pool import MAX_CHUNK, VoaPool
 from robots.motion import MotionNoise, Plan
 
 SETTINGS = CoordinatorSettings(
     kinds=["relocation", "localization"], max_candidates=4, helper_home=(8.0, 8.0)
 )
 CMAP = CostMap(np.random.default_rng(3).random((20, 20)))
+
+
+def score(pool: VoaPool, jobs: list[ScoreJob], timeout: float = 30.0) -> list[ScoreResult]:
+    """Submit ``jobs`` in chunks and wait for every result."""
+    got: queue.Queue[list[ScoreResult]] = queue.Queue()
+    chunks = [jobs[i : i + MAX_CHUNK] for i in range(0, len(jobs), MAX_CHUNK)]
+    for chunk in chunks:
+        pool.submit(chunk, got.put)
+    return [r for _ in chunks for r in got.get(timeout=timeout)]
 
 
 def job(i: int, step: int = 2, cov: float = 0.4) -> ScoreJob:
@@ -30,10 +40,10 @@ def job(i: int, step: int = 2, cov: float = 0.4) -> ScoreJob:
 
 def test_workers_score_exactly_what_the_service_would_in_process() -> None:
     jobs = [job(i, step=1 + i % 4) for i in range(40)]
-    inline = {r.robot_id: r for r in VoaPool(SETTINGS, CMAP, workers=0).score(jobs)}
+    inline = {r.robot_id: r for r in score(VoaPool(SETTINGS, CMAP, workers=0), jobs)}
     pool = VoaPool(SETTINGS, CMAP, workers=2)
     try:
-        pooled = list(pool.score(jobs))
+        pooled = score(pool, jobs)
     finally:
         pool.close()
     assert sorted(r.robot_id for r in pooled) == sorted(inline)  # one result per job
@@ -52,31 +62,13 @@ def test_a_refused_input_is_an_error_result_and_the_rest_go_on() -> None:
     bad = job(1, cov=-1.0)  # the wire schema refuses this; the engine must too
     pool = VoaPool(SETTINGS, CMAP, workers=1)
     try:
-        results = {r.robot_id: r for r in pool.score([job(0), bad, job(2)])}
+        results = {r.robot_id: r for r in score(pool, [job(0), bad, job(2)])}
     finally:
         pool.close()
     assert results["r1"].kinds is None and results["r1"].error and not results["r1"].worker_died
     assert results["r0"].kinds is not None and results["r2"].kinds is not None
     assert "positive semi-definite" in str(results["r1"].error)
     assert score_job(SETTINGS, CMAP, bad).error == results["r1"].error
-
-
-@pytest.mark.timeout(60)
-def test_a_killed_worker_fails_its_jobs_and_the_pool_comes_back() -> None:
-    pool = VoaPool(SETTINGS, CMAP, workers=1)
-    try:
-        assert all(r.kinds for r in pool.score([job(0)]))
-        (pid,) = pool.pids()
-        os.kill(pid, signal.SIGKILL)
-        time.sleep(0.5)
-        died = list(pool.score([job(i) for i in range(5)]))
-        assert len(died) == 5 and all(r.worker_died and r.kinds is None for r in died)
-        assert pool.restarts == 1
-        again = list(pool.score([job(i) for i in range(5)]))
-        assert len(again) == 5 and all(r.kinds for r in again)
-        assert pool.pids() and pool.pids() != [pid]
-    finally:
-        pool.close()
 
 
 @pytest.mark.timeout(60)
@@ -91,7 +83,7 @@ def test_workers_end_when_the_service_is_killed(tmp_path: object) -> None:
         import numpy as np
         from coordinator.costmap import CostMap
         from coordinator.settings import CoordinatorSettings
-        from coordinator.voa_pool import VoaPool
+        from coordinator.voa_pool import MAX_CHUNK, VoaPool
         pool = VoaPool(CoordinatorSettings(), CostMap(np.zeros((4, 4))), workers=2)
         import time
         time.sleep(2.0)  # let both warm up
@@ -123,9 +115,7 @@ def _alive(pid: int) -> bool:
 
 @pytest.mark.timeout(60)
 def test_submitted_chunks_come_back_through_the_callback_even_when_a_worker_dies() -> None:
-    import queue
-
-    got: queue.Queue[list] = queue.Queue()
+    got: queue.Queue[list[ScoreResult]] = queue.Queue()
     pool = VoaPool(SETTINGS, CMAP, workers=1)
     try:
         pool.submit([job(0), job(1)], got.put)
@@ -134,17 +124,17 @@ def test_submitted_chunks_come_back_through_the_callback_even_when_a_worker_dies
         (pid,) = pool.pids()
         os.kill(pid, signal.SIGKILL)
         time.sleep(0.5)
-        pool.submit([job(2)], got.put)
-        (lost,) = got.get(timeout=30)
-        assert lost.robot_id == "r2" and lost.worker_died and lost.kinds is None
-        pool.submit([job(3)], got.put)  # the pool is rebuilt by this submission
-        (again,) = got.get(timeout=30)
-        assert again.kinds and pool.restarts == 1
+        lost = score(pool, [job(i) for i in range(2, 7)])
+        assert sorted(r.robot_id for r in lost) == [f"r{i}" for i in range(2, 7)]
+        assert all(r.worker_died and r.kinds is None for r in lost)
+        again = score(pool, [job(i) for i in range(5)])  # rebuilt by the first submission
+        assert len(again) == 5 and all(r.kinds for r in again) and pool.restarts == 1
+        assert pool.pids() and pool.pids() != [pid]
     finally:
         pool.close()
 
 
 def test_in_process_submit_answers_at_once() -> None:
-    got: list = []
+    got: list[ScoreResult] = []
     VoaPool(SETTINGS, CMAP, workers=0).submit([job(0)], got.extend)
     assert len(got) == 1 and got[0].kinds
