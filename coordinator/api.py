@@ -9,7 +9,6 @@ an unknown id is 404, a bad parameter 422 with a message.
 
 from __future__ import annotations
 
-import threading
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Annotated, Any
@@ -137,9 +136,7 @@ def _summary(view: RobotView, active_id: str | None) -> RobotSummary:
 def _robot(view: RobotView, active: dict[str, Decision]) -> Robot:
     d = active.get(view.robot_id)
     summary = _summary(view, d.id if d else None)
-    return Robot(
-        **summary.model_dump(), plan=view.plan.msg.model_dump(by_alias=True) if view.plan else None
-    )
+    return Robot(**summary.model_dump(), plan=view.plan.doc if view.plan else None)
 
 
 class _RobotJson:
@@ -148,10 +145,10 @@ class _RobotJson:
     With a thousand robots at 1 Hz, serialising every robot for every ``GET /robots`` costs
     more than the whole request budget; a page is instead the join of cached fragments, and
     at most one fragment per belief is ever built.  Always current: the key is the view's
-    version and the robot's active decision."""
+    version and the robot's active decision.  Used from the event loop only (``/robots`` is
+    an async handler), so it needs no lock."""
 
     def __init__(self) -> None:
-        self._lock = threading.Lock()
         self._cache: dict[str, tuple[tuple[int, str | None], bytes]] = {}
 
     def page(self, service: Service, total: int, rows: list[tuple[str, int, str | None]]) -> bytes:
@@ -165,8 +162,7 @@ class _RobotJson:
             if view is None:
                 continue  # cannot happen: robots are never forgotten
             body = _summary(view, active_id).model_dump_json().encode()
-            with self._lock:
-                self._cache[rid] = ((view.version, active_id), body)
+            self._cache[rid] = ((view.version, active_id), body)
             parts.append(body)
         return b'{"items":[' + b",".join(parts) + b'],"total":%d}' % total
 

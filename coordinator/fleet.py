@@ -25,7 +25,8 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass
-from typing import Literal
+from functools import cached_property
+from typing import Any, Literal
 
 from robots.motion import ModelError, MotionNoise, Plan
 from robots.protocol import BeliefMsg, Keys, PlanMsg, ProtocolError, decode
@@ -38,6 +39,11 @@ class TrackedPlan:
     msg: PlanMsg
     plan: Plan
     noise: MotionNoise
+
+    @cached_property
+    def doc(self) -> dict[str, Any]:
+        """The plan message as a JSON-ready dict (immutable under its id: dumped once)."""
+        return self.msg.model_dump(by_alias=True)
 
 
 @dataclass(frozen=True)

@@ -90,7 +90,6 @@ class ScoreJob:
 class ScoreResult:
     robot_id: str
     plan_id: str
-    step: int
     kinds: dict[str, KindScores] | None
     #: Engine seconds per kind computed (for the histogram).
     seconds: tuple[float, ...] = ()
@@ -156,7 +155,7 @@ def score_job(settings: CoordinatorSettings, cmap: CostMap, job: ScoreJob) -> Sc
                 method=settings.localization_method,
             )
         except ValueError as exc:  # ModelError / MapError are ValueErrors
-            return ScoreResult(job.robot_id, job.plan_id, job.step, None, tuple(seconds), str(exc))
+            return ScoreResult(job.robot_id, job.plan_id, None, tuple(seconds), str(exc))
         seconds.append(time.perf_counter() - t0)
         voa = [float(v) for v in result.voa]
         score = normalise(
@@ -167,7 +166,7 @@ def score_job(settings: CoordinatorSettings, cmap: CostMap, job: ScoreJob) -> Sc
             flight_s=flights,
         )
         kinds[kind] = KindScores(result.expected_cost, job.plan.length, steps, flights, voa, score)
-    return ScoreResult(job.robot_id, job.plan_id, job.step, kinds, tuple(seconds))
+    return ScoreResult(job.robot_id, job.plan_id, kinds, tuple(seconds))
 
 
 def same_inputs(scores: RobotScores, view: RobotView) -> bool:

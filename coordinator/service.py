@@ -183,8 +183,6 @@ class Service:
         self._scores: dict[str, RobotScores] = {}
         self._active: dict[str, Decision] = {}
         self._plan_asked: dict[str, float] = {}
-        #: Each robot's current plan as recorded in decisions: (plan id, document).
-        self._plan_docs: dict[str, tuple[str, dict[str, Any]]] = {}
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
@@ -787,13 +785,9 @@ class Service:
         self, view: RobotView, belief: dict[str, Any], kinds: dict[str, KindScores]
     ) -> bytes:
         """This robot's part of a decision record, serialised now rather than at decision time
-        (``coordinator/records.py``).  Plans are immutable under their id: each dumped once."""
+        (``coordinator/records.py``)."""
         assert view.plan is not None
-        plan = view.plan.msg
-        held = self._plan_docs.get(view.robot_id)
-        if held is None or held[0] != plan.plan_id:
-            held = self._plan_docs[view.robot_id] = (plan.plan_id, plan.model_dump(by_alias=True))
-        return robot_fragment(held[1], belief, view.last_change, kinds)
+        return robot_fragment(view.plan.doc, belief, view.last_change, kinds)
 
     def _drone_state(self) -> DroneHelper | None:
         source = getattr(self.dispatcher, "helper_state", None)
@@ -804,10 +798,6 @@ class Service:
             self.voa_seconds.observe(seconds)
 
     # --- read side (REST) --------------------------------------------------------------------
-
-    def robots(self) -> list[RobotView]:
-        with self._lock:
-            return self.fleet.robots()
 
     def robot_page(
         self, online: bool | None, limit: int, offset: int

@@ -145,4 +145,4 @@ class VoaPool:
 
 
 def _failed(job: ScoreJob, reason: str, died: bool = True) -> ScoreResult:
-    return ScoreResult(job.robot_id, job.plan_id, job.step, None, (), reason, worker_died=died)
+    return ScoreResult(job.robot_id, job.plan_id, None, (), reason, worker_died=died)
