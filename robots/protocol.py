@@ -38,6 +38,8 @@ DEFAULT_FLEET = "voa/default"
 _ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 RobotId = Annotated[str, Field(pattern=_ID.pattern)]
+#: Plan and decision ids: opaque, non-empty, short.
+Label = Annotated[str, Field(min_length=1, max_length=64)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Point = tuple[Finite, Finite]
 Matrix = tuple[tuple[Finite, Finite], tuple[Finite, Finite]]
@@ -82,7 +84,7 @@ class NoiseMsg(_Msg):
 class PlanMsg(_Msg):
     schema_: Literal["voa.plan/1"] = Field("voa.plan/1", alias="schema")
     robot_id: RobotId
-    plan_id: Annotated[str, Field(min_length=1, max_length=64)]
+    plan_id: Label
     waypoints: Annotated[list[Point], Field(min_length=2, max_length=1000)]
     step_length: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 1.0
     noise: NoiseMsg
@@ -93,7 +95,7 @@ class PlanMsg(_Msg):
 class BeliefMsg(_Msg):
     schema_: Literal["voa.belief/1"] = Field("voa.belief/1", alias="schema")
     robot_id: RobotId
-    plan_id: Annotated[str, Field(min_length=1, max_length=64)]
+    plan_id: Label
     seq: Annotated[int, Field(ge=0)]
     #: Simulated time in seconds since the robot process started its clock.
     stamp: Annotated[float, Field(ge=0, allow_inf_nan=False)]
@@ -112,12 +114,12 @@ class BeliefMsg(_Msg):
 class AssistMsg(_Msg):
     schema_: Literal["voa.assist/1"] = Field("voa.assist/1", alias="schema")
     robot_id: RobotId
-    decision_id: Annotated[str, Field(min_length=1, max_length=64)]
+    decision_id: Label
     kind: Literal["relocation", "localization"]
     step: Annotated[int, Field(ge=1)]
     #: The plan the step refers to; a robot refuses an assist for another plan. Optional so
     #: that senders written before it still validate.
-    plan_id: Annotated[str, Field(min_length=1, max_length=64)] | None = None
+    plan_id: Label | None = None
 
 
 class TruthMsg(_Msg):
