@@ -84,13 +84,6 @@ class CostMap:
         """World y of the ny + 1 cell edges."""
         return self.origin[1] + self.resolution * np.arange(self.shape[0] + 1, dtype=np.float64)
 
-    def cell_index(self, points: ArrayLike) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-        """(ix, iy) of the cells holding ``points`` (..., 2); may lie outside the grid."""
-        p = np.asarray(points, dtype=np.float64)
-        ix = np.floor((p[..., 0] - self.origin[0]) / self.resolution).astype(np.int64)
-        iy = np.floor((p[..., 1] - self.origin[1]) / self.resolution).astype(np.int64)
-        return ix, iy
-
     def lookup(self, points: ArrayLike) -> FloatArray:
         """``M(x)`` for points (..., 2): the value of the containing cell, or the outside cost."""
         p = np.asarray(points, dtype=np.float64)

@@ -18,7 +18,7 @@ import signal
 import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from multiprocessing import get_context
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -181,13 +181,6 @@ def _aecd_dict(result: Any) -> dict[str, Any]:
 
 
 # --- the run ------------------------------------------------------------------------------
-
-
-@dataclass
-class Progress:
-    done: int
-    total: int
-    started: float = field(default_factory=time.perf_counter)
 
 
 def run(args: argparse.Namespace) -> int:

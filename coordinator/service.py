@@ -42,7 +42,7 @@ from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from types import TracebackType
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 from coordinator.costmap import CostMap
 from coordinator.fleet import FleetState, MsgKind, RobotView
@@ -96,6 +96,7 @@ class Dispatcher(Protocol):
     def cancel(self, decision_id: str, reason: str) -> None: ...
 
 
+@runtime_checkable
 class HelperSource(Protocol):
     """A dispatcher that knows its drone's real state (``None``: it cannot take a job)."""
 
@@ -212,7 +213,6 @@ class Service:
         self.voa_reused = 0
         self._pending: dict[str, tuple[int, float]] = {}
         self.compute_errors = 0
-        self.decisions_made = 0
         self.published: Counter[str] = Counter()
 
     # --- lifecycle ---------------------------------------------------------------------------
@@ -632,7 +632,6 @@ class Service:
         )
         self._publish(d, full)
         with self._lock:
-            self.decisions_made += 1
             reason = self._unrecorded.pop(d.id, None)
             if reason is not None:
                 self._set_status(d.id, "cancelled", reason, self._clock())
@@ -705,13 +704,13 @@ class Service:
             held = {v.robot_id: self._scores.get(v.robot_id) for v in views}
         if not views:
             return
-        drone = self._drone_state()
-        needs_drone = hasattr(self.dispatcher, "helper_state")
+        source = self.dispatcher if isinstance(self.dispatcher, HelperSource) else None
+        drone = None if source is None else source.helper_state()
         jobs = []
         for view in views:
             if not view.online or view.belief is None or view.belief.correcting:
                 continue
-            if drone is None and needs_drone:
+            if drone is None and source is not None:
                 with self._lock:  # no drone to fly: no candidates until it can
                     self._scores.pop(view.robot_id, None)
                 continue
@@ -788,10 +787,6 @@ class Service:
         (``coordinator/records.py``)."""
         assert view.plan is not None
         return robot_fragment(view.plan.doc, belief, view.last_change, kinds)
-
-    def _drone_state(self) -> DroneHelper | None:
-        source = getattr(self.dispatcher, "helper_state", None)
-        return None if source is None else source()
 
     def _observe(self, seconds: float) -> None:
         with self._lock:
