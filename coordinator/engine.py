@@ -418,9 +418,8 @@ def _cell_probabilities(
             return ndtr((lo + r - mu) / sd) - ndtr((lo - mu) / sd)
 
         return axis(ox + gx * r, mean[0], sx) * axis(oy + gy * r, mean[1], sy)
-    one = np.array([[1.0]])
-    probs = np.empty(len(gx))
-    for c, (cx, cy) in enumerate(zip(gx, gy, strict=True)):
-        cell = CostMap(one, resolution=r, origin=(ox + cx * r, oy + cy * r))
-        probs[c] = expected_costs(cell, mean[None], cov[None])[0]
-    return probs
+    # P(x ∈ cell) = the mass of one unit cell at the origin under N(mean − corner, cov):
+    # every cell is one Gaussian on the same one-cell map, so one batched call.
+    corners = np.stack([ox + gx * r, oy + gy * r], axis=-1)
+    cell = CostMap(np.ones((1, 1)), resolution=r, origin=(0.0, 0.0))
+    return expected_costs(cell, mean[None, :] - corners, np.broadcast_to(cov, (len(gx), 2, 2)))
