@@ -96,8 +96,13 @@ class OuterDensity:
         """θ nodes the anisotropy of φ_l needs on the circle of radius r: in Σ_l's eigenbasis
         φ_l ∝ exp(−a·cos 2θ'), a = r²(1/λ₀ − 1/λ₁)/4, whose Fourier coefficients are the
         Bessel I_k(a), negligible beyond k ≈ a + 6√a + 6 (modes 2k)."""
+        return int(self.angular_modes_at(np.array([r]))[0])
+
+    def angular_modes_at(self, r: FloatArray) -> IntArray:
+        """``angular_modes`` for every radius in r."""
         a = 0.25 * r * r * (1.0 / self.lam[0] - 1.0 / self.lam[1])
-        return 0 if a <= 1e-12 else int(np.ceil(2 * (a + 6 * np.sqrt(a) + 6)))
+        modes = np.ceil(2 * (a + 6 * np.sqrt(np.maximum(a, 0.0)) + 6)).astype(np.int64)
+        return np.where(a <= 1e-12, 0, modes)
 
 
 def outer_density(
@@ -313,7 +318,9 @@ def _annulus_weights(outers: list[OuterDensity], size: int, level: int) -> Float
             sel = np.flatnonzero(which.ravel() == u)
             lx = lagrange_basis(size, np.outer(row, cos).ravel()).reshape(size, len(row), -1)
             ly = lagrange_basis(size, np.outer(row, sin).ravel()).reshape(size, len(row), -1)
-            out[c, sel] = np.einsum("yrt,art,xrt->ayx", ly, w[sel], lx, optimize=True)
+            # Σ_{r,t} ly[y,r,t]·w[a,r,t]·lx[x,r,t] as one batched BLAS product per row.
+            weighted = ly.reshape(size, 1, -1) * w[sel].reshape(1, len(sel), -1)
+            out[c, sel] = np.matmul(weighted.transpose(1, 0, 2), lx.reshape(size, -1).T)
     return out
 
 
@@ -348,7 +355,9 @@ def _corrective(
             half = 0.5 * np.diff(edges)
             r = (edges[:-1, None] + half[:, None] * (gx + 1)).ravel()
             wr = (half[:, None] * gw).ravel()
-            counts = _corrective_angles(r - j, sigma, level) + o.angular_modes(r_hi)
+            # The density's anisotropy needs its modes at each node's own radius (they
+            # grow like r²), the kernel's those of the circle its means sweep.
+            counts = _corrective_angles(r - j, sigma, level) + o.angular_modes_at(r)
             idx = np.repeat(np.arange(len(r)), counts)
             start = np.cumsum(counts) - counts
             theta = (np.arange(idx.size) - start[idx] + 0.5) * (2 * np.pi / counts[idx])
