@@ -671,7 +671,10 @@ def _conditional_sum(
     # Summation by parts over the rows: Σ_k M'_k (Φ(e_{k+1}) − Φ(e_k)) =
     # M'_top + Σ_k Φ(e_k)(M'_{k−1} − M'_k), since the window's top edge has Φ = 1 and its
     # bottom edge Φ = 0 to within Φ(−WINDOW_SIGMAS): one CDF per row and no differences.
-    pad = max(ny, nx)  # rows past the grid (fewer than ny) and off-grid columns read zeros
+    # Rows past the grid and off-grid columns read zeros.  A window may start at the row
+    # just above the grid (row ny) in a batch whose widest window has ny + 1 rows, so the
+    # padding must hold ny + 1 rows above the grid.
+    pad = max(ny, nx) + 1
     mp = _padded(cmap, pad)
     dp = _row_differences(cmap, pad)
     stride = mp.shape[1]

@@ -52,6 +52,20 @@ def test_expected_cost_matches_oracle(kind: str) -> None:
     np.testing.assert_allclose(fast, slow, rtol=RTOL, atol=1e-13)
 
 
+def test_correlated_gaussians_on_a_one_cell_map() -> None:
+    # The paper recipe's cell probabilities: one correlated Gaussian per lattice cell on a
+    # one-cell map, means from far below to far above it, batched together.  A window that
+    # starts above the top row once read past the padded grid.
+    cell = CostMap(np.ones((1, 1)))
+    cov = np.array([[1.36, 0.58], [0.58, 1.44]])
+    gx, gy = np.meshgrid(np.arange(-9.0, 9.0), np.arange(-9.0, 9.0))
+    means = np.stack([gx.ravel() + 0.4, gy.ravel() + 0.3], -1)
+    fast = expected_costs(cell, means, np.broadcast_to(cov, (len(means), 2, 2)))
+    slow = np.array([oracle.oracle_expected_cost(cell, m, cov) for m in means])
+    np.testing.assert_allclose(fast, slow, rtol=RTOL, atol=1e-14)
+    assert fast.sum() == pytest.approx(1.0, rel=1e-9)  # the cell's mass over all shifts
+
+
 def test_rank_one_covariance_is_exact_line_integral() -> None:
     cmap = random_map(3, shape=(8, 9), outside=0.25)
     direction = np.array([0.6, 0.8])
@@ -96,12 +110,19 @@ def test_relocation_matches_oracle(noise_name: str) -> None:
     np.testing.assert_allclose(fast, slow, rtol=RTOL, atol=1e-12)
 
 
-@pytest.mark.parametrize("noise_name", ["isotropic", "anisotropic"])
+@pytest.mark.parametrize("noise_name", list(NOISES))
 def test_localization_paper_matches_oracle(noise_name: str) -> None:
-    cmap = random_map(2)
-    plan = Plan.from_waypoints(EDGE_PATH)
     noise = NOISES[noise_name]
-    steps = [3, 7]
+    if noise_name in ("isotropic", "anisotropic"):
+        cmap = random_map(2)
+        plan = Plan.from_waypoints(EDGE_PATH)
+        steps = [3, 7]
+    else:
+        # Correlated kernels (the oracle evaluates each one cell by cell, slowly): a smaller
+        # map and path, still along the lower-left edge with the outside cost in reach.
+        cmap = random_map(2, shape=(7, 8))
+        plan = Plan.from_waypoints([[0.6, 0.8], [5.5, 4.0]])
+        steps = [3]
     fast = compute_voa(cmap, plan, noise, "localization", steps, belief=BELIEF, method="paper")
     slow = [oracle.oracle_localization_paper(cmap, plan, noise, l, BELIEF) for l in steps]
     np.testing.assert_allclose(fast.voa, slow, rtol=RTOL, atol=1e-12)
