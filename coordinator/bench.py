@@ -4,7 +4,9 @@ measured in the same run.
 Setting: 100×100 paper random map (seed 0), straight paper path (10, 10) → (70, 70),
 ΔΣ = 0.2, the 15 paper candidates.  ``relocation_small`` is the per-call cost the live
 coordinator pays per robot in the load benchmark's setting: a 16×16 random map, a straight
-20-step plan, a robot at step 3 with Σ_3 = 0.6·I and 5 candidates.  Fast figures are
+20-step plan, a robot at step 3 with Σ_3 = 0.6·I and 5 candidates; ``localization_small_paper``
+(the service's default localization method) and ``localization_small_exact`` are the same
+robot's localization call with a correlated belief Σ_3.  Fast figures are
 medians of repeated runs, each job in a process that has run only the jobs before it (a
 long-running coordinator is faster still: its allocator no longer hands out fresh pages).
 The oracle is far too slow to run whole (hours for localization), so its figure is its
@@ -82,6 +84,7 @@ def run(args: argparse.Namespace) -> int:
     small_plan = Plan.from_waypoints([[2.0, 2.0], [14.0, 18.0]])
     small_steps = [5, 8, 11, 14, 17]
     small_belief = Belief(3, 0.6 * np.eye(2))
+    correlated = Belief(3, np.array([[0.8, 0.3], [0.3, 0.4]]))
 
     fast: dict[str, float] = {}
     jobs: dict[str, Callable[[], object]] = {
@@ -98,9 +101,29 @@ def run(args: argparse.Namespace) -> int:
         "relocation_small": lambda: compute_voa(
             small_map, small_plan, noise, "relocation", small_steps, belief=small_belief
         ),
+        # The service's localization call (its default method) for a robot whose belief is
+        # correlated, and the exact rule for the same robot.
+        "localization_small_paper": lambda: compute_voa(
+            small_map,
+            small_plan,
+            noise,
+            "localization",
+            small_steps,
+            belief=correlated,
+            method="paper",
+        ),
+        "localization_small_exact": lambda: compute_voa(
+            small_map,
+            small_plan,
+            noise,
+            "localization",
+            small_steps,
+            belief=correlated,
+            method="exact",
+        ),
     }
     # Short jobs get more repeats: their medians are otherwise at the mercy of one pause.
-    repeats = {"relocation_small": 20 * args.repeats}
+    repeats = {"relocation_small": 20 * args.repeats, "localization_small_paper": 3 * args.repeats}
     for name, job in jobs.items():
         log(f"timing {name} ({args.repeats} repeats)")
         fast[name] = _median_ms(job, repeats.get(name, args.repeats))
@@ -128,6 +151,17 @@ def run(args: argparse.Namespace) -> int:
     )
     small_count = sum(2 * (small_plan.m - l + 1) for l in small_steps)
     oracle_ms["relocation_small"] = small_count * small_per_gaussian_ms
+    corr_sigma = belief_covariances(small_plan, noise, 3, correlated.cov)
+    small_counts = {
+        "localization_small_paper": sum(
+            _paper_count(small_plan, corr_sigma[l], l, OUTER_SIGMAS) for l in small_steps
+        ),
+        "localization_small_exact": sum(
+            _exact_count(small_plan, corr_sigma[l], l, OUTER_SIGMAS) for l in small_steps
+        ),
+    }
+    for name, n in small_counts.items():
+        oracle_ms[name] = n * small_per_gaussian_ms
     log("timing the step-by-step AECD simulator")
     rng = np.random.default_rng(1)
     sample = 50
@@ -141,9 +175,9 @@ def run(args: argparse.Namespace) -> int:
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, "
         f"Python {platform.python_version()}",
         "oracle_per_gaussian_ms": per_gaussian_ms,
-        "oracle_gaussians": {**counts, "relocation_small": small_count},
+        "oracle_gaussians": {**counts, "relocation_small": small_count, **small_counts},
         "small_setting": "16x16 random map (seed 0), path (2,2)->(14,18), m=20, belief step 3, "
-        "5 candidates",
+        "5 candidates; localization_small_*: belief [[0.8,0.3],[0.3,0.4]]",
     }
     for name in jobs:
         doc[f"{name}_ms"] = fast[name]
@@ -160,7 +194,7 @@ def run(args: argparse.Namespace) -> int:
                 f"{oracle_ms[name] / fast[name]:>11.0f}×"
             )
         print("(oracle: per-Gaussian time × Gaussians of the direct formula; AECD: sampled runs)")
-        print(f"(relocation_small: {doc['small_setting']})")
+        print(f"(*_small: {doc['small_setting']})")
     return 0
 
 

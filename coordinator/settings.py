@@ -73,7 +73,8 @@ class CoordinatorSettings(BaseSettings):
     kinds: Annotated[list[KindName], NoDecode] = Field(
         default_factory=lambda: list[KindName](["relocation", "localization"])
     )
-    #: ``paper`` because ``exact`` localization costs seconds per candidate on a 100×100 map.
+    #: ``paper`` because it is the cheaper of the two for one robot (``voa bench``, 16×16 map,
+    #: 5 candidates, correlated belief: 24 ms against 183 ms for ``exact``).
     localization_method: Literal["exact", "paper"] = "paper"
     #: The engine's cost grows with the number of candidates; the paper itself uses 15.
     max_candidates: Annotated[int, Field(ge=1, le=1000)] = 15

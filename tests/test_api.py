@@ -47,9 +47,7 @@ def test_robots(api: str) -> None:
 
 
 def test_robots_pages_and_filters(api: str) -> None:
-    assert [r["robot_id"] for r in get(api, "/robots", limit=1, offset=1).json()["items"]] == [
-        "b2"
-    ]
+    assert [r["robot_id"] for r in get(api, "/robots", limit=1, offset=1).json()["items"]] == ["b2"]
     assert get(api, "/robots", offset=5).json() == {"items": [], "total": 2}
     assert get(api, "/robots", online="true").json()["total"] == 2
     assert get(api, "/robots", online="false").json() == {"items": [], "total": 0}

@@ -42,8 +42,6 @@ def wait_for(condition: Callable[[], bool], timeout: float, what: str) -> None:
         time.sleep(0.02)
 
 
-
-
 def router(port: int, tmp: Path, name: str = "router") -> Any:
     return voa("router", "--listen", f"tcp/127.0.0.1:{port}", log=tmp / f"{name}.log")
 

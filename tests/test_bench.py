@@ -1,0 +1,51 @@
+"""``voa bench``: the JSON contract other tools read (the figures themselves are not tested:
+numbers come from running the benchmark, not from timed tests)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+REQUIRED = [
+    "relocation",
+    "localization_exact",
+    "localization_paper",
+    "aecd_1000_runs",
+    "relocation_small",
+    "localization_small_paper",
+    "localization_small_exact",
+]
+
+
+def run_bench(*args: str) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.run(
+        [sys.executable, "-m", "coordinator.cli", "bench", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+        check=False,
+    )
+
+
+def test_bench_json_has_every_figure_beside_its_oracle() -> None:
+    done = run_bench("--repeats", "1", "--json")
+    assert done.returncode == 0, done.stderr
+    doc = json.loads(done.stdout)
+    for name in REQUIRED:
+        fast, oracle, ratio = (doc[f"{name}{s}"] for s in ("_ms", "_oracle_ms", "_speedup"))
+        assert all(math.isfinite(v) and v > 0 for v in (fast, oracle, ratio)), name
+        assert ratio == oracle / fast
+    assert "cores" in doc["machine"]
+    # Progress goes to stderr, so stdout stays one JSON object.
+    assert "timing relocation" in done.stderr
+
+
+def test_bench_refuses_zero_repeats() -> None:
+    done = run_bench("--repeats", "0")
+    assert done.returncode == 2
+    assert "--repeats must be at least 1" in done.stderr
