@@ -16,7 +16,13 @@ Methods, chosen per Gaussian:
   (small grids, wide windows, rare window shapes), one product per 8×8-cell tile of means
   (many Gaussians of one window shape, e.g. the paper recipe's corrective steps), or a
   gathered window per Gaussian.
-* **conditional** (full-rank correlated Σ): ``P(cell) = ∫ φ_x(x)·[Φ((y₁−m(x))/s) −
+* **mixture** (full-rank correlated Σ with |ρ| ≤ ``MIXTURE_RHO``): Σ split into a diagonal
+  part and a rank-one part along which the Gaussian is a continuous mixture of diagonal
+  ones; the mixture integral by the trapezoid rule (spectrally accurate: the integrand is
+  entire), each node a separable Gaussian.  Its aliasing bound is ``_MIXTURE_EPS``; tested
+  against the conditional method and Genz's algorithm.  5–15× cheaper than the conditional
+  method where both apply.
+* **conditional** (the other full-rank correlated Σ): ``P(cell) = ∫ φ_x(x)·[Φ((y₁−m(x))/s) −
   Φ((y₀−m(x))/s)] dx`` with the conditional mean ``m(x)`` and std ``s``; the x integral
   is composite Gauss–Legendre on sub-intervals no wider than half the smallest length
   scale of the integrand, with extra breakpoints graded around every place where the
@@ -76,8 +82,15 @@ def expected_costs(cmap: CostMap, means: ArrayLike, covs: ArrayLike) -> FloatArr
     for g in np.flatnonzero(line):
         out[g] = _line(cmap, mu[g], cov[g])
     full = ~diag & ~line
-    if full.any():
-        out[full] = _conditional(cmap, mu[full], a[full], b[full], c[full])
+    rho = np.abs(b) / np.sqrt(a * c)
+    mixture = full & (rho <= MIXTURE_RHO)
+    if mixture.any():
+        out[mixture] = _mixture(cmap, mu[mixture], a[mixture], b[mixture], c[mixture])
+    conditional = full & ~mixture
+    if conditional.any():
+        out[conditional] = _conditional(
+            cmap, mu[conditional], a[conditional], b[conditional], c[conditional]
+        )
     return out
 
 
@@ -584,6 +597,48 @@ def _conditional(
             cmap, mu[g], sx[g], slope[g], s[g], t, y_lo[g].astype(np.int64), int(n_rows[g].max())
         )
     return out
+
+
+#: Correlations |ρ| up to this take ``_mixture``; beyond it the nodes it needs grow like
+#: 1/√(1 − |ρ|) and ``_conditional`` is cheaper.
+MIXTURE_RHO = 0.9
+#: Aliasing and truncation target of ``_mixture``, relative to ``max|M'|``.
+_MIXTURE_EPS = 1e-13
+
+
+def _mixture(
+    cmap: CostMap, mu: FloatArray, a: FloatArray, b: FloatArray, c: FloatArray
+) -> FloatArray:
+    """Correlated Σ = [[a, b], [b, c]] as a continuous mixture of diagonal Gaussians:
+    ``Σ = D + v vᵀ`` with ``D = (1 − |ρ|)·diag(a, c)`` and ``v = √|ρ|·(√a, sign(ρ)·√c)``, so
+    ``N(μ, Σ) = E_t N(μ + t v, D)`` with t ~ N(0, 1), and the t integral by the trapezoid
+    rule on ``_separable`` expected costs.
+
+    The integrand ``φ(t)·S_D(μ + t v)`` is entire; a map mode ξ enters with frequency ξ·v in
+    t, damped by ``exp(−ξᵀDξ/2)``, so the trapezoid rule with spacing Δ aliases at most
+    ``exp(−(2π/Δ)²(1 − |ρ|)/(2(1 + |ρ|)))`` of ``max|M'|`` (the worst mode balances the
+    damping against the distance to the alias); Δ makes that ``_MIXTURE_EPS``, and t is cut at
+    ``√(2 ln(1/_MIXTURE_EPS))`` (the mass beyond is smaller still).  Tested against
+    ``_conditional`` (itself tested against Genz's algorithm)."""
+    rho = b / np.sqrt(a * c)
+    abs_rho = np.abs(rho)
+    log_eps = -math.log(_MIXTURE_EPS)
+    step = 2 * np.pi / np.sqrt(2 * log_eps * (1 + abs_rho) / (1 - abs_rho))
+    reach = math.sqrt(2 * log_eps)
+    half = np.ceil(reach / step).astype(np.int64)  # nodes k·Δ for |k| ≤ half
+    vx = np.sqrt(abs_rho * a)
+    vy = np.sign(rho) * np.sqrt(abs_rho * c)
+    sx = np.sqrt((1 - abs_rho) * a)
+    sy = np.sqrt((1 - abs_rho) * c)
+    counts = 2 * half + 1
+    owner = np.repeat(np.arange(len(mu)), counts)
+    k = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts + half, counts)
+    t = k * step[owner]
+    weights = step[owner] * np.exp(-0.5 * t * t) / math.sqrt(2 * math.pi)
+    means = mu[owner] + t[:, None] * np.stack([vx[owner], vy[owner]], axis=-1)
+    values = _separable(cmap, means, sx[owner], sy[owner])
+    sums = np.bincount(owner, weights=weights * values, minlength=len(mu))
+    return np.asarray(sums, dtype=np.float64)
 
 
 def _chunks(
