@@ -82,8 +82,9 @@ def expected_costs(cmap: CostMap, means: ArrayLike, covs: ArrayLike) -> FloatArr
     for g in np.flatnonzero(line):
         out[g] = _line(cmap, mu[g], cov[g])
     full = ~diag & ~line
-    rho = np.abs(b) / np.sqrt(a * c)
-    mixture = full & (rho <= MIXTURE_RHO)
+    # (full rank: both variances are positive there)
+    mixture = full.copy()
+    mixture[full] = np.abs(b[full]) <= MIXTURE_RHO * np.sqrt(a[full] * c[full])
     if mixture.any():
         out[mixture] = _mixture(cmap, mu[mixture], a[mixture], b[mixture], c[mixture])
     conditional = full & ~mixture
