@@ -187,10 +187,10 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(doc))
     else:
         print(f"{doc['setting']}\n{doc['machine']}")
-        print(f"{'figure':<22}{'engine ms':>12}{'oracle ms':>16}{'speed-up':>12}")
+        print(f"{'figure':<26}{'engine ms':>12}{'oracle ms':>16}{'speed-up':>12}")
         for name in jobs:
             print(
-                f"{name:<22}{fast[name]:>12.3f}{oracle_ms[name]:>16.0f}"
+                f"{name:<26}{fast[name]:>12.3f}{oracle_ms[name]:>16.0f}"
                 f"{oracle_ms[name] / fast[name]:>11.0f}×"
             )
         print("(oracle: per-Gaussian time × Gaussians of the direct formula; AECD: sampled runs)")
