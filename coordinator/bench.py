@@ -23,10 +23,11 @@ per-Gaussian windows alone hold ~234 M multiply-adds and, by direct CDFs, 17.5 M
 values (~260 ms): the engine replaces the CDFs by Taylor rows around shared references
 (``axis_masses``) and batches the contractions per tile, and what is left is a few
 hundred ns per Gaussian.  Its 10 ms target (30 ns per Gaussian) is below the cost of one
-window contraction at the throughput numpy reaches on matrices this small.
+window contraction at the throughput numpy reaches on matrices this small; the same sum
+compiled with Numba, one Gaussian at a time, measured 223 ms on one core (136 ms on two).
 ``localization_exact`` evaluates two refinement levels (spec §6: refine until two agree),
-each ~1.2 M windowed CDFs for the near tables and far lattices, ~2.5 M far-lattice
-weights and ~80 resumed-plan kernels of Chebyshev tables.
+each ~1.2 M windowed CDFs for the near tables and far lattices, ~1.25 M far-lattice
+weights and ~3 200 resumed-plan Chebyshev tables (83 kernels).
 """
 
 from __future__ import annotations
