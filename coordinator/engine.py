@@ -16,7 +16,12 @@ from numpy.typing import NDArray
 
 from coordinator.costmap import CostMap
 from coordinator.gaussian_cost import expected_costs
-from coordinator.localization_quadrature import TableCache, expected_after, outer_density
+from coordinator.localization_quadrature import (
+    StepQ,
+    TableCache,
+    expected_after,
+    outer_density,
+)
 from robots.motion import (
     MotionNoise,
     Plan,
@@ -198,15 +203,15 @@ def _localization_exact(
     accurate).  Each term of the sum gets the angular resolution its own kernel needs.  The
     rule is refined (level 0, 1, …) until two levels agree to ``rtol`` of the value.
 
-    Axis-aligned noise that does not turn with the heading takes the fast rule of
-    ``localization_quadrature`` (shared kernels ``K·Q``); everything else the general
-    rule ``_localization_level``."""
+    Noise that does not turn with the heading (world frame, or isotropic) takes the fast
+    rule of ``localization_quadrature`` (shared kernels ``K·Q``); noise in the path frame
+    the general rule ``_localization_level``."""
     voa = np.zeros(len(steps))
     levels = [0] * len(steps)
     scale = max(float(np.abs(s.cmap.values).max()), abs(s.cmap.outside_cost), 1e-300)
     # The floor keeps a VOA of ~0 from chasing noise-free digits forever.
     floor = 1e-12 * scale * s.plan.m
-    q = _axis_aligned_q(s.noise)
+    q = _constant_q(s.noise)
     fast: list[int] = []
     for i, l in enumerate(steps):
         lam = np.linalg.eigvalsh(s.sigma[l])
@@ -253,15 +258,20 @@ def _localization_exact(
     return voa, levels
 
 
-def _axis_aligned_q(noise: MotionNoise) -> tuple[float, float] | None:
-    """``(qx, qy)`` when every step's noise is the same ``diag(qx, qy)`` with both variances
-    positive (world frame, or isotropic in any frame), else None."""
+#: A world-frame Q correlated beyond this takes the general rule: its mixture split
+#: (``localization_quadrature.StepQ``) would need more than ~270 nodes per kernel.
+FAST_Q_RHO = 0.99
+
+
+def _constant_q(noise: MotionNoise) -> StepQ | None:
+    """Q as a ``StepQ`` when every step's noise is the same positive-definite Q (world
+    frame, or isotropic in any frame) correlated no more than ``FAST_Q_RHO``, else None."""
     q = noise.q
     if not (noise.frame == "world" or noise.is_isotropic):
         return None
-    if q[0, 1] != 0.0 or q[0, 0] <= 0.0 or q[1, 1] <= 0.0:
+    if q[0, 0] <= 0.0 or q[1, 1] <= 0.0 or abs(q[0, 1]) > FAST_Q_RHO * np.sqrt(q[0, 0] * q[1, 1]):
         return None
-    return float(q[0, 0]), float(q[1, 1])
+    return StepQ.of(q)
 
 
 def _localization_level(

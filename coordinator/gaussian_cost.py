@@ -607,6 +607,24 @@ MIXTURE_RHO = 0.9
 _MIXTURE_EPS = 1e-13
 
 
+def mixture_split(
+    a: FloatArray, b: FloatArray, c: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.int64]]:
+    """``_mixture``'s split of Σ = [[a, b], [b, c]] (full rank): the s.d. (sx, sy) of its
+    diagonal part D, its rank-one direction v = (vx, vy), and the trapezoid rule in t — the
+    spacing Δ and the half-count h of the nodes k·Δ, |k| ≤ h."""
+    rho = b / np.sqrt(a * c)
+    abs_rho = np.abs(rho)
+    log_eps = -math.log(_MIXTURE_EPS)
+    step = 2 * np.pi / np.sqrt(2 * log_eps * (1 + abs_rho) / (1 - abs_rho))
+    half = np.ceil(math.sqrt(2 * log_eps) / step).astype(np.int64)
+    vx = np.sqrt(abs_rho * a)
+    vy = np.sign(rho) * np.sqrt(abs_rho * c)
+    sx = np.sqrt((1 - abs_rho) * a)
+    sy = np.sqrt((1 - abs_rho) * c)
+    return sx, sy, vx, vy, step, half
+
+
 def _mixture(
     cmap: CostMap, mu: FloatArray, a: FloatArray, b: FloatArray, c: FloatArray
 ) -> FloatArray:
@@ -621,16 +639,7 @@ def _mixture(
     damping against the distance to the alias); Δ makes that ``_MIXTURE_EPS``, and t is cut at
     ``√(2 ln(1/_MIXTURE_EPS))`` (the mass beyond is smaller still).  Tested against
     ``_conditional`` (itself tested against Genz's algorithm)."""
-    rho = b / np.sqrt(a * c)
-    abs_rho = np.abs(rho)
-    log_eps = -math.log(_MIXTURE_EPS)
-    step = 2 * np.pi / np.sqrt(2 * log_eps * (1 + abs_rho) / (1 - abs_rho))
-    reach = math.sqrt(2 * log_eps)
-    half = np.ceil(reach / step).astype(np.int64)  # nodes k·Δ for |k| ≤ half
-    vx = np.sqrt(abs_rho * a)
-    vy = np.sign(rho) * np.sqrt(abs_rho * c)
-    sx = np.sqrt((1 - abs_rho) * a)
-    sy = np.sqrt((1 - abs_rho) * c)
+    sx, sy, vx, vy, step, half = mixture_split(a, b, c)
     counts = 2 * half + 1
     owner = np.repeat(np.arange(len(mu)), counts)
     k = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts + half, counts)

@@ -57,7 +57,12 @@ from numpy.typing import NDArray
 from scipy.special import erfc, erfcinv
 
 from coordinator.costmap import CostMap
-from coordinator.gaussian_cost import diagonal_expected_costs, grid_expected_costs
+from coordinator.gaussian_cost import (
+    diagonal_expected_costs,
+    expected_costs,
+    grid_expected_costs,
+    mixture_split,
+)
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -67,6 +72,76 @@ IntArray = NDArray[np.int64]
 TABLE_EPS = 1e-9
 #: Radial Gauss–Legendre panels of the corrective terms span this many kernel s.d.
 PANEL_SDS = 3.5
+
+
+@dataclass(frozen=True)
+class StepQ:
+    """The per-step noise ``Q`` when it is the same for every step (world frame, or isotropic
+    in any frame) and positive definite: every kernel of §6 is then ``K·Q`` for an integer K.
+
+    A diagonal Q gives separable kernels.  A correlated one is split as in
+    ``gaussian_cost._mixture``, ``Q = D + v vᵀ`` with D diagonal, so ``N(μ, K·Q)`` is the
+    mixture over t ~ N(0, 1) of ``N(μ + t·√K·v, K·D)``: every table of a kernel is a weighted
+    sum of separable tables on shifted grids (trapezoid nodes in t, aliasing below 1e-13
+    of ``max|M'|``).  Sizing rules use the smallest s.d. of ``K·Q``, which bounds the
+    smoothness of ``E M(N(·, K·Q))`` in every direction."""
+
+    q: FloatArray  # (2, 2)
+    #: Smallest eigenvalue of Q.
+    smallest: float
+    #: s.d. of the separable part per unit K (Q's own when diagonal, else D's)
+    sd: tuple[float, float]
+    #: Mixture direction v per unit K, and trapezoid nodes t with weights (empty if diagonal).
+    v: FloatArray
+    t: FloatArray
+    w: FloatArray
+
+    @classmethod
+    def of(cls, q: FloatArray) -> StepQ:
+        q = np.asarray(q, dtype=np.float64)
+        smallest = float(np.linalg.eigvalsh(q)[0])
+        a, b, c = float(q[0, 0]), float(q[0, 1]), float(q[1, 1])
+        if b == 0.0:
+            return cls(
+                q, smallest, (math.sqrt(a), math.sqrt(c)), np.zeros(2), np.zeros(0), np.zeros(0)
+            )
+        sx, sy, vx, vy, step, half = (
+            np.asarray(x).item() for x in mixture_split(np.array([a]), np.array([b]), np.array([c]))
+        )
+        t = step * np.arange(-half, half + 1)
+        w = step * np.exp(-0.5 * t * t) / math.sqrt(2 * math.pi)
+        return cls(q, smallest, (sx, sy), np.array([vx, vy]), t, w)
+
+    @property
+    def diagonal(self) -> bool:
+        return self.t.size == 0
+
+    def grid_costs(
+        self,
+        cmap: CostMap,
+        centres: FloatArray,
+        offsets_x: FloatArray,
+        offsets_y: FloatArray,
+        k: float,
+    ) -> FloatArray:
+        """``E M(N(c + (a, b), k·Q))`` on the tensor grid of offsets around every centre,
+        like ``grid_expected_costs``."""
+        sx, sy = math.sqrt(k) * self.sd[0], math.sqrt(k) * self.sd[1]
+        if self.diagonal:
+            return grid_expected_costs(cmap, centres, offsets_x, offsets_y, sx, sy)
+        # Every shifted copy of every centre in one call, then the weighted sum over t.
+        shift = math.sqrt(k) * self.v
+        shifted = centres[:, None, :] + self.t[None, :, None] * shift
+        tables = grid_expected_costs(cmap, shifted.reshape(-1, 2), offsets_x, offsets_y, sx, sy)
+        tables = tables.reshape(len(centres), self.t.size, len(offsets_y), len(offsets_x))
+        return np.asarray(np.einsum("ptyx,t->pyx", tables, self.w), dtype=np.float64)
+
+    def point_costs(self, cmap: CostMap, means: FloatArray, k: FloatArray) -> FloatArray:
+        """``E M(N(μ_g, k_g·Q))`` for means (G, 2) and multiples k (G,)."""
+        if self.diagonal:
+            root = np.sqrt(k)
+            return diagonal_expected_costs(cmap, means, root * self.sd[0], root * self.sd[1])
+        return expected_costs(cmap, means, k[:, None, None] * self.q)
 
 
 @dataclass(frozen=True)
@@ -123,7 +198,7 @@ def outer_density(
 def expected_after(
     cmap: CostMap,
     points: FloatArray,
-    q: tuple[float, float],
+    q: StepQ,
     outers: list[OuterDensity],
     level: int,
     tables: TableCache | None = None,
@@ -207,14 +282,14 @@ def _table_size(sigma: float, level: int) -> int:
 def _resumed(
     cmap: CostMap,
     points: FloatArray,
-    q: tuple[float, float],
+    q: StepQ,
     outers: list[OuterDensity],
     level: int,
     tables: TableCache | None = None,
 ) -> FloatArray:
     """``Σ_j E[S_{(m'+j)Q}(p_{l+j} + y_{m'} − p_l)]`` per candidate, with ``S_K`` on the
     square around ``p_k`` replaced by its N×N Chebyshev interpolant (module docstring)."""
-    terms = _resumed_terms(points, outers, min(q), level)
+    terms = _resumed_terms(points, outers, q.smallest, level)
     weights = {size: _annulus_weights(outers, size, level) for size in set(terms.sizes.values())}
     total = np.zeros(len(outers))
     for size, group, table, inverse in _resumed_tables(cmap, points, q, terms, tables):
@@ -263,7 +338,7 @@ TableCache = dict[tuple[int, int, bytes], FloatArray]
 def _resumed_tables(
     cmap: CostMap,
     points: FloatArray,
-    q: tuple[float, float],
+    q: StepQ,
     terms: _ResumedTerms,
     tables: TableCache | None = None,
 ) -> Iterator[tuple[int, NDArray[np.int64], FloatArray, NDArray[np.int64]]]:
@@ -280,9 +355,7 @@ def _resumed_tables(
         if tables is not None and key in tables:
             table = tables[key]
         else:
-            table = grid_expected_costs(
-                cmap, points[pts], nodes, nodes, math.sqrt(kk * q[0]), math.sqrt(kk * q[1])
-            )
+            table = q.grid_costs(cmap, points[pts], nodes, nodes, kk)
             if tables is not None:
                 tables[key] = table
         yield size, group, table, inverse
@@ -335,13 +408,11 @@ def _corrective_angles(rho: FloatArray, sigma: float, level: int) -> IntArray:
     return np.ceil(gain * np.abs(rho) / sigma).astype(np.int64) + 6 + 4 * level
 
 
-def _corrective(
-    cmap: CostMap, q: tuple[float, float], outers: list[OuterDensity], level: int
-) -> FloatArray:
+def _corrective(cmap: CostMap, q: StepQ, outers: list[OuterDensity], level: int) -> FloatArray:
     """``E[Σ_{j ≤ m'} S_{jQ}(x_l + j·u)]`` per candidate: for each j the region r ≥ j − ½
     (where m' ≥ j) in radial Gauss–Legendre panels of ``PANEL_SDS`` s.d., and on each
     radius the θ nodes ``_corrective_angles`` of the circle of means it sweeps."""
-    q_min = min(q)
+    q_min = q.smallest
     gx, gw = np.polynomial.legendre.leggauss(6 + 2 * level)
     means, weights, owner, sds = [], [], [], []
     for c, o in enumerate(outers):
@@ -371,7 +442,7 @@ def _corrective(
             sds.append(np.full(w.size, float(j)))
     mu = np.concatenate(means)
     k = np.concatenate(sds)
-    values = diagonal_expected_costs(cmap, mu, np.sqrt(k * q[0]), np.sqrt(k * q[1]))
+    values = q.point_costs(cmap, mu, k)
     sums = np.bincount(
         np.concatenate(owner), weights=np.concatenate(weights) * values, minlength=len(outers)
     )
@@ -450,7 +521,7 @@ def _radial_density(o: OuterDensity, r: FloatArray) -> FloatArray:
 def _resumed_isotropic(
     cmap: CostMap,
     points: FloatArray,
-    q: tuple[float, float],
+    q: StepQ,
     outers: list[OuterDensity],
     level: int,
     tables: TableCache | None = None,
@@ -460,7 +531,7 @@ def _resumed_isotropic(
     n of candidate c is ``∫ φ_l(r)·r·A(|r − n|) dr`` with A the circle integral of the
     interpolant (exact, see above), by Gauss–Legendre in r with N + 4 + 2·level nodes (the
     integrand is a polynomial of degree 2N − 2 in r times φ_l·r)."""
-    terms = _resumed_terms(points, outers, min(q), level)
+    terms = _resumed_terms(points, outers, q.smallest, level)
     moments = {size: _annulus_moments(outers, size, level) for size in set(terms.sizes.values())}
     total = np.zeros(len(outers))
     for size, group, table, inverse in _resumed_tables(cmap, points, q, terms, tables):
@@ -495,7 +566,7 @@ def _level_eps(level: int) -> float:
 
 
 def _corrective_isotropic(
-    cmap: CostMap, q: tuple[float, float], outers: list[OuterDensity], level: int
+    cmap: CostMap, q: StepQ, outers: list[OuterDensity], level: int
 ) -> FloatArray:
     """``E[Σ_{j ≤ m'} S_{jQ}(x_l + j·u)]`` per candidate for isotropic outer densities.
 
@@ -519,12 +590,11 @@ def _corrective_isotropic(
     eps = _level_eps(level)
     tau = _erfc_quantile(eps)
     big_l = -math.log(eps) + 3.0
-    q_min = min(q)
+    q_min = q.smallest
     n_max = max(len(o.annuli) for o in outers) - 1
     total = np.zeros(len(outers))
     for j in range(1, n_max + 1):
         sigma = math.sqrt(j * q_min)
-        sx, sy = math.sqrt(j * q[0]), math.sqrt(j * q[1])
         delta = RAMP_SDS * sigma
         s_c = tau * delta
         a = 2 * tau * delta
@@ -532,7 +602,7 @@ def _corrective_isotropic(
         size = _box_size(sigma / (2 * a), eps)
         nodes = 2 * a * chebyshev_nodes(size)
         centres = np.array([outers[c].centre for c in live])
-        circles = _circle_integrals(grid_expected_costs(cmap, centres, nodes, nodes, sx, sy))
+        circles = _circle_integrals(q.grid_costs(cmap, centres, nodes, nodes, j))
         far = [c for c in live if outers[c].radius - j > a]
         total[live] += _near_sums([outers[c] for c in live], j, a, size, s_c, delta, circles, level)
         if not far:
@@ -543,7 +613,7 @@ def _corrective_isotropic(
         ix = np.arange(math.floor(lo[0] / h), math.ceil(hi[0] / h) + 1)
         iy = np.arange(math.floor(lo[1] / h), math.ceil(hi[1] / h) + 1)
         xs, ys = h * ix, h * iy
-        lattice = grid_expected_costs(cmap, np.zeros((1, 2)), xs, ys, sx, sy)[0]
+        lattice = q.grid_costs(cmap, np.zeros((1, 2)), xs, ys, j)[0]
         for c in far:
             o = outers[c]
             reach = o.radius - j

@@ -8,6 +8,7 @@ import pytest
 from coordinator import gaussian_cost, oracle
 from coordinator.costmap import CostMap
 from coordinator.gaussian_cost import FULL_COV_RTOL, MIXTURE_RHO, expected_costs
+from coordinator.localization_quadrature import StepQ
 
 
 def correlated(rng: np.random.Generator, n: int, rho_max: float) -> np.ndarray:
@@ -64,3 +65,25 @@ def test_mixture_matches_genz_and_is_chosen(monkeypatch: pytest.MonkeyPatch) -> 
     slow = np.array([oracle.oracle_expected_cost(cmap, m, s) for m, s in zip(mu, cov, strict=True)])
     scale = np.abs(cmap.values - cmap.outside_cost).max()
     np.testing.assert_allclose(fast, slow, rtol=0, atol=FULL_COV_RTOL * scale)
+
+
+def test_step_q_tables_equal_single_gaussians() -> None:
+    # The localization rule's kernel tables for a correlated world-frame Q (a mixture of
+    # separable tables on shifted grids) against one correlated Gaussian per node.
+    rng = np.random.default_rng(12)
+    cmap = CostMap(rng.random((12, 14)) - 0.4, outside_cost=0.5)
+    q = StepQ.of(np.array([[0.25, -0.08], [-0.08, 0.15]]))
+    centres = np.array([[3.2, 4.7], [0.4, 11.5], [13.8, 2.1]])
+    nodes = np.linspace(-0.5, 0.5, 5)
+    for k in (1, 4, 13):
+        tables = q.grid_costs(cmap, centres, nodes, nodes + 0.1, k)
+        means = centres[:, None, None, :] + np.stack(
+            np.meshgrid(nodes, nodes + 0.1, indexing="xy"), axis=-1
+        )
+        single = expected_costs(
+            cmap, means.reshape(-1, 2), np.broadcast_to(k * q.q, (means.size // 2, 2, 2))
+        )
+        scale = np.abs(cmap.values - cmap.outside_cost).max()
+        np.testing.assert_allclose(tables.ravel(), single, rtol=0, atol=FULL_COV_RTOL * scale)
+        points = q.point_costs(cmap, means.reshape(-1, 2), np.full(means.size // 2, float(k)))
+        np.testing.assert_allclose(points, single, rtol=0, atol=1e-15)

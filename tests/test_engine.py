@@ -128,12 +128,14 @@ def test_localization_paper_matches_oracle(noise_name: str) -> None:
     np.testing.assert_allclose(fast.voa, slow, rtol=RTOL, atol=1e-12)
 
 
-@pytest.mark.parametrize("noise_name", ["isotropic", "path-frame"])
+@pytest.mark.parametrize("noise_name", ["isotropic", "path-frame", "full"])
 def test_localization_exact_matches_oracle(noise_name: str) -> None:
     # Small on purpose: the oracle evaluates every node of a fine polar rule one Gaussian
-    # and one cell at a time.  Path-frame noise makes every kernel correlated (one
-    # bivariate-normal evaluation per cell in the oracle), so that case is smaller still:
-    # a 4×5 map with the path along its lower-left edge, four annuli.
+    # and one cell at a time.  Path-frame and full world-frame noise make every kernel
+    # correlated (one bivariate-normal evaluation per cell in the oracle), so those cases
+    # are smaller still: a 4×5 map with the path along its lower-left edge, four annuli.
+    # Full Q takes the fast rule through the mixture split of its kernels (StepQ), path-frame
+    # Q the general rule.
     if noise_name == "isotropic":
         cmap = random_map(4, shape=(8, 9), outside=0.6)
         plan = Plan.from_waypoints([[1.5, 1.0], [7.5, 6.0]])
@@ -143,7 +145,10 @@ def test_localization_exact_matches_oracle(noise_name: str) -> None:
     else:
         cmap = random_map(4, shape=(4, 5), outside=0.6)
         plan = Plan.from_waypoints([[0.7, 0.6], [3.9, 3.1]])
-        noise = MotionNoise.path_frame(0.2, 0.08)
+        if noise_name == "path-frame":
+            noise = MotionNoise.path_frame(0.2, 0.08)
+        else:
+            noise = MotionNoise.world(0.14, 0.05, 0.11)
         belief = Belief(1, np.array([[0.05, 0.01], [0.01, 0.04]]))
         l = 2
     fast = compute_voa(
