@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     from coordinator import oracle
     from coordinator.aecd import run_aecd
     from coordinator.costmap import CostMap
-    from coordinator.engine import OUTER_SIGMAS, Belief, compute_voa
+    from coordinator.engine import OUTER_SIGMAS, Belief, Method, compute_voa
     from coordinator.mapgen import paper_random_map
     from robots.motion import MotionNoise, Plan, belief_covariances, paper_candidates
 
@@ -87,6 +87,11 @@ def run(args: argparse.Namespace) -> int:
     small_belief = Belief(3, 0.6 * np.eye(2))
     correlated = Belief(3, np.array([[0.8, 0.3], [0.3, 0.4]]))
 
+    def small_localization(method: Method) -> object:
+        return compute_voa(
+            small_map, small_plan, noise, "localization", small_steps, correlated, method=method
+        )
+
     fast: dict[str, float] = {}
     jobs: dict[str, Callable[[], object]] = {
         "relocation": lambda: compute_voa(cmap, plan, noise, "relocation", steps),
@@ -104,24 +109,8 @@ def run(args: argparse.Namespace) -> int:
         ),
         # The service's localization call (its default method) for a robot whose belief is
         # correlated, and the exact rule for the same robot.
-        "localization_small_paper": lambda: compute_voa(
-            small_map,
-            small_plan,
-            noise,
-            "localization",
-            small_steps,
-            belief=correlated,
-            method="paper",
-        ),
-        "localization_small_exact": lambda: compute_voa(
-            small_map,
-            small_plan,
-            noise,
-            "localization",
-            small_steps,
-            belief=correlated,
-            method="exact",
-        ),
+        "localization_small_paper": lambda: small_localization("paper"),
+        "localization_small_exact": lambda: small_localization("exact"),
     }
     # Short jobs get more repeats: their medians are otherwise at the mercy of one pause.
     repeats = {"relocation_small": 20 * args.repeats, "localization_small_paper": 3 * args.repeats}
