@@ -1,12 +1,19 @@
 """The per-robot shortcut the decision uses (``best_candidate`` over pre-ranked scores) picks
-exactly what ``choose`` picks over every candidate of every robot."""
+exactly what ``choose`` picks over every candidate of every robot; one robot's job is scored
+with its own noise model."""
 
 from __future__ import annotations
 
 import random
 
+import numpy as np
+
+from coordinator.costmap import CostMap
+from coordinator.engine import Belief, compute_voa
 from coordinator.normalise import Scored, choose
-from coordinator.scoring import KindScores, RobotScores, best_candidate
+from coordinator.scoring import KindScores, RobotScores, ScoreJob, best_candidate, score_job
+from coordinator.settings import CoordinatorSettings
+from robots.motion import MotionNoise, Plan
 
 
 def scores(rid: str, step: int, rng: random.Random) -> RobotScores:
@@ -41,3 +48,26 @@ def test_best_candidate_then_choose_equals_choose_over_everything() -> None:
         best = [best_candidate(sc, current[sc.robot_id], threshold) for sc in fleet]
         got = choose([b for b in best if b is not None], threshold, busy)
         assert got == want
+
+
+def test_a_robot_with_correlated_noise_is_scored_with_its_own_noise() -> None:
+    # Path-frame noise on a diagonal plan and a correlated belief: every Gaussian of both
+    # kinds is correlated.  The job must carry the noise model as the robot declared it.
+    cmap = CostMap(np.random.default_rng(3).random((16, 16)))
+    plan = Plan.from_waypoints([[2.0, 2.0], [14.0, 14.0]])
+    noise = MotionNoise.path_frame(0.3, 0.1)
+    cov = ((0.5, 0.1), (0.1, 0.3))
+    settings = CoordinatorSettings(helper_home=(8.0, 8.0), max_candidates=4)
+    result = score_job(settings, cmap, ScoreJob("r1", "p1", plan, noise, 1.0, 3, cov))
+    assert result.error is None and result.kinds is not None
+    belief = Belief(3, np.array(cov))
+    for kind in ("relocation", "localization"):
+        ks = result.kinds[kind]
+        assert len(ks.steps) == 4 and all(s > 3 for s in ks.steps)
+        want = compute_voa(cmap, plan, noise, kind, ks.steps, belief=belief, method="paper").voa
+        assert ks.voa == [float(v) for v in want]
+        # Scored with isotropic noise instead, the values differ: the noise model matters.
+        other = compute_voa(
+            cmap, plan, MotionNoise.isotropic(0.2), kind, ks.steps, belief=belief, method="paper"
+        ).voa
+        assert not np.allclose(ks.voa, other)
