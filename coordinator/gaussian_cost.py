@@ -625,6 +625,18 @@ def mixture_split(
     return sx, sy, vx, vy, step, half
 
 
+def mixture_nodes(
+    step: FloatArray, half: NDArray[np.int64]
+) -> tuple[NDArray[np.int64], FloatArray, FloatArray]:
+    """The trapezoid nodes of ``mixture_split``'s rules laid out flat: for each node its rule
+    (owner), its t = k·Δ (|k| ≤ h) and its weight Δ·φ(t)."""
+    counts = 2 * half + 1
+    owner = np.repeat(np.arange(len(step)), counts)
+    k = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts + half, counts)
+    t = k * step[owner]
+    return owner, t, step[owner] * np.exp(-0.5 * t * t) / math.sqrt(2 * math.pi)
+
+
 def _mixture(
     cmap: CostMap, mu: FloatArray, a: FloatArray, b: FloatArray, c: FloatArray
 ) -> FloatArray:
@@ -640,11 +652,7 @@ def _mixture(
     ``√(2 ln(1/_MIXTURE_EPS))`` (the mass beyond is smaller still).  Tested against
     ``_conditional`` (itself tested against Genz's algorithm)."""
     sx, sy, vx, vy, step, half = mixture_split(a, b, c)
-    counts = 2 * half + 1
-    owner = np.repeat(np.arange(len(mu)), counts)
-    k = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts + half, counts)
-    t = k * step[owner]
-    weights = step[owner] * np.exp(-0.5 * t * t) / math.sqrt(2 * math.pi)
+    owner, t, weights = mixture_nodes(step, half)
     means = mu[owner] + t[:, None] * np.stack([vx[owner], vy[owner]], axis=-1)
     values = _separable(cmap, means, sx[owner], sy[owner])
     sums = np.bincount(owner, weights=weights * values, minlength=len(mu))

@@ -61,6 +61,7 @@ from coordinator.gaussian_cost import (
     diagonal_expected_costs,
     expected_costs,
     grid_expected_costs,
+    mixture_nodes,
     mixture_split,
 )
 
@@ -105,12 +106,9 @@ class StepQ:
             return cls(
                 q, smallest, (math.sqrt(a), math.sqrt(c)), np.zeros(2), np.zeros(0), np.zeros(0)
             )
-        sx, sy, vx, vy, step, half = (
-            np.asarray(x).item() for x in mixture_split(np.array([a]), np.array([b]), np.array([c]))
-        )
-        t = step * np.arange(-half, half + 1)
-        w = step * np.exp(-0.5 * t * t) / math.sqrt(2 * math.pi)
-        return cls(q, smallest, (sx, sy), np.array([vx, vy]), t, w)
+        sx, sy, vx, vy, step, half = mixture_split(np.array([a]), np.array([b]), np.array([c]))
+        t, w = mixture_nodes(step, half)[1:]
+        return cls(q, smallest, (float(sx[0]), float(sy[0])), np.array([vx[0], vy[0]]), t, w)
 
     @property
     def diagonal(self) -> bool:
