@@ -9,7 +9,7 @@ import pytest
 from scipy import integrate
 from scipy.stats import norm
 
-from coordinator import oracle
+from coordinator import engine, oracle
 from coordinator.costmap import CostMap, MapError
 from coordinator.engine import Belief, compute_voa
 from coordinator.gaussian_cost import expected_costs
@@ -129,7 +129,9 @@ def test_localization_paper_matches_oracle(noise_name: str) -> None:
 
 
 @pytest.mark.parametrize("noise_name", ["isotropic", "path-frame", "full"])
-def test_localization_exact_matches_oracle(noise_name: str) -> None:
+def test_localization_exact_matches_oracle(
+    noise_name: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
     # Small on purpose: the oracle evaluates every node of a fine polar rule one Gaussian
     # and one cell at a time.  Path-frame and full world-frame noise make every kernel
     # correlated (one bivariate-normal evaluation per cell in the oracle), so those cases
@@ -151,6 +153,8 @@ def test_localization_exact_matches_oracle(noise_name: str) -> None:
             noise = MotionNoise.world(0.14, 0.05, 0.11)
         belief = Belief(1, np.array([[0.05, 0.01], [0.01, 0.04]]))
         l = 2
+    if noise_name != "path-frame":  # these must take the fast rule, not the general one
+        monkeypatch.setattr(engine, "_localization_level", _general_rule_forbidden)
     fast = compute_voa(
         cmap, plan, noise, "localization", [l], belief=belief, method="exact", rtol=1e-11
     )
@@ -159,6 +163,10 @@ def test_localization_exact_matches_oracle(noise_name: str) -> None:
         cmap, plan, noise, l, belief, radial_nodes=10, angular_nodes=48 if l == 2 else 96
     )
     assert fast.voa[0] == pytest.approx(slow, rel=RTOL)
+
+
+def _general_rule_forbidden(*_: object) -> float:
+    raise AssertionError("the general polar rule was used")
 
 
 def test_exact_localization_is_refined_to_its_tolerance() -> None:
