@@ -85,11 +85,15 @@ def load_inputs(args: argparse.Namespace) -> tuple[CostMap, Plan, MotionNoise, s
     cmap = load_map(
         args.map, resolution=args.resolution, origin=origin, outside_cost=args.outside_cost
     )
-    plan = Plan.from_waypoints(parse_path(args.path), args.step_length)
+    # A rotated ROS map is used in its own frame; the path and a world-frame Q come in the
+    # file's frame (what RViz shows) and are turned into it (identity for unrotated maps).
+    plan = Plan.from_waypoints(cmap.to_map_frame(parse_path(args.path)), args.step_length)
     if args.delta_sigma is not None:
         noise = MotionNoise.isotropic(args.delta_sigma)
     elif args.q is not None:
-        noise = MotionNoise.world(*_floats(args.q, 3, "--q"))
+        qxx, qxy, qyy = _floats(args.q, 3, "--q")
+        q = cmap.cov_to_map_frame([[qxx, qxy], [qxy, qyy]])
+        noise = MotionNoise.world(float(q[0, 0]), float(q[0, 1]), float(q[1, 1]))
     else:
         noise = MotionNoise.path_frame(*_floats(args.q_path, 2, "--q-path"))
     return cmap, plan, noise, parse_candidates(args.candidates)

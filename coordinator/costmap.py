@@ -23,13 +23,24 @@ class MapError(ValueError):
 class CostMap:
     """Grid ``values[iy, ix]`` (row-major, x fastest), ``resolution`` metres per cell,
     ``origin`` = world position of the lower-left corner of cell (0, 0), and the constant
-    ``outside_cost`` charged anywhere off the grid."""
+    ``outside_cost`` charged anywhere off the grid.
+
+    ``yaw`` (rad, counter-clockwise) is how far this map's own frame is turned from the
+    frame its file was drawn in (a ROS map's origin yaw; 0 for every other map). Spec §1
+    needs cells aligned with the axes, so a rotated map is used in its own frame: every
+    coordinate it takes or gives (``origin``, the edges, ``lookup``, and the paths and
+    beliefs used with it) is in that frame, ``p_map = R(-yaw) · p_file``.
+    :meth:`to_map_frame` / :meth:`from_map_frame` turn points, and :meth:`cov_to_map_frame`
+    covariances, between the two at the edges where file-frame coordinates come in (a
+    command-line path, a scenario's waypoints); a rigid motion leaves every VOA unchanged.
+    """
 
     values: FloatArray
     resolution: float = 1.0
     origin: tuple[float, float] = (0.0, 0.0)
     outside_cost: float = 0.0
     version: str = field(default="", compare=False)
+    yaw: float = 0.0
 
     def __post_init__(self) -> None:
         values = np.asarray(self.values)
@@ -56,6 +67,9 @@ class CostMap:
         outside = float(self.outside_cost)
         if not np.isfinite(outside):
             raise MapError(f"outside cost must be finite, got {self.outside_cost!r}")
+        yaw = float(self.yaw)
+        if not np.isfinite(yaw):
+            raise MapError(f"yaw must be finite, got {self.yaw!r}")
         values.setflags(write=False)
         # One ring of outside cells lets lookup clip indices instead of masking.
         bordered = np.pad(values, 1, constant_values=outside)
@@ -65,9 +79,12 @@ class CostMap:
         object.__setattr__(self, "resolution", resolution)
         object.__setattr__(self, "origin", (ox, oy))
         object.__setattr__(self, "outside_cost", outside)
+        object.__setattr__(self, "yaw", yaw)
         if not self.version:
             digest = hashlib.sha256(values.tobytes())
             digest.update(np.array([resolution, ox, oy, outside]).tobytes())
+            if yaw != 0.0:  # unrotated maps keep the versions they always had
+                digest.update(np.array([yaw]).tobytes())
             digest.update(str(values.shape).encode())
             object.__setattr__(self, "version", digest.hexdigest()[:16])
 
@@ -83,6 +100,30 @@ class CostMap:
     def y_edges(self) -> FloatArray:
         """World y of the ny + 1 cell edges."""
         return self.origin[1] + self.resolution * np.arange(self.shape[0] + 1, dtype=np.float64)
+
+    def _rotation(self, angle: float) -> FloatArray:
+        c, s = np.cos(angle), np.sin(angle)
+        return np.array([[c, -s], [s, c]])
+
+    def to_map_frame(self, points: ArrayLike) -> FloatArray:
+        """Points (..., 2) in the file's frame (m) → this map's own frame: ``R(-yaw) · p``.
+        The identity when ``yaw == 0``."""
+        p = np.asarray(points, dtype=np.float64)
+        return p if self.yaw == 0.0 else p @ self._rotation(-self.yaw).T
+
+    def from_map_frame(self, points: ArrayLike) -> FloatArray:
+        """Points (..., 2) in this map's frame (m) → the file's frame: ``R(yaw) · p``."""
+        p = np.asarray(points, dtype=np.float64)
+        return p if self.yaw == 0.0 else p @ self._rotation(self.yaw).T
+
+    def cov_to_map_frame(self, cov: ArrayLike) -> FloatArray:
+        """Covariances (..., 2, 2) in the file's frame (m²) → this map's: ``R Σ Rᵀ``,
+        ``R = R(-yaw)``."""
+        c = np.asarray(cov, dtype=np.float64)
+        if self.yaw == 0.0:
+            return c
+        rot = self._rotation(-self.yaw)
+        return np.asarray(rot @ c @ rot.T, dtype=np.float64)
 
     def lookup(self, points: ArrayLike) -> FloatArray:
         """``M(x)`` for points (..., 2): the value of the containing cell, or the outside cost."""

@@ -62,8 +62,10 @@ def load_map(
     the paper's map for ``paper:SEED``.
 
     ``resolution`` (m/cell) and ``origin`` (m, world position of the lower-left corner of
-    cell (0, 0)) override the file's metadata; ``unknown_cost`` is the cost of unknown
-    cells of a ROS map. Raises :class:`MapError` naming the file and the problem.
+    cell (0, 0), in the file's frame like a ROS map's origin) override the file's metadata;
+    ``unknown_cost`` is the cost of unknown cells of a ROS map. A ROS map whose origin has a
+    yaw comes back in its own frame (see :class:`CostMap`, ``yaw``). Raises
+    :class:`MapError` naming the file and the problem.
     """
     spec = str(path)
     if spec.startswith("paper:"):
@@ -87,18 +89,25 @@ def load_map(
         raise MapError(f"{p}: map file not found")
     file_res: float = 1.0
     file_origin: tuple[float, float] = (0.0, 0.0)
+    yaw = 0.0
     if ext == ".npy":
         values = _read_npy(p)
     elif ext == ".csv":
         values = _read_csv(p)
     else:
-        values, file_res, file_origin = _read_ros(p, unknown_cost)
+        values, file_res, file_origin, yaw = _read_ros(p, unknown_cost)
+    ox, oy = file_origin if origin is None else origin
+    if yaw != 0.0:
+        # The corner's place in the map's own frame, where the cells are axis-aligned.
+        c, s = math.cos(yaw), math.sin(yaw)
+        ox, oy = c * ox + s * oy, -s * ox + c * oy
     try:
         return CostMap(
             values=values,
             resolution=file_res if resolution is None else resolution,
-            origin=file_origin if origin is None else origin,
+            origin=(ox, oy),
             outside_cost=outside_cost,
+            yaw=yaw,
         )
     except MapError as exc:
         raise MapError(f"{p}: {exc}") from exc
@@ -190,19 +199,24 @@ def _ros_number(p: Path, key: str, value: object) -> float:
     return float(value)
 
 
-def _read_ros(p: Path, unknown_cost: float) -> tuple[FloatArray, float, tuple[float, float]]:
-    """Read a map_server YAML + image as (values[iy, ix], resolution, (ox, oy)).
+def _read_ros(p: Path, unknown_cost: float) -> tuple[FloatArray, float, tuple[float, float], float]:
+    """Read a map_server YAML + image as (values[iy, ix], resolution, (ox, oy), yaw).
 
-    Follows map_server: a pixel's colour is the mean of its colour channels (0..255),
-    ``p = (255 - colour) / 255`` (``colour / 255`` if ``negate``), and the image's top
-    row is the map's highest row (flipped so ``values[0]`` is the bottom). Costs:
+    Follows nav2's ``map_io``: the image's top row is the map's highest row (flipped so
+    ``values[0]`` is the bottom); a pixel's *shade* is the mean of its red, green and blue
+    (a grey pixel counts three times) over 255 — in ``trinary`` mode an image with an alpha
+    channel also averages in its alpha (255 = opaque) as a fourth channel; ``occ = 1 - shade``
+    (``shade`` if ``negate``). Each mode gives nav2's occupancy value (0..100, or unknown)
+    and the cost is that value / 100, ``unknown_cost`` where unknown:
 
-    - ``trinary`` (default): ``p > occupied_thresh`` → 1.0, ``p < free_thresh`` → 0.0,
-      otherwise ``unknown_cost``. Alpha is ignored.
-    - ``scale``: as trinary above and below the thresholds; between them the cost is ``p``
-      itself, or ``unknown_cost`` for a fully transparent pixel (alpha 0).
-      (map_server rescales the band to 1..99; a cost map wants the plain probability.)
-    - ``raw``: the colour value itself (0..255, after ``negate`` as map_server does).
+    - ``trinary`` (default): ``occ > occupied_thresh`` → 1, ``occ < free_thresh`` → 0, else
+      unknown.
+    - ``scale``: any pixel that is not fully opaque → unknown; otherwise as trinary above and
+      below the thresholds, and in between ``rint(100 · (occ - free) / (occupied - free))``.
+    - ``raw``: ``round(255 · shade)`` itself, ``negate`` ignored, values above 100 unknown.
+
+    ``mode`` is read case-insensitively, as nav2 lowercases it. ``origin`` is ``[x, y, yaw]``
+    in the file's frame; the caller turns it into the map's own frame (``CostMap.yaw``).
     """
     try:
         meta = yaml.safe_load(p.read_text(encoding="utf-8"))
@@ -219,9 +233,6 @@ def _read_ros(p: Path, unknown_cost: float) -> tuple[FloatArray, float, tuple[fl
     if not isinstance(origin, list) or len(origin) != 3:
         raise MapError(f"{p}: origin must be a list [x, y, yaw], got {origin!r}")
     ox, oy, yaw = (_ros_number(p, "origin", v) for v in origin)
-    if yaw != 0.0:
-        # A rotated grid breaks the axis-aligned cell geometry of spec §1.
-        raise MapError(f"{p}: origin yaw must be 0 (rotated maps are not supported), got {yaw}")
     occ_th = _ros_number(p, "occupied_thresh", meta["occupied_thresh"])
     free_th = _ros_number(p, "free_thresh", meta["free_thresh"])
     if not 0.0 <= free_th < occ_th <= 1.0:
@@ -232,54 +243,59 @@ def _read_ros(p: Path, unknown_cost: float) -> tuple[FloatArray, float, tuple[fl
     negate = meta["negate"]
     if negate not in (0, 1):  # also admits True/False
         raise MapError(f"{p}: negate must be 0 or 1, got {negate!r}")
-    mode = meta.get("mode", "trinary")
+    raw_mode = meta.get("mode", "trinary")
+    mode = raw_mode.lower() if isinstance(raw_mode, str) else raw_mode
     if mode not in _ROS_MODES:
-        raise MapError(f"{p}: mode must be one of {', '.join(_ROS_MODES)}, got {mode!r}")
+        raise MapError(f"{p}: mode must be one of {', '.join(_ROS_MODES)}, got {raw_mode!r}")
     image_name = meta["image"]
     if not isinstance(image_name, str) or not image_name:
         raise MapError(f"{p}: image must be a file name, got {image_name!r}")
 
-    colour, alpha = _read_image(p, p.parent / image_name)
-    if negate:
-        colour = 255.0 - colour
+    rgb, alpha = _read_image(p, p.parent / image_name)
+    channels = [rgb[..., 0], rgb[..., 1], rgb[..., 2]]
+    if mode == "trinary" and alpha is not None:
+        channels.append(alpha)
+    shade = np.mean(channels, axis=0) / 255.0
+    occ = shade if negate else 1.0 - shade
+    unknown = np.zeros(shade.shape, dtype=bool)
     if mode == "raw":
-        cost = colour
+        value = np.round(shade * 255.0)
+        unknown = value > 100.0
     else:
-        prob = (255.0 - colour) / 255.0
-        middle = np.full_like(prob, unknown_cost)
-        if mode == "scale":
-            middle = np.where(alpha == 0, unknown_cost, prob)
-        cost = np.where(prob > occ_th, 1.0, np.where(prob < free_th, 0.0, middle))
-    return np.flipud(cost), resolution, (ox, oy)
+        value = np.where(occ > occ_th, 100.0, 0.0)
+        between = (occ >= free_th) & (occ <= occ_th)
+        if mode == "trinary":
+            unknown = between
+        else:
+            value = np.where(between, np.rint((occ - free_th) / (occ_th - free_th) * 100.0), value)
+            if alpha is not None:
+                unknown = alpha < 255.0
+    cost = np.where(unknown, unknown_cost, value / 100.0)
+    return np.flipud(cost), resolution, (ox, oy), yaw
 
 
-def _read_image(yaml_path: Path, img_path: Path) -> tuple[FloatArray, FloatArray]:
-    """Colour (mean of colour channels) and alpha (255 if none) of an 8-bit image, (h, w)."""
+def _read_image(yaml_path: Path, img_path: Path) -> tuple[FloatArray, FloatArray | None]:
+    """Red, green, blue (h, w, 3; a grey image repeats its value) and alpha (h, w; 255 =
+    opaque), or None when the image has no alpha channel, of an 8-bit image."""
     if not img_path.is_file():
         raise MapError(f"{yaml_path}: image file not found: {img_path}")
     try:
         with Image.open(img_path) as opened:
             img: Image.Image = opened
             img.load()
-            if img.mode == "1":
-                img = img.convert("L")
-            elif img.mode in ("P", "PA"):
-                img = img.convert("RGBA")
-            if img.mode not in ("L", "LA", "RGB", "RGBA"):
+            if img.mode not in ("1", "L", "LA", "P", "PA", "RGB", "RGBA"):
                 # 16-bit / float images: map_server reads 8-bit greyscale or colour only.
                 raise MapError(
                     f"{yaml_path}: image {img_path} has unsupported mode {img.mode!r} "
                     "(need 8-bit greyscale or colour)"
                 )
-            bands = img.getbands()
+            # A transparent palette or grey value (PNG tRNS) is an alpha channel too.
+            has_alpha = "A" in img.getbands() or "transparency" in img.info
+            img = img.convert("RGBA" if has_alpha else "RGB")
             pixels = np.asarray(img, dtype=np.float64)
     except (OSError, UnidentifiedImageError, Image.DecompressionBombError) as exc:
         raise MapError(f"{yaml_path}: cannot read image {img_path}: {exc}") from exc
-    if pixels.ndim == 2:
-        return pixels, np.full_like(pixels, 255.0)
-    if bands[-1] == "A":
-        return pixels[..., :-1].mean(axis=-1), pixels[..., -1]
-    return pixels.mean(axis=-1), np.full(pixels.shape[:2], 255.0)
+    return pixels[..., :3], (pixels[..., 3] if has_alpha else None)
 
 
 def _write_ros(cmap: CostMap, p: Path) -> None:
@@ -288,7 +304,8 @@ def _write_ros(cmap: CostMap, p: Path) -> None:
     Cost ≤ 0.25 → free (pixel 254), cost ≥ 0.65 → occupied (pixel 0), else unknown
     (pixel 205), with ``free_thresh`` 0.196 and ``occupied_thresh`` 0.65 in the YAML, so
     0.0 / 1.0 / ``unknown_cost`` read back exactly and other costs are quantised. The
-    outside cost is not stored. Values outside [0, 1] are refused.
+    outside cost is not stored. Values outside [0, 1] are refused. A rotated map writes its
+    origin back in the file's frame with its yaw, so it loads back as it was.
     """
     values = cmap.values
     lo, hi = float(values.min()), float(values.max())
@@ -300,10 +317,11 @@ def _write_ros(cmap: CostMap, p: Path) -> None:
     image_path = p.with_suffix(".pgm")
     # Image row 0 is the top of the map.
     Image.fromarray(np.ascontiguousarray(np.flipud(pixels))).save(image_path)
+    ox, oy = cmap.from_map_frame(cmap.origin)
     meta = {
         "image": image_path.name,
         "resolution": cmap.resolution,
-        "origin": [cmap.origin[0], cmap.origin[1], 0.0],
+        "origin": [float(ox), float(oy), cmap.yaw],
         "negate": 0,
         "occupied_thresh": _SAVE_OCCUPIED_THRESH,
         "free_thresh": _SAVE_FREE_THRESH,

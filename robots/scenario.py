@@ -5,11 +5,14 @@ A scenario file is JSON or YAML (by extension: ``.json``, ``.yaml``/``.yml``)::
     map: maps/site.npy          # optional; relative to this file; or paper:SEED
     robots:
       - id: r1
-        waypoints: [[10, 10], [60, 70]]   # metres
+        waypoints: [[10, 10], [60, 70]]   # metres, in the map file's frame (see below)
         step_length: 1.0                  # metres per step (default 1)
         noise: {delta_sigma: 0.2}         # m² per step; or {q: [[a, b], [b, c]], frame: world|path}
         speed: 1.0                        # m/s of simulated time (default 1)
         start_delay: 0.0                  # simulated seconds before the first step (default 0)
+
+With a rotated ROS map (origin yaw ≠ 0) the waypoints and a world-frame ``q`` are turned
+into the map's own frame (``CostMap.yaw``), the frame of every coordinate the robots publish.
 
 Without a file, :func:`generated_scenario` gives ``N`` robots ``r1…rN`` on the paper's
 straight paths (spec §9) with ΔΣ = 0.2 m².
@@ -137,8 +140,12 @@ def build_robots(scenario: Scenario, cmap: CostMap, seed: int) -> list[SimRobot]
     children = np.random.SeedSequence([seed, 1]).spawn(len(scenario.robots))
     robots = []
     for spec, child in zip(scenario.robots, children, strict=True):
-        plan = Plan.from_waypoints(spec.waypoints, spec.step_length)
+        # Waypoints and a world-frame Q are in the map file's frame; a rotated map is used
+        # in its own (identity for unrotated maps), so the whole fleet shares that frame.
+        plan = Plan.from_waypoints(cmap.to_map_frame(spec.waypoints), spec.step_length)
         noise = spec.noise.model()
+        if noise.frame == "world" and cmap.yaw != 0.0:
+            noise = MotionNoise(cmap.cov_to_map_frame(noise.q), frame="world")
         robots.append(
             SimRobot(
                 spec.id,

@@ -122,17 +122,163 @@ def test_ros_rgb_uses_channel_mean(tmp_path: Path) -> None:
     np.testing.assert_array_equal(cmap.values, [[1.0, 0.5]])
 
 
+@pytest.mark.parametrize("mode", ["Trinary", "TRINARY", "trinary", "Scale", "RAW"])
+def test_ros_mode_is_case_insensitive(tmp_path: Path, mode: str) -> None:
+    pixels = np.array([[0, 254]], dtype=np.uint8)  # occupied / free in every mode but raw
+    cmap = load_map(write_ros(tmp_path, pixels, mode=mode))
+    expected = [[0.0, 0.5]] if mode == "RAW" else [[1.0, 0.0]]  # raw: 0 → 0, 254 > 100
+    np.testing.assert_array_equal(cmap.values, expected)
+
+
+def test_ros_trinary_averages_in_alpha(tmp_path: Path) -> None:
+    # Grey + alpha: nav2 averages R, G, B (three times the grey) and the alpha (255 opaque).
+    # (50, opaque): shade (150 + 255) / 4 / 255 = 0.397 → occ 0.603: unknown (0.804 without).
+    # (255, transparent): shade 0.75 → occ 0.25: unknown (free without alpha).
+    # (0, opaque): shade 0.25 → occ 0.75: occupied. (255, opaque): free.
+    pixels = np.array([[[50, 255], [255, 0], [0, 255], [255, 255]]], dtype=np.uint8)
+    cmap = load_map(write_ros(tmp_path, pixels), unknown_cost=0.3)
+    np.testing.assert_array_equal(cmap.values, [[0.3, 0.3, 1.0, 0.0]])
+
+
+def test_ros_trinary_alpha_rgba_and_negate(tmp_path: Path) -> None:
+    pixels = np.zeros((1, 2, 4), dtype=np.uint8)
+    pixels[0, 0] = (255, 255, 255, 0)  # shade 0.75: negated occ 0.75 → occupied
+    pixels[0, 1] = (0, 0, 30, 0)  # shade 7.5/255 → negated occ 0.03 → free
+    cmap = load_map(write_ros(tmp_path, pixels, negate=1))
+    np.testing.assert_array_equal(cmap.values, [[1.0, 0.0]])
+    cmap = load_map(write_ros(tmp_path, pixels, negate=0))  # occ 0.25 unknown, 0.97 occupied
+    np.testing.assert_array_equal(cmap.values, [[0.5, 1.0]])
+
+
+def test_ros_trinary_without_alpha_channel(tmp_path: Path) -> None:
+    # The same grey as above without alpha: shade 50/255 → occ 0.804, occupied.
+    cmap = load_map(write_ros(tmp_path, np.array([[50, 255]], dtype=np.uint8)))
+    np.testing.assert_array_equal(cmap.values, [[1.0, 0.0]])
+
+
 def test_ros_scale_mode(tmp_path: Path) -> None:
-    pixels = np.array([[[0, 255], [255, 255], [102, 255], [102, 0]]], dtype=np.uint8)  # L + A
+    # Grey + alpha: occupied, free, occ = 153/255 = 0.6 between the thresholds, the same grey
+    # with alpha 254 (not fully opaque → unknown), and an opaque black with alpha 0 → unknown.
+    pixels = np.array([[[0, 255], [255, 255], [102, 255], [102, 254], [0, 0]]], dtype=np.uint8)
     cmap = load_map(write_ros(tmp_path, pixels, mode="scale"), unknown_cost=0.9)
-    # occupied, free, p = 153/255 = 0.6 between thresholds, same but transparent -> unknown.
-    np.testing.assert_allclose(cmap.values, [[1.0, 0.0, 0.6, 0.9]])
+    between = np.rint((0.6 - 0.196) / (0.65 - 0.196) * 100.0) / 100.0  # nav2's 89 → 0.89
+    assert between == 0.89
+    np.testing.assert_allclose(cmap.values, [[1.0, 0.0, between, 0.9, 0.9]], rtol=0, atol=0)
+
+
+def test_ros_scale_mode_without_alpha_and_negate(tmp_path: Path) -> None:
+    pixels = np.array([[0, 255, 153]], dtype=np.uint8)  # no alpha channel: all opaque
+    cmap = load_map(write_ros(tmp_path, pixels, mode="scale", negate=1))
+    # negate: occ = shade: 0 free, 1 occupied, 0.6 between → 89.
+    np.testing.assert_array_equal(cmap.values, [[0.0, 1.0, 0.89]])
 
 
 def test_ros_raw_mode(tmp_path: Path) -> None:
-    pixels = np.array([[0, 17], [200, 255]], dtype=np.uint8)
-    cmap = load_map(write_ros(tmp_path, pixels, mode="raw"))
-    np.testing.assert_array_equal(cmap.values, [[200, 255], [0, 17]])
+    pixels = np.array([[0, 17], [100, 101]], dtype=np.uint8)
+    # The grey value is nav2's occupancy: cost = value / 100; above 100 → unknown.
+    expected = [[1.0, 0.5], [0.0, 0.17]]
+    np.testing.assert_array_equal(
+        load_map(write_ros(tmp_path, pixels, mode="raw")).values, expected
+    )
+    # raw ignores negate.
+    negated = load_map(write_ros(tmp_path, pixels, mode="raw", negate=1)).values
+    np.testing.assert_array_equal(negated, expected)
+
+
+def test_ros_raw_mode_rgb_and_alpha_ignored(tmp_path: Path) -> None:
+    pixels = np.zeros((1, 2, 4), dtype=np.uint8)
+    pixels[0, 0] = (10, 20, 31, 0)  # mean 20.33 → 20, alpha not averaged in raw
+    pixels[0, 1] = (200, 200, 200, 255)
+    cmap = load_map(write_ros(tmp_path, pixels, mode="raw"), unknown_cost=0.7)
+    np.testing.assert_array_equal(cmap.values, [[0.2, 0.7]])
+
+
+def test_ros_palette_image_without_transparency_has_no_alpha(tmp_path: Path) -> None:
+    path = write_ros(tmp_path, np.array([[50, 255]], dtype=np.uint8))
+    Image.open(tmp_path / "map.png").convert("P").save(tmp_path / "map.png")
+    np.testing.assert_array_equal(load_map(path).values, [[1.0, 0.0]])
+
+
+def pixels_of(values: np.ndarray) -> np.ndarray:
+    """map_saver's pixels (free 254, occupied 0, unknown 205) for 0 / 1 / 0.5, top row first."""
+    pixels = np.select([values == 0.0, values == 1.0], [254, 0], 205).astype(np.uint8)
+    return np.ascontiguousarray(np.flipud(pixels))
+
+
+def test_ros_rotated_map_is_used_in_its_own_frame(tmp_path: Path) -> None:
+    # Origin (1, 2) with yaw 90°: the grid's x axis points along the file frame's +y.
+    values = np.array([[0.0, 1.0, 0.0], [0.5, 0.0, 1.0]])
+    path = write_ros(tmp_path, pixels_of(values), resolution=1.0, origin=[1.0, 2.0, np.pi / 2])
+    cmap = load_map(path)
+    assert cmap.yaw == np.pi / 2
+    np.testing.assert_array_equal(cmap.values, values)
+    # Cell (ix, iy) centre g = (ix + ½, iy + ½) in the grid lies at (1 - gy, 2 + gx) in the
+    # file's frame; lookup takes the map's own frame.
+    for iy in range(2):
+        for ix in range(3):
+            file_point = (1.0 - (iy + 0.5), 2.0 + (ix + 0.5))
+            assert cmap.lookup(cmap.to_map_frame(file_point)) == values[iy, ix]
+    np.testing.assert_allclose(cmap.from_map_frame(cmap.to_map_frame((3.0, -4.0))), (3.0, -4.0))
+    np.testing.assert_allclose(cmap.from_map_frame(cmap.origin), (1.0, 2.0), atol=1e-12)
+    # Long along the file's x = long across the grid's rows, its y.
+    np.testing.assert_allclose(
+        cmap.cov_to_map_frame(np.diag([4.0, 1.0])), np.diag([1.0, 4.0]), atol=1e-12
+    )
+    # Saved and loaded back: same grid, same place.
+    save_map(cmap, tmp_path / "back.yaml")
+    back = load_map(tmp_path / "back.yaml")
+    assert back.yaw == cmap.yaw
+    np.testing.assert_allclose(back.origin, cmap.origin, atol=1e-12)
+    np.testing.assert_array_equal(back.values, values)
+    assert back.version != CostMap(values, origin=cmap.origin).version  # yaw is in the version
+
+
+def test_unrotated_map_has_identity_frames() -> None:
+    cmap = CostMap(TRINARY, origin=(-1.5, 2.0))
+    assert cmap.yaw == 0.0
+    p = np.array([[0.3, -7.0]])
+    assert cmap.to_map_frame(p) is not None
+    np.testing.assert_array_equal(cmap.to_map_frame(p), p)
+    np.testing.assert_array_equal(cmap.cov_to_map_frame(np.eye(2) * 3), np.eye(2) * 3)
+    with pytest.raises(MapError, match="yaw"):
+        CostMap(TRINARY, yaw=float("nan"))
+
+
+def test_rotated_map_gives_the_voa_of_the_same_geometry_unrotated(tmp_path: Path) -> None:
+    """``voa compute``'s inputs on a rotated map, path and world-frame Q in the file's frame,
+    give the VOA of the unrotated grid with path and Q in grid axes (a rigid motion)."""
+    import argparse
+
+    from coordinator.commands import add_compute_arguments, load_inputs
+    from coordinator.engine import compute_voa
+
+    values = np.where(np.random.default_rng(4).random((12, 16)) < 0.3, 1.0, 0.0)
+    yaw, corner = 0.7, [0.4, -2.0]
+    rotated = tmp_path / "rot" / "map.yaml"
+    flat = tmp_path / "flat" / "map.yaml"
+    for folder, origin in ((rotated, [*corner, yaw]), (flat, [-1.0, 3.0, 0.0])):
+        folder.parent.mkdir()
+        write_ros(folder.parent, pixels_of(values), resolution=0.5, origin=origin)
+    rot = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    grid_path = np.array([[0.7, 0.9], [6.1, 4.8]])  # metres from the grid's corner, grid axes
+    q_grid = np.array([[0.03, 0.01], [0.01, 0.02]])
+
+    def voa(map_file: Path, path: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, float]:
+        parser = argparse.ArgumentParser()
+        add_compute_arguments(parser)
+        text_path = ";".join(f"{float(x)!r},{float(y)!r}" for x, y in path)
+        text_q = ",".join(repr(float(v)) for v in (q[0, 0], q[0, 1], q[1, 1]))
+        words = f"--map {map_file} --step-length 0.5 --kind relocation --candidates 3,5,9"
+        args = parser.parse_args([*words.split(), f"--path={text_path}", f"--q={text_q}"])
+        cmap, plan, noise, candidates = load_inputs(args)
+        result = compute_voa(cmap, plan, noise, "relocation", candidates)
+        return result.voa, result.expected_cost
+
+    a, cost_a = voa(rotated, np.array(corner) + grid_path @ rot.T, rot @ q_grid @ rot.T)
+    b, cost_b = voa(flat, grid_path + np.array([-1.0, 3.0]), q_grid)
+    assert np.abs(a).max() > 1e-3  # the map matters on this path
+    np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+    assert cost_a == pytest.approx(cost_b, rel=1e-9)
 
 
 def test_overrides_beat_file_metadata(tmp_path: Path) -> None:
@@ -224,7 +370,7 @@ PIX = np.array([[0, 255], [205, 254]], dtype=np.uint8)
 @pytest.mark.parametrize(
     ("overrides", "fragments"),
     [
-        ({"origin": [0.0, 0.0, 0.5]}, ["yaw", "0.5"]),
+        ({"origin": [0.0, 0.0, "north"]}, ["origin", "number"]),
         ({"origin": [0.0, 0.0]}, ["origin"]),
         ({"free_thresh": 0.7}, ["bad thresholds"]),
         ({"occupied_thresh": 1.5}, ["bad thresholds"]),
