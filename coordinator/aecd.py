@@ -121,11 +121,13 @@ def _chunk(
             assisted = cmap.lookup(x[:, l:] - (x[:, l] - plan.points[l])[:, None])
             diffs[:, i] = cost[:, l:].sum(axis=1) - assisted.sum(axis=1)
     else:
-        longest = int(np.ceil(np.linalg.norm(x - plan.points[None], axis=2).max())) + 1
+        # Enough corrective draws for the longest corrective path of any run (m' ≤ ⌈d/s⌉).
+        offset = np.linalg.norm(x - plan.points[None], axis=2).max()
+        longest = int(np.ceil(offset / plan.step_length)) + 1
         zc = rng.standard_normal((runs, longest, 2))
         for i, l in enumerate(steps):
             diffs[:, i] = cost[:, l + 1 :].sum(axis=1) - _localized_cost(
-                cmap, noise, plan.points[l], x[:, l:], zc
+                cmap, noise, plan.points[l], plan.step_length, x[:, l:], zc
             )
     return diffs, cost[:, c + 1 :].sum(axis=1)
 
@@ -161,17 +163,23 @@ def agreement(voa: FloatArray, result: AecdResult, family_alpha: float = 0.01) -
 
 
 def _localized_cost(
-    cmap: CostMap, noise: MotionNoise, p_l: FloatArray, x_after: FloatArray, zc: FloatArray
+    cmap: CostMap,
+    noise: MotionNoise,
+    p_l: FloatArray,
+    step_length: float,
+    x_after: FloatArray,
+    zc: FloatArray,
 ) -> FloatArray:
     """Cost after localization at l (§6): the corrective path towards ``p_l`` from the true
-    ``x_l``, then the rest of the plan from where the agent really is, with the same noise
-    as the unassisted run.  ``x_after`` holds the unassisted ``x_l … x_m`` (runs, m−l+1, 2);
-    ``zc`` the standard-normal corrective draws."""
+    ``x_l`` — ``m' = round(d / s)`` steps of the plan's ``step_length`` s along u —, then
+    the rest of the plan from where the agent really is, with the same noise as the
+    unassisted run.  ``x_after`` holds the unassisted ``x_l … x_m`` (runs, m−l+1, 2);
+    ``zc`` the standard-normal corrective draws (runs, ≥ max m', 2)."""
     runs = len(x_after)
     x_l = x_after[:, 0]
     to_plan = p_l[None] - x_l
     d = np.linalg.norm(to_plan, axis=1)
-    m_corr = np.rint(d).astype(np.int64)
+    m_corr = np.rint(d / step_length).astype(np.int64)
     u = np.divide(to_plan, d[:, None], out=np.zeros_like(to_plan), where=d[:, None] > 0)
     k_max = int(m_corr.max(initial=0))
     total = np.zeros(runs)
@@ -180,7 +188,11 @@ def _localized_cost(
         u_safe = np.where(d[:, None] > 0, u, [1.0, 0.0])
         corr_eps = np.einsum("nij,nkj->nki", noise.factor(u_safe), zc[:, :k_max])
         j = np.arange(1, k_max + 1)
-        y = x_l[:, None] + j[None, :, None] * u[:, None] + np.cumsum(corr_eps, axis=1)
+        y = (
+            x_l[:, None]
+            + (step_length * j)[None, :, None] * u[:, None]
+            + np.cumsum(corr_eps, axis=1)
+        )
         active = j[None, :] <= m_corr[:, None]
         total += np.where(active, cmap.lookup(y), 0.0).sum(axis=1)
         last = np.clip(m_corr - 1, 0, None)

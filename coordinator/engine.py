@@ -3,6 +3,11 @@
 Pure functions over numpy arrays: a cost map, a plan, a noise model and the agent's
 belief at its current step ``c`` go in; VOA per candidate step comes out.  Every expected
 cost goes through :func:`coordinator.gaussian_cost.expected_costs`, batched.
+
+Lengths are in the map's unit (metres for a ROS map), variances in its square.
+Localization is computed with the plan's step length ``s`` as the unit of length
+(``in_step_units``), where its corrective path of ``m' = round(d / s)`` steps of length
+``s`` becomes ``round(d)`` unit steps.
 """
 
 from __future__ import annotations
@@ -124,7 +129,7 @@ def compute_voa(
         )
         voa = _relocation(s, len(steps), owner, ks, assisted)
     elif kind == "localization":
-        s = _setup(cmap, plan, noise, belief)[0]
+        s = _setup(*in_step_units(cmap, plan, noise, belief))[0]
         if method == "exact":
             voa, levels = _localization_exact(s, steps, rtol)
         elif method == "paper":
@@ -135,6 +140,40 @@ def compute_voa(
         raise ValueError(f"unknown assistance kind {kind!r} (use relocation or localization)")
     total = float(s.unassisted.sum())
     return VoaResult(kind, method, steps, plan.tau(steps), voa, total, levels)
+
+
+def in_step_units(
+    cmap: CostMap, plan: Plan, noise: MotionNoise, belief: Belief
+) -> tuple[CostMap, Plan, MotionNoise, Belief]:
+    """The same problem with the plan's step length ``s`` as the unit of length: every
+    length ×1/s (map resolution and origin, waypoints, planned points), every variance
+    ×1/s² (``Q``, ``Σ_c``); map values, steps and costs unchanged.
+
+    VOA is a sum of map values at positions, so it does not depend on the unit of length
+    (spec §6).  In step units the corrective path of §6 takes ``m' = round(d)`` steps of
+    length 1, which is what the localization rules below are written for: their annuli
+    ``r ∈ [n − ½, n + ½)`` are ``[(n − ½)·s, (n + ½)·s)`` in the map's unit, and their error
+    bounds, relative to ``max|M|``, hold unchanged.  At ``s = 1`` the inputs come back as
+    they are (the same numbers, bit for bit)."""
+    s = plan.step_length
+    if s == 1.0:
+        return cmap, plan, noise, belief
+    unit_maps: dict[float, CostMap] = cmap.__dict__.setdefault("_step_unit_maps", {})
+    if s not in unit_maps:
+        # Kept on the map, so its own per-map caches (padded grids) survive between calls.
+        if len(unit_maps) >= 8:
+            unit_maps.clear()
+        unit_maps[s] = CostMap(
+            cmap.values,
+            resolution=cmap.resolution / s,
+            origin=(cmap.origin[0] / s, cmap.origin[1] / s),
+            outside_cost=cmap.outside_cost,
+            version=f"{cmap.version}/step{s!r}",
+        )
+    scaled_plan = Plan(plan.waypoints / s, 1.0, plan.points / s, plan.length / s)
+    scaled_noise = MotionNoise(noise.q / s**2, noise.frame)
+    scaled_belief = Belief(belief.step, check_psd(belief.cov, "start covariance Σ_c") / s**2)
+    return unit_maps[s], scaled_plan, scaled_noise, scaled_belief
 
 
 def _relocation_terms(
@@ -200,8 +239,9 @@ def _localization_exact(
     """§6 with the outer expectation over ``x_l ~ N(p_l, Σ_l)`` by polar quadrature around
     ``p_l``: Gauss–Legendre in r on each annulus where ``m' = round(r)`` is constant (the
     integrand jumps only at r = n + ½) and the trapezoid rule in θ (periodic, so spectrally
-    accurate).  Each term of the sum gets the angular resolution its own kernel needs.  The
-    rule is refined (level 0, 1, …) until two levels agree to ``rtol`` of the value.
+    accurate).  ``s`` is in step units (``in_step_units``): r counts plan steps.  Each term
+    of the sum gets the angular resolution its own kernel needs.  The rule is refined
+    (level 0, 1, …) until two levels agree to ``rtol`` of the value.
 
     Noise that does not turn with the heading (world frame, or isotropic) takes the fast
     rule of ``localization_quadrature`` (shared kernels ``K·Q``); noise in the path frame
@@ -361,7 +401,10 @@ def _angular_nodes(
 def _localization_paper(s: _Setup, steps: Sequence[int]) -> FloatArray:
     """§6 ``paper``: the outer expectation as a sum over grid cells (their centres stand for
     the agent's position), and the resumed plan as one Gaussian per step whose extra
-    covariance is the mean corrective covariance ``Σ_cells P(cell)·m'(cell)·Q_u``."""
+    covariance is the mean corrective covariance ``Σ_cells P(cell)·m'(cell)·Q_u``.
+
+    ``s`` is in step units (``in_step_units``), so ``m'(cell) = round(d(cell))`` here is
+    the spec's ``round(d(cell) / s)`` and each corrective step has length 1."""
     plan, noise, cmap = s.plan, s.noise, s.cmap
     m = plan.m
     r = cmap.resolution

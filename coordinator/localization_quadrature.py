@@ -2,6 +2,10 @@
 direction driven and is axis-aligned: ``Q = diag(qx, qy)`` in the world frame (or the
 paper's isotropic ``ΔΣ·I₂`` in either frame).
 
+Every length here is in units of the plan's step length ``s`` (``engine.in_step_units``
+expresses the problem so: lengths ×1/s, variances ×1/s²), so a corrective step has length
+1 and ``m' = round(r)`` for ``x_l`` at distance r from ``p_l`` (the spec's ``round(d / s)``).
+
 Then every kernel of §6 is an integer multiple of Q: corrective step j has ``j·Q`` and
 step j of the resumed plan after ``m'`` corrective steps has ``m'·Q + Σ_{l→l+j} = (m'+j)·Q``.
 The outer expectation over ``x_l ~ N(p_l, Σ_l)`` is the same polar quadrature around
@@ -9,7 +13,7 @@ The outer expectation over ``x_l ~ N(p_l, Σ_l)`` is the same polar quadrature a
 truncated at the same radius — but organised so the map is touched far less often:
 
 * **Resumed plan.**  After ``m' = n`` corrective steps the agent stands at
-  ``p_l + (r − n)·e(θ)``, within ½ m of ``p_l``, so the mean of resumed step j lies in the
+  ``p_l + (r − n)·e(θ)``, within ½ step of ``p_l``, so the mean of resumed step j lies in the
   square ``p_{l+j} + [−½, ½]²``.  ``S_K(y) = E M(N(y, K·Q))`` is smooth there (its spectrum
   falls like ``exp(−σ_K²|ξ|²/2)``), so it is replaced by its tensor Chebyshev interpolant
   on that square (``chebyshev_nodes``, N² values from two matrix products, see
@@ -145,7 +149,8 @@ class StepQ:
 @dataclass(frozen=True)
 class OuterDensity:
     """``x_l ~ N(p_l, Σ_l)`` in polar coordinates around ``p_l``, truncated as in §6's
-    rule: annuli of constant ``m' = round(r)`` up to ``OUTER_SIGMAS`` s.d. (+ ½)."""
+    rule: annuli of constant ``m' = round(r)`` up to ``OUTER_SIGMAS`` s.d. (+ ½), r in
+    steps."""
 
     step: int
     centre: FloatArray

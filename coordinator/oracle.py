@@ -108,17 +108,19 @@ def _remaining(cmap: CostMap, plan: Plan, sig: list[np.ndarray], l: int) -> floa
 def _after_localization(
     cmap: CostMap, plan: Plan, noise: MotionNoise, l: int, x: np.ndarray
 ) -> float:
-    """``G(x)``: expected cost of the corrective path from a known ``x`` and of the resumed
-    plan (§6, the bracket inside the outer expectation)."""
+    """``G(x)``: expected cost of the corrective path from a known ``x`` — ``m' = round(d/s)``
+    steps of the plan's step length ``s`` along u — and of the resumed plan (§6, the bracket
+    inside the outer expectation)."""
     p_l = plan.points[l]
+    s = plan.step_length
     d = float(np.linalg.norm(p_l - x))
-    m_corr = round(d)
+    m_corr = round(d / s)
     u = (p_l - x) / d if d > 0 else np.array([1.0, 0.0])
     q_u = _step_cov(noise, u)
     total = 0.0
     for j in range(1, m_corr + 1):
-        total += oracle_expected_cost(cmap, x + j * u, j * q_u)
-    end = x + m_corr * u
+        total += oracle_expected_cost(cmap, x + j * s * u, j * q_u)
+    end = x + m_corr * s * u
     for j in range(1, plan.m - l + 1):
         mean = end + (plan.points[l + j] - p_l)
         total += oracle_expected_cost(cmap, mean, m_corr * q_u + _since(plan, noise, l, l + j))
@@ -135,19 +137,21 @@ def oracle_localization_exact(
     angular_nodes: int = 128,
 ) -> float:
     """§6 with a fixed, fine polar product rule around p_l: Gauss–Legendre in r on each
-    annulus of constant ``m'`` and ``angular_nodes`` equal steps in θ, evaluated node by
-    node.  Σ_l must have full rank."""
+    annulus of constant ``m'`` (``r ∈ [(n − ½)·s, (n + ½)·s)`` for the step length s) and
+    ``angular_nodes`` equal steps in θ, evaluated node by node.  Σ_l must have full rank."""
     belief = belief or Belief()
     sig = _sigmas(plan, noise, belief)
     cov_l = sig[l]
     inv = np.linalg.inv(cov_l)
     norm = 1.0 / (2 * math.pi * math.sqrt(np.linalg.det(cov_l)))
+    s = plan.step_length
     r_max = OUTER_SIGMAS * math.sqrt(np.linalg.eigvalsh(cov_l)[1])
     gl_x, gl_w = np.polynomial.legendre.leggauss(radial_nodes)
     expected = 0.0
     n = 0
-    while n - 0.5 < r_max:
-        lo, hi = (0.0, 0.5) if n == 0 else (n - 0.5, min(n + 0.5, r_max + 0.5))
+    while (n - 0.5) * s < r_max:
+        lo = 0.0 if n == 0 else (n - 0.5) * s
+        hi = min((n + 0.5) * s, r_max + 0.5 * s)
         for xi, wi in zip(gl_x, gl_w, strict=True):
             r = lo + (hi - lo) * (xi + 1) / 2
             for b in range(angular_nodes):
@@ -166,7 +170,7 @@ def oracle_localization_paper(
 ) -> float:
     """§6 ``paper``: sum over the lattice cells within ``OUTER_SIGMAS`` standard deviations
     per axis of p_l, each cell's centre standing for the agent; then one Gaussian per
-    resumed step with the mean corrective covariance."""
+    resumed step with the mean corrective covariance, ``m'(cell) = round(d(cell) / s)``."""
     belief = belief or Belief()
     sig = _sigmas(plan, noise, belief)
     p_l = plan.points[l]
@@ -186,12 +190,13 @@ def oracle_localization_paper(
             prob = _rect_mass(x0, x0 + r, y0, y0 + r, p_l, cov_l)
             centre = np.array([x0 + r / 2, y0 + r / 2])
             d = float(np.linalg.norm(p_l - centre))
-            m_corr = round(d)
+            m_corr = round(d / plan.step_length)
             u = (p_l - centre) / d if d > 0 else np.array([1.0, 0.0])
             q_u = _step_cov(noise, u)
             mean_cov = mean_cov + prob * m_corr * q_u
             for j in range(1, m_corr + 1):
-                corrective += prob * oracle_expected_cost(cmap, centre + j * u, j * q_u)
+                mean = centre + j * plan.step_length * u
+                corrective += prob * oracle_expected_cost(cmap, mean, j * q_u)
     resumed = 0.0
     for j in range(1, plan.m - l + 1):
         cov = mean_cov + _since(plan, noise, l, l + j)
@@ -228,8 +233,9 @@ def oracle_paired_run(
         dist = float(np.linalg.norm(p_l - y))
         u = (p_l - y) / dist if dist > 0 else np.array([1.0, 0.0])
         assisted = before
-        for _ in range(round(dist)):
-            y = y + u + noise.factor(u[None])[0] @ rng.standard_normal(2)
+        s = plan.step_length
+        for _ in range(round(dist / s)):
+            y = y + s * u + noise.factor(u[None])[0] @ rng.standard_normal(2)
             assisted += float(cmap.lookup(y))
     for d, eps in noise_after:
         y = y + d + eps

@@ -12,9 +12,10 @@ exactly as the spec defines it, so that the live cost difference has expectation
 - relocation (§5): the step-l position is replaced by ``p_l`` *before* its cost is counted;
   the belief becomes ``(p_l, 0)``;
 - localization (§6): step ``l`` is driven and counted as usual; the robot is told ``x_l``
-  and drives ``m' = round(|p_l − x_l|)`` corrective unit steps along ``u`` (each counted,
-  noise ``Q_u``), believing ``(x_l + j·u, j·Q_u)`` with ``correcting=True`` and the step
-  still ``l``; then it believes ``(p_l, m'·Q_u)`` and resumes the plan from where it really is.
+  and drives ``m' = round(|p_l − x_l| / s)`` corrective steps of the plan's step length
+  ``s`` along ``u``, at the plan's pace (each counted, noise ``Q_u``), believing
+  ``(x_l + j·s·u, j·Q_u)`` with ``correcting=True`` and the step still ``l``; then it
+  believes ``(p_l, m'·Q_u)`` and resumes the plan from where it really is.
 
 Randomness: plan-step noise comes from one stream drawn up front (draw ``k`` drives step
 ``k``), corrective noise from a second stream, both from one seed. So an unassisted and an
@@ -107,7 +108,8 @@ class SimRobot:
         self._cov = np.zeros((2, 2))
         self._cost = 0.0
         self._pending: tuple[AssistKind, int] | None = None
-        # Corrective path state: unit direction, Q_u, steps left, steps done.
+        # Corrective path state: unit direction u, Q_u, steps left, steps done (each step
+        # moves step_length along u).
         self._u = np.zeros(2)
         self._q_u = np.zeros((2, 2))
         self._corr_left = 0
@@ -141,9 +143,9 @@ class SimRobot:
         return TruthState(self._step, self._x.copy(), self._cost, self.finished)
 
     def step_duration(self) -> float:
-        """Simulated seconds the next step takes: ``step_length / speed`` on the plan,
-        ``1 / speed`` on a corrective path (unit steps)."""
-        return (1.0 if self.correcting else self.plan.step_length) / self.speed
+        """Simulated seconds the next step takes: ``step_length / speed``, on the plan and
+        on a corrective path alike (its steps have the plan's step length, §6)."""
+        return self.plan.step_length / self.speed
 
     # -- assistance -------------------------------------------------------------------------
     def request_assist(
@@ -208,12 +210,13 @@ class SimRobot:
             events.append(self._localize())
 
     def _localize(self) -> str:
-        """§6: told ``x_l``; set up the corrective path of ``m'`` unit steps towards ``p_l``."""
+        """§6: told ``x_l``; set up the corrective path towards ``p_l``: ``m' = round(d / s)``
+        steps of the plan's step length ``s``."""
         self._pending = None
         p_l = self.plan.points[self._step]
         to_plan = p_l - self._x
         d = float(np.linalg.norm(to_plan))
-        m_corr = round(d)
+        m_corr = round(d / self.plan.step_length)
         self._mean = self._x.copy()
         self._cov = np.zeros((2, 2))
         if m_corr == 0:
@@ -227,11 +230,12 @@ class SimRobot:
 
     def _corrective_step(self, events: list[str]) -> None:
         eps = self.noise.factor(self._u) @ self._corr_rng.standard_normal(2)
-        self._x = self._x + self._u + eps
+        stride = self.plan.step_length * self._u
+        self._x = self._x + stride + eps
         self._cost += float(self.cmap.lookup(self._x))
         self._corr_done += 1
         self._corr_left -= 1
-        self._mean = self._mean + self._u
+        self._mean = self._mean + stride
         self._cov = self._corr_done * self._q_u
         if self._corr_left == 0:
             # Believes it is on p_l with the corrective path's uncertainty, resumes the plan.
