@@ -20,6 +20,15 @@ battery, the robot going offline or passing the step, a cancellation — ends th
 when none comes; a lost link is reopened in the background, so a restarted vehicle serves
 later decisions.
 
+A job that was in flight when the coordinator stopped (a ``kill -9``: the store reloads it
+active) or when the link dropped is *taken back* once the link is up (:meth:`resume`; after a
+dropped link the job itself waits up to ``relink_s`` for it): the dispatcher reads the
+vehicle's real state — mode, armed, position, battery — and :func:`take_back` either resumes
+the job toward the same intercept (still GUIDED, armed and in the air, and ``p_l`` still
+reachable before the robot) with a history entry saying so, or ends it: ``cancelled`` when
+the robot passed the step meanwhile, else ``failed`` with the reason (``coordinator
+restarted; drone not on the job``, …).  A reloaded ``proposed`` decision is flown afresh.
+
 The robot side is reached through :class:`FleetLink` (the service implements it): the robot's
 latest belief and liveliness, and a way to publish the assist.
 """
@@ -37,7 +46,7 @@ from typing import Any, Protocol
 
 from coordinator.service import Summary
 from coordinator.store import Decision, DecisionStatus
-from drone.feasibility import Helper
+from drone.feasibility import Helper, feasibility
 from drone.mapframe import MapFrame
 from drone.pilot import ArmRefused, LinkLost, Pilot, PilotConfig, PilotError, PilotTimeout
 from robots.protocol import AssistMsg, BeliefMsg, PlanMsg
@@ -51,6 +60,8 @@ CLIMB_MPS = 2.5
 GROUND_M = 0.5
 #: A belief covariance trace this close to its expected value after a reset counts as reset.
 RESET_TOL = 1e-6
+#: Statuses of a job the drone may be busy with (``executing``: a generic dispatcher's).
+FLYING: tuple[DecisionStatus, ...] = ("dispatched", "en_route", "assisting", "executing")
 
 
 class FleetLink(Protocol):
@@ -84,6 +95,12 @@ class DroneConfig:
     linger_s: float = 0.5  # idle this long after a job before returning home
     poll_s: float = 0.02
     job_timeout_s: float = 600.0  # wall seconds: a job never runs longer
+    #: Wall seconds a job in flight waits for the link (back) before it fails.
+    relink_s: float = 5.0
+    #: Wall seconds a taken-back job waits for its robot to be heard after a restart.
+    robot_wait_s: float = 3.0
+    #: Wall seconds to wait for the vehicle's first position on a fresh link.
+    state_wait_s: float = 2.0
 
 
 class JobEnded(Exception):
@@ -95,12 +112,41 @@ class JobEnded(Exception):
         self.reason = reason
 
 
+@dataclass(frozen=True)
+class Interruption:
+    """What stopped a job in flight: ``event`` names it in a resumption ("resumed after …"),
+    ``ended`` starts the reason when the job has to end because of it."""
+
+    event: str
+    ended: str
+
+
+RESTART = Interruption("coordinator restart", "coordinator restarted")
+
+
+def link_loss(reason: str) -> Interruption:
+    return Interruption(f"drone link loss ({reason})", f"drone link lost ({reason}) and back")
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """The vehicle as read from its telemetry: ``position`` (x, y, alt) map metres,
+    ``battery_pct`` 0–100 or None when not reported."""
+
+    mode: str | None
+    armed: bool
+    position: tuple[float, float, float]
+    battery_pct: float | None
+
+
 @dataclass
 class Job:
     decision: Decision
     report: StatusReport
     phase: str = "queued"
     cancelled: str | None = None
+    #: Set when the job is taken back after an interruption (None: a fresh dispatch).
+    interrupted: Interruption | None = None
 
 
 class DroneDispatcher:
@@ -155,6 +201,15 @@ class DroneDispatcher:
     def dispatch(self, decision: Decision, report: StatusReport) -> None:
         job = Job(decision, report)
         self.handed_over[decision.id] = time.perf_counter()
+        with self._lock:
+            self._queued[decision.id] = job
+        self._jobs.put(job)
+
+    def resume(self, decision: Decision, report: StatusReport) -> None:
+        """Take back ``decision``, active when the coordinator stopped: once the link is up,
+        the vehicle's real state decides whether it carries on or ends (:func:`take_back`).
+        Queued before any new job, so the drone is not sent home first."""
+        job = Job(decision, report, phase=decision.status, interrupted=RESTART)
         with self._lock:
             self._queued[decision.id] = job
         self._jobs.put(job)
@@ -304,21 +359,14 @@ class DroneDispatcher:
         with self._lock:
             self._queued.pop(d.id, None)
             self._job = job
-        pilot: Pilot | None = None
         try:
-            if job.cancelled is not None:
-                raise JobEnded("cancelled", job.cancelled)
-            pilot = self._connect()
-            self._set_phase(job, "dispatched", "the drone took the job")
-            self._fly(pilot, job)
+            self._attempt(job)
         except JobEnded as end:
             self._end(job, end.status, end.reason)
         except ArmRefused as exc:
             self._end(job, "failed", f"arming refused: {exc.reason}")
         except LinkLost as exc:
             self._end(job, "failed", f"drone link lost: {exc.reason}")
-            if pilot is not None:
-                self._drop_pilot(pilot, exc.reason)
         except PilotError as exc:
             self._end(job, "failed", f"drone: {exc.reason}")
         except Exception as exc:  # a bug must not end the dispatcher
@@ -328,6 +376,49 @@ class DroneDispatcher:
             with self._lock:
                 self._job = None
             self.handed_over.pop(d.id, None)
+
+    def _attempt(self, job: Job) -> None:
+        """Fly ``job`` (or take it back); a link lost on the way is waited for up to
+        ``relink_s`` and the job taken back on the new link, as after a restart."""
+        if job.cancelled is not None:
+            raise JobEnded("cancelled", job.cancelled)
+        if job.interrupted is None:
+            pilot = self._connect()
+        else:
+            try:
+                pilot = self._await_link(job)
+            except LinkLost as exc:
+                raise JobEnded("failed", f"{job.interrupted.ended}; {exc.reason}") from None
+        while True:
+            try:
+                if job.interrupted is None:
+                    self._set_phase(job, "dispatched", "the drone took the job")
+                    self._fly(pilot, job)
+                else:
+                    self._take_back(pilot, job, job.interrupted)
+                return
+            except LinkLost as exc:
+                self._drop_pilot(pilot, exc.reason)
+                if job.phase not in FLYING:  # not taken on: nothing to take back
+                    raise
+                log.info("decision %s: drone link lost (%s), waiting", job.decision.id, exc.reason)
+                job.interrupted = link_loss(exc.reason)
+                try:
+                    pilot = self._await_link(job)
+                except LinkLost:
+                    raise exc from None
+
+    def _await_link(self, job: Job) -> Pilot:
+        """The link, retried every ``reconnect_s`` for ``relink_s``; LinkLost after that."""
+        deadline = time.monotonic() + self.config.relink_s
+        while True:
+            self._check_cancel(job)
+            pilot = self._try_connect()
+            if pilot is not None:
+                return pilot
+            if time.monotonic() >= deadline or self._stop.is_set():
+                raise LinkLost(f"no link to the drone: {self._link_error}")
+            self._stop.wait(self.config.reconnect_s)
 
     def _end(self, job: Job, status: DecisionStatus, reason: str) -> None:
         if job.cancelled is not None:
@@ -347,32 +438,135 @@ class DroneDispatcher:
 
     # --- one job -----------------------------------------------------------------------------
 
-    def _fly(self, pilot: Pilot, job: Job) -> None:
-        c, d = self.config, job.decision
-        fleet = self._fleet
+    def _target(self, job: Job) -> tuple[FleetLink, PlanMsg, tuple[float, float]]:
+        """The fleet, the robot's plan (still the decision's) and ``p_l`` in map metres."""
+        fleet, d = self._fleet, job.decision
         if fleet is None:
             raise JobEnded("failed", "dispatcher not bound to the fleet")
         plan = fleet.plan_of(d.robot_id)
-        plan_id = d.record.get("plan_id")
-        if plan is None or plan.plan_id != plan_id:
+        if plan is None or plan.plan_id != d.record.get("plan_id"):
             raise JobEnded("cancelled", "plan changed")
         from robots.motion import Plan
 
         target = Plan.from_waypoints(plan.waypoints, plan.step_length).points[d.step]
-        tx, ty = float(target[0]), float(target[1])
+        return fleet, plan, (float(target[0]), float(target[1]))
+
+    def _fly(self, pilot: Pilot, job: Job) -> None:
+        c, d = self.config, job.decision
+        fleet, plan, (tx, ty) = self._target(job)
         self._check_robot(fleet, job, before_step=True)
         self._homing = False
         self._airborne(pilot, job)
         self._note_first_ack(pilot, d.id)
         self._set_phase(job, "en_route", f"flying to ({tx:.1f}, {ty:.1f})")
-        pilot.goto(tx, ty, c.takeoff_alt)
         deadline = time.monotonic() + c.job_timeout_s
+        self._approach(pilot, fleet, job, plan, (tx, ty), deadline)
+
+    def _take_back(self, pilot: Pilot, job: Job, why: Interruption) -> None:
+        """Carry on with a job interrupted by ``why`` from what the vehicle is doing now, or
+        end it (:func:`take_back` decides); a never-flown ``proposed`` one is flown afresh."""
+        d = job.decision
+        belief = self._await_robot(job, why)
+        fleet, plan, target = self._target(job)
+        if job.phase == "proposed":
+            job.interrupted = None
+            self._set_phase(job, "dispatched", f"the drone took the job after a {why.event}")
+            self._fly(pilot, job)
+            return
+        vehicle = self._vehicle_state(pilot)
+        status, reason = take_back(
+            job.phase,
+            d.kind,
+            d.step,
+            (belief.step, belief.correcting),
+            target,
+            plan.step_length / plan.speed,
+            vehicle,
+            self.config,
+            why,
+        )
+        log.info("decision %s taken back (%s): %s %s", d.id, job.phase, status, reason)
+        if status not in ("en_route", "assisting"):
+            raise JobEnded(status, reason)
+        self._homing = False
+        deadline = time.monotonic() + self.config.job_timeout_s
+        if status == "assisting":
+            self._assist(pilot, fleet, job, plan, deadline, reason=reason)
+            return
+        self._set_phase(job, "en_route", reason)
+        self._approach(pilot, fleet, job, plan, target, deadline)
+
+    def _await_robot(self, job: Job, why: Interruption) -> BeliefMsg:
+        """The robot's belief once it is online with a plan and a belief (a restarted
+        coordinator hears them within a second or so), for at most ``robot_wait_s``."""
+        fleet, rid = self._fleet, job.decision.robot_id
+        if fleet is None:
+            raise JobEnded("failed", "dispatcher not bound to the fleet")
+        deadline = time.monotonic() + self.config.robot_wait_s
+        while True:
+            self._check_cancel(job)
+            online, belief = fleet.is_online(rid), fleet.belief_of(rid)
+            if online and belief is not None and fleet.plan_of(rid) is not None:
+                return belief
+            if time.monotonic() >= deadline:
+                if not online:
+                    raise JobEnded("cancelled", "robot offline")
+                raise JobEnded("cancelled", f"{why.ended}; no plan or belief from {rid}")
+            time.sleep(self.config.poll_s)
+
+    def _vehicle_state(self, pilot: Pilot) -> VehicleState:
+        """Mode, armed, position and battery from the link's telemetry (its first position
+        is awaited for ``state_wait_s``)."""
+        deadline = time.monotonic() + self.config.state_wait_s
+        while True:
+            if not pilot.link_ok:
+                raise LinkLost("no HEARTBEAT from the vehicle (or the link closed)")
+            try:
+                position = pilot.position_map()
+            except PilotError:
+                if time.monotonic() >= deadline:
+                    raise PilotTimeout(
+                        f"no position from the vehicle within {self.config.state_wait_s:g} s"
+                    ) from None
+                time.sleep(self.config.poll_s)
+                continue
+            return VehicleState(pilot.mode, pilot.armed, position, pilot.battery_remaining())
+
+    def _approach(
+        self,
+        pilot: Pilot,
+        fleet: FleetLink,
+        job: Job,
+        plan: PlanMsg,
+        target: tuple[float, float],
+        deadline: float,
+    ) -> None:
+        """Fly to ``target`` (map metres), send the assist there and see it through."""
+        c = self.config
+        tx, ty = target
+        pilot.goto(tx, ty, c.takeoff_alt)
         while True:
             self._watch(pilot, fleet, job, deadline, before_step=True)
             x, y, _ = pilot.position_map()
             if math.hypot(x - tx, y - ty) <= c.arrive_tol_m:
                 break
             time.sleep(c.poll_s)
+        self._assist(pilot, fleet, job, plan, deadline, reason=None)
+
+    def _assist(
+        self,
+        pilot: Pilot,
+        fleet: FleetLink,
+        job: Job,
+        plan: PlanMsg,
+        deadline: float,
+        reason: str | None,
+    ) -> None:
+        """Over ``p_l``: send the assist (again while the robot has not reached the step) and
+        wait for its belief to show the reset.  ``reason``: the ``assisting`` entry's (None:
+        the assist is sent first, as on arrival)."""
+        c, d = self.config, job.decision
+        plan_id = d.record.get("plan_id")
         msg = AssistMsg(
             schema="voa.assist/1",
             robot_id=d.robot_id,
@@ -381,11 +575,15 @@ class DroneDispatcher:
             step=d.step,
             plan_id=plan_id,
         )
-        fleet.send_assist(msg)
-        self._set_phase(job, "assisting", f"over p_{d.step}; assist sent")
+        if reason is None:
+            fleet.send_assist(msg)
+            self._set_phase(job, "assisting", f"over p_{d.step}; assist sent")
+            sent_at = time.monotonic()
+        else:
+            self._set_phase(job, "assisting", reason)
+            sent_at = -math.inf  # sent again below unless the robot is already at the step
         q_trace = float(plan.noise.q[0][0] + plan.noise.q[1][1])
         seen_correcting = False
-        sent_at = time.monotonic()
         while True:
             self._watch(pilot, fleet, job, deadline, before_step=False)
             b = fleet.belief_of(d.robot_id)
@@ -466,6 +664,65 @@ class DroneDispatcher:
         last_ok = d.step - 1 if d.kind == "relocation" else d.step
         if before_step and (b.step > last_ok or (b.step == last_ok and b.correcting)):
             raise JobEnded("failed", f"robot reached step {b.step} before the drone arrived")
+
+
+def take_back(
+    phase: str,
+    kind: str,
+    step: int,
+    robot: tuple[int, bool],
+    target: tuple[float, float],
+    step_duration_s: float,
+    vehicle: VehicleState,
+    config: DroneConfig,
+    why: Interruption,
+) -> tuple[DecisionStatus, str]:
+    """What becomes of a job in ``phase`` interrupted by ``why``: ``(status, reason)``.
+
+    ``robot`` is the robot's (step, correcting) now, ``target`` ``p_l`` (map metres),
+    ``step_duration_s`` the robot's seconds per step.  The drone is *on the job* when it is
+    armed, in GUIDED and in the air (what it was left doing: the dispatcher's own target).
+
+    - ``assisting`` and on the job: resumed over ``p_l`` (the robot's belief decides);
+    - the robot passed the step (relocation counts step ``l`` at arrival, so ``l − 1`` is
+      the last step it may be at; localization ``l``, not yet correcting): ``cancelled``;
+    - not on the job: ``failed``, ``<why>; drone not on the job``;
+    - ``p_l`` out of reach in time or battery (drone/feasibility.py from the real position,
+      no take-off, waiting in the air): ``failed`` saying which;
+    - else ``en_route``: resumed toward ``p_l``.
+    """
+    x, y, alt = vehicle.position
+    on_job = vehicle.armed and vehicle.mode == "GUIDED" and alt >= GROUND_M
+    where = f"{vehicle.mode} at ({x:.1f}, {y:.1f}, {alt:.1f})"
+    if phase == "assisting" and on_job:
+        return "assisting", f"resumed after {why.event}: {where}, over p_{step}"
+    robot_step, correcting = robot
+    last_ok = step - 1 if kind == "relocation" else step
+    if robot_step > last_ok or (robot_step == last_ok and correcting):
+        return "cancelled", f"{why.ended}; robot passed step {step}"
+    if not on_job:
+        return "failed", f"{why.ended}; drone not on the job"
+    pct = 100.0 if vehicle.battery_pct is None else vehicle.battery_pct
+    helper = Helper(
+        position=(x, y),
+        home=config.home,
+        cruise_speed_mps=config.cruise_mps,
+        battery_left_s=config.battery_s * pct / 100.0,
+        reserve_s=config.reserve_s,
+        wait_in_air=True,
+    )
+    f = feasibility(helper, robot_step, step_duration_s, [step], [target])
+    # "Passed" is decided above (localization may still be served at the robot's own step).
+    if f.flight_s[0] > f.robot_s[0]:
+        return "failed", (
+            f"{why.ended}; p_{step} out of reach in time "
+            f"({f.flight_s[0]:.0f} s to fly, robot there in {f.robot_s[0]:.0f} s)"
+        )
+    if not f.in_range[0]:
+        return "failed", f"{why.ended}; not enough battery left for p_{step} and home"
+    return "en_route", (
+        f"resumed after {why.event}: {where}, flying on to ({target[0]:.1f}, {target[1]:.1f})"
+    )
 
 
 def _reset_seen(

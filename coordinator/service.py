@@ -103,6 +103,14 @@ class HelperSource(Protocol):
     def helper_state(self) -> DroneHelper | None: ...
 
 
+@runtime_checkable
+class Resumer(Protocol):
+    """A dispatcher that can take back a decision that was active when the coordinator
+    stopped (it reads the drone's real state and resumes or ends it)."""
+
+    def resume(self, decision: Decision, report: StatusReport) -> None: ...
+
+
 @dataclass
 class Histogram:
     buckets: tuple[float, ...] = BUCKETS
@@ -247,6 +255,12 @@ class Service:
         bind = getattr(self.dispatcher, "bind", None)
         if bind is not None:
             bind(self)
+        if isinstance(self.dispatcher, Resumer):
+            # Reloaded decisions go back to the drone before any new one: it resumes or ends
+            # each from the vehicle's real state, so none holds the helper forever.
+            for d in self._active.values():
+                self.dispatcher.resume(d, self.report)
+        if bind is not None:
             self.dispatcher.start()  # type: ignore[union-attr]
         log.info(
             "coordinator up: fleet %s via %s, map %s (%s), normalisation %s",
@@ -450,6 +464,13 @@ class Service:
         with self._lock:
             known = self.store.get_decision(decision_id)
             if known is None or known.status not in ACTIVE:
+                return
+            if status == known.status:  # e.g. resumed after a restart: said in the history
+                if reason:
+                    noted, changed = self.store.add_note(decision_id, self._clock(), reason)
+                    if noted is not None and changed:
+                        log.info("decision %s %s (%s)", decision_id, status, reason)
+                        self._publish(noted)
                 return
             d = self._set_status(decision_id, status, reason, self._clock())
             if d is not None and status in ("completed", "done"):

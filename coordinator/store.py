@@ -338,6 +338,36 @@ class Store:
             self.decision_writes += 1
             return self._get(decision_id), True
 
+    def add_note(self, decision_id: str, at: float, reason: str) -> tuple[Decision | None, bool]:
+        """Append a history entry with the decision's current status and ``reason`` (what
+        happened without a change of status, e.g. a flight resumed after a restart);
+        ``(decision, changed)``.  An entry equal to the last one is not repeated."""
+        with self._lock:
+            db = self._conn()
+            db.execute("BEGIN IMMEDIATE")
+            try:
+                row = db.execute(
+                    "SELECT status, history FROM decisions WHERE id = ?", (decision_id,)
+                ).fetchone()
+                if row is None:
+                    db.execute("COMMIT")
+                    return None, False
+                history = json.loads(row[1])
+                if history and (history[-1]["status"], history[-1]["reason"]) == (row[0], reason):
+                    db.execute("COMMIT")
+                    return self._get(decision_id), False
+                history.append(StatusChange(status=row[0], at=at, reason=reason).model_dump())
+                db.execute(
+                    "UPDATE decisions SET updated_at = ?, history = ? WHERE id = ?",
+                    (at, json.dumps(history), decision_id),
+                )
+                db.execute("COMMIT")
+            except BaseException:
+                db.execute("ROLLBACK")
+                raise
+            self.decision_writes += 1
+            return self._get(decision_id), True
+
     def set_outcome(self, decision_id: str, outcome: dict[str, Any]) -> Decision | None:
         """Merge ``outcome`` into the decision's ``outcome`` (the realised result, for
         evaluation only); the status and history are left alone."""

@@ -1,0 +1,291 @@
+"""A decision in flight survives a ``kill -9`` of the coordinator (issue 10), as real processes
+on 127.0.0.1: ``voa router`` + ``voa drone-sim`` + ``voa robot`` + ``voa coordinator --mavlink
+--db``, the coordinator killed while the drone is en route and started again on the same
+store.
+
+- resumed: the drone kept flying GUIDED toward the intercept, so the restarted dispatcher
+  takes the job back (a history entry says so) and the decision completes;
+- ended: a ground station switched the drone to RTL while the coordinator was down, so the
+  decision fails with ``coordinator restarted; drone not on the job``, the helper is free at
+  once and the next decision follows.
+
+Either way the restarted coordinator settles the reloaded decision within 5 s of its drone
+link coming up and never holds two decisions at once.  Every wait is bounded and every
+process is killed on the way out.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import itertools
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+#: Statuses in which a decision holds the helper (coordinator/store.py's ACTIVE).
+ACTIVE = {"proposed", "dispatched", "en_route", "assisting", "executing"}
+#: The drone-sim's home, which is also the coordinator's default map origin.
+ORIGIN = (-35.363261, 149.165230, 584.0)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _wait_for(condition: Callable[[], Any], timeout: float, what: str) -> Any:
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            value = condition()
+        except (httpx.HTTPError, KeyError, IndexError):
+            value = None
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(0.05)
+
+
+@contextmanager
+def _voa(*args: str, log: Path, env: dict[str, str] | None = None) -> Iterator[subprocess.Popen]:
+    """Run ``voa <args>`` with stderr to ``log``; killed on the way out whatever happened."""
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("VOA_")} | (env or {})
+    with log.open("ab") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "coordinator.cli", *args],
+            cwd=ROOT,
+            env=clean,
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+        )
+        try:
+            yield proc
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            proc.wait(timeout=10)
+
+
+def _scenario(tmp: Path, robots: list[tuple[str, float]]) -> Path:
+    """Robots on straight 80 m paths at heights ``y``, 20–80 m from the drone's home."""
+    path = tmp / "scenario.json"
+    specs = [
+        {"id": rid, "waypoints": [[10.0, y], [90.0, y]], "noise": {"delta_sigma": 0.2}}
+        for rid, y in robots
+    ]
+    path.write_text(json.dumps({"map": "paper:0", "robots": specs}))
+    return path
+
+
+def _log_time(line: str) -> float:
+    """Epoch seconds of a ``logging`` asctime prefix (``YYYY-MM-DD HH:MM:SS,mmm``)."""
+    stamp = dt.datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f")
+    return stamp.timestamp()
+
+
+@dataclass
+class Loop:
+    tmp: Path
+    stack: ExitStack
+    endpoint: str
+    fleet: str
+    mavlink_port: int
+    gcs_port: int
+    time_scale: str
+    url: str = ""
+    coordinator_proc: subprocess.Popen | None = None
+    coordinator_log: Path | None = None
+
+    def coordinator(self, name: str) -> None:
+        """Start ``voa coordinator`` (log ``<name>.log``) on the shared store; wait for its
+        REST and its drone link."""
+        port = _free_port()
+        self.coordinator_log = self.tmp / f"{name}.log"
+        cm = _voa(
+            "coordinator",
+            "--connect",
+            self.endpoint,
+            "--fleet",
+            self.fleet,
+            "--api-port",
+            str(port),
+            "--db",
+            str(self.tmp / "voa.db"),
+            "--mavlink",
+            f"tcp:127.0.0.1:{self.mavlink_port}",
+            log=self.coordinator_log,
+            env={"VOA_DEBOUNCE_S": "0.05", "VOA_KINDS": "relocation"},
+        )
+        self.coordinator_proc = self.stack.enter_context(cm)
+        self.url = f"http://127.0.0.1:{port}"
+        _wait_for(lambda: httpx.get(f"{self.url}/health", timeout=1).json()["ok"], 30, "health")
+        _wait_for(lambda: httpx.get(f"{self.url}/drone", timeout=1).json()["link"], 15, "link")
+
+    def kill_coordinator(self) -> None:
+        assert self.coordinator_proc is not None
+        self.coordinator_proc.send_signal(signal.SIGKILL)
+        self.coordinator_proc.wait(timeout=5)
+
+    def decisions(self) -> list[dict[str, Any]]:
+        page = httpx.get(f"{self.url}/decisions", params={"limit": 1000}, timeout=2).json()
+        return list(page["items"])
+
+    def decision(self, did: str) -> dict[str, Any]:
+        return dict(httpx.get(f"{self.url}/decisions/{did}", timeout=2).json())
+
+    def link_up_at(self) -> float:
+        """When the current coordinator's dispatcher first reached the drone (epoch s)."""
+        assert self.coordinator_log is not None
+        for line in self.coordinator_log.read_text().splitlines():
+            if "drone link up" in line:
+                return _log_time(line)
+        raise AssertionError("no 'drone link up' in the coordinator's log")
+
+
+@contextmanager
+def fleet_loop(tmp: Path, name: str, robots: list[tuple[str, float]]) -> Iterator[Loop]:
+    """Router, drone (a second MAVLink port for the test's own ground station), robots, and
+    a first coordinator."""
+    time_scale = "2"
+    with ExitStack() as stack:
+        endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        loop = Loop(tmp, stack, endpoint, f"test/{name}", _free_port(), _free_port(), time_scale)
+        stack.enter_context(_voa("router", "--listen", endpoint, log=tmp / "router.log"))
+        stack.enter_context(
+            _voa(
+                "drone-sim",
+                "--mavlink",
+                f"tcpin:127.0.0.1:{loop.mavlink_port}",
+                "--mavlink",
+                f"tcpin:127.0.0.1:{loop.gcs_port}",
+                "--time-scale",
+                time_scale,
+                log=tmp / "drone.log",
+            )
+        )
+        loop.coordinator("coordinator-1")
+        stack.enter_context(
+            _voa(
+                "robot",
+                "--scenario",
+                str(_scenario(tmp, robots)),
+                "--time-scale",
+                time_scale,
+                "--connect",
+                endpoint,
+                "--fleet",
+                loop.fleet,
+                log=tmp / "robot.log",
+            )
+        )
+        yield loop
+
+
+def _en_route(loop: Loop) -> dict[str, Any]:
+    found = _wait_for(
+        lambda: [d for d in loop.decisions() if d["status"] == "en_route"], 30, "en_route"
+    )
+    assert len(found) == 1
+    return dict(found[0])
+
+
+def _one_active_at_a_time(decisions: list[dict[str, Any]]) -> None:
+    """No duplicate decisions: distinct ids, at most one active, and each one made only
+    after the one before it had ended (one helper)."""
+    assert len({d["id"] for d in decisions}) == len(decisions)
+    assert sum(d["status"] in ACTIVE for d in decisions) <= 1
+    ordered = sorted(decisions, key=lambda d: d["created_at"])
+    for before, after in itertools.pairwise(ordered):
+        ended = [h["at"] for h in before["history"] if h["status"] not in ACTIVE]
+        assert ended and ended[0] <= after["created_at"], (before, after)
+
+
+@pytest.mark.timeout(150)
+def test_a_decision_en_route_is_resumed_after_a_coordinator_restart(tmp_path: Path) -> None:
+    with fleet_loop(tmp_path, "resume", [("r1", 30.0)]) as loop:
+        flying = _en_route(loop)
+        loop.kill_coordinator()
+        loop.coordinator("coordinator-2")
+        link_up = loop.link_up_at()
+
+        def resumed() -> dict[str, Any] | None:
+            d = loop.decision(flying["id"])
+            notes = [h for h in d["history"] if "resumed after coordinator restart" in h["reason"]]
+            return d if notes else None
+
+        d = _wait_for(resumed, 10, "the resumption in the decision's history")
+        note = next(h for h in d["history"] if "resumed after coordinator restart" in h["reason"])
+        assert note["at"] - link_up <= 5.0
+        assert note["status"] in ("en_route", "assisting")
+        done = _wait_for(
+            lambda: (x := loop.decision(flying["id"]))["status"] not in ACTIVE and x,
+            40,
+            "the resumed decision to end",
+        )
+        assert done["status"] == "completed", done["history"]
+        statuses = [h["status"] for h in done["history"]]
+        assert statuses[:3] == ["proposed", "dispatched", "en_route"]
+        assert statuses[-2:] == ["assisting", "completed"]
+        # The drone flew on rather than going home first.
+        log = (tmp_path / "coordinator-2.log").read_text()
+        head = log.split("resumed after coordinator restart")[0]
+        assert "no job: returning home" not in head
+        _one_active_at_a_time(loop.decisions())
+        assert "Traceback" not in log
+
+
+@pytest.mark.timeout(150)
+def test_a_decision_whose_drone_left_the_job_fails_and_the_next_one_follows(
+    tmp_path: Path,
+) -> None:
+    from drone.frames import Geodetic
+    from drone.mapframe import MapFrame
+    from drone.pilot import Pilot, PilotConfig
+
+    with fleet_loop(tmp_path, "ended", [("r1", 30.0), ("r2", 45.0)]) as loop:
+        flying = _en_route(loop)
+        loop.kill_coordinator()
+        # While the coordinator is down a ground station takes the drone off the job.
+        gcs = PilotConfig(
+            url=f"tcp:127.0.0.1:{loop.gcs_port}",
+            frame=MapFrame(Geodetic(*ORIGIN)),
+            source_system=201,
+        )
+        with Pilot(gcs) as pilot:
+            pilot.rtl()
+            assert pilot.mode == "RTL"
+        loop.coordinator("coordinator-2")
+        link_up = loop.link_up_at()
+        ended = _wait_for(
+            lambda: (x := loop.decision(flying["id"]))["status"] not in ACTIVE and x,
+            10,
+            "the reloaded decision to end",
+        )
+        last = ended["history"][-1]
+        assert ended["status"] == "failed", ended["history"]
+        assert last["reason"] == "coordinator restarted; drone not on the job"
+        assert last["at"] - link_up <= 5.0
+        # The helper is free at once: the next decision follows while robots have candidates.
+        nxt = _wait_for(
+            lambda: [d for d in loop.decisions() if d["created_at"] > last["at"]],
+            20,
+            "the next decision",
+        )
+        assert nxt[0]["id"] != flying["id"]
+        _one_active_at_a_time(loop.decisions())
+        assert "Traceback" not in (tmp_path / "coordinator-2.log").read_text()
