@@ -15,6 +15,11 @@ import sys
 COMMANDS: list[tuple[str, str, str]] = [
     ("compute", "coordinator.commands", "VOA for every candidate step of one path"),
     ("aecd", "coordinator.commands", "Monte Carlo AECD (the ground truth VOA must match)"),
+    (
+        "map",
+        "coordinator.commands",
+        "write a map (floorplan:SEED, paper:SEED, a file) for map_server",
+    ),
     ("bench", "coordinator.bench", "benchmark the engine against the direct-summation oracle"),
     ("reproduce", "coordinator.reproduce", "the paper's evaluation, reproduced in one command"),
     ("demo", "coordinator.demo", "the whole fleet on loopback: router, robots, drone, coordinator"),

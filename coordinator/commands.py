@@ -1,7 +1,9 @@
-"""``voa compute`` and ``voa aecd``: VOA and its Monte Carlo check for one path on one map.
+"""``voa compute`` and ``voa aecd``: VOA and its Monte Carlo check for one path on one map;
+``voa map``: write any map the project takes as ROS map_server files.
 
-Both read the same inputs; bad arguments exit with status 2 and a one-line reason.
-``--map paper:SEED`` generates the paper's random map for that seed instead of reading a file.
+Bad arguments exit with status 2 and a one-line reason. ``--map paper:SEED`` generates the
+paper's random map for that seed, ``--map floorplan:SEED[:WxH]`` a floor plan, instead of
+reading a file.
 """
 
 from __future__ import annotations
@@ -52,7 +54,11 @@ def parse_candidates(text: str) -> str | list[int]:
 
 def add_model_arguments(p: argparse.ArgumentParser) -> None:
     """The inputs shared by ``compute`` and ``aecd`` (and ``reproduce``-style tools)."""
-    p.add_argument("--map", required=True, help="cost map: .npy, .csv, ROS .yaml, or paper:SEED")
+    p.add_argument(
+        "--map",
+        required=True,
+        help="cost map: .npy, .csv, ROS .yaml, paper:SEED or floorplan:SEED[:WxH] (metres)",
+    )
     p.add_argument("--resolution", type=float, help="metres per cell (default: the file's, or 1)")
     p.add_argument("--origin", type=float, nargs=2, metavar=("OX", "OY"), help="lower-left corner")
     p.add_argument("--outside-cost", type=float, default=0.0, help="cost off the grid (default 0)")
@@ -76,6 +82,40 @@ def add_aecd_arguments(p: argparse.ArgumentParser) -> None:
     add_model_arguments(p)
     p.add_argument("--runs", type=int, required=True, help="paired runs per candidate")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+
+
+def add_map_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("spec", metavar="SPEC", help="floorplan:SEED[:WxH], paper:SEED or a map file")
+    p.add_argument("--out", required=True, help="folder for <name>.yaml and <name>.pgm")
+    p.add_argument("--name", help="file name stem (default from SPEC: floorplan_7, paper_0, …)")
+
+
+def run_map(args: argparse.Namespace) -> int:
+    """Write ``DIR/<name>.yaml`` + ``DIR/<name>.pgm``: trinary (map_saver's pixels) when every
+    cost is 0, 0.5 or 1 — a floor plan reads back exactly — else raw (occupancy = 100·cost,
+    read back to within 0.005)."""
+    from pathlib import Path
+
+    from coordinator.mapfiles import load_map, map_name, save_map
+
+    try:
+        cmap = load_map(args.spec)
+        name = args.name or map_name(args.spec)
+        if not name or "/" in name or name.startswith("."):
+            raise UsageError(f"--name must be a plain file name stem, got {name!r}")
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        exact = bool(np.isin(cmap.values, (0.0, 0.5, 1.0)).all())
+        target = out / f"{name}.yaml"
+        save_map(cmap, target, mode="trinary" if exact else "raw")
+    except (MapError, UsageError, OSError) as exc:
+        return _fail(str(exc))
+    ny, nx = cmap.shape
+    print(
+        f"{target} + {target.with_suffix('.pgm').name}: {nx}x{ny} cells at {cmap.resolution} m"
+        + ("" if exact else " (raw mode: costs rounded to 0.01)")
+    )
+    return 0
 
 
 def load_inputs(args: argparse.Namespace) -> tuple[CostMap, Plan, MotionNoise, str | list[int]]:

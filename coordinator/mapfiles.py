@@ -17,6 +17,9 @@ Formats, chosen by extension:
 ``paper:SEED``
     Not a file: the paper's random map for that seed (``mapgen.paper_random_map``), so every
     command and process that takes a map takes a generated one the same way.
+``floorplan:SEED[:WxH]``
+    Not a file: a building floor plan ``W`` × ``H`` metres (default 20x20) at 0.05 m/cell
+    (``mapgen.floorplan_map``): floor 0, walls 1, unknown space outside 0.5.
 
 npy and csv carry no metadata: their resolution is 1 m and origin (0, 0) unless the
 caller passes ``resolution`` / ``origin``, which also override a ROS map's own values.
@@ -41,6 +44,7 @@ _ROS_EXTS = (".yaml", ".yml")
 _SUPPORTED = ".npy, .csv, .yaml, .yml"
 _ROS_REQUIRED = ("image", "resolution", "origin", "negate", "occupied_thresh", "free_thresh")
 _ROS_MODES = ("trinary", "scale", "raw")
+_GENERATED = ("paper:", "floorplan:")
 
 # The pixel values and thresholds ROS map_saver writes: 205 reads back as
 # p = 50/255 = 0.19608, just above free_thresh 0.196, hence unknown.
@@ -59,7 +63,7 @@ def load_map(
     unknown_cost: float = 0.5,
 ) -> CostMap:
     """Read a cost map from ``path`` (.npy, .csv, .yaml/.yml by extension), or generate
-    the paper's map for ``paper:SEED``.
+    the paper's map for ``paper:SEED`` or a floor plan for ``floorplan:SEED[:WxH]``.
 
     ``resolution`` (m/cell) and ``origin`` (m, world position of the lower-left corner of
     cell (0, 0), in the file's frame like a ROS map's origin) override the file's metadata;
@@ -68,16 +72,11 @@ def load_map(
     :class:`MapError` naming the file and the problem.
     """
     spec = str(path)
-    if spec.startswith("paper:"):
-        from coordinator.mapgen import paper_random_map
-
-        try:
-            seed = int(spec.split(":", 1)[1])
-        except ValueError:
-            raise MapError(f"map paper:SEED needs an integer seed, got {spec!r}") from None
+    if is_generated(spec):
+        values, generated_res = _generate(spec, unknown_cost)
         return CostMap(
-            paper_random_map(seed),
-            resolution=1.0 if resolution is None else resolution,
+            values,
+            resolution=generated_res if resolution is None else resolution,
             origin=(0.0, 0.0) if origin is None else origin,
             outside_cost=outside_cost,
         )
@@ -113,12 +112,65 @@ def load_map(
         raise MapError(f"{p}: {exc}") from exc
 
 
-def save_map(cmap: CostMap, path: PathLike) -> None:
+def is_generated(spec: PathLike) -> bool:
+    """Whether ``spec`` names a generated map (``paper:…``, ``floorplan:…``), not a file."""
+    return str(spec).startswith(_GENERATED)
+
+
+def map_name(spec: PathLike) -> str:
+    """A file name stem for a map spec: ``floorplan:7`` → ``floorplan_7``,
+    ``floorplan:7:30x12`` → ``floorplan_7_30x12``, ``paper:0`` → ``paper_0``, a file → its
+    stem."""
+    text = str(spec)
+    if is_generated(text):
+        return text.replace(":", "_")
+    return Path(text).stem
+
+
+def _generate(spec: str, unknown_cost: float) -> tuple[FloatArray, float]:
+    """The values and resolution (m/cell) of ``paper:SEED`` or ``floorplan:SEED[:WxH]``
+    (a floor plan's unknown space costs ``unknown_cost``, as a ROS map's would)."""
+    from coordinator.mapgen import (
+        FLOOR_UNKNOWN,
+        FLOORPLAN_RESOLUTION,
+        floorplan_map,
+        paper_random_map,
+    )
+
+    kind, _, rest = spec.partition(":")
+    parts = rest.split(":")
+    usage = "paper:SEED" if kind == "paper" else "floorplan:SEED[:WxH] (W, H in metres)"
+    try:
+        seed = int(parts[0])
+    except ValueError:
+        raise MapError(f"map {usage} needs an integer seed, got {spec!r}") from None
+    if kind == "paper":
+        if len(parts) != 1:
+            raise MapError(f"map {usage} takes a seed only, got {spec!r}")
+        return paper_random_map(seed), 1.0
+    size = (20.0, 20.0)
+    if len(parts) == 2:
+        try:
+            w, h = (float(v) for v in parts[1].lower().split("x"))
+        except ValueError:
+            raise MapError(f"map {usage}: size must be WxH in metres, got {spec!r}") from None
+        size = (w, h)
+    elif len(parts) > 2:
+        raise MapError(f"map {usage}: too many fields in {spec!r}")
+    try:
+        plan = floorplan_map(seed, size)
+    except ValueError as exc:
+        raise MapError(f"map {spec}: {exc}") from None
+    return np.where(plan == FLOOR_UNKNOWN, unknown_cost, plan), FLOORPLAN_RESOLUTION
+
+
+def save_map(cmap: CostMap, path: PathLike, *, mode: str = "trinary") -> None:
     """Write ``cmap`` to ``path`` (.npy, .csv, .yaml/.yml by extension).
 
     npy/csv store the values only (resolution, origin and outside cost are not kept). A ROS
     map writes the YAML plus ``<stem>.pgm`` beside it; it needs values in [0, 1] and is lossy
-    (see ``_write_ros``). Raises :class:`MapError` naming the file and the problem.
+    (see ``_write_ros``; ``mode`` ``trinary`` or ``raw``). Raises :class:`MapError` naming
+    the file and the problem.
     """
     p = Path(path)
     ext = p.suffix.lower()
@@ -131,7 +183,7 @@ def save_map(cmap: CostMap, path: PathLike) -> None:
             # %.17g round-trips every float64 exactly.
             np.savetxt(p, cmap.values, fmt="%.17g", delimiter=",")
         elif ext in _ROS_EXTS:
-            _write_ros(cmap, p)
+            _write_ros(cmap, p, mode)
         else:
             raise MapError(
                 f"{p}: unknown map file extension {p.suffix!r} (supported: {_SUPPORTED})"
@@ -298,22 +350,29 @@ def _read_image(yaml_path: Path, img_path: Path) -> tuple[FloatArray, FloatArray
     return pixels[..., :3], (pixels[..., 3] if has_alpha else None)
 
 
-def _write_ros(cmap: CostMap, p: Path) -> None:
-    """Write ``p`` (YAML) and ``<stem>.pgm`` in trinary form, as ROS map_saver would.
+def _write_ros(cmap: CostMap, p: Path, mode: str = "trinary") -> None:
+    """Write ``p`` (YAML) and ``<stem>.pgm``, as ROS map_saver would.
 
-    Cost ≤ 0.25 → free (pixel 254), cost ≥ 0.65 → occupied (pixel 0), else unknown
-    (pixel 205), with ``free_thresh`` 0.196 and ``occupied_thresh`` 0.65 in the YAML, so
-    0.0 / 1.0 / ``unknown_cost`` read back exactly and other costs are quantised. The
-    outside cost is not stored. Values outside [0, 1] are refused. A rotated map writes its
-    origin back in the file's frame with its yaw, so it loads back as it was.
+    ``trinary``: cost ≤ 0.25 → free (pixel 254), cost ≥ 0.65 → occupied (pixel 0), else
+    unknown (pixel 205), with ``free_thresh`` 0.196 and ``occupied_thresh`` 0.65 in the YAML,
+    so 0.0 / 1.0 / ``unknown_cost`` (0.5) read back exactly and other costs are quantised.
+    ``raw``: the pixel is nav2's occupancy ``rint(100 · cost)``, so any cost in [0, 1] reads
+    back to within 0.005 (exactly for multiples of 0.01). The outside cost is not stored.
+    Values outside [0, 1] are refused. A rotated map writes its origin back in the file's
+    frame with its yaw, so it loads back as it was.
     """
+    if mode not in ("trinary", "raw"):
+        raise MapError(f"{p}: ROS maps are saved in trinary or raw mode, not {mode!r}")
     values = cmap.values
     lo, hi = float(values.min()), float(values.max())
     if lo < 0.0 or hi > 1.0:
         raise MapError(f"{p}: ROS maps need costs in [0, 1], got range [{lo}, {hi}]")
-    pixels = np.full(values.shape, _PIX_UNKNOWN, dtype=np.uint8)
-    pixels[values <= _SAVE_FREE_MAX] = _PIX_FREE
-    pixels[values >= _SAVE_OCCUPIED_MIN] = _PIX_OCCUPIED
+    if mode == "raw":
+        pixels = np.rint(100.0 * values).astype(np.uint8)
+    else:
+        pixels = np.full(values.shape, _PIX_UNKNOWN, dtype=np.uint8)
+        pixels[values <= _SAVE_FREE_MAX] = _PIX_FREE
+        pixels[values >= _SAVE_OCCUPIED_MIN] = _PIX_OCCUPIED
     image_path = p.with_suffix(".pgm")
     # Image row 0 is the top of the map.
     Image.fromarray(np.ascontiguousarray(np.flipud(pixels))).save(image_path)
@@ -325,6 +384,6 @@ def _write_ros(cmap: CostMap, p: Path) -> None:
         "negate": 0,
         "occupied_thresh": _SAVE_OCCUPIED_THRESH,
         "free_thresh": _SAVE_FREE_THRESH,
-        "mode": "trinary",
+        "mode": mode,
     }
     p.write_text(yaml.safe_dump(meta, sort_keys=False), encoding="utf-8")

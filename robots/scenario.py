@@ -2,7 +2,7 @@
 
 A scenario file is JSON or YAML (by extension: ``.json``, ``.yaml``/``.yml``)::
 
-    map: maps/site.npy          # optional; relative to this file; or paper:SEED
+    map: maps/site.npy          # optional; relative to this file; or paper:SEED, floorplan:SEED
     robots:
       - id: r1
         waypoints: [[10, 10], [60, 70]]   # metres, in the map file's frame (see below)
@@ -122,11 +122,12 @@ def generated_scenario(count: int, seed: int) -> Scenario:
 
 
 def load_cost_map(spec: str, base: Path | None = None) -> CostMap:
-    """A cost map from a file (.npy, .csv, ROS .yaml) or ``paper:SEED`` (generated)."""
-    from coordinator.mapfiles import load_map
+    """A cost map from a file (.npy, .csv, ROS .yaml), ``paper:SEED`` or
+    ``floorplan:SEED[:WxH]`` (generated)."""
+    from coordinator.mapfiles import is_generated, load_map
 
     path: str | Path = spec
-    if base is not None and not spec.startswith("paper:") and not Path(spec).is_absolute():
+    if base is not None and not is_generated(spec) and not Path(spec).is_absolute():
         path = base / spec
     try:
         return load_map(path)
