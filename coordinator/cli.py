@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
+from typing import Any
 
 #: (name, module, one-line help). The module provides add_arguments() and run().
 COMMANDS: list[tuple[str, str, str]] = [
@@ -41,11 +43,23 @@ COMMANDS: list[tuple[str, str, str]] = [
 ]
 
 
+#: A negative number or list of numbers ("-2", "-.5", "-2.0,0.55;2.0,0.55", "-1e-3,0").
+_VALUE = re.compile(r"-\.?\d")
+
+
 class _Parser(argparse.ArgumentParser):
     """Bad arguments exit 2 with a one-line reason (argparse's usage dump is noise in scripts)."""
 
     def error(self, message: str) -> None:  # type: ignore[override]
         self.exit(2, f"voa: error: {message}\n")
+
+    def _parse_optional(self, arg_string: str) -> Any:
+        # argparse takes "-2.0,0.55;2.0,0.55" (a path: ROS maps mostly have negative origins)
+        # for an option because it is not a plain number. No option of voa starts with a
+        # digit or a dot, so a word that does after its minus sign is always a value.
+        if _VALUE.match(arg_string):
+            return None
+        return super()._parse_optional(arg_string)
 
 
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:

@@ -62,7 +62,11 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resolution", type=float, help="metres per cell (default: the file's, or 1)")
     p.add_argument("--origin", type=float, nargs=2, metavar=("OX", "OY"), help="lower-left corner")
     p.add_argument("--outside-cost", type=float, default=0.0, help="cost off the grid (default 0)")
-    p.add_argument("--path", required=True, help='waypoints "X0,Y0;X1,Y1;..." in metres')
+    p.add_argument(
+        "--path",
+        required=True,
+        help='waypoints "X0,Y0;X1,Y1;..." in metres (a leading minus sign is fine)',
+    )
     p.add_argument("--step-length", type=float, default=1.0, help="metres per step (default 1)")
     noise = p.add_mutually_exclusive_group(required=True)
     noise.add_argument("--delta-sigma", type=float, help="isotropic per-step variance ΔΣ (m²)")
@@ -70,7 +74,13 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     noise.add_argument("--q-path", help="path-frame per-step variances ALONG,CROSS (m²)")
     p.add_argument("--kind", required=True, choices=["relocation", "localization"])
     p.add_argument("--method", default="exact", choices=["exact", "paper"], help="localization")
-    p.add_argument("--candidates", default="paper", help="paper (default), all, or L1,L2,...")
+    p.add_argument(
+        "--candidates",
+        default="paper",
+        help="paper (default): the paper's 15 steps (i+3)*round(m/22), i = 0..14, where all are "
+        "inside 0 < l < m, else the same fractions of the plan, floor((i+3)*m/22 + 1/2) kept "
+        "within 1..m-1, repeats dropped (up to 15 steps); all; or L1,L2,...",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 

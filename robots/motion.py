@@ -9,6 +9,7 @@ with the heading).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -180,9 +181,22 @@ def check_step(plan: Plan, step: int, name: str, lo: int, hi: int) -> int:
 
 
 def paper_candidates(m: int) -> list[int]:
-    """The paper's 15 candidate steps ``l_i = (i+3)·round(m/22)``, i = 0…14 (§9)."""
+    """Up to 15 distinct candidate steps ``0 < l < m`` for a plan of ``m`` steps, spread over
+    the plan like the paper's (§9).
+
+    The paper's own steps ``l_i = (i+3)·round(m/22)``, i = 0…14, wherever they are all
+    interior (``round(m/22) ≥ 1`` and ``17·round(m/22) < m``: m = 18…32 and every m ≥ 35),
+    so the paper's reproduction is unchanged. Elsewhere (m ≤ 17, m = 33, 34) the same
+    fractions of the plan, ``l_i = ⌊(i+3)·m/22 + ½⌋`` clipped to ``1 … m-1``, with repeats
+    dropped. That gives 15 steps for every m ≥ 18, fewer below, l = 1 alone for m = 2, and
+    none for m = 1.
+    (``round`` is Python's, half to even, as in the paper's formula.)
+    """
     stride = round(m / 22)
-    return [(i + 3) * stride for i in range(15)]
+    if stride >= 1 and 17 * stride < m:
+        return [(i + 3) * stride for i in range(15)]
+    spread = [min(max(math.floor((i + 3) * m / 22 + 0.5), 1), m - 1) for i in range(15)]
+    return list(dict.fromkeys(s for s in spread if 0 < s < m))
 
 
 def resolve_candidates(
