@@ -22,6 +22,8 @@ failed or cancelled); a dispatcher that also offers ``helper_state()`` (the dron
 position and battery, :class:`coordinator.dispatcher.DroneDispatcher`) decides which
 candidates are feasible (spec §10), and gets the service as its
 :class:`~coordinator.dispatcher.FleetLink` (beliefs, liveliness, the assist publisher).
+After a restart the decisions reloaded active go back to a dispatcher that can take them back
+(:class:`Resumer`), before any new one: it resumes or ends each from the drone's real state.
 
 Truth (``robots/<id>/truth``) is read for evaluation records only: a completed decision's
 record gains ``outcome`` — the executed cost when the assist took effect and when the
