@@ -82,13 +82,17 @@ def test_relocation_resets_to_p_l_and_cost_matches_hand_computation() -> None:
     np.testing.assert_allclose(robot.belief().cov, belief_covariances(plan, noise, l)[-1])
 
 
-def test_localization_drives_m_prime_corrective_steps_then_resumes() -> None:
-    plan = Plan.from_waypoints([(1.5, 1.5), (8.5, 1.5)])
-    noise = MotionNoise.path_frame(0.6, 0.2)  # large, so x_l is far off and m' > 1
-    l = 4
-    seed = next(s for s in range(100) if _offset(plan, noise, s, l) >= 2.5)
+@pytest.mark.parametrize("step_length", [1.0, 0.4])
+def test_localization_drives_m_prime_corrective_steps_then_resumes(step_length: float) -> None:
+    # §6: m' = round(d / s) corrective steps of the plan's step length s along u, each
+    # taking s / speed, as the plan's own steps do.
+    s = step_length
+    plan = Plan.from_waypoints([(1.5, 1.5), (7.5, 1.5)], step_length=s)  # 6 m: whole steps
+    noise = MotionNoise.path_frame(0.6 * s, 0.2 * s)  # large, so x_l is far off and m' > 1
+    l = round(4 / s)
+    seed = next(k for k in range(100) if _offset(plan, noise, k, l) >= 2.5 * s)
     free = drive(SimRobot("r1", plan, noise, TINY, seed=seed))
-    robot = SimRobot("r1", plan, noise, TINY, seed=seed)
+    robot = SimRobot("r1", plan, noise, TINY, seed=seed, speed=2.0)
     assert robot.request_assist("localization", l).accepted
     for _ in range(l):
         robot.advance()
@@ -96,20 +100,28 @@ def test_localization_drives_m_prime_corrective_steps_then_resumes() -> None:
     np.testing.assert_array_equal(x_l, free[l - 1])
     p_l = plan.points[l]
     d = float(np.linalg.norm(p_l - x_l))
-    m_corr, u = round(d), (p_l - x_l) / d
+    m_corr, u = round(d / s), (p_l - x_l) / d
+    assert m_corr >= 2
     q_u = noise.cov(u)
     assert robot.correcting and robot.belief().step == l
     cost_at_l = robot.truth().executed_cost
     corr_cost = 0.0
+    # The corrective noise is the second stream of the robot's seed (module docstring).
+    corr_rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(2)[1])
+    y = x_l
     for j in range(1, m_corr + 1):
         assert robot.request_assist("relocation", l + 2).reason == "correcting"
+        assert robot.step_duration() == pytest.approx(s / 2.0)
         robot.advance()
         b = robot.belief()
         assert b.step == l
-        corr_cost += tiny_value(robot.truth().position)
+        # Each corrective step moves s along u plus its own noise ε ~ N(0, Q_u).
+        y = y + s * u + noise.factor(u) @ corr_rng.standard_normal(2)
+        np.testing.assert_allclose(robot.truth().position, y, atol=1e-12)
+        corr_cost += tiny_value(y)
         if j < m_corr:
             assert b.correcting
-            np.testing.assert_allclose(b.mean, x_l + j * u)
+            np.testing.assert_allclose(b.mean, x_l + j * s * u)
             np.testing.assert_allclose(b.cov, j * q_u)
     b = robot.belief()
     assert not b.correcting
@@ -157,11 +169,17 @@ def test_deterministic_for_a_seed() -> None:
     assert not np.array_equal(np.array(a), np.array(c))
 
 
-@pytest.mark.parametrize(("kind", "runs"), [("relocation", 2000), ("localization", 1000)])
-def test_live_cost_difference_agrees_with_aecd(kind: str, runs: int) -> None:
-    cmap = CostMap(paper_random_map(3))
-    plan = Plan.from_waypoints([(20.0, 20.0), (60.0, 45.0)])
-    noise = MotionNoise.isotropic(0.2)
+@pytest.mark.parametrize(
+    ("kind", "runs", "resolution"),
+    [("relocation", 2000, 1.0), ("localization", 1000, 1.0), ("localization", 1000, 0.5)],
+)
+def test_live_cost_difference_agrees_with_aecd(kind: str, runs: int, resolution: float) -> None:
+    # At resolution 0.5 every length is halved and the step is 0.5 m: the corrective path
+    # has round(d / 0.5) steps of 0.5 m (an s ≠ 1 case for the live robot).
+    r = resolution
+    cmap = CostMap(paper_random_map(3), resolution=r)
+    plan = Plan.from_waypoints([(20.0 * r, 20.0 * r), (60.0 * r, 45.0 * r)], step_length=r)
+    noise = MotionNoise.isotropic(0.2 * r * r)
     l = 20
     diffs = np.empty(runs)
     for i in range(runs):
