@@ -122,3 +122,69 @@ def test_paper_localization_gap_is_measured(capsys: pytest.CaptureFixture[str]) 
         )
     assert np.all(np.isfinite(pz))
     assert np.mean(pz**2) >= np.mean(ez**2)
+
+
+# --- a fine map in metres ----------------------------------------------------------------
+#
+# The same acceptance in real units: the room of ``conftest.fine_floor_map`` (0.05 m cells,
+# walls, a doorway, furniture, unknown space outside), a 5.4 m path through the doorway at
+# 0.25 m steps (m = 22) and ΔΣ = 0.02 m² per step, so the corrective path of §6 has
+# round(d / 0.25) steps of 0.25 m.  Every other interior step is a candidate.
+
+FINE_NOISE = MotionNoise.isotropic(0.02)
+FINE_WAYPOINTS = [[-0.2, -0.6], [1.2, 0.45], [3.6, 0.45], [4.2, 1.6]]
+
+
+class FineCase:
+    """VOA and AECD on the fine map, each computed once per kind."""
+
+    def __init__(self, cmap: CostMap) -> None:
+        self.cmap = cmap
+        self.plan = Plan.from_waypoints(FINE_WAYPOINTS, step_length=0.25)
+        self.steps = list(range(2, self.plan.m - 1, 2))
+        self._voa: dict[tuple[str, float], np.ndarray] = {}
+        self._aecd: dict[str, AecdResult] = {}
+
+    def voa(self, kind: Kind, delta_sigma: float = 0.02) -> np.ndarray:
+        key = (kind, delta_sigma)
+        if key not in self._voa:
+            noise = MotionNoise.isotropic(delta_sigma)
+            self._voa[key] = compute_voa(self.cmap, self.plan, noise, kind, self.steps).voa
+        return self._voa[key]
+
+    def aecd(self, kind: Kind) -> AecdResult:
+        """As ``aecd`` above: enough runs for corrected intervals ≤ 5% of the VOA range."""
+        if kind not in self._aecd:
+            values = self.voa(kind)
+            args = (self.cmap, self.plan, FINE_NOISE, kind, self.steps)
+            pilot = run_aecd(*args, runs=PILOT_RUNS, seed=20_000)
+            q = student_t.ppf(1 - 0.01 / (2 * len(values)), PILOT_RUNS - 1)
+            target = WIDTH_SHARE * (values.max() - values.min())
+            runs = math.ceil(PILOT_RUNS * (2 * q * pilot.stderr.max() / target) ** 2 * 1.1)
+            self._aecd[kind] = run_aecd(*args, runs=max(runs, 2000), seed=7)
+        return self._aecd[kind]
+
+
+@pytest.fixture(scope="module")
+def fine_case(fine_floor_map: CostMap) -> FineCase:
+    return FineCase(fine_floor_map)
+
+
+@pytest.mark.parametrize("kind", ["relocation", "localization"])
+def test_fine_map_in_metres_voa_inside_aecd_interval(fine_case: FineCase, kind: Kind) -> None:
+    values = fine_case.voa(kind)
+    result = fine_case.aecd(kind)
+    check = agreement(values, result)
+    assert values.max() - values.min() >= MIN_RANGE  # assistance matters on this path
+    assert check.width_share <= WIDTH_SHARE * 1.05, f"interval too wide: {check.width_share:.3f}"
+    assert check.all_inside, (
+        f"fine map {kind}: VOA outside AECD at steps "
+        f"{[s for s, ok in zip(result.steps, check.inside, strict=True) if not ok]}, "
+        f"z = {np.round(check.z, 2).tolist()}"
+    )
+
+
+@pytest.mark.parametrize("kind", ["relocation", "localization"])
+def test_fine_map_misspecified_voa_fails_the_same_check(fine_case: FineCase, kind: Kind) -> None:
+    # Negative control: VOA with ΔΣ = 0.01 m² against the ΔΣ = 0.02 m² simulator.
+    assert not agreement(fine_case.voa(kind, delta_sigma=0.01), fine_case.aecd(kind)).all_inside
