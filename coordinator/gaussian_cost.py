@@ -45,6 +45,7 @@ from scipy.special import ndtr
 
 from coordinator.axis_masses import axis_masses, shared_axis_masses, shared_rows_of_one_sd
 from coordinator.costmap import CostMap
+from coordinator.smoothed_maps import smoothed_map
 
 FloatArray = NDArray[np.float64]
 
@@ -397,10 +398,47 @@ def grid_expected_costs(
     cell masses are computed once per axis and contracted with the map window as two
     matrix products (``A_y M' A_xᵀ``), so N² means cost ``N·w²`` instead of ``N²·w²`` and
     ``2N·w`` CDFs instead of ``2N²·w``.  Exact up to the ``WINDOW_SIGMAS`` truncation,
-    like ``_separable``.  Both standard deviations must be positive."""
+    like ``_separable``.  Both standard deviations must be positive.
+
+    Where it is cheaper (wide Gaussians, or panels already built by an earlier call) the
+    values come from the map's ``smoothed_maps.SmoothedMap`` for this covariance instead:
+    Chebyshev interpolation on panels of exact values, within ``SMOOTHED_EPS`` of
+    ``max|M'|`` (its bound is proven in that module)."""
     c = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
     ox = np.asarray(offsets_x, dtype=np.float64)
     oy = np.asarray(offsets_y, dtype=np.float64)
+    if SMOOTHED and len(c) and ox.size and oy.size:
+        smooth = smoothed_map(cmap, sx, sy, _grid_direct)
+        build, query = smooth.cost(c, ox, oy)
+        direct = _grid_direct_cost(cmap, c, ox, oy, sx, sy)
+        if query < direct and build + query <= SMOOTHED_BUILD_RATIO * direct:
+            return smooth.grid(c, ox, oy)
+    return _grid_direct(cmap, c, ox, oy, sx, sy)
+
+
+#: Route ``grid_expected_costs`` through smoothed maps where the cost model prefers them.
+SMOOTHED = True
+#: Panels are built when their queries then cost less than the direct rule and building
+#: them costs at most this many direct evaluations: they serve every later call with the
+#: same map and covariance (other robots, the next refinement level), so a first call may
+#: pay more than the direct rule would.
+SMOOTHED_BUILD_RATIO = 4.0
+
+
+def _grid_direct_cost(
+    cmap: CostMap, c: FloatArray, ox: FloatArray, oy: FloatArray, sx: float, sy: float
+) -> float:
+    """Work of ``_grid_direct`` in the units of ``SmoothedMap.cost``: per centre a window
+    copy and the product ``A_y M' A_xᵀ``."""
+    wx = _window_start(cmap, c[:1, 0], ox, sx, 0)[1]
+    wy = _window_start(cmap, c[:1, 1], oy, sy, 1)[1]
+    return float(len(c) * (len(oy) * wy * wx + 10.0 * wy * wx + len(oy) * wx * len(ox)))
+
+
+def _grid_direct(
+    cmap: CostMap, c: FloatArray, ox: FloatArray, oy: FloatArray, sx: float, sy: float
+) -> FloatArray:
+    """``grid_expected_costs`` by windowed sums (exact up to ``WINDOW_SIGMAS``)."""
     mx, ix0, my, iy0 = _grid_window_masses(cmap, c, ox, oy, sx, sy)
     windows = _windows(_padded(cmap, 0), my.shape[2], mx.shape[2])
     return cmap.outside_cost + (my @ windows[iy0, ix0]) @ np.swapaxes(mx, 1, 2)

@@ -1,0 +1,91 @@
+"""Smoothed maps (coordinator/smoothed_maps.py): the interpolated expected costs against the
+direct windowed sums they stand for, within the proven bound, and the cache around them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from coordinator import gaussian_cost, smoothed_maps
+from coordinator.costmap import CostMap
+from coordinator.smoothed_maps import (
+    SMOOTHED_EPS,
+    chebyshev_points,
+    lagrange_weights,
+    panel_error,
+    panel_nodes,
+    smoothed_map,
+)
+
+
+def test_panel_nodes_meet_the_bound_and_the_bound_falls() -> None:
+    n = panel_nodes()
+    assert panel_error(n) <= SMOOTHED_EPS < panel_error(n - 1)
+    assert all(panel_error(k + 1) < panel_error(k) for k in range(4, 40))
+
+
+def test_lagrange_weights_reproduce_polynomials_and_nodes() -> None:
+    for n in (5, 6, 23):
+        nodes = chebyshev_points(n)
+        u = np.concatenate([np.linspace(-0.5, 0.5, 17), nodes[:2]])
+        weights = lagrange_weights(n, u)
+        poly = np.polynomial.Polynomial(np.arange(1.0, n + 1))  # degree n − 1: exact
+        np.testing.assert_allclose(weights @ poly(nodes), poly(u), rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(weights[-2:], np.eye(n)[:2])
+
+
+@pytest.mark.parametrize("sd_cells", [1.5, 6.0, 40.0])
+def test_interpolated_costs_within_the_bound(sd_cells: float) -> None:
+    """Random map with negative values, off-grid cost, means on and off the grid and on
+    panel edges: every value within SMOOTHED_EPS·max|M'| of the direct sum (the bound is
+    ~1e-13; rounding of the direct sums themselves is ~1e-16)."""
+    rng = np.random.default_rng(int(sd_cells * 10))
+    values = rng.normal(size=(70, 90))
+    cmap = CostMap(values, resolution=0.05, origin=(-1.2, 0.4), outside_cost=0.3)
+    sx, sy = sd_cells * 0.05, 0.7 * sd_cells * 0.05
+    smooth = smoothed_map(cmap, sx, sy, gaussian_cost._grid_direct)
+    centres = np.concatenate(
+        [rng.uniform(-3.0, 5.0, (12, 2)), [[-1.2 + smooth.side[0], 0.4 + 2 * smooth.side[1]]]]
+    )
+    offsets_x = np.linspace(-0.6, 0.6, 7) * sd_cells * 0.05
+    offsets_y = np.linspace(-0.4, 0.5, 5) * sd_cells * 0.05
+    got = smooth.grid(centres, offsets_x, offsets_y)
+    want = gaussian_cost._grid_direct(cmap, centres, offsets_x, offsets_y, sx, sy)
+    scale = float(np.abs(values - 0.3).max())
+    assert np.abs(got - want).max() <= SMOOTHED_EPS * scale
+    # The same panels answer a second call (nothing rebuilt), with the same values.
+    built = len(smooth._panels)
+    np.testing.assert_array_equal(smooth.grid(centres, offsets_x, offsets_y), got)
+    assert len(smooth._panels) == built and smooth.cost(centres, offsets_x, offsets_y)[0] == 0
+
+
+def test_grid_expected_costs_take_panels_and_agree_with_single_gaussians() -> None:
+    """Wide Gaussians on a fine map go through the panels (once built), and the public
+    rule still agrees with one Gaussian at a time."""
+    rng = np.random.default_rng(3)
+    cmap = CostMap(rng.random((160, 160)), resolution=0.05)
+    sd = 1.0  # 20 cells
+    centres = rng.uniform(1.0, 7.0, (40, 2))
+    offsets = np.linspace(-0.1, 0.1, 6)
+    grid = gaussian_cost.grid_expected_costs(cmap, centres, offsets, offsets, sd, sd)
+    assert smoothed_map(cmap, sd, sd, gaussian_cost._grid_direct)._panels
+    mx, my = np.meshgrid(offsets, offsets, indexing="xy")
+    means = (centres[:, None, :] + np.stack([mx.ravel(), my.ravel()], -1)[None]).reshape(-1, 2)
+    single = gaussian_cost.expected_costs(
+        cmap, means, np.broadcast_to(sd**2 * np.eye(2), (len(means), 2, 2))
+    )
+    np.testing.assert_allclose(grid.ravel(), single, rtol=0, atol=SMOOTHED_EPS)
+
+
+def test_cache_is_per_map_and_bounded(monkeypatch: pytest.MonkeyPatch) -> None:
+    cmap = CostMap(np.ones((30, 30)))
+    first = smoothed_map(cmap, 2.0, 2.0, gaussian_cost._grid_direct)
+    assert smoothed_map(cmap, 2.0, 2.0, gaussian_cost._grid_direct) is first
+    first.grid(np.array([[15.0, 15.0]]), np.zeros(1), np.zeros(1))
+    monkeypatch.setattr(smoothed_maps, "CACHE_BYTES", first.nbytes - 1)
+    smoothed_map(cmap, 3.0, 3.0, gaussian_cost._grid_direct)  # over budget: the LRU goes
+    assert smoothed_map(cmap, 2.0, 2.0, gaussian_cost._grid_direct) is not first
+    other = CostMap(np.ones((30, 30)))
+    assert smoothed_map(other, 3.0, 3.0, gaussian_cost._grid_direct) is not smoothed_map(
+        cmap, 3.0, 3.0, gaussian_cost._grid_direct
+    )
