@@ -160,6 +160,7 @@ def run(args: argparse.Namespace) -> int:
         oracle.oracle_paired_run(cmap, plan, noise, "relocation", steps[7], rng)
     oracle_ms["aecd_1000_runs"] = 1000 * (time.perf_counter() - t) * 1000 / sample
 
+    fine = _fine_figures(args.repeats, log)
     doc: dict[str, Any] = {
         "setting": f"paper map seed 0, path (10,10)->(70,70), m={m}, dsigma=0.2, 15 candidates",
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, "
@@ -173,6 +174,7 @@ def run(args: argparse.Namespace) -> int:
         doc[f"{name}_ms"] = fast[name]
         doc[f"{name}_oracle_ms"] = oracle_ms[name]
         doc[f"{name}_speedup"] = oracle_ms[name] / fast[name]
+    doc["fine"] = fine
     if args.json:
         print(json.dumps(doc))
     else:
@@ -185,7 +187,83 @@ def run(args: argparse.Namespace) -> int:
             )
         print("(oracle: per-Gaussian time × Gaussians of the direct formula; AECD: sampled runs)")
         print(f"(*_small: {doc['small_setting']})")
+        print(f"\nfine setting: {fine['setting']}")
+        print(f"{'figure':<34}{'ms':>10}{'baseline ms':>14}{'ratio':>9}")
+        for name, base in _FINE_BASELINES.items():
+            print(
+                f"{name:<34}{fine[name + '_ms']:>10.1f}{fine[base + '_ms']:>14.1f}"
+                f"{fine[base + '_ms'] / fine[name + '_ms']:>8.1f}×"
+            )
+        print(
+            "(baselines: relocation — the oracle's per-Gaussian time × its Gaussians; "
+            "localization — the same call with smoothed maps off, i.e. the dense path of "
+            "before; cold: panels built in the call, warm: kept from an earlier call)"
+        )
     return 0
+
+
+#: Fine-map figures and the baseline each is printed against.
+_FINE_BASELINES = {
+    "fine_relocation": "fine_relocation_oracle",
+    "fine_localization_exact_cold": "fine_localization_exact_dense",
+    "fine_localization_exact_warm": "fine_localization_exact_dense",
+}
+
+
+def _fine_figures(repeats: int, log: Callable[[str], None]) -> dict[str, Any]:
+    """The issue's fine setting: a 20 m × 20 m floor plan at 0.05 m (400×400, seed 7), a
+    random 20 m waypoint path through its free space (seed 0) at 0.25 m steps (m = 80), the
+    paper's noise per metre (Q = 0.05 m²·I per step), 15 paper candidates, one robot.
+    Localization is timed cold (a fresh map object: every smoothed-map panel built in the
+    call), warm (a second call on the same map object, as a service keeps it) and with
+    smoothed maps off (the baseline); the slow ones once each, relocation as a median."""
+    from coordinator import gaussian_cost, oracle
+    from coordinator.costmap import CostMap
+    from coordinator.engine import compute_voa
+    from coordinator.mapgen import floorplan_map, free_space_path
+    from robots.motion import MotionNoise, Plan, belief_covariances, paper_candidates
+
+    values = floorplan_map(7)
+    plan = Plan.from_waypoints(
+        free_space_path(CostMap(values, 0.05), np.random.default_rng(0), 20.0), 0.25
+    )
+    noise = MotionNoise.isotropic(0.05)
+    steps = paper_candidates(plan.m)
+
+    def fresh() -> CostMap:
+        return CostMap(values, resolution=0.05, outside_cost=0.5)
+
+    def localization(cmap: CostMap) -> float:
+        t = time.perf_counter()
+        compute_voa(cmap, plan, noise, "localization", steps, method="exact")
+        return 1000 * (time.perf_counter() - t)
+
+    out: dict[str, Any] = {
+        "setting": f"floorplan:7 (400x400 at 0.05 m), 20 m path (seed 0), step 0.25 m, "
+        f"m={plan.m}, Q=0.05 m^2 I per step, 15 candidates"
+    }
+    cmap = fresh()
+    log("timing fine_relocation")
+    out["fine_relocation_ms"] = _median_ms(
+        lambda: compute_voa(cmap, plan, noise, "relocation", steps), repeats
+    )
+    sigma = belief_covariances(plan, noise)
+
+    def oracle_at(k: int) -> Callable[[], float]:
+        return lambda: oracle.oracle_expected_cost(cmap, plan.points[k], sigma[k])
+
+    per_gaussian = statistics.median(_median_ms(oracle_at(k), 1) for k in (10, 40, 70))
+    out["fine_relocation_oracle_ms"] = per_gaussian * sum(2 * (plan.m - l + 1) for l in steps)
+    log("timing fine localization (cold, warm, dense baseline)")
+    warm_map = fresh()
+    out["fine_localization_exact_cold_ms"] = localization(warm_map)
+    out["fine_localization_exact_warm_ms"] = localization(warm_map)
+    gaussian_cost.SMOOTHED = False
+    try:
+        out["fine_localization_exact_dense_ms"] = localization(fresh())
+    finally:
+        gaussian_cost.SMOOTHED = True
+    return out
 
 
 def _paper_count(plan: Any, cov_l: np.ndarray, l: int, outer: float) -> int:

@@ -41,6 +41,17 @@ def test_bench_json_has_every_figure_beside_its_oracle() -> None:
         assert all(math.isfinite(v) and v > 0 for v in (fast, oracle, ratio)), name
         assert ratio == oracle / fast
     assert "cores" in doc["machine"]
+    # The fine-map figures beside their baselines from the same run.
+    fine = doc["fine"]
+    for name in (
+        "fine_relocation",
+        "fine_relocation_oracle",
+        "fine_localization_exact_cold",
+        "fine_localization_exact_warm",
+        "fine_localization_exact_dense",
+    ):
+        assert math.isfinite(fine[f"{name}_ms"]) and fine[f"{name}_ms"] > 0, name
+    assert "400x400" in fine["setting"]
     # Progress goes to stderr, so stdout stays one JSON object.
     assert "timing relocation" in done.stderr
 
