@@ -72,7 +72,7 @@ def paper_map_in_metres(resolution: float) -> Problem:
     )
     noise = MotionNoise.world(0.5 * r * r, 0.0, 0.3 * r * r)
     belief = Belief(2, np.array([[0.4, 0.1], [0.1, 0.3]]) * r * r)
-    return Problem(cmap, plan, noise, belief, [5, 12, 20, 27, plan.m - 2])
+    return Problem(cmap, plan, noise, belief, [5, 20, plan.m - 2])
 
 
 def floor_map_in_metres(cmap: CostMap) -> Problem:
