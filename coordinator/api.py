@@ -77,6 +77,8 @@ class RobotVoa(BaseModel):
     computed_at: float | None
     belief: dict[str, Any] | None
     kinds: dict[str, KindVoa]
+    #: The VOA table the values came from: id, when it was computed, from which belief.
+    table: dict[str, Any] | None = None
 
 
 class Drone(BaseModel):
@@ -242,6 +244,7 @@ def _routes(app: FastAPI) -> None:
             computed_at=scores.computed_at,
             belief=scores.belief,
             kinds=kinds,
+            table=scores.table,
         )
 
     @app.get("/robots/{robot_id}/events", responses={404: {"description": "unknown robot"}})
@@ -395,10 +398,17 @@ def prometheus_text(service: Service, store: Store) -> str:
         " them was stored.",
         "# TYPE voa_beliefs_superseded_total counter",
         f"voa_beliefs_superseded_total {service.beliefs_superseded}",
-        "# HELP voa_voa_reused_total Beliefs whose plan, step and covariance were unchanged"
-        " (VOA reused).",
-        "# TYPE voa_voa_reused_total counter",
-        f"voa_voa_reused_total {service.voa_reused}",
+        "# HELP voa_table_hits_total Beliefs scored from their robot's VOA table (the belief"
+        " followed the model's prediction).",
+        "# TYPE voa_table_hits_total counter",
+        f"voa_table_hits_total {service.table_hits}",
+        "# HELP voa_table_computations_total VOA tables computed, by why the previous one"
+        " could not serve (first, plan, assist, departed, offline).",
+        "# TYPE voa_table_computations_total counter",
+        *(
+            f'voa_table_computations_total{{reason="{why}"}} {n}'
+            for why, n in sorted(service.table_computations.items())
+        ),
     ]
     return "\n".join(lines) + "\n"
 

@@ -26,12 +26,15 @@ def robot_fragment(
     belief: dict[str, Any],
     online_since: float,
     kinds: dict[str, KindScores],
+    table: dict[str, Any] | None = None,
 ) -> bytes:
-    """One robot's inputs and scores as a JSON object (without ``current_step``)."""
+    """One robot's inputs and scores as a JSON object (without ``current_step``); ``table``
+    names the VOA table the values came from (``VoaTable.describe()``)."""
     doc = {
         "plan": plan,
         "belief": belief,
         "online_since": online_since,
+        "table": table,
         "kinds": {
             kind: {
                 "expected_cost": ks.expected_cost,

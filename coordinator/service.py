@@ -42,21 +42,24 @@ import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any, Protocol, runtime_checkable
 
 from coordinator.costmap import CostMap
 from coordinator.fleet import FleetState, MsgKind, RobotView
-from coordinator.normalise import Scored, choose
+from coordinator.normalise import Intercept, Scored, choose
 from coordinator.records import decision_json, record_json, robot_fragment, robots_json
 from coordinator.scoring import (
     KindScores,
     RobotScores,
-    ScoreResult,
+    TableResult,
+    VoaTable,
     best_candidate,
+    fill_job,
+    intercepts_of,
     job_of,
-    same_inputs,
+    score_table,
 )
 from coordinator.settings import CoordinatorSettings
 from coordinator.store import (
@@ -83,6 +86,9 @@ DECIDE_INTERVAL_S = 0.02
 IDLE_DECIDE_S = 0.5
 #: A plan query is sent at most this often per robot (beliefs of an unknown robot trigger it).
 PLAN_QUERY_INTERVAL_S = 1.0
+#: Steps of a table computed per fill piece: a piece holds a worker about as long as a first
+#: answer does, so a robot waiting for one never queues behind a whole plan's worth.
+FILL_STEPS = 15
 #: After a restart, reloaded decisions of robots not seen online within this time are dropped.
 RELOAD_GRACE_S = 3.0
 
@@ -186,12 +192,24 @@ class Service:
         self._dirty: dict[str, float] = {}
         #: Robots with a job in the pool → the view it was made from (VOA thread only).
         self._in_flight: dict[str, RobotView] = {}
+        #: Why a robot's next table is computed, when not for its first belief (VOA thread).
+        self._why_new: dict[str, str] = {}
+        #: Tables being filled in: robots with pieces queued or out, the queue, and robots
+        #: whose latest belief waits for the fill (VOA thread).
+        self._filling: set[str] = set()
+        self._fill_queue: deque[tuple[str, str]] = deque()
+        self._awaiting_fill: set[str] = set()
+        self._fills_out = 0
         self._chunks_out = 0
         self._max_chunks = 2 * max(1, settings.workers)
-        self._results: queue.SimpleQueue[list[ScoreResult]] = queue.SimpleQueue()
+        self._results: queue.SimpleQueue[list[TableResult]] = queue.SimpleQueue()
         self._last_decide = 0.0
         self._scored_since_decide = False
         self._scores: dict[str, RobotScores] = {}
+        #: Each robot's VOA table (VOA thread only; ``_tables_stale`` says which to drop).
+        self._tables: dict[str, VoaTable] = {}
+        #: Robots whose table an event made stale (plan, assist, offline) → why; any thread.
+        self._tables_stale: dict[str, str] = {}
         self._active: dict[str, Decision] = {}
         self._plan_asked: dict[str, float] = {}
         self._wake = threading.Event()
@@ -219,8 +237,12 @@ class Service:
         self.belief_latency = Summary()
         #: Accepted beliefs replaced by a newer one before a VOA from them was stored.
         self.beliefs_superseded = 0
-        #: VOA reused because a belief changed neither plan, step nor covariance.
-        self.voa_reused = 0
+        #: Beliefs scored from their robot's table (it followed the model's prediction).
+        self.table_hits = 0
+        #: Tables computed, by why the robot's previous table could not serve its belief.
+        self.table_computations: Counter[str] = Counter()
+        #: Pieces of tables filled in after their first answer.
+        self.table_fills = 0
         self._pending: dict[str, tuple[int, float]] = {}
         self.compute_errors = 0
         self.published: Counter[str] = Counter()
@@ -337,6 +359,7 @@ class Service:
                     self._pending.pop(rid, None)
                     plan_id = self.fleet.robot(rid).plan.msg.plan_id  # type: ignore[union-attr]
                     self._scores.pop(rid, None)
+                    self._tables_stale[rid] = "plan"
                     held = self._active.get(rid)
                     # A plan new to us may be the one a reloaded decision was made for.
                     if held is not None and held.record.get("plan_id") != plan_id:
@@ -365,6 +388,7 @@ class Service:
             if not online:
                 self._cancel(rid, "robot offline", now)
                 self._scores.pop(rid, None)
+                self._tables_stale[rid] = "offline"
                 self._pending.pop(rid, None)
                 self._dirty.pop(rid, None)
             else:
@@ -422,6 +446,8 @@ class Service:
 
         bus = self._bus
         if bus is not None:
+            with self._lock:  # what the robot believes after the assist is no prediction's
+                self._tables_stale[msg.robot_id] = "assist"
             bus.session.put(self.keys.assist(msg.robot_id), encode(msg), encoding=encoding_of(msg))
             self.published["assist"] += 1
 
@@ -707,10 +733,12 @@ class Service:
     def _dispatch(self) -> None:
         """Submit the due robots, oldest first, while the pool has room: everything due when
         it is idle, only full chunks while it is busy (a chunk's round trip costs about as
-        much as scoring a robot, so trickling single robots would halve the throughput)."""
+        much as scoring a robot, so trickling single robots would halve the throughput).
+
+        A robot whose belief follows its table's prediction and whose candidates are all in
+        the table is scored here, at once; one that needs a new table gets a job for its
+        candidates now, and the rest of its plan is filled in afterwards (``_submit_fills``)."""
         room = (self._max_chunks - self._chunks_out) * MAX_CHUNK
-        if room <= 0:
-            return
         due_before = time.monotonic() - self.settings.debounce_s
         with self._lock:
             taken: list[str] = []
@@ -719,16 +747,15 @@ class Service:
                     break
                 if rid not in self._in_flight:
                     taken.append(rid)
-            if self._chunks_out:
-                taken = taken[: len(taken) // MAX_CHUNK * MAX_CHUNK]
             for rid in taken:
                 del self._dirty[rid]
             views = [v for v in (self.fleet.robot(r) for r in taken) if v is not None]
-            held = {v.robot_id: self._scores.get(v.robot_id) for v in views}
-        if not views:
-            return
+            stale = {r: self._tables_stale.pop(r) for r in taken if r in self._tables_stale}
+        for rid, why in stale.items():
+            if self._tables.pop(rid, None) is not None:
+                self._why_new[rid] = why
         source = self.dispatcher if isinstance(self.dispatcher, HelperSource) else None
-        drone = None if source is None else source.helper_state()
+        drone = self._drone_state()
         jobs = []
         for view in views:
             if not view.online or view.belief is None or view.belief.correcting:
@@ -737,58 +764,168 @@ class Service:
                 with self._lock:  # no drone to fly: no candidates until it can
                     self._scores.pop(view.robot_id, None)
                 continue
-            before = held[view.robot_id]
-            if before is not None and same_inputs(before, view) and drone is None:
-                # The same plan, step and covariance give the same VOA: record the new belief.
-                belief = view.belief.model_dump(by_alias=True)
-                fragment = self._fragment(view, belief, before.kinds)
-                self._store_scores(replace(before, belief=belief, fragment=fragment))
-                self.voa_reused += 1
-                continue
-            job = job_of(view, drone)
+            rid, b, plan = view.robot_id, view.belief, view.plan
+            assert plan is not None
+            picks = intercepts_of(self.settings, plan.plan, b.step, plan.msg.speed, drone)
+            table = self._tables.get(rid)
+            if table is not None and table.follows(
+                b.plan_id, b.step, _cov(b.cov), self.settings.table_rtol
+            ):
+                missing = table.missing(i.step for i in picks)
+                if not missing:
+                    self._store_scores(self._scored(view, table, picks))
+                    self.table_hits += 1
+                    continue
+                if rid in self._filling:  # the fill under way brings them: scored then
+                    self._awaiting_fill.add(rid)
+                    continue
+                job = fill_job(table, plan.plan, plan.noise, missing)
+            else:
+                if table is not None:
+                    self._why_new[rid] = "departed"
+                job = job_of(view, (i.step for i in picks))  # type: ignore[assignment]
             if job is not None:
                 jobs.append(job)
-                self._in_flight[view.robot_id] = view
+                self._in_flight[rid] = view
         assert self._pool is not None, "the service is not running"
         for i in range(0, len(jobs), MAX_CHUNK):
             self._chunks_out += 1
             self._pool.submit(jobs[i : i + MAX_CHUNK], self._on_results)
+        self._submit_fills()
 
-    def _on_results(self, results: list[ScoreResult]) -> None:
+    def _submit_fills(self) -> None:
+        """Fill in the tables' other steps, a piece at a time and only where the pool has room
+        beside the robots waiting for a first answer (at most one piece per worker out)."""
+        workers = max(1, self.settings.workers)
+        while (
+            self._fill_queue and self._fills_out < workers and self._chunks_out < self._max_chunks
+        ):
+            rid, tid = self._fill_queue.popleft()
+            table, view = self._tables.get(rid), self.fleet.robot(rid)
+            if table is None or table.id != tid or view is None or view.plan is None:
+                self._end_fill(rid)
+                continue
+            if view.plan.msg.plan_id != table.plan_id:
+                self._end_fill(rid)
+                continue
+            steps = table.ahead_missing()[:FILL_STEPS]
+            if not steps:
+                self._end_fill(rid)
+                continue
+            self._fills_out += 1
+            self._chunks_out += 1
+            job = fill_job(table, view.plan.plan, view.plan.noise, steps, piece=True)
+            self._pool.submit([job], self._on_results)  # type: ignore[union-attr]
+
+    def _end_fill(self, rid: str) -> None:
+        """``rid``'s table is complete (or gone): a belief that waited for it is due now."""
+        self._filling.discard(rid)
+        if rid in self._awaiting_fill:
+            self._awaiting_fill.discard(rid)
+            with self._lock:
+                self._dirty.setdefault(rid, time.monotonic())
+
+    def _scored(self, view: RobotView, table: VoaTable, picks: list[Intercept]) -> RobotScores:
+        """``view``'s belief scored from ``table`` at ``picks`` (its candidates now)."""
+        assert view.plan is not None and view.belief is not None
+        plan, b = view.plan, view.belief
+        kinds = score_table(self.settings, table, plan.plan, b.step, picks)
+        belief = b.model_dump(by_alias=True)
+        described = table.describe()
+        fragment = self._fragment(view, belief, kinds, described)
+        return RobotScores(
+            view.robot_id, table.plan_id, belief, self._clock(), kinds, fragment, described
+        )
+
+    def _drone_state(self) -> DroneHelper | None:
+        """The drone's real state (None without a drone dispatcher or when it cannot fly)."""
+        if isinstance(self.dispatcher, HelperSource):
+            return self.dispatcher.helper_state()
+        return None
+
+    def _on_results(self, results: list[TableResult]) -> None:
         """From the pool's thread: hand the results to the VOA thread."""
         self._results.put(results)
         self._wake.set()
 
     def _take_results(self) -> None:
-        """Store the scores that came back."""
+        """Store the tables that came back and score the beliefs they were asked for."""
         while True:
             try:
                 batch = self._results.get_nowait()
             except queue.Empty:
                 break
             self._chunks_out -= 1
-            now = self._clock()
             for result in batch:
+                for seconds in result.seconds:
+                    self._observe(seconds)
+                if result.piece:  # a piece of a fill: no belief waits on it alone
+                    self._fills_out -= 1
+                    self._take_fill(result)
+                    continue
                 view = self._in_flight.pop(result.robot_id, None)
                 if view is None:
                     continue  # cannot happen: one job per robot at a time
-                for seconds in result.seconds:
-                    self._observe(seconds)
-                if result.kinds is None:
+                if result.table is None:
                     self.compute_errors += 1
                     log.warning("robot %s: VOA failed: %s", result.robot_id, result.error)
                     if result.worker_died:  # its belief is still held: score it again
                         with self._lock:
                             self._dirty.setdefault(result.robot_id, time.monotonic())
                     continue
-                belief = view.belief.model_dump(by_alias=True)  # type: ignore[union-attr]
-                fragment = self._fragment(view, belief, result.kinds)
-                self._store_scores(
-                    RobotScores(
-                        result.robot_id, result.plan_id, belief, now, result.kinds, fragment
-                    )
+                rid = result.robot_id
+                with self._lock:
+                    stale = self._tables_stale.get(rid)
+                if stale is not None:
+                    continue  # its plan changed or an assist went out meanwhile: already due
+                table = result.table
+                held = self._tables.get(rid)
+                if result.fill_of is not None:
+                    if held is None or held.id != result.fill_of:
+                        with self._lock:  # the table it extends is gone: start again
+                            self._dirty.setdefault(rid, time.monotonic())
+                        continue
+                    table = held.merged(table)
+                else:
+                    self.table_computations[self._why_new.pop(rid, "first")] += 1
+                self._tables[rid] = table
+                if table.ahead_missing() and rid not in self._filling:
+                    self._filling.add(rid)
+                    self._fill_queue.append((rid, table.id))
+                drone = self._drone_state()
+                if drone is None and isinstance(self.dispatcher, HelperSource):
+                    continue  # no drone to fly now: scored when it can
+                assert view.plan is not None and view.belief is not None
+                b = view.belief
+                picks = intercepts_of(
+                    self.settings, view.plan.plan, b.step, view.plan.msg.speed, drone
                 )
+                if table.missing(i.step for i in picks):  # the drone moved meanwhile
+                    with self._lock:
+                        self._dirty.setdefault(rid, time.monotonic())
+                    continue
+                self._store_scores(self._scored(view, table, picks))
                 self._scored_since_decide = True
+
+    def _take_fill(self, result: TableResult) -> None:
+        """Merge a fill piece into its table, and queue the next piece."""
+        rid = result.robot_id
+        held = self._tables.get(rid)
+        if result.table is None:
+            self.compute_errors += 1
+            log.warning("robot %s: VOA table fill failed: %s", rid, result.error)
+            self._end_fill(rid)
+            return
+        if held is None or held.id != result.fill_of:
+            self._end_fill(rid)
+            return
+        merged = held.merged(result.table)
+        self._tables[rid] = merged
+        self.table_fills += 1
+        if merged.ahead_missing():
+            self._fill_queue.append((rid, merged.id))
+        else:
+            self._end_fill(rid)
 
     def _store_scores(self, scores: RobotScores) -> None:
         """Keep ``scores`` if its robot is still online; time the belief it answers."""
@@ -804,12 +941,16 @@ class Service:
                 self.belief_latency.observe(time.perf_counter() - pending[1])
 
     def _fragment(
-        self, view: RobotView, belief: dict[str, Any], kinds: dict[str, KindScores]
+        self,
+        view: RobotView,
+        belief: dict[str, Any],
+        kinds: dict[str, KindScores],
+        table: dict[str, Any],
     ) -> bytes:
         """This robot's part of a decision record, serialised now rather than at decision time
         (``coordinator/records.py``)."""
         assert view.plan is not None
-        return robot_fragment(view.plan.doc, belief, view.last_change, kinds)
+        return robot_fragment(view.plan.doc, belief, view.last_change, kinds, table)
 
     def _observe(self, seconds: float) -> None:
         with self._lock:
@@ -855,6 +996,10 @@ class Service:
                 Counter(self.fleet.rejected),
                 self.fleet.online_count(),
             )
+
+
+def _cov(c: Any) -> tuple[tuple[float, float], tuple[float, float]]:
+    return ((c[0][0], c[0][1]), (c[1][0], c[1][1]))
 
 
 @dataclass

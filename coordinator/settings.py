@@ -18,7 +18,10 @@ variable                    default                         meaning
 ``VOA_THRESHOLD``           ``0``                           a score must be strictly above it
 ``VOA_DEBOUNCE_S``          ``0.02``                        wait this long after a belief
 ``VOA_KINDS``               ``relocation,localization``     assistance kinds considered
-``VOA_LOCALIZATION_METHOD`` ``paper``                       engine method for localization
+``VOA_LOCALIZATION_METHOD`` ``exact``                       engine method for localization
+``VOA_TABLE_RTOL``          ``1e-9``                        a belief whose covariance is within
+                                                            this (relative) of the predicted one
+                                                            is scored from its robot's VOA table
 ``VOA_MAX_CANDIDATES``      ``15``                          evenly spaced feasible steps per robot
 ``VOA_WORKERS``             ``1``                           processes computing VOA (0: in the
                                                             service's own process)
@@ -73,9 +76,12 @@ class CoordinatorSettings(BaseSettings):
     kinds: Annotated[list[KindName], NoDecode] = Field(
         default_factory=lambda: list[KindName](["relocation", "localization"])
     )
-    #: ``paper`` because it is the cheaper of the two for one robot (``voa bench``, 16×16 map,
-    #: 5 candidates, correlated belief: 24 ms against 183 ms for ``exact``).
-    localization_method: Literal["exact", "paper"] = "paper"
+    #: ``exact`` as the model says: the paper recipe is biased on fine maps (outside the Monte
+    #: Carlo interval on 0.05 m maps) and, summing a Gaussian per cell, slower there too.
+    localization_method: Literal["exact", "paper"] = "exact"
+    #: The engine's own accuracy (1e-9 of max|M|): a covariance this close to the predicted
+    #: one changes the VOA by no more than the engine's error, so the table still holds.
+    table_rtol: Annotated[float, Field(ge=0, le=1e-3)] = 1e-9
     #: The engine's cost grows with the number of candidates; the paper itself uses 15.
     max_candidates: Annotated[int, Field(ge=1, le=1000)] = 15
     #: One engine process beside the service: the engine is most of the CPU, and kept out of

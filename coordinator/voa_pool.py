@@ -3,7 +3,7 @@
 With a thousand robots the engine is most of the coordinator's CPU.  Run in the service's
 own process it starves everything that shares the interpreter lock with it — the Zenoh
 callbacks that ingest beliefs and the REST handlers — so every figure of the load benchmark
-went up together.  Here jobs (:class:`coordinator.scoring.ScoreJob`, small and picklable) go
+went up together.  Here jobs (:class:`coordinator.scoring.TableJob`, small and picklable) go
 to ``workers`` spawned processes in chunks, and results come back as each chunk finishes.
 ``workers=0`` scores in the calling thread (tests of the pure logic, tiny deployments).
 
@@ -23,7 +23,7 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
 from coordinator.costmap import CostMap
-from coordinator.scoring import ScoreJob, ScoreResult, score_job
+from coordinator.scoring import TableJob, TableResult, compute_table
 from coordinator.settings import CoordinatorSettings
 
 log = logging.getLogger("voa.coordinator")
@@ -65,14 +65,14 @@ def _warm() -> int:
     return os.getpid()
 
 
-def _score_chunk(jobs: Sequence[ScoreJob]) -> list[ScoreResult]:
+def _table_chunk(jobs: Sequence[TableJob]) -> list[TableResult]:
     assert _settings is not None and _cmap is not None, "worker not initialised"
-    return [score_job(_settings, _cmap, job) for job in jobs]
+    return [compute_table(_settings, _cmap, job) for job in jobs]
 
 
 class VoaPool:
-    """``submit(chunk, done)`` scores a chunk of jobs; ``done`` gets one
-    :class:`ScoreResult` per job."""
+    """``submit(chunk, done)`` tabulates a chunk of jobs; ``done`` gets one
+    :class:`TableResult` per job."""
 
     def __init__(self, settings: CoordinatorSettings, cmap: CostMap, workers: int) -> None:
         if workers < 0:
@@ -95,25 +95,25 @@ class VoaPool:
             pool.submit(_warm)
         return pool
 
-    def submit(self, jobs: Sequence[ScoreJob], done: Callable[[list[ScoreResult]], None]) -> None:
-        """Score ``jobs`` (one chunk) without waiting; ``done`` receives their results, from
+    def submit(self, jobs: Sequence[TableJob], done: Callable[[list[TableResult]], None]) -> None:
+        """Tabulate ``jobs`` (one chunk) without waiting; ``done`` receives their results, from
         the pool's own thread (or at once, in-process).  A broken pool is rebuilt at the next
         submission: the jobs it held come back as ``worker_died``."""
         if self._pool is None:
-            done([score_job(self.settings, self.cmap, job) for job in jobs])
+            done([compute_table(self.settings, self.cmap, job) for job in jobs])
             return
         if self._broken:
             self._broken = False
             self._restart()
         chunk = list(jobs)
         try:
-            future = self._pool.submit(_score_chunk, chunk)
+            future = self._pool.submit(_table_chunk, chunk)
         except BrokenProcessPool:
             self._broken = True
             done([_failed(j, "VOA worker process died") for j in chunk])
             return
 
-        def finished(f: Future[list[ScoreResult]]) -> None:
+        def finished(f: Future[list[TableResult]]) -> None:
             try:
                 results = f.result()
             except BrokenProcessPool:
@@ -144,5 +144,7 @@ class VoaPool:
             self._pool = None
 
 
-def _failed(job: ScoreJob, reason: str, died: bool = True) -> ScoreResult:
-    return ScoreResult(job.robot_id, job.plan_id, None, (), reason, worker_died=died)
+def _failed(job: TableJob, reason: str, died: bool = True) -> TableResult:
+    return TableResult(
+        job.robot_id, job.plan_id, None, job.fill_of, job.piece, (), reason, worker_died=died
+    )

@@ -15,7 +15,7 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-from test_coordinator_process import Fleet, voa, wait_for
+from test_coordinator_process import Fleet, metrics, voa, wait_for
 
 from coordinator.engine import Belief, compute_voa
 from coordinator.mapfiles import load_map
@@ -118,6 +118,9 @@ def test_fleet_end_to_end(tmp_path: Path, env: dict[str, str], time_scale: str) 
                     "a decision over REST",
                 )
                 wait_for(lambda: len(heard) >= 1, 5, "a decision over Zenoh")
+                # The simulated robots' beliefs follow the model: after each robot's first
+                # table its later beliefs are scored from it.
+                wait_for(lambda: metrics(url).get("voa_table_hits_total", 0) >= 3, 15, "hits")
                 proc.send_signal(signal.SIGKILL)
                 t_kill = time.monotonic()
                 proc.wait(timeout=5)
@@ -142,9 +145,15 @@ def test_fleet_end_to_end(tmp_path: Path, env: dict[str, str], time_scale: str) 
         zenoh_ids = {d["id"] for d in heard}
     assert {d["id"] for d in after["items"]} <= zenoh_ids  # each one was published as made
     assert all(d["schema"] == "voa.decision/1" for d in heard)
+    from_reused_tables = 0
     for d in after["items"]:
         rec = d["record"]
         assert rec["map_version"] == cmap.version
+        for robot in rec["robots"].values():
+            table = robot["table"]  # which table its VOA came from, and from which belief
+            assert table["id"].startswith("t-") and table["step"] <= robot["belief"]["step"]
+            assert table["seq"] <= robot["belief"]["seq"] and table["computed_at"] > 0
+            from_reused_tables += table["seq"] < robot["belief"]["seq"]
         again = recompute(rec, cmap)
         assert again is not None
         assert (again.robot_id, again.kind, again.step) == (d["robot_id"], d["kind"], d["step"])
@@ -152,6 +161,9 @@ def test_fleet_end_to_end(tmp_path: Path, env: dict[str, str], time_scale: str) 
         assert d["status"] in ("proposed", "cancelled")
         if d["status"] == "cancelled":
             assert d["history"][-1]["reason"] == "robot offline"
+    # Some decision rests on a table computed from an earlier belief, and recomputing it
+    # from scratch (above) gave the same choice and values.
+    assert from_reused_tables > 0
     with lock:
         assert any(h["status"] == "cancelled" for h in heard if h["id"] == after["items"][-1]["id"])
 

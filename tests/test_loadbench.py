@@ -10,9 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-from coordinator.scoring import RobotScores, same_inputs
 from coordinator.service import Summary
-from robots.protocol import BeliefMsg
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -52,41 +50,3 @@ def test_summary_quantiles_are_nearest_rank() -> None:
         s.observe(v / 1000)
     assert s.quantiles((0.5, 0.99, 1.0)) == [0.05, 0.099, 0.1]
     assert s.total == 100 and abs(s.sum - 5.05) < 1e-9
-
-
-def test_same_inputs_ignores_seq_mean_and_stamp_only() -> None:
-    from coordinator.fleet import RobotView, TrackedPlan
-    from robots.motion import MotionNoise, Plan
-    from robots.protocol import PlanMsg
-
-    msg = PlanMsg.model_validate(
-        {
-            "robot_id": "r1",
-            "plan_id": "p1",
-            "waypoints": [[0, 0], [5, 0]],
-            "noise": {"q": [[0.2, 0], [0, 0.2]]},
-        }
-    )
-    tracked = TrackedPlan(msg, Plan.from_waypoints(msg.waypoints), MotionNoise.isotropic(0.2))
-
-    def belief(seq: int, step: int, v: float) -> BeliefMsg:
-        return BeliefMsg.model_validate(
-            {
-                "robot_id": "r1",
-                "plan_id": "p1",
-                "seq": seq,
-                "stamp": float(seq),
-                "step": step,
-                "mean": [float(seq), 0.0],
-                "cov": [[v, 0], [0, v]],
-            }
-        )
-
-    held = RobotScores("r1", "p1", belief(1, 2, 0.4).model_dump(by_alias=True), 0.0, {})
-
-    def view(b: BeliefMsg) -> RobotView:
-        return RobotView("r1", True, tracked, b, 0.0)
-
-    assert same_inputs(held, view(belief(2, 2, 0.4)))
-    assert not same_inputs(held, view(belief(2, 3, 0.4)))
-    assert not same_inputs(held, view(belief(2, 2, 0.6)))

@@ -11,7 +11,15 @@ import numpy as np
 from coordinator.costmap import CostMap
 from coordinator.engine import Belief, compute_voa
 from coordinator.normalise import Scored, choose
-from coordinator.scoring import KindScores, RobotScores, ScoreJob, best_candidate, score_job
+from coordinator.scoring import (
+    KindScores,
+    RobotScores,
+    TableJob,
+    best_candidate,
+    compute_table,
+    intercepts_of,
+    score_table,
+)
 from coordinator.settings import CoordinatorSettings
 from robots.motion import MotionNoise, Plan
 
@@ -57,15 +65,21 @@ def test_a_robot_with_correlated_noise_is_scored_with_its_own_noise() -> None:
     plan = Plan.from_waypoints([[2.0, 2.0], [14.0, 14.0]])
     noise = MotionNoise.path_frame(0.3, 0.1)
     cov = ((0.5, 0.1), (0.1, 0.3))
-    settings = CoordinatorSettings(helper_home=(8.0, 8.0), max_candidates=4)
-    result = score_job(settings, cmap, ScoreJob("r1", "p1", plan, noise, 1.0, 3, cov))
-    assert result.error is None and result.kinds is not None
+    settings = CoordinatorSettings(
+        helper_home=(8.0, 8.0), max_candidates=4, localization_method="paper"
+    )
+    picks = intercepts_of(settings, plan, 3, 1.0)
+    job = TableJob("r1", "p1", plan, noise, 3, cov, 3, tuple(i.step for i in picks))
+    result = compute_table(settings, cmap, job)
+    assert result.error is None and result.table is not None
+    kinds = score_table(settings, result.table, plan, 3, picks)
     belief = Belief(3, np.array(cov))
     for kind in ("relocation", "localization"):
-        ks = result.kinds[kind]
+        ks = kinds[kind]
         assert len(ks.steps) == 4 and all(s > 3 for s in ks.steps)
         want = compute_voa(cmap, plan, noise, kind, ks.steps, belief=belief, method="paper").voa
-        assert ks.voa == [float(v) for v in want]
+        # The table holds every step ahead, computed in one call: the same values.
+        np.testing.assert_allclose(ks.voa, want, rtol=1e-12, atol=1e-14)
         # Scored with isotropic noise instead, the values differ: the noise model matters.
         other = compute_voa(
             cmap, plan, MotionNoise.isotropic(0.2), kind, ks.steps, belief=belief, method="paper"

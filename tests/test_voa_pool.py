@@ -12,30 +12,35 @@ import numpy as np
 import pytest
 
 from coordinator.costmap import CostMap
-from coordinator.scoring import ScoreJob, ScoreResult, score_job
+from coordinator.scoring import TableJob, TableResult, compute_table
 from coordinator.settings import CoordinatorSettings
 from coordinator.voa_pool import MAX_CHUNK, VoaPool
 from robots.motion import MotionNoise, Plan
 
+# The paper recipe: these tests are about the pool, and it is the cheaper method here.
 SETTINGS = CoordinatorSettings(
-    kinds=["relocation", "localization"], max_candidates=4, helper_home=(8.0, 8.0)
+    kinds=["relocation", "localization"],
+    max_candidates=4,
+    helper_home=(8.0, 8.0),
+    localization_method="paper",
 )
 CMAP = CostMap(np.random.default_rng(3).random((20, 20)))
 
 
-def score(pool: VoaPool, jobs: list[ScoreJob], timeout: float = 30.0) -> list[ScoreResult]:
+def score(pool: VoaPool, jobs: list[TableJob], timeout: float = 30.0) -> list[TableResult]:
     """Submit ``jobs`` in chunks and wait for every result."""
-    got: queue.Queue[list[ScoreResult]] = queue.Queue()
+    got: queue.Queue[list[TableResult]] = queue.Queue()
     chunks = [jobs[i : i + MAX_CHUNK] for i in range(0, len(jobs), MAX_CHUNK)]
     for chunk in chunks:
         pool.submit(chunk, got.put)
     return [r for _ in chunks for r in got.get(timeout=timeout)]
 
 
-def job(i: int, step: int = 2, cov: float = 0.4) -> ScoreJob:
+def job(i: int, step: int = 2, cov: float = 0.4) -> TableJob:
     plan = Plan.from_waypoints([[2.0 + i % 3, 2.0], [14.0, 12.0 + i % 2]])
     c = ((cov, 0.0), (0.0, cov))
-    return ScoreJob(f"r{i}", f"p{i}", plan, MotionNoise.isotropic(0.2), 1.0, step, c)
+    ahead = tuple(range(step + 1, plan.m))
+    return TableJob(f"r{i}", f"p{i}", plan, MotionNoise.isotropic(0.2), step, c, 0, ahead)
 
 
 def test_workers_score_exactly_what_the_service_would_in_process() -> None:
@@ -49,12 +54,12 @@ def test_workers_score_exactly_what_the_service_would_in_process() -> None:
     assert sorted(r.robot_id for r in pooled) == sorted(inline)  # one result per job
     for r in pooled:
         want = inline[r.robot_id]
-        assert r.error is None and r.kinds is not None and want.kinds is not None
-        assert set(r.kinds) == {"relocation", "localization"}
-        for kind, ks in r.kinds.items():
-            assert ks.steps == want.kinds[kind].steps and ks.steps
+        assert r.error is None and r.table is not None and want.table is not None
+        assert set(r.table.voa) == {"relocation", "localization"}
+        for kind, voa in r.table.voa.items():
+            assert np.isfinite(voa).sum() == r.table.predicted.shape[0] - 2 - r.table.step
             # The same engine on the same inputs (to rounding: its batching may differ).
-            np.testing.assert_allclose(ks.voa, want.kinds[kind].voa, rtol=1e-13, atol=1e-15)
+            np.testing.assert_allclose(voa, want.table.voa[kind], rtol=1e-13, atol=1e-15)
         assert len(r.seconds) == 2 and all(s > 0 for s in r.seconds)
 
 
@@ -65,10 +70,10 @@ def test_a_refused_input_is_an_error_result_and_the_rest_go_on() -> None:
         results = {r.robot_id: r for r in score(pool, [job(0), bad, job(2)])}
     finally:
         pool.close()
-    assert results["r1"].kinds is None and results["r1"].error and not results["r1"].worker_died
-    assert results["r0"].kinds is not None and results["r2"].kinds is not None
+    assert results["r1"].table is None and results["r1"].error and not results["r1"].worker_died
+    assert results["r0"].table is not None and results["r2"].table is not None
     assert "positive semi-definite" in str(results["r1"].error)
-    assert score_job(SETTINGS, CMAP, bad).error == results["r1"].error
+    assert compute_table(SETTINGS, CMAP, bad).error == results["r1"].error
 
 
 @pytest.mark.timeout(60)
@@ -115,26 +120,26 @@ def _alive(pid: int) -> bool:
 
 @pytest.mark.timeout(60)
 def test_submitted_chunks_come_back_through_the_callback_even_when_a_worker_dies() -> None:
-    got: queue.Queue[list[ScoreResult]] = queue.Queue()
+    got: queue.Queue[list[TableResult]] = queue.Queue()
     pool = VoaPool(SETTINGS, CMAP, workers=1)
     try:
         pool.submit([job(0), job(1)], got.put)
         first = got.get(timeout=30)
-        assert sorted(r.robot_id for r in first) == ["r0", "r1"] and all(r.kinds for r in first)
+        assert sorted(r.robot_id for r in first) == ["r0", "r1"] and all(r.table for r in first)
         (pid,) = pool.pids()
         os.kill(pid, signal.SIGKILL)
         time.sleep(0.5)
         lost = score(pool, [job(i) for i in range(2, 7)])
         assert sorted(r.robot_id for r in lost) == [f"r{i}" for i in range(2, 7)]
-        assert all(r.worker_died and r.kinds is None for r in lost)
+        assert all(r.worker_died and r.table is None for r in lost)
         again = score(pool, [job(i) for i in range(5)])  # rebuilt by the first submission
-        assert len(again) == 5 and all(r.kinds for r in again) and pool.restarts == 1
+        assert len(again) == 5 and all(r.table for r in again) and pool.restarts == 1
         assert pool.pids() and pool.pids() != [pid]
     finally:
         pool.close()
 
 
 def test_in_process_submit_answers_at_once() -> None:
-    got: list[ScoreResult] = []
+    got: list[TableResult] = []
     VoaPool(SETTINGS, CMAP, workers=0).submit([job(0)], got.extend)
-    assert len(got) == 1 and got[0].kinds
+    assert len(got) == 1 and got[0].table
