@@ -66,6 +66,9 @@ class VoaResult:
     expected_cost: float
     #: Quadrature levels used per candidate (exact localization only).
     levels: list[int] = field(default_factory=list)
+    #: ``E M(N(p_k, Σ_k))`` for k = 0…m (zero up to c): ``expected_cost`` from any later
+    #: step ``c' ≥ c`` whose belief follows the prediction is the sum over ``k > c'``.
+    unassisted: FloatArray = field(default_factory=lambda: np.zeros(0))
 
 
 @dataclass(frozen=True)
@@ -139,7 +142,12 @@ def compute_voa(
     else:
         raise ValueError(f"unknown assistance kind {kind!r} (use relocation or localization)")
     total = float(s.unassisted.sum())
-    return VoaResult(kind, method, steps, plan.tau(steps), voa, total, levels)
+    return VoaResult(kind, method, steps, plan.tau(steps), voa, total, levels, s.unassisted)
+
+
+def unassisted_costs(cmap: CostMap, plan: Plan, noise: MotionNoise, belief: Belief) -> FloatArray:
+    """``E M(N(p_k, Σ_k))`` for k = 0…m, zero up to the belief's step (spec §3–4)."""
+    return _setup(cmap, plan, noise, belief)[0].unassisted
 
 
 def in_step_units(
