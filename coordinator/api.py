@@ -393,6 +393,17 @@ def prometheus_text(service: Service, store: Store) -> str:
         "Belief received → VOA from it stored (quantiles over the latest samples).",
         service.belief_latency,
     )
+    for path, summary in service.decision_latency.items():
+        lines += _summary_lines(
+            f"voa_belief_to_decision_{path}_seconds",
+            "Belief received → the first decision cycle whose inputs include it, for beliefs"
+            + (
+                " scored from their robot's VOA table."
+                if path == "table"
+                else " that waited for the engine (a new table or a piece of one)."
+            ),
+            summary,
+        )
     lines += [
         "# HELP voa_beliefs_superseded_total Beliefs replaced by a newer one before a VOA from"
         " them was stored.",

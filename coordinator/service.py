@@ -244,6 +244,11 @@ class Service:
         #: Pieces of tables filled in after their first answer.
         self.table_fills = 0
         self._pending: dict[str, tuple[int, float]] = {}
+        #: Beliefs scored since the last decision cycle: (received, path); under the lock.
+        self._to_decide: list[tuple[float, str]] = []
+        #: Belief received → the first decision cycle whose inputs include it, by whether
+        #: its scores came from the robot's table (``table``) or waited for the engine.
+        self.decision_latency = {"table": Summary(), "recompute": Summary()}
         self.compute_errors = 0
         self.published: Counter[str] = Counter()
 
@@ -581,6 +586,11 @@ class Service:
         s = self.settings
         self._scored_since_decide = False
         with self._lock:
+            # This cycle's inputs include every belief scored so far: each is accounted for.
+            at = time.perf_counter()
+            for received, path in self._to_decide:
+                self.decision_latency[path].observe(at - received)
+            self._to_decide.clear()
             self._refresh_active(now)
             if len(self._active) >= 1:  # the one helper is taken: nothing to choose
                 return None
@@ -773,8 +783,9 @@ class Service:
             ):
                 missing = table.missing(i.step for i in picks)
                 if not missing:
-                    self._store_scores(self._scored(view, table, picks))
+                    self._store_scores(self._scored(view, table, picks), "table")
                     self.table_hits += 1
+                    self._scored_since_decide = True
                     continue
                 if rid in self._filling:  # the fill under way brings them: scored then
                     self._awaiting_fill.add(rid)
@@ -927,8 +938,10 @@ class Service:
         else:
             self._end_fill(rid)
 
-    def _store_scores(self, scores: RobotScores) -> None:
-        """Keep ``scores`` if its robot is still online; time the belief it answers."""
+    def _store_scores(self, scores: RobotScores, path: str = "recompute") -> None:
+        """Keep ``scores`` if its robot is still online; time the belief it answers, to its
+        VOA now and to the next decision cycle (``path``: ``table`` when the scores came
+        from the robot's table at once, ``recompute`` when they waited for the engine)."""
         scores.best_ahead  # noqa: B018 -- rank now, not under the lock when deciding
         with self._lock:
             current = self.fleet.robot(scores.robot_id)
@@ -939,6 +952,7 @@ class Service:
             if pending is not None and pending[0] == scores.belief.get("seq"):
                 del self._pending[scores.robot_id]
                 self.belief_latency.observe(time.perf_counter() - pending[1])
+                self._to_decide.append((pending[1], path))
 
     def _fragment(
         self,
