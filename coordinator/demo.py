@@ -4,6 +4,13 @@ API — all on loopback, with the bundled paper map.  Prints the API URL, runs u
 ``--duration`` seconds, then stops every process and prints what the coordinator decided.
 The coordinator flies the drone (``--mavlink``), so decisions go on to ``completed``.
 
+``--map FILE|floorplan:SEED[:WxH]|paper:SEED`` runs the fleet on that map instead: the
+coordinator and the robots load the same spec, each robot drives a random waypoint path of
+``--path-length`` metres inside the map's free space (``robots.scenario.free_space_scenario``,
+written to a scenario file the robot process reads) at ``--step-length`` metres per step with
+the paper's noise per metre, and both kinds of assistance are on unless ``--kinds`` says
+otherwise.
+
 ``--compare`` also prints the realised effect of the assistance: the same seeded missions run
 without assistance (the same robot simulator, same seed, so the same noise — common random
 numbers), and the fleet's executed cost with minus without, beside the predicted VOA sum of the
@@ -19,8 +26,12 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from robots.scenario import Scenario
 
 MAP = str(Path(__file__).resolve().parents[1] / "examples" / "paper_map_seed0.npy")
 
@@ -33,10 +44,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--time-scale", type=float, default=10.0, help="simulated s per wall s")
     p.add_argument("--db", help="decision store (default: a temporary file)")
     p.add_argument(
+        "--map",
+        help="run on this map: a file, floorplan:SEED[:WxH] or paper:SEED, robots on random "
+        "paths inside its free space (default: the bundled paper map, the paper's paths)",
+    )
+    p.add_argument(
+        "--path-length", type=float, default=20.0, help="with --map: metres per robot path (20)"
+    )
+    p.add_argument(
+        "--step-length",
+        type=float,
+        help="with --map: metres per step (default: 0.25, or the map's resolution if coarser)",
+    )
+    p.add_argument(
         "--kinds",
-        default="relocation",
-        help="assistance kinds (default relocation: localization VOA costs seconds per robot "
-        "on a small machine, longer than the demo's missions at time scale 10)",
+        help="assistance kinds (default relocation,localization with --map; relocation on the "
+        "bundled map, where localization VOA costs longer than the missions at time scale 10)",
     )
     p.add_argument(
         "--compare",
@@ -46,10 +69,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import httpx
-
-    from coordinator.launcher import Launcher, free_port, wait_for_port, wait_until
-
     if (
         args.robots < 1
         or args.time_scale <= 0
@@ -57,14 +76,70 @@ def run(args: argparse.Namespace) -> int:
     ):
         print("voa: error: --robots, --time-scale and --duration must be positive", file=sys.stderr)
         return 2
+    kinds = demo_kinds(args)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    with tempfile.TemporaryDirectory(prefix="voa-demo-") as tmp:
+        try:
+            fleet_map = _fleet_map(args, Path(tmp))
+        except ValueError as exc:  # MapError, ScenarioError, ModelError
+            print(f"voa: error: {exc}", file=sys.stderr)
+            return 2
+        return _run_fleet(args, Path(tmp), fleet_map, kinds, stop)
+
+
+def demo_kinds(args: argparse.Namespace) -> str:
+    """``--kinds``, else both kinds on a ``--map`` and relocation alone on the bundled map
+    (whose missions at time scale 10 end before a localization VOA would)."""
+    return str(args.kinds or ("relocation,localization" if args.map else "relocation"))
+
+
+@dataclass(frozen=True)
+class _FleetMap:
+    """What the coordinator and the robots run on: one map spec for both, the robots'
+    scenario, and the ``voa robot`` arguments that give it to them."""
+
+    spec: str
+    scenario: Scenario
+    robot_args: list[str]
+
+
+def _fleet_map(args: argparse.Namespace, tmp: Path) -> _FleetMap:
+    """The bundled paper map and the paper's paths, or ``--map`` and a scenario file of
+    paths inside its free space."""
+    from coordinator.mapfiles import is_generated, load_map
+    from robots.scenario import free_space_scenario, generated_scenario
+
+    if not args.map:
+        scenario = generated_scenario(args.robots, args.seed)
+        return _FleetMap(MAP, scenario, ["--robots", str(args.robots), "--map", MAP])
+
+    spec = args.map if is_generated(args.map) else str(Path(args.map).resolve())
+    cmap = load_map(spec)
+    step = args.step_length or max(0.25, cmap.resolution)
+    if not (step > 0 and args.path_length > step):
+        raise ValueError("--step-length must be positive and shorter than --path-length")
+    scenario = free_space_scenario(
+        cmap, args.robots, args.seed, length_m=args.path_length, step_length=step, map_spec=spec
+    )
+    path = tmp / "scenario.json"
+    path.write_text(scenario.model_dump_json(indent=1), encoding="utf-8")
+    return _FleetMap(spec, scenario, ["--scenario", str(path)])
+
+
+def _run_fleet(
+    args: argparse.Namespace, tmp: Path, fleet_map: _FleetMap, kinds: str, stop: threading.Event
+) -> int:
+    import httpx
+
+    from coordinator.launcher import Launcher, free_port, wait_for_port, wait_until
+
     router_port, mavlink_port = free_port(), free_port()
     endpoint = f"tcp/127.0.0.1:{router_port}"
     api = f"http://127.0.0.1:{args.api_port}"
-    with tempfile.TemporaryDirectory(prefix="voa-demo-") as tmp, Launcher() as fleet:
-        db = args.db or str(Path(tmp) / "voa.db")
+    with Launcher() as fleet:
+        db = args.db or str(tmp / "voa.db")
         fleet.start("router", "router", "--listen", endpoint)
         if not wait_for_port(router_port, 10):
             print("voa: error: the router did not start", file=sys.stderr)
@@ -87,11 +162,11 @@ def run(args: argparse.Namespace) -> int:
             "--db",
             db,
             "--map",
-            MAP,
+            fleet_map.spec,
             "--mavlink",
             f"tcp:127.0.0.1:{mavlink_port}",
             "--kinds",
-            args.kinds,
+            kinds,
         )
         if not wait_until(lambda: _healthy(httpx, api), 30):
             print("voa: error: the coordinator's API did not come up", file=sys.stderr)
@@ -103,16 +178,17 @@ def run(args: argparse.Namespace) -> int:
             "robot",
             "--connect",
             endpoint,
-            "--robots",
-            str(args.robots),
+            *fleet_map.robot_args,
             "--seed",
             str(args.seed),
             "--time-scale",
             str(args.time_scale),
-            "--map",
-            MAP,
         )
-        print(f"VOA demo running: API {api} (docs {api}/docs); Ctrl-C to stop", flush=True)
+        print(
+            f"VOA demo running on {fleet_map.spec} ({kinds}): API {api} (docs {api}/docs); "
+            "Ctrl-C to stop",
+            flush=True,
+        )
         started = time.monotonic()
         while not stop.is_set():
             if args.duration is not None and time.monotonic() - started >= args.duration:
@@ -126,7 +202,7 @@ def run(args: argparse.Namespace) -> int:
             stop.wait(0.2)
         summary = _summary(httpx, api)
         if args.compare:
-            summary += "\n" + _comparison(httpx, api, args.robots, args.seed)
+            summary += "\n" + _comparison(httpx, api, fleet_map, args.seed)
         codes = fleet.stop_all()
     print(summary)
     unclean = {n: c for n, c in codes.items() if c not in (0, -signal.SIGTERM)}
@@ -167,12 +243,12 @@ def _all_finished(httpx: Any, api: str, count: int) -> bool:
     return all(r.get("progress") is not None and r["progress"] >= 1.0 for r in robots)
 
 
-def unassisted_costs(count: int, seed: int) -> dict[str, float]:
+def unassisted_costs(scenario: Scenario, map_spec: str, seed: int) -> dict[str, float]:
     """Each robot's executed cost on its mission without any assistance: the robot process's
     own simulator, scenario and seed, run to the end here (deterministic)."""
-    from robots.scenario import build_robots, generated_scenario, load_cost_map
+    from robots.scenario import build_robots, load_cost_map
 
-    robots = build_robots(generated_scenario(count, seed), load_cost_map(MAP), seed)
+    robots = build_robots(scenario, load_cost_map(map_spec), seed)
     costs = {}
     for robot in robots:
         while not robot.finished:
@@ -181,7 +257,7 @@ def unassisted_costs(count: int, seed: int) -> dict[str, float]:
     return costs
 
 
-def _comparison(httpx: Any, api: str, count: int, seed: int) -> str:
+def _comparison(httpx: Any, api: str, fleet_map: _FleetMap, seed: int) -> str:
     """Realised cost reduction (unassisted − assisted) of the robots the drone assisted, beside
     the predicted VOA sum of their completed decisions."""
     try:
@@ -190,7 +266,8 @@ def _comparison(httpx: Any, api: str, count: int, seed: int) -> str:
         ).json()
     except (httpx.HTTPError, ValueError) as exc:
         return f"compare: could not read the decisions: {exc}"
-    without = unassisted_costs(count, seed)
+    without = unassisted_costs(fleet_map.scenario, fleet_map.spec, seed)
+    count = len(fleet_map.scenario.robots)
     predicted = 0.0
     final: dict[str, float] = {}
     unfinished = 0
@@ -220,8 +297,9 @@ def _summary(httpx: Any, api: str) -> str:
     by_status: dict[str, int] = {}
     for d in decisions["items"]:
         by_status[d["status"]] = by_status.get(d["status"], 0) + 1
+    online = sum(1 for r in robots["items"] if r.get("online"))
     lines = [
-        f"robots: {robots['total']}, decisions: {decisions['total']} "
+        f"robots: {robots['total']} (online {online}), decisions: {decisions['total']} "
         f"({', '.join(f'{k} {v}' for k, v in sorted(by_status.items())) or 'none'})"
     ]
     for d in decisions["items"][:10]:

@@ -15,7 +15,8 @@ With a rotated ROS map (origin yaw ≠ 0) the waypoints and a world-frame ``q`` 
 into the map's own frame (``CostMap.yaw``), the frame of every coordinate the robots publish.
 
 Without a file, :func:`generated_scenario` gives ``N`` robots ``r1…rN`` on the paper's
-straight paths (spec §9) with ΔΣ = 0.2 m².
+straight paths (spec §9) with ΔΣ = 0.2 m²; :func:`free_space_scenario` gives them random
+paths inside any map's free space (``voa demo --map``).
 """
 
 from __future__ import annotations
@@ -119,6 +120,43 @@ def generated_scenario(count: int, seed: int) -> Scenario:
         for i in range(count)
     ]
     return Scenario(robots=robots)
+
+
+def free_space_scenario(
+    cmap: CostMap,
+    count: int,
+    seed: int,
+    *,
+    length_m: float,
+    step_length: float,
+    noise_per_m: float = PAPER_DELTA_SIGMA,
+    map_spec: str | None = None,
+) -> Scenario:
+    """``count`` robots ``r1…r<count>`` on random waypoint paths ``length_m`` long inside
+    the free space of ``cmap`` (``mapgen.free_space_path``; robot ``i``'s path from seed
+    ``[seed, i]``), ``step_length`` metres per step and isotropic noise of ``noise_per_m``
+    m² per metre driven (the paper's ΔΣ = 0.2 per 1 m step; 0.05 per 0.25 m step).
+    Waypoints are written in the map file's frame, as a scenario file holds them."""
+    from coordinator.mapgen import FreeSpace
+
+    if count < 1:
+        raise ScenarioError(f"--robots needs at least one robot, got {count}")
+    try:
+        space = FreeSpace.of(cmap)
+        paths = [space.path(np.random.default_rng([seed, i]), length_m) for i in range(count)]
+    except MapError as exc:
+        raise ScenarioError(f"no robot paths on this map: {exc}") from None
+    noise = NoiseSpec(delta_sigma=noise_per_m * step_length)
+    robots = [
+        RobotSpec(
+            id=f"r{i + 1}",
+            waypoints=[(float(x), float(y)) for x, y in cmap.from_map_frame(path)],
+            step_length=step_length,
+            noise=noise,
+        )
+        for i, path in enumerate(paths)
+    ]
+    return Scenario(map=map_spec, robots=robots)
 
 
 def load_cost_map(spec: str, base: Path | None = None) -> CostMap:
