@@ -17,8 +17,11 @@ KINDS = {
 }
 
 
+TABLE = {"id": "t-1", "computed_at": 10.0, "step": 1, "seq": 2, "cov": [[0.2, 0], [0, 0.2]]}
+
+
 def test_a_record_is_its_header_plus_every_robot_with_its_current_step() -> None:
-    frag = robot_fragment(PLAN, BELIEF, 12.5, KINDS)
+    frag = robot_fragment(PLAN, BELIEF, 12.5, KINDS, TABLE)
     robots = robots_json([("r1", frag, 2), ("r2", frag, 3)])
     header = {"plan_id": "p1", "choice": {"robot_id": "r1", "step": 4, "score": None}}
     doc = json.loads(record_json(header, robots))
@@ -26,6 +29,7 @@ def test_a_record_is_its_header_plus_every_robot_with_its_current_step() -> None
         "plan": PLAN,
         "belief": BELIEF,
         "online_since": 12.5,
+        "table": TABLE,
         "kinds": {
             "relocation": {
                 "expected_cost": 4.5,
