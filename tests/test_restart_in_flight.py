@@ -10,7 +10,9 @@ store.
   once and the next decision follows.
 
 Either way the restarted coordinator settles the reloaded decision within 5 s of its drone
-link coming up and never holds two decisions at once.  Every wait is bounded and every
+link coming up and never holds two decisions at once.  The same holds when only the drone
+link drops and comes back (a TCP relay in the test cuts it for a few seconds) while the
+coordinator runs on: the job is taken back on the new link.  Every wait is bounded and every
 process is killed on the way out.
 """
 
@@ -24,6 +26,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
@@ -110,6 +113,9 @@ class Loop:
     url: str = ""
     coordinator_proc: subprocess.Popen | None = None
     coordinator_log: Path | None = None
+    #: Where the coordinator reaches the drone (its own port, or a relay in front of it).
+    link_port: int = 0
+    relay: Relay | None = None
 
     def coordinator(self, name: str) -> None:
         """Start ``voa coordinator`` (log ``<name>.log``) on the shared store; wait for its
@@ -127,7 +133,7 @@ class Loop:
             "--db",
             str(self.tmp / "voa.db"),
             "--mavlink",
-            f"tcp:127.0.0.1:{self.mavlink_port}",
+            f"tcp:127.0.0.1:{self.link_port or self.mavlink_port}",
             log=self.coordinator_log,
             env={"VOA_DEBOUNCE_S": "0.05", "VOA_KINDS": "relocation"},
         )
@@ -157,14 +163,85 @@ class Loop:
         raise AssertionError("no 'drone link up' in the coordinator's log")
 
 
+class Relay:
+    """A TCP relay on 127.0.0.1 in front of the drone's MAVLink port that can cut the link:
+    ``cut(seconds)`` closes every relayed connection and refuses new ones (closes them at
+    once) for that long, as a radio that drops out and comes back."""
+
+    def __init__(self, target_port: int) -> None:
+        self.target = target_port
+        self.server = socket.create_server(("127.0.0.1", 0))
+        self.port = int(self.server.getsockname()[1])
+        self._down_until = 0.0
+        self._lock = threading.Lock()
+        self._open: list[socket.socket] = []
+        self._closed = False
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while not self._closed:
+            try:
+                client, _ = self.server.accept()
+            except OSError:
+                return
+            if time.monotonic() < self._down_until:
+                client.close()
+                continue
+            try:
+                upstream = socket.create_connection(("127.0.0.1", self.target), timeout=2)
+            except OSError:
+                client.close()
+                continue
+            with self._lock:
+                self._open += [client, upstream]
+            for a, b in ((client, upstream), (upstream, client)):
+                threading.Thread(target=self._pipe, args=(a, b), daemon=True).start()
+
+    @staticmethod
+    def _pipe(src: socket.socket, dst: socket.socket) -> None:
+        try:
+            while data := src.recv(65536):
+                dst.sendall(data)
+        except OSError:
+            pass
+        for sock in (src, dst):
+            try:
+                sock.close()
+            except OSError:
+                pass
+
+    def cut(self, seconds: float) -> None:
+        self._down_until = time.monotonic() + seconds
+        with self._lock:
+            socks, self._open = self._open, []
+        for sock in socks:
+            try:
+                sock.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            sock.close()
+
+    def close(self) -> None:
+        self._closed = True
+        self.server.close()
+        self.cut(0)
+
+
 @contextmanager
-def fleet_loop(tmp: Path, name: str, robots: list[tuple[str, float]]) -> Iterator[Loop]:
+def fleet_loop(
+    tmp: Path, name: str, robots: list[tuple[str, float]], relay: bool = False
+) -> Iterator[Loop]:
     """Router, drone (a second MAVLink port for the test's own ground station), robots, and
-    a first coordinator."""
+    a first coordinator (reaching the drone through a :class:`Relay` with ``relay``)."""
     time_scale = "2"
     with ExitStack() as stack:
         endpoint = f"tcp/127.0.0.1:{_free_port()}"
         loop = Loop(tmp, stack, endpoint, f"test/{name}", _free_port(), _free_port(), time_scale)
+        if relay:
+            r = Relay(loop.mavlink_port)
+            stack.callback(r.close)
+            loop.relay = r
+            loop.link_port = r.port
         stack.enter_context(_voa("router", "--listen", endpoint, log=tmp / "router.log"))
         stack.enter_context(
             _voa(
@@ -289,3 +366,32 @@ def test_a_decision_whose_drone_left_the_job_fails_and_the_next_one_follows(
         assert nxt[0]["id"] != flying["id"]
         _one_active_at_a_time(loop.decisions())
         assert "Traceback" not in (tmp_path / "coordinator-2.log").read_text()
+
+
+@pytest.mark.timeout(150)
+def test_a_decision_en_route_is_taken_back_when_the_drone_link_drops_and_returns(
+    tmp_path: Path,
+) -> None:
+    with fleet_loop(tmp_path, "relink", [("r1", 30.0)], relay=True) as loop:
+        flying = _en_route(loop)
+        assert loop.relay is not None
+        cut_at = time.time()
+        loop.relay.cut(2.0)  # back before the dispatcher's relink window (5 s) runs out
+
+        def taken_back() -> dict[str, Any] | None:
+            d = loop.decision(flying["id"])
+            notes = [h for h in d["history"] if "resumed after drone link loss" in h["reason"]]
+            return d if notes else None
+
+        d = _wait_for(taken_back, 20, "the job taken back on the new link")
+        note = next(h for h in d["history"] if "resumed after drone link loss" in h["reason"])
+        assert note["at"] > cut_at and note["status"] in ("en_route", "assisting")
+        done = _wait_for(
+            lambda: (x := loop.decision(flying["id"]))["status"] not in ACTIVE and x,
+            40,
+            "the taken-back decision to end",
+        )
+        assert done["status"] == "completed", done["history"]
+        _one_active_at_a_time(loop.decisions())
+        log = (tmp_path / "coordinator-1.log").read_text()
+        assert "drone link lost" in log and "Traceback" not in log
