@@ -68,10 +68,7 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
         help='waypoints "X0,Y0;X1,Y1;..." in metres (a leading minus sign is fine)',
     )
     p.add_argument("--step-length", type=float, default=1.0, help="metres per step (default 1)")
-    noise = p.add_mutually_exclusive_group(required=True)
-    noise.add_argument("--delta-sigma", type=float, help="isotropic per-step variance ΔΣ (m²)")
-    noise.add_argument("--q", help="world-frame per-step covariance QXX,QXY,QYY (m²)")
-    noise.add_argument("--q-path", help="path-frame per-step variances ALONG,CROSS (m²)")
+    add_noise_arguments(p, required=True)
     p.add_argument("--kind", required=True, choices=["relocation", "localization"])
     p.add_argument("--method", default="exact", choices=["exact", "paper"], help="localization")
     p.add_argument(
@@ -82,6 +79,29 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
         "within 1..m-1, repeats dropped (up to 15 steps); all; or L1,L2,...",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def add_noise_arguments(p: argparse.ArgumentParser, *, required: bool) -> None:
+    """The per-step noise flags (one of three), shared with ``voa load-bench``."""
+    noise = p.add_mutually_exclusive_group(required=required)
+    noise.add_argument("--delta-sigma", type=float, help="isotropic per-step variance ΔΣ (m²)")
+    noise.add_argument("--q", help="world-frame per-step covariance QXX,QXY,QYY (m²)")
+    noise.add_argument("--q-path", help="path-frame per-step variances ALONG,CROSS (m²)")
+
+
+def noise_of(args: argparse.Namespace, cmap: CostMap) -> MotionNoise | None:
+    """The noise the flags of :func:`add_noise_arguments` give (None when none was given);
+    a world-frame ``--q`` is in the map file's frame and is turned into the map's own.
+    Raises UsageError or ModelError."""
+    if args.delta_sigma is not None:
+        return MotionNoise.isotropic(args.delta_sigma)
+    if args.q is not None:
+        qxx, qxy, qyy = _floats(args.q, 3, "--q")
+        q = cmap.cov_to_map_frame([[qxx, qxy], [qxy, qyy]])
+        return MotionNoise.world(float(q[0, 0]), float(q[0, 1]), float(q[1, 1]))
+    if args.q_path is not None:
+        return MotionNoise.path_frame(*_floats(args.q_path, 2, "--q-path"))
+    return None
 
 
 def add_compute_arguments(p: argparse.ArgumentParser) -> None:
@@ -138,14 +158,8 @@ def load_inputs(args: argparse.Namespace) -> tuple[CostMap, Plan, MotionNoise, s
     # A rotated ROS map is used in its own frame; the path and a world-frame Q come in the
     # file's frame (what RViz shows) and are turned into it (identity for unrotated maps).
     plan = Plan.from_waypoints(cmap.to_map_frame(parse_path(args.path)), args.step_length)
-    if args.delta_sigma is not None:
-        noise = MotionNoise.isotropic(args.delta_sigma)
-    elif args.q is not None:
-        qxx, qxy, qyy = _floats(args.q, 3, "--q")
-        q = cmap.cov_to_map_frame([[qxx, qxy], [qxy, qyy]])
-        noise = MotionNoise.world(float(q[0, 0]), float(q[0, 1]), float(q[1, 1]))
-    else:
-        noise = MotionNoise.path_frame(*_floats(args.q_path, 2, "--q-path"))
+    noise = noise_of(args, cmap)
+    assert noise is not None, "argparse requires one noise flag"
     return cmap, plan, noise, parse_candidates(args.candidates)
 
 
