@@ -153,7 +153,8 @@ class SmoothedMap:
     def grid(self, centres: FloatArray, offsets_x: FloatArray, offsets_y: FloatArray) -> FloatArray:
         """S at ``c_k + (a, b)`` for every centre and pair of offsets → (K, len(oy), len(ox)),
         like ``gaussian_cost.grid_expected_costs``: the panels each centre's offsets reach
-        (built now if missing), interpolated in x, then in y."""
+        (built now if missing), each interpolated at the queries inside it by two matrix
+        products ``W_y·T·W_xᵀ`` (one batched product over every centre and panel)."""
         c = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
         offsets_x = np.asarray(offsets_x, dtype=np.float64)
         offsets_y = np.asarray(offsets_y, dtype=np.float64)
@@ -163,28 +164,31 @@ class SmoothedMap:
         listed = [(int(a), int(b)) for a, b in unique]
         self._build([key for key in listed if key not in self._panels])
         n = self.n
+        k_count = len(c)
+        # Each axis' queries binned per (centre, panel): Lagrange rows padded to the fullest
+        # panel (zero rows add nothing), and where each query's value lands.
+        wx, rel_x, slot_x = _binned_weights(n, px - x_lo[:, None], ux, span_x)
+        wy, rel_y, slot_y = _binned_weights(n, py - y_lo[:, None], uy, span_y)
         stack = np.stack([self._panels[key] for key in listed])  # (U, n, n): [y node, x node]
-        k_count, a_count, b_count = len(c), len(offsets_x), len(offsets_y)
-        # (K, span_y, span_x, n_y, n_x) → (K, span_y·n_y, span_x, n_x)
-        sub = stack[inverse.reshape(k_count, span_y, span_x)]
-        sub = sub.transpose(0, 1, 3, 2, 4).reshape(k_count, span_y * n, span_x, n)
-        wx = lagrange_weights(n, ux.ravel()).reshape(k_count, a_count, n)
-        wy = lagrange_weights(n, uy.ravel()).reshape(k_count, b_count, n)
-        rel_x, rel_y = px - x_lo[:, None], py - y_lo[:, None]
-        # Interpolate in x: T[k, row, a] = Σ_j sub[k, row, rel_x[k, a], j]·wx[k, a, j], in
-        # pieces of bounded memory (the gathered panels are (rows × a × n)).
-        rows = span_y * n
-        t = np.empty((k_count, rows, a_count))
-        step = max(1, _PIECE // max(1, rows * n * a_count))
+        which = inverse.reshape(k_count, span_y, span_x)
+        out = np.empty((k_count, len(offsets_y), len(offsets_x)))
+        # In pieces of centres whose gathered panels stay within _PIECE elements.
+        step = max(1, _PIECE // (span_y * span_x * n * n))
         for s in range(0, k_count, step):
             g = slice(s, s + step)
-            kk = np.arange(s, min(s + step, k_count))[:, None]
-            gathered = sub[kk, :, rel_x[g]]  # (k, a, rows, n)
-            t[g] = np.einsum("karj,kaj->kra", gathered, wx[g])
-        # ... then in y: out[k, b, a] = Σ_i t[k, rel_y[k, b]·n + i, a]·wy[k, b, i].
-        by_panel = t.reshape(k_count, span_y, n, a_count)
-        kk = np.arange(k_count)[:, None]
-        return np.asarray(np.einsum("kbia,kbi->kba", by_panel[kk, rel_y], wy), dtype=np.float64)
+            tables = stack[which[g]]  # (k, Sy, Sx, n_y, n_x)
+            # x first, then y, per panel: (k, Sy, Sx, n_y, a) then (k, Sy, Sx, b, a).
+            along_x = np.matmul(tables, np.swapaxes(wx[g], -1, -2)[:, None])
+            blocks = np.matmul(wy[g][:, :, None], along_x)
+            kk = np.arange(blocks.shape[0])[:, None, None]
+            out[g] = blocks[
+                kk,
+                rel_y[g][:, :, None],
+                rel_x[g][:, None, :],
+                slot_y[g][:, :, None],
+                slot_x[g][:, None, :],
+            ]
+        return out
 
     def cost(
         self, centres: FloatArray, offsets_x: FloatArray, offsets_y: FloatArray
@@ -200,17 +204,40 @@ class SmoothedMap:
         wx = min(nx, self.side[0] / r + 17 * self.sd[0] / r)
         wy = min(ny, self.side[1] / r + 17 * self.sd[1] / r)
         build = new * (self.n * wy * wx + _GATHER_FACTOR * wy * wx)
-        a_count, b_count = len(offsets_x), len(offsets_y)
-        query = len(c) * a_count * (span_y * self.n * self.n + b_count * self.n)
+        # Per centre and panel the products W_y·T·W_xᵀ with the queries padded to the
+        # fullest panel (about an even share of each axis, plus one).
+        most_x = -(-len(offsets_x) // span_x) + 1
+        most_y = -(-len(offsets_y) // span_y) + 1
+        n = self.n
+        query = len(c) * span_x * span_y * most_x * n * (n + most_y)
         return float(build), float(_INTERP_FACTOR * query)
+
+
+def _binned_weights(
+    n: int, rel: IntArray, u: FloatArray, span: int
+) -> tuple[FloatArray, IntArray, IntArray]:
+    """Lagrange rows of the queries of each centre binned by panel: ``w`` (K, span, most, n)
+    with query a of centre k in row ``slot[k, a]`` of panel ``rel[k, a]`` (``most``: the
+    fullest panel's count; the other rows zero), and ``rel``, ``slot`` (K, A)."""
+    k_count, a_count = rel.shape
+    key = (np.arange(k_count)[:, None] * span + rel).ravel()
+    counts = np.bincount(key, minlength=k_count * span)
+    order = np.argsort(key, kind="stable")
+    first = np.cumsum(counts) - counts
+    slot = np.empty(key.size, dtype=np.int64)
+    slot[order] = np.arange(key.size) - first[key[order]]
+    most = int(counts.max())
+    w = np.zeros((k_count * span, most, n))
+    w[key, slot] = lagrange_weights(n, u.ravel())
+    return w.reshape(k_count, span, most, n), rel, slot.reshape(k_count, a_count)
 
 
 #: Elements of one gathered piece in ``SmoothedMap.grid``.
 _PIECE = 1 << 21
-#: Relative cost of copying a map window cell (a gather) and of an interpolation product,
-#: against a cell product of a table's matrix product (measured, one core).
+#: Relative cost of copying a map window cell (a gather) and of an interpolation product
+#: (small batched matrix products), against a cell product of a table's matrix product.
 _GATHER_FACTOR = 10.0
-_INTERP_FACTOR = 3.0
+_INTERP_FACTOR = 2.0
 
 
 def smoothed_map(cmap: CostMap, sx: float, sy: float, direct: DirectRule) -> SmoothedMap:
