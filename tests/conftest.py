@@ -22,3 +22,36 @@ def fine_floor_map() -> CostMap:
     grid[70:82, 20:36] = 1.0  # table
     grid[12:20, 85:110] = 1.0  # shelf
     return CostMap(grid, resolution=0.05, origin=(-1.0, -2.0), outside_cost=0.5)
+
+
+#: Modules whose tests start real processes (router, robots, drone-sim, coordinator, workers).
+PROCESS_MODULES = {
+    "test_api",
+    "test_closed_loop",
+    "test_coordinator_process",
+    "test_demo",
+    "test_deployment",
+    "test_drone_vehicle",
+    "test_fleet_e2e",
+    "test_loadbench",
+    "test_pilot",
+    "test_restart_in_flight",
+    "test_robot_process",
+    "test_voa_pool",
+}
+#: Modules of long statistical or whole-program runs (tens of seconds to minutes each).
+SLOW_MODULES = {"test_acceptance", "test_bench", "test_reproduce", "test_mismatch"}
+
+
+@pytest.hookimpl(tryfirst=True)  # before ``-m`` selects on the markers set here
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Mark every test ``process``, ``slow`` or else ``unit`` (``pytest -m unit``: the fast
+    in-process subset), by its module unless the test says so itself."""
+    for item in items:
+        module = item.module.__name__.rsplit(".", 1)[-1] if item.module else ""
+        if module in PROCESS_MODULES:
+            item.add_marker(pytest.mark.process)
+        if module in SLOW_MODULES:
+            item.add_marker(pytest.mark.slow)
+        if not any(item.get_closest_marker(name) for name in ("process", "slow")):
+            item.add_marker(pytest.mark.unit)
