@@ -41,12 +41,18 @@ Chebyshev interpolants (section "isotropic outer density" below):
   ``RAMP_SDS``·σ_j splits the two.
 
 Error per kernel and level, relative to ``max|M'|`` times the mass: ``ε = TABLE_EPS·0.01^level``
-for every interpolant (``_interpolation_error``), for the ramp's tails (½ erfc τ = ε) and
-for the lattice's aliasing (the integrand's spectrum at 2π/h); the outer truncation at
+for the lattice's aliasing (the integrand's spectrum at 2π/h) and the radial rules, and the
+ε of level ``max(level, 1)`` (``_table_level``) for every interpolant
+(``_interpolation_error``) and for the ramp's tails (½ erfc τ = ε); the outer truncation at
 ``R`` is the same as the polar rule's.
 
 The rule is indexed by ``level``; ``engine._localization_exact`` refines it until two
-levels agree to the requested tolerance.
+levels agree to the requested tolerance.  Levels 0 and 1 share their tables (resumed-plan
+and near-box interpolants, each within its proven bound at level 1's ε): the tables are
+most of the work, and a level-0 rule with its own coarser tables would cost nearly as much
+as level 1 for an answer that is thrown away.  So the check between them compares the
+quadrature rules (lattices, radial and angular nodes); from level 2 on the tables are
+refined too.
 """
 
 from __future__ import annotations
@@ -220,7 +226,7 @@ def expected_after(
     other = [c for c, o in enumerate(outers) if not _isotropic(o)]
     if iso:
         sel = [outers[c] for c in iso]
-        out[iso] = _corrective_isotropic(cmap, q, sel, level) + _resumed_isotropic(
+        out[iso] = _corrective_isotropic(cmap, q, sel, level, tables) + _resumed_isotropic(
             cmap, points, q, sel, level, tables
         )
     if other:
@@ -274,8 +280,13 @@ def _interpolation_error(n: int, sigma: float) -> float:
     return float(4 * (math.sqrt(n) / (4 * sigma)) ** n * math.exp(-n / 2) / math.factorial(n))
 
 
+def _table_level(level: int) -> int:
+    """The level whose ε the interpolation tables of ``level`` meet (module docstring)."""
+    return max(level, 1)
+
+
 def _table_size(sigma: float, level: int) -> int:
-    eps = TABLE_EPS * 0.01**level
+    eps = TABLE_EPS * 0.01 ** _table_level(level)
     n = 4
     while _interpolation_error(n, sigma) > eps and n < 40:
         n += 2
@@ -335,6 +346,7 @@ def _resumed_terms(
 
 
 #: Resumed-plan tables by (kernel K, table size, points): see ``expected_after``.
+#: ... and near-box circle integrals by (−j, table size, centres and box side).
 TableCache = dict[tuple[int, int, bytes], FloatArray]
 
 
@@ -569,7 +581,11 @@ def _level_eps(level: int) -> float:
 
 
 def _corrective_isotropic(
-    cmap: CostMap, q: StepQ, outers: list[OuterDensity], level: int
+    cmap: CostMap,
+    q: StepQ,
+    outers: list[OuterDensity],
+    level: int,
+    tables: TableCache | None = None,
 ) -> FloatArray:
     """``E[Σ_{j ≤ m'} S_{jQ}(x_l + j·u)]`` per candidate for isotropic outer densities.
 
@@ -591,7 +607,10 @@ def _corrective_isotropic(
       the square ``p_l + [−a, a]²`` (error: the interpolation bound, ε).
     When the whole disc ρ ≤ R − j fits in the square (large j) there is no far part."""
     eps = _level_eps(level)
-    tau = _erfc_quantile(eps)
+    # The near boxes and the ramp that bounds them are those of the table level, so that
+    # levels 0 and 1 share the boxes (``tables``); the lattice is the level's own.
+    eps_table = _level_eps(_table_level(level))
+    tau = _erfc_quantile(eps_table)
     big_l = -math.log(eps) + 3.0
     q_min = q.smallest
     n_max = max(len(o.annuli) for o in outers) - 1
@@ -602,10 +621,16 @@ def _corrective_isotropic(
         s_c = tau * delta
         a = 2 * tau * delta
         live = [c for c, o in enumerate(outers) if len(o.annuli) > j]
-        size = _box_size(sigma / (2 * a), eps)
+        size = _box_size(sigma / (2 * a), eps_table)
         nodes = 2 * a * chebyshev_nodes(size)
         centres = np.array([outers[c].centre for c in live])
-        circles = _circle_integrals(q.grid_costs(cmap, centres, nodes, nodes, j))
+        key = (-j, size, centres.tobytes() + np.float64(a).tobytes())
+        if tables is not None and key in tables:
+            circles = tables[key]
+        else:
+            circles = _circle_integrals(q.grid_costs(cmap, centres, nodes, nodes, j))
+            if tables is not None:
+                tables[key] = circles
         far = [c for c in live if outers[c].radius - j > a]
         total[live] += _near_sums([outers[c] for c in live], j, a, size, s_c, delta, circles, level)
         if not far:
