@@ -408,7 +408,7 @@ def grid_expected_costs(
     ox = np.asarray(offsets_x, dtype=np.float64)
     oy = np.asarray(offsets_y, dtype=np.float64)
     if SMOOTHED and len(c) and ox.size and oy.size:
-        smooth = smoothed_map(cmap, sx, sy, _grid_direct)
+        smooth = smoothed_map(cmap, sx, sy, _grid_direct_rows)
         build, query = smooth.cost(c, ox, oy)
         direct = _grid_direct_cost(cmap, c, ox, oy, sx, sy)
         if query < direct and build + query <= SMOOTHED_BUILD_RATIO * direct:
@@ -442,6 +442,27 @@ def _grid_direct(
     mx, ix0, my, iy0 = _grid_window_masses(cmap, c, ox, oy, sx, sy)
     windows = _windows(_padded(cmap, 0), my.shape[2], mx.shape[2])
     return cmap.outside_cost + (my @ windows[iy0, ix0]) @ np.swapaxes(mx, 1, 2)
+
+
+def _grid_direct_rows(
+    cmap: CostMap, c: FloatArray, ox: FloatArray, oy: FloatArray, sx: float, sy: float
+) -> FloatArray:
+    """``_grid_direct`` for centres that share rows, e.g. the panels of a smoothed map
+    (``smoothed_maps``): centres with the same y share their y masses and map rows, so
+    ``A_y M'`` is one product over the whole width per row of centres, and each centre
+    then costs only its x product ``(A_y M')[:, window]·A_xᵀ`` (no map window copied)."""
+    mx, ix0, my, iy0 = _grid_window_masses(cmap, c, ox, oy, sx, sy)
+    values = _padded(cmap, 0)
+    wy, wx = my.shape[2], mx.shape[2]
+    out = np.empty((len(c), len(oy), len(ox)))
+    first, inverse = np.unique(c[:, 1], return_index=True, return_inverse=True)[1:]
+    order = np.argsort(inverse, kind="stable")
+    bounds = np.flatnonzero(np.diff(inverse.ravel()[order])) + 1
+    for row, group in zip(first, np.split(order, bounds), strict=True):
+        smoothed = my[row] @ values[iy0[row] : iy0[row] + wy]  # (N_y, nx)
+        windows = np.lib.stride_tricks.sliding_window_view(smoothed, wx, axis=1)[:, ix0[group]]
+        out[group] = np.matmul(windows.transpose(1, 0, 2), np.swapaxes(mx[group], 1, 2))
+    return cmap.outside_cost + out
 
 
 def _window_start(

@@ -125,11 +125,19 @@ class SmoothedMap:
         return px, ux, py, uy, x_lo, y_lo, span_x, span_y
 
     @staticmethod
-    def _keys(x_lo: IntArray, y_lo: IntArray, span_x: int, span_y: int) -> NDArray[np.int64]:
-        """(K, span_y, span_x, 2) panel indices (iy, ix) of every centre's sub-lattice."""
+    def _keys(
+        x_lo: IntArray, y_lo: IntArray, span_x: int, span_y: int
+    ) -> tuple[list[tuple[int, int]], IntArray]:
+        """The distinct panels (iy, ix) of every centre's sub-lattice of span_y × span_x
+        panels, and each sub-lattice entry's index among them (K, span_y, span_x)."""
         iy = y_lo[:, None, None] + np.arange(span_y)[None, :, None]
         ix = x_lo[:, None, None] + np.arange(span_x)[None, None, :]
-        return np.stack(np.broadcast_arrays(iy, ix), axis=-1)
+        # One integer code per panel (a 1-D unique is far cheaper than a row-wise one).
+        x0, y0 = int(x_lo.min()), int(y_lo.min())
+        width = int(x_lo.max()) - x0 + span_x
+        codes, inverse = np.unique(((iy - y0) * width + (ix - x0)).ravel(), return_inverse=True)
+        listed = [(int(c // width) + y0, int(c % width) + x0) for c in codes]
+        return listed, inverse.reshape(len(x_lo), span_y, span_x)
 
     def _build(self, keys: list[tuple[int, int]]) -> None:
         if not keys:
@@ -159,9 +167,7 @@ class SmoothedMap:
         offsets_x = np.asarray(offsets_x, dtype=np.float64)
         offsets_y = np.asarray(offsets_y, dtype=np.float64)
         px, ux, py, uy, x_lo, y_lo, span_x, span_y = self._spans(c, offsets_x, offsets_y)
-        keys = self._keys(x_lo, y_lo, span_x, span_y).reshape(-1, 2)
-        unique, inverse = np.unique(keys, axis=0, return_inverse=True)
-        listed = [(int(a), int(b)) for a, b in unique]
+        listed, which = self._keys(x_lo, y_lo, span_x, span_y)
         self._build([key for key in listed if key not in self._panels])
         n = self.n
         k_count = len(c)
@@ -170,7 +176,6 @@ class SmoothedMap:
         wx, rel_x, slot_x = _binned_weights(n, px - x_lo[:, None], ux, span_x)
         wy, rel_y, slot_y = _binned_weights(n, py - y_lo[:, None], uy, span_y)
         stack = np.stack([self._panels[key] for key in listed])  # (U, n, n): [y node, x node]
-        which = inverse.reshape(k_count, span_y, span_x)
         out = np.empty((k_count, len(offsets_y), len(offsets_x)))
         # In pieces of centres whose gathered panels stay within _PIECE elements.
         step = max(1, _PIECE // (span_y * span_x * n * n))
@@ -197,13 +202,16 @@ class SmoothedMap:
         missing (each a direct table of n² means), and the interpolation products."""
         c = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
         x_lo, y_lo, span_x, span_y = self._spans(c, offsets_x, offsets_y)[4:]
-        keys = np.unique(self._keys(x_lo, y_lo, span_x, span_y).reshape(-1, 2), axis=0)
-        new = sum(1 for a, b in keys.tolist() if (a, b) not in self._panels)
+        missing = [
+            key for key in self._keys(x_lo, y_lo, span_x, span_y)[0] if key not in self._panels
+        ]
         r = self.cmap.resolution
         ny, nx = self.cmap.shape
         wx = min(nx, self.side[0] / r + 17 * self.sd[0] / r)
         wy = min(ny, self.side[1] / r + 17 * self.sd[1] / r)
-        build = new * (self.n * wy * wx + _GATHER_FACTOR * wy * wx)
+        # (the direct rule shares A_y·M' along a row of panels: ``_grid_direct_rows``)
+        n_rows = len({key[0] for key in missing})
+        build = self.n * (n_rows * wy * nx + len(missing) * wx * self.n)
         # Per centre and panel the products W_y·T·W_xᵀ with the queries padded to the
         # fullest panel (about an even share of each axis, plus one).
         most_x = -(-len(offsets_x) // span_x) + 1
@@ -234,9 +242,8 @@ def _binned_weights(
 
 #: Elements of one gathered piece in ``SmoothedMap.grid``.
 _PIECE = 1 << 21
-#: Relative cost of copying a map window cell (a gather) and of an interpolation product
-#: (small batched matrix products), against a cell product of a table's matrix product.
-_GATHER_FACTOR = 10.0
+#: Relative cost of an interpolation product (small batched matrix products) against a
+#: cell product of a table's matrix product.
 _INTERP_FACTOR = 2.0
 
 
