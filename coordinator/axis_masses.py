@@ -80,12 +80,17 @@ def _rectangular_masses(t: FloatArray, s: FloatArray, n: IntArray, width: int) -
     point = s == 0
     if point.any():
         inv = np.where(point, 0.0, 1.0 / np.where(point, 1.0, s))
-        cdf = ndtr(diff * inv[:, None])
-        cdf[point] = diff[point] > 0
+        above = diff[point] > 0
+        diff *= inv[:, None]
+        cdf = ndtr(diff, out=diff)
+        cdf[point] = above
     else:
-        cdf = ndtr(diff * (1.0 / s)[:, None])
-    masses = np.diff(cdf, axis=1)
-    masses[np.arange(width) >= n[:, None]] = 0.0
+        # (in place: in relocation-sized batches each pass over these rows costs ~1 ms)
+        diff *= (1.0 / s)[:, None]
+        cdf = ndtr(diff, out=diff)
+    masses = np.subtract(cdf[:, 1:], cdf[:, :-1])
+    if (n < width).any():
+        masses[np.arange(width) >= n[:, None]] = 0.0
     return masses
 
 
