@@ -420,6 +420,9 @@ def prometheus_text(service: Service, store: Store) -> str:
             f'voa_table_computations_total{{reason="{why}"}} {n}'
             for why, n in sorted(service.table_computations.items())
         ),
+        "# HELP voa_table_fills_total Pieces of VOA tables filled in after their first answer.",
+        "# TYPE voa_table_fills_total counter",
+        f"voa_table_fills_total {service.table_fills}",
     ]
     return "\n".join(lines) + "\n"
 

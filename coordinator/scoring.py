@@ -255,7 +255,9 @@ def compute_table(settings: CoordinatorSettings, cmap: CostMap, job: TableJob) -
             seconds.append(time.perf_counter() - t0)
             values[steps] = result.voa
             unassisted = result.unassisted
-        if unassisted is None:  # no step left to assist: only the remaining cost is needed
+        if unassisted is None and job.step >= m:  # at the goal: nothing left to cost
+            unassisted = np.zeros(m + 1)
+        elif unassisted is None:  # no step left to assist: only the remaining cost is needed
             from coordinator.engine import unassisted_costs
 
             unassisted = unassisted_costs(cmap, plan, job.noise, belief)

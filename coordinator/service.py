@@ -192,6 +192,8 @@ class Service:
         self._dirty: dict[str, float] = {}
         #: Robots with a job in the pool → the view it was made from (VOA thread only).
         self._in_flight: dict[str, RobotView] = {}
+        #: Robots due for a new table while the pool had no room → since when (VOA thread).
+        self._blocked: dict[str, float] = {}
         #: Why a robot's next table is computed, when not for its first belief (VOA thread).
         self._why_new: dict[str, str] = {}
         #: Tables being filled in: robots with pieces queued or out, the queue, and robots
@@ -361,7 +363,8 @@ class Service:
                         self.beliefs_superseded += 1
                     self._pending[rid] = (b.seq, received)  # type: ignore[union-attr]
                 if verdict.new_plan:
-                    self._pending.pop(rid, None)
+                    if self._pending.pop(rid, None) is not None:
+                        self.beliefs_superseded += 1  # its plan's belief will never be scored
                     plan_id = self.fleet.robot(rid).plan.msg.plan_id  # type: ignore[union-attr]
                     self._scores.pop(rid, None)
                     self._tables_stale[rid] = "plan"
@@ -733,30 +736,37 @@ class Service:
         wait = self._last_decide + IDLE_DECIDE_S - now
         if self._scored_since_decide:
             wait = min(wait, self._last_decide + DECIDE_INTERVAL_S - now)
-        if self._chunks_out == 0:  # busy, it wakes this thread when a chunk comes back
-            with self._lock:
-                first = next((t for r, t in self._dirty.items() if r not in self._in_flight), None)
-            if first is not None:
-                wait = min(wait, first + self.settings.debounce_s - now)
+        # Robots waiting for room in the pool are not here: a chunk coming back wakes this thread.
+        with self._lock:
+            first = next((t for r, t in self._dirty.items() if r not in self._in_flight), None)
+        if first is not None:
+            wait = min(wait, first + self.settings.debounce_s - now)
         return max(0.0, wait)
 
     def _dispatch(self) -> None:
-        """Submit the due robots, oldest first, while the pool has room: everything due when
-        it is idle, only full chunks while it is busy (a chunk's round trip costs about as
-        much as scoring a robot, so trickling single robots would halve the throughput).
+        """Score the due robots, oldest first.
 
         A robot whose belief follows its table's prediction and whose candidates are all in
-        the table is scored here, at once; one that needs a new table gets a job for its
-        candidates now, and the rest of its plan is filled in afterwards (``_submit_fills``)."""
+        the table is scored here, at once, however busy the pool is.  One that needs a new
+        table gets a job for its candidates now (the rest of its plan is filled in afterwards,
+        ``_submit_fills``), while the pool has room: everything when it is idle, only full
+        chunks while it is busy (a chunk's round trip costs about as much as scoring a robot,
+        so trickling single robots would halve the throughput); the others stay due."""
         room = (self._max_chunks - self._chunks_out) * MAX_CHUNK
         due_before = time.monotonic() - self.settings.debounce_s
         with self._lock:
-            taken: list[str] = []
+            if room > 0 and self._blocked:  # waiting for room, which there is now: oldest first
+                for rid, since in self._blocked.items():
+                    self._dirty[rid] = min(since, self._dirty.get(rid, since))
+                self._blocked.clear()
+                self._dirty = dict(sorted(self._dirty.items(), key=lambda kv: kv[1]))
+            since_of: dict[str, float] = {}
             for rid, since in self._dirty.items():
-                if since > due_before or len(taken) >= room:
+                if since > due_before:
                     break
                 if rid not in self._in_flight:
-                    taken.append(rid)
+                    since_of[rid] = since
+            taken = list(since_of)
             for rid in taken:
                 del self._dirty[rid]
             views = [v for v in (self.fleet.robot(r) for r in taken) if v is not None]
@@ -799,6 +809,13 @@ class Service:
                 jobs.append(job)
                 self._in_flight[rid] = view
         assert self._pool is not None, "the service is not running"
+        fits = min(len(jobs), max(0, room))
+        if self._chunks_out:
+            fits = fits // MAX_CHUNK * MAX_CHUNK
+        for job in jobs[fits:]:  # no room yet: due again once a chunk comes back
+            self._in_flight.pop(job.robot_id, None)
+            self._blocked[job.robot_id] = since_of[job.robot_id]
+        jobs = jobs[:fits]
         for i in range(0, len(jobs), MAX_CHUNK):
             self._chunks_out += 1
             self._pool.submit(jobs[i : i + MAX_CHUNK], self._on_results)

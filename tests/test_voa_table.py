@@ -132,6 +132,12 @@ def test_a_table_covers_every_step_ahead_and_the_last_step_has_none() -> None:
     picks = intercepts_of(s, plan, plan.m - 1, 1.0)
     assert picks == [] and not end.ahead_missing()
     assert all(ks.steps == [] for ks in score_table(s, end, plan, plan.m - 1, picks).values())
+    # At the goal there is nothing left: no candidate, no remaining cost, and no engine error.
+    at_goal = compute_table(
+        s, CMAP, TableJob("r2", "p-r2", plan, NOISE, plan.m, ((0.1, 0), (0, 0.1)))
+    )
+    assert at_goal.error is None and at_goal.table is not None
+    assert at_goal.table.expected_cost(plan.m) == 0.0
 
 
 def test_a_table_filled_in_pieces_equals_one_computed_whole() -> None:
