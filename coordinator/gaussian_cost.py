@@ -451,17 +451,34 @@ def _grid_direct_rows(
     (``smoothed_maps``): centres with the same y share their y masses and map rows, so
     ``A_y M'`` is one product over the whole width per row of centres, and each centre
     then costs only its x product ``(A_y M')[:, window]·A_xᵀ`` (no map window copied)."""
-    mx, ix0, my, iy0 = _grid_window_masses(cmap, c, ox, oy, sx, sy)
+    out = np.zeros((len(c), len(oy), len(ox)))
+    # Centres whose means all lie WINDOW_SIGMAS s.d. off the grid see M' = 0 (to the
+    # window's neglected mass): outside_cost exactly, nothing to compute.
+    r = cmap.resolution
+    ny, nx = cmap.shape
+    x0, y0 = cmap.origin
+    reach_x, reach_y = WINDOW_SIGMAS * sx, WINDOW_SIGMAS * sy
+    live = np.flatnonzero(
+        (c[:, 0] + ox.max() + reach_x > x0)
+        & (c[:, 0] + ox.min() - reach_x < x0 + nx * r)
+        & (c[:, 1] + oy.max() + reach_y > y0)
+        & (c[:, 1] + oy.min() - reach_y < y0 + ny * r)
+    )
+    if len(live) == 0:
+        return cmap.outside_cost + out
+    mx, ix0, my, iy0 = _grid_window_masses(cmap, c[live], ox, oy, sx, sy)
     values = _padded(cmap, 0)
     wy, wx = my.shape[2], mx.shape[2]
-    out = np.empty((len(c), len(oy), len(ox)))
-    first, inverse = np.unique(c[:, 1], return_index=True, return_inverse=True)[1:]
+    first, inverse = np.unique(c[live, 1], return_index=True, return_inverse=True)[1:]
     order = np.argsort(inverse, kind="stable")
     bounds = np.flatnonzero(np.diff(inverse.ravel()[order])) + 1
     for row, group in zip(first, np.split(order, bounds), strict=True):
-        smoothed = my[row] @ values[iy0[row] : iy0[row] + wy]  # (N_y, nx)
-        windows = np.lib.stride_tricks.sliding_window_view(smoothed, wx, axis=1)[:, ix0[group]]
-        out[group] = np.matmul(windows.transpose(1, 0, 2), np.swapaxes(mx[group], 1, 2))
+        # A_y·M' over the columns this row's windows cover.
+        lo, hi = int(ix0[group].min()), int(ix0[group].max()) + wx
+        smoothed = my[row] @ values[iy0[row] : iy0[row] + wy, lo:hi]  # (N_y, hi − lo)
+        windows = np.lib.stride_tricks.sliding_window_view(smoothed, wx, axis=1)
+        block = windows[:, ix0[group] - lo].transpose(1, 0, 2)
+        out[live[group]] = np.matmul(block, np.swapaxes(mx[group], 1, 2))
     return cmap.outside_cost + out
 
 
