@@ -100,11 +100,21 @@ class SmoothedMap:
         self.n = panel_nodes()
         self._direct = direct
         self._nodes = chebyshev_points(self.n)
-        self._panels: dict[tuple[int, int], FloatArray] = {}
+        # Panels built so far, (count, n, n) in a store that doubles when full, and the slot
+        # of panel (iy, ix) at ``_slots[iy − _first[0], ix − _first[1]]`` (−1: not built):
+        # lookups of whole sub-lattices are then one indexing operation.
+        self._store = np.empty((0, self.n, self.n))
+        self._count = 0
+        self._slots = np.full((0, 0), -1, dtype=np.int64)
+        self._first = (0, 0)
+
+    @property
+    def panel_count(self) -> int:
+        return self._count
 
     @property
     def nbytes(self) -> int:
-        return len(self._panels) * self.n * self.n * 8
+        return self._count * self.n * self.n * 8
 
     def _locate(self, coord: FloatArray, axis: int) -> tuple[IntArray, FloatArray]:
         """Panel index and local coordinate in [−½, ½) of each coordinate along ``axis``."""
@@ -124,29 +134,61 @@ class SmoothedMap:
         span_y = int((py.max(axis=1) - y_lo).max()) + 1
         return px, ux, py, uy, x_lo, y_lo, span_x, span_y
 
-    @staticmethod
-    def _keys(
-        x_lo: IntArray, y_lo: IntArray, span_x: int, span_y: int
-    ) -> tuple[list[tuple[int, int]], IntArray]:
-        """The distinct panels (iy, ix) of every centre's sub-lattice of span_y × span_x
-        panels, and each sub-lattice entry's index among them (K, span_y, span_x)."""
-        iy = y_lo[:, None, None] + np.arange(span_y)[None, :, None]
-        ix = x_lo[:, None, None] + np.arange(span_x)[None, None, :]
-        # One integer code per panel (a 1-D unique is far cheaper than a row-wise one).
-        x0, y0 = int(x_lo.min()), int(y_lo.min())
-        width = int(x_lo.max()) - x0 + span_x
-        codes, inverse = np.unique(((iy - y0) * width + (ix - x0)).ravel(), return_inverse=True)
-        listed = [(int(c // width) + y0, int(c % width) + x0) for c in codes]
-        return listed, inverse.reshape(len(x_lo), span_y, span_x)
+    def _lattice(
+        self, x_lo: IntArray, y_lo: IntArray, span_x: int, span_y: int
+    ) -> tuple[IntArray, IntArray]:
+        """``_slots`` indices (rows (K, span_y, 1), columns (K, 1, span_x)) of every centre's
+        sub-lattice of panels, the index grown first where it does not hold them."""
+        self._grow(x_lo, y_lo, span_x, span_y)
+        iy = (y_lo - self._first[0])[:, None, None] + np.arange(span_y)[None, :, None]
+        ix = (x_lo - self._first[1])[:, None, None] + np.arange(span_x)[None, None, :]
+        return iy, ix
 
-    def _build(self, keys: list[tuple[int, int]]) -> None:
-        if not keys:
+    def _grow(self, x_lo: IntArray, y_lo: IntArray, span_x: int, span_y: int) -> None:
+        """Grow the slot index (if needed) to hold every centre's sub-lattice of panels."""
+        lo = (int(y_lo.min()), int(x_lo.min()))
+        hi = (int(y_lo.max()) + span_y, int(x_lo.max()) + span_x)
+        rows, cols = self._slots.shape
+        first = self._first
+        inside = (
+            rows > 0
+            and lo[0] >= first[0]
+            and lo[1] >= first[1]
+            and hi[0] <= first[0] + rows
+            and hi[1] <= first[1] + cols
+        )
+        if not inside:
+            # The union of both ranges, with room to spare on each side.
+            if rows:
+                lo = (min(lo[0], first[0]), min(lo[1], first[1]))
+                hi = (max(hi[0], first[0] + rows), max(hi[1], first[1] + cols))
+            margin = (max(4, (hi[0] - lo[0]) // 2), max(4, (hi[1] - lo[1]) // 2))
+            new_first = (lo[0] - margin[0], lo[1] - margin[1])
+            shape = (hi[0] - lo[0] + 2 * margin[0], hi[1] - lo[1] + 2 * margin[1])
+            slots = np.full(shape, -1, dtype=np.int64)
+            if rows:
+                r0, c0 = first[0] - new_first[0], first[1] - new_first[1]
+                slots[r0 : r0 + rows, c0 : c0 + cols] = self._slots
+            self._slots, self._first = slots, new_first
+
+    def _missing(self, iy: IntArray, ix: IntArray) -> tuple[IntArray, IntArray]:
+        """The distinct panels (``_slots`` indices) of a sub-lattice not built yet."""
+        iy_b, ix_b = np.broadcast_arrays(iy, ix)
+        absent = self._slots[iy_b, ix_b] < 0
+        if not absent.any():
+            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        width = self._slots.shape[1]
+        codes = np.unique(iy_b[absent] * width + ix_b[absent])
+        return codes // width, codes % width
+
+    def _build(self, iy: IntArray, ix: IntArray) -> None:
+        """Tables of the panels at ``_slots`` indices (iy, ix), stored and indexed."""
+        if len(iy) == 0:
             return
         ox, oy = self.cmap.origin
-        k = np.array(keys, dtype=np.float64)
-        centres = np.stack(
-            [ox + (k[:, 1] + 0.5) * self.side[0], oy + (k[:, 0] + 0.5) * self.side[1]], axis=-1
-        )
+        ky = (iy + self._first[0]).astype(np.float64)
+        kx = (ix + self._first[1]).astype(np.float64)
+        centres = np.stack([ox + (kx + 0.5) * self.side[0], oy + (ky + 0.5) * self.side[1]], -1)
         tables = self._direct(
             self.cmap,
             centres,
@@ -155,8 +197,14 @@ class SmoothedMap:
             self.sd[0],
             self.sd[1],
         )
-        for key, table in zip(keys, tables, strict=True):
-            self._panels[key] = table
+        need = self._count + len(iy)
+        if need > len(self._store):
+            store = np.empty((max(need, 2 * len(self._store), 16), self.n, self.n))
+            store[: self._count] = self._store[: self._count]
+            self._store = store
+        self._store[self._count : need] = tables
+        self._slots[iy, ix] = np.arange(self._count, need)
+        self._count = need
 
     def grid(self, centres: FloatArray, offsets_x: FloatArray, offsets_y: FloatArray) -> FloatArray:
         """S at ``c_k + (a, b)`` for every centre and pair of offsets → (K, len(oy), len(ox)),
@@ -167,21 +215,21 @@ class SmoothedMap:
         offsets_x = np.asarray(offsets_x, dtype=np.float64)
         offsets_y = np.asarray(offsets_y, dtype=np.float64)
         px, ux, py, uy, x_lo, y_lo, span_x, span_y = self._spans(c, offsets_x, offsets_y)
-        listed, which = self._keys(x_lo, y_lo, span_x, span_y)
-        self._build([key for key in listed if key not in self._panels])
+        iy, ix = self._lattice(x_lo, y_lo, span_x, span_y)
+        self._build(*self._missing(iy, ix))
+        which = self._slots[iy, ix]  # (K, span_y, span_x) store slots
         n = self.n
         k_count = len(c)
         # Each axis' queries binned per (centre, panel): Lagrange rows padded to the fullest
         # panel (zero rows add nothing), and where each query's value lands.
         wx, rel_x, slot_x = _binned_weights(n, px - x_lo[:, None], ux, span_x)
         wy, rel_y, slot_y = _binned_weights(n, py - y_lo[:, None], uy, span_y)
-        stack = np.stack([self._panels[key] for key in listed])  # (U, n, n): [y node, x node]
         out = np.empty((k_count, len(offsets_y), len(offsets_x)))
         # In pieces of centres whose gathered panels stay within _PIECE elements.
         step = max(1, _PIECE // (span_y * span_x * n * n))
         for s in range(0, k_count, step):
             g = slice(s, s + step)
-            tables = stack[which[g]]  # (k, Sy, Sx, n_y, n_x)
+            tables = self._store[which[g]]  # (k, Sy, Sx, n_y, n_x)
             # x first, then y, per panel: (k, Sy, Sx, n_y, a) then (k, Sy, Sx, b, a).
             along_x = np.matmul(tables, np.swapaxes(wx[g], -1, -2)[:, None])
             blocks = np.matmul(wy[g][:, :, None], along_x)
@@ -202,16 +250,14 @@ class SmoothedMap:
         missing (each a direct table of n² means), and the interpolation products."""
         c = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
         x_lo, y_lo, span_x, span_y = self._spans(c, offsets_x, offsets_y)[4:]
-        missing = [
-            key for key in self._keys(x_lo, y_lo, span_x, span_y)[0] if key not in self._panels
-        ]
+        miss_y = self._missing(*self._lattice(x_lo, y_lo, span_x, span_y))[0]
         r = self.cmap.resolution
         ny, nx = self.cmap.shape
         wx = min(nx, self.side[0] / r + 17 * self.sd[0] / r)
         wy = min(ny, self.side[1] / r + 17 * self.sd[1] / r)
         # (the direct rule shares A_y·M' along a row of panels: ``_grid_direct_rows``)
-        n_rows = len({key[0] for key in missing})
-        build = self.n * (n_rows * wy * nx + len(missing) * wx * self.n)
+        n_rows = len(np.unique(miss_y))
+        build = self.n * (n_rows * wy * nx + len(miss_y) * wx * self.n)
         # Per centre and panel the products W_y·T·W_xᵀ with the queries padded to the
         # fullest panel (about an even share of each axis, plus one).
         most_x = -(-len(offsets_x) // span_x) + 1

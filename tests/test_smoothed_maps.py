@@ -43,7 +43,7 @@ def test_interpolated_costs_within_the_bound(sd_cells: float) -> None:
     values = rng.normal(size=(70, 90))
     cmap = CostMap(values, resolution=0.05, origin=(-1.2, 0.4), outside_cost=0.3)
     sx, sy = sd_cells * 0.05, 0.7 * sd_cells * 0.05
-    smooth = smoothed_map(cmap, sx, sy, gaussian_cost._grid_direct)
+    smooth = smoothed_map(cmap, sx, sy, gaussian_cost._grid_direct_rows)
     centres = np.concatenate(
         [rng.uniform(-3.0, 5.0, (12, 2)), [[-1.2 + smooth.side[0], 0.4 + 2 * smooth.side[1]]]]
     )
@@ -54,9 +54,42 @@ def test_interpolated_costs_within_the_bound(sd_cells: float) -> None:
     scale = float(np.abs(values - 0.3).max())
     assert np.abs(got - want).max() <= SMOOTHED_EPS * scale
     # The same panels answer a second call (nothing rebuilt), with the same values.
-    built = len(smooth._panels)
+    built = smooth.panel_count
     np.testing.assert_array_equal(smooth.grid(centres, offsets_x, offsets_y), got)
-    assert len(smooth._panels) == built and smooth.cost(centres, offsets_x, offsets_y)[0] == 0
+    assert smooth.panel_count == built and smooth.cost(centres, offsets_x, offsets_y)[0] == 0
+
+
+def test_panels_built_a_row_at_a_time_equal_the_direct_tables() -> None:
+    """``_grid_direct_rows`` (panels of a row sharing A_y·M') gives the direct rule's tables,
+    for centres on the grid, near it and far off it (outside_cost exactly)."""
+    rng = np.random.default_rng(5)
+    cmap = CostMap(rng.normal(size=(60, 80)), resolution=0.1, origin=(-2.0, 1.0), outside_cost=0.4)
+    sd = 0.35
+    nodes = chebyshev_points(9) * 3 * sd
+    ky, kx = np.meshgrid(np.arange(-3, 8), np.arange(-4, 10), indexing="ij")
+    centres = np.stack([-2.0 + (kx.ravel() + 0.5) * 1.05, 1.0 + (ky.ravel() + 0.5) * 1.05], -1)
+    centres = np.concatenate([centres, [[-40.0, 3.0], [3.0, 60.0]]])
+    got = gaussian_cost._grid_direct_rows(cmap, centres, nodes, nodes, sd, 0.8 * sd)
+    want = gaussian_cost._grid_direct(cmap, centres, nodes, nodes, sd, 0.8 * sd)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-14)
+    np.testing.assert_array_equal(got[-2:], 0.4)
+
+
+def test_panel_store_grows_across_distant_queries() -> None:
+    """Queries far apart (the panel index grows both ways, the store doubles) still read
+    the right panels: each call agrees with the direct rule."""
+    rng = np.random.default_rng(6)
+    cmap = CostMap(rng.random((50, 50)), resolution=0.1)
+    sd = 0.2
+    smooth = smoothed_map(cmap, sd, sd, gaussian_cost._grid_direct_rows)
+    offsets = np.linspace(-0.5, 0.5, 5)
+    scale = float(np.abs(cmap.values).max())
+    for centre in ([2.5, 2.5], [-1.0, 4.0], [6.0, -1.5], [2.6, 2.4], [4.8, 4.9]):
+        c = np.array([centre])
+        got = smooth.grid(c, offsets, offsets)
+        want = gaussian_cost._grid_direct(cmap, c, offsets, offsets, sd, sd)
+        assert np.abs(got - want).max() <= SMOOTHED_EPS * scale
+    assert smooth.nbytes == smooth.panel_count * smooth.n**2 * 8 > 0
 
 
 def test_grid_expected_costs_take_panels_and_agree_with_single_gaussians() -> None:
@@ -68,7 +101,7 @@ def test_grid_expected_costs_take_panels_and_agree_with_single_gaussians() -> No
     centres = rng.uniform(1.0, 7.0, (40, 2))
     offsets = np.linspace(-0.1, 0.1, 6)
     grid = gaussian_cost.grid_expected_costs(cmap, centres, offsets, offsets, sd, sd)
-    assert smoothed_map(cmap, sd, sd, gaussian_cost._grid_direct)._panels
+    assert smoothed_map(cmap, sd, sd, gaussian_cost._grid_direct_rows).panel_count
     mx, my = np.meshgrid(offsets, offsets, indexing="xy")
     means = (centres[:, None, :] + np.stack([mx.ravel(), my.ravel()], -1)[None]).reshape(-1, 2)
     single = gaussian_cost.expected_costs(
