@@ -246,31 +246,31 @@ def chebyshev_nodes(n: int) -> FloatArray:
 
 
 def lagrange_basis(n: int, x: FloatArray) -> FloatArray:
-    """Values (n, len(x)) at x ∈ [−½, ½] of the Lagrange basis of ``chebyshev_nodes(n)``,
-    written as ``ℓ_a = Σ_p c_pa T_p(2x)`` (the discrete cosine transform), which is
-    stable and needs no division by ``x − ξ_a``."""
-    # T_p(y) by the three-term recurrence (multiply-adds instead of cos(p·arccos y); stable
-    # on [−1, 1], rounding grows like p·ε).
-    y = np.clip(2 * np.asarray(x, dtype=np.float64).ravel(), -1.0, 1.0)
-    t = np.empty((n, y.size))
-    t[0] = 1.0
-    if n > 1:
-        t[1] = y
-    for p in range(2, n):
-        np.multiply(2 * y, t[p - 1], out=t[p])
-        t[p] -= t[p - 2]
-    return np.asarray(_cosine_coefficients(n).T @ t, dtype=np.float64)
+    """Values (n, len(x)) at x ∈ [−½, ½] (clipped to it) of the Lagrange basis of
+    ``chebyshev_nodes(n)``, by the barycentric formula with the nodes' weights
+    ``(−1)^a sin((2a+1)π/2n)`` (numerically stable for Chebyshev points; one vectorised pass,
+    no recurrence); a point on a node gets that node's unit row."""
+    y = np.clip(np.asarray(x, dtype=np.float64).ravel(), -0.5, 0.5)
+    nodes, weights = _barycentric(n)
+    diff = y[:, None] - nodes[None, :]
+    exact = diff == 0.0
+    terms = weights / np.where(exact, 1.0, diff)
+    out = terms / terms.sum(axis=1, keepdims=True)
+    hit = exact.any(axis=1)
+    if hit.any():
+        out[hit] = exact[hit]
+    return np.ascontiguousarray(out.T)
 
 
 @functools.lru_cache(maxsize=64)
-def _cosine_coefficients(n: int) -> FloatArray:
-    """``c[p, a]`` of ``lagrange_basis`` (cached, read-only)."""
-    p = np.arange(n)[:, None]
-    a = np.arange(n)[None, :]
-    c = (2.0 / n) * np.cos(p * (2 * a + 1) * np.pi / (2 * n))
-    c[0] *= 0.5
-    c.setflags(write=False)
-    return np.asarray(c, dtype=np.float64)
+def _barycentric(n: int) -> tuple[FloatArray, FloatArray]:
+    """Nodes and barycentric weights of ``lagrange_basis`` (cached, read-only)."""
+    nodes = chebyshev_nodes(n)
+    a = np.arange(n)
+    weights = (-1.0) ** a * np.sin((2 * a + 1) * np.pi / (2 * n))
+    nodes.setflags(write=False)
+    weights.setflags(write=False)
+    return nodes, weights
 
 
 def _interpolation_error(n: int, sigma: float) -> float:
