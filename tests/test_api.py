@@ -8,7 +8,7 @@ from typing import Any
 
 import httpx
 import pytest
-from test_coordinator_process import Fleet, fake_robot, online, wait_for
+from processes import Fleet, fake_robot, online, wait_for
 
 
 @pytest.fixture(scope="module")

@@ -23,7 +23,7 @@ from typing import Any
 
 import httpx
 import pytest
-from test_coordinator_process import Fleet, free_port, metrics, voa, wait_for
+from processes import Fleet, free_port, metrics, voa, wait_for
 
 from robots.motion import Plan
 from robots.protocol import BeliefMsg, decode

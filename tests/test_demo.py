@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_coordinator_process import ROOT, free_port
+from processes import ROOT, free_port
 
 
 def children_of(pid: int) -> set[int]:

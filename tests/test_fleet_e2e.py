@@ -15,7 +15,7 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-from test_coordinator_process import Fleet, metrics, voa, wait_for
+from processes import Fleet, metrics, voa, wait_for
 
 from coordinator.engine import Belief, compute_voa
 from coordinator.mapfiles import load_map

@@ -21,14 +21,12 @@ from __future__ import annotations
 import datetime as dt
 import itertools
 import json
-import os
 import signal
 import socket
 import subprocess
-import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,52 +34,12 @@ from typing import Any
 
 import httpx
 import pytest
+from processes import free_port, voa, wait_for
 
-ROOT = Path(__file__).resolve().parents[1]
 #: Statuses in which a decision holds the helper (coordinator/store.py's ACTIVE).
 ACTIVE = {"proposed", "dispatched", "en_route", "assisting", "executing"}
 #: The drone-sim's home, which is also the coordinator's default map origin.
 ORIGIN = (-35.363261, 149.165230, 584.0)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _wait_for(condition: Callable[[], Any], timeout: float, what: str) -> Any:
-    deadline = time.monotonic() + timeout
-    while True:
-        try:
-            value = condition()
-        except (httpx.HTTPError, KeyError, IndexError):
-            value = None
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.05)
-
-
-@contextmanager
-def _voa(*args: str, log: Path, env: dict[str, str] | None = None) -> Iterator[subprocess.Popen]:
-    """Run ``voa <args>`` with stderr to ``log``; killed on the way out whatever happened."""
-    clean = {k: v for k, v in os.environ.items() if not k.startswith("VOA_")} | (env or {})
-    with log.open("ab") as err:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "coordinator.cli", *args],
-            cwd=ROOT,
-            env=clean,
-            stdout=subprocess.DEVNULL,
-            stderr=err,
-        )
-        try:
-            yield proc
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-            proc.wait(timeout=10)
 
 
 def _scenario(tmp: Path, robots: list[tuple[str, float]]) -> Path:
@@ -120,9 +78,9 @@ class Loop:
     def coordinator(self, name: str) -> None:
         """Start ``voa coordinator`` (log ``<name>.log``) on the shared store; wait for its
         REST and its drone link."""
-        port = _free_port()
+        port = free_port()
         self.coordinator_log = self.tmp / f"{name}.log"
-        cm = _voa(
+        cm = voa(
             "coordinator",
             "--connect",
             self.endpoint,
@@ -139,8 +97,8 @@ class Loop:
         )
         self.coordinator_proc = self.stack.enter_context(cm)
         self.url = f"http://127.0.0.1:{port}"
-        _wait_for(lambda: httpx.get(f"{self.url}/health", timeout=1).json()["ok"], 30, "health")
-        _wait_for(lambda: httpx.get(f"{self.url}/drone", timeout=1).json()["link"], 15, "link")
+        wait_for(lambda: httpx.get(f"{self.url}/health", timeout=1).json()["ok"], 30, "health")
+        wait_for(lambda: httpx.get(f"{self.url}/drone", timeout=1).json()["link"], 15, "link")
 
     def kill_coordinator(self) -> None:
         assert self.coordinator_proc is not None
@@ -235,16 +193,16 @@ def fleet_loop(
     a first coordinator (reaching the drone through a :class:`Relay` with ``relay``)."""
     time_scale = "2"
     with ExitStack() as stack:
-        endpoint = f"tcp/127.0.0.1:{_free_port()}"
-        loop = Loop(tmp, stack, endpoint, f"test/{name}", _free_port(), _free_port(), time_scale)
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        loop = Loop(tmp, stack, endpoint, f"test/{name}", free_port(), free_port(), time_scale)
         if relay:
             r = Relay(loop.mavlink_port)
             stack.callback(r.close)
             loop.relay = r
             loop.link_port = r.port
-        stack.enter_context(_voa("router", "--listen", endpoint, log=tmp / "router.log"))
+        stack.enter_context(voa("router", "--listen", endpoint, log=tmp / "router.log"))
         stack.enter_context(
-            _voa(
+            voa(
                 "drone-sim",
                 "--mavlink",
                 f"tcpin:127.0.0.1:{loop.mavlink_port}",
@@ -257,7 +215,7 @@ def fleet_loop(
         )
         loop.coordinator("coordinator-1")
         stack.enter_context(
-            _voa(
+            voa(
                 "robot",
                 "--scenario",
                 str(_scenario(tmp, robots)),
@@ -274,7 +232,7 @@ def fleet_loop(
 
 
 def _en_route(loop: Loop) -> dict[str, Any]:
-    found = _wait_for(
+    found = wait_for(
         lambda: [d for d in loop.decisions() if d["status"] == "en_route"], 30, "en_route"
     )
     assert len(found) == 1
@@ -305,11 +263,11 @@ def test_a_decision_en_route_is_resumed_after_a_coordinator_restart(tmp_path: Pa
             notes = [h for h in d["history"] if "resumed after coordinator restart" in h["reason"]]
             return d if notes else None
 
-        d = _wait_for(resumed, 10, "the resumption in the decision's history")
+        d = wait_for(resumed, 10, "the resumption in the decision's history")
         note = next(h for h in d["history"] if "resumed after coordinator restart" in h["reason"])
         assert note["at"] - link_up <= 5.0
         assert note["status"] in ("en_route", "assisting")
-        done = _wait_for(
+        done = wait_for(
             lambda: (x := loop.decision(flying["id"]))["status"] not in ACTIVE and x,
             40,
             "the resumed decision to end",
@@ -348,7 +306,7 @@ def test_a_decision_whose_drone_left_the_job_fails_and_the_next_one_follows(
             assert pilot.mode == "RTL"
         loop.coordinator("coordinator-2")
         link_up = loop.link_up_at()
-        ended = _wait_for(
+        ended = wait_for(
             lambda: (x := loop.decision(flying["id"]))["status"] not in ACTIVE and x,
             10,
             "the reloaded decision to end",
@@ -358,7 +316,7 @@ def test_a_decision_whose_drone_left_the_job_fails_and_the_next_one_follows(
         assert last["reason"] == "coordinator restarted; drone not on the job"
         assert last["at"] - link_up <= 5.0
         # The helper is free at once: the next decision follows while robots have candidates.
-        nxt = _wait_for(
+        nxt = wait_for(
             lambda: [d for d in loop.decisions() if d["created_at"] > last["at"]],
             20,
             "the next decision",
@@ -383,10 +341,10 @@ def test_a_decision_en_route_is_taken_back_when_the_drone_link_drops_and_returns
             notes = [h for h in d["history"] if "resumed after drone link loss" in h["reason"]]
             return d if notes else None
 
-        d = _wait_for(taken_back, 20, "the job taken back on the new link")
+        d = wait_for(taken_back, 20, "the job taken back on the new link")
         note = next(h for h in d["history"] if "resumed after drone link loss" in h["reason"])
         assert note["at"] > cut_at and note["status"] in ("en_route", "assisting")
-        done = _wait_for(
+        done = wait_for(
             lambda: (x := loop.decision(flying["id"]))["status"] not in ACTIVE and x,
             40,
             "the taken-back decision to end",

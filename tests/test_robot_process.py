@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from test_coordinator_process import voa
+from processes import voa
 
 from robots.bus import Bus, BusSettings, build_config, config_dict, open_session
 from robots.motion import Plan

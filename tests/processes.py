@@ -1,0 +1,172 @@
+"""Helpers for the tests that start real processes on 127.0.0.1: free ports, bounded waits,
+``voa`` sub-commands run as processes (killed on the way out whatever happened), a test
+fleet (router, coordinator, the test's own Zenoh session) and robots played by that session.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from robots.bus import Bus, BusSettings, open_session
+from robots.protocol import Keys
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def wait_for(condition: Callable[[], Any], timeout: float, what: str) -> Any:
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            value = condition()
+        except (httpx.HTTPError, KeyError, IndexError):
+            value = None
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(0.05)
+
+
+@contextmanager
+def voa(
+    *args: str, log: Path, env: dict[str, str] | None = None
+) -> Iterator[subprocess.Popen[bytes]]:
+    """Run ``voa <args>``; kill it on the way out whatever happened."""
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("VOA_")} | (env or {})
+    with log.open("ab") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "coordinator.cli", *args],
+            cwd=ROOT,
+            env=clean,
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+        )
+        try:
+            yield proc
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            proc.wait(timeout=10)
+
+
+class Fleet:
+    """A router and the endpoints of one test's fleet."""
+
+    def __init__(self, tmp: Path, fleet: str) -> None:
+        self.tmp = tmp
+        self.fleet = fleet
+        self.keys = Keys(fleet)
+        self.zport = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.zport}"
+
+    def router(self) -> Any:
+        return voa("router", "--listen", self.endpoint, log=self.tmp / "router.log")
+
+    @contextmanager
+    def coordinator(self, db: Path, **env: str) -> Iterator[tuple[subprocess.Popen[bytes], str]]:
+        port = free_port()
+        with voa(
+            "coordinator",
+            "--connect",
+            self.endpoint,
+            "--fleet",
+            self.fleet,
+            "--api-port",
+            str(port),
+            "--db",
+            str(db),
+            log=self.tmp / "coordinator.log",
+            env={"VOA_DEBOUNCE_S": "0.05"} | env,
+        ) as proc:
+            url = f"http://127.0.0.1:{port}"
+            wait_for(lambda: httpx.get(f"{url}/health", timeout=1).json()["ok"], 20, "health")
+            yield proc, url
+
+    @contextmanager
+    def session(self) -> Iterator[Bus]:
+        with open_session(BusSettings(connect=(self.endpoint,), fleet=self.fleet)) as bus:
+            yield bus
+
+
+PLAN = {
+    "schema": "voa.plan/1",
+    "plan_id": "p1",
+    "waypoints": [[2.0, 2.0], [26.0, 20.0]],
+    "noise": {"q": [[0.2, 0.0], [0.0, 0.2]]},
+}
+
+
+def plan_bytes(rid: str, **over: Any) -> bytes:
+    return json.dumps(PLAN | {"robot_id": rid} | over).encode()
+
+
+def belief_bytes(rid: str, seq: int, step: int, plan_id: str = "p1") -> bytes:
+    v = 0.2 * step
+    doc = {
+        "schema": "voa.belief/1",
+        "robot_id": rid,
+        "plan_id": plan_id,
+        "seq": seq,
+        "stamp": float(seq),
+        "step": step,
+        "mean": [2.0, 2.0],
+        "cov": [[v, 0], [0, v]],
+    }
+    return json.dumps(doc).encode()
+
+
+def fake_robot(bus: Bus, rid: str, steps: int = 3, known: Callable[[], bool] | None = None) -> Any:
+    """Plan, token and ``steps`` beliefs of robot ``rid`` published from the test's session.
+
+    ``known`` (e.g. "the coordinator lists rid online") is awaited before the beliefs: on a
+    loaded machine they could otherwise overtake the token and the plan and be refused, as
+    the coordinator must refuse beliefs of a robot it does not know yet."""
+    keys = bus.keys
+    if rid not in _QUERYABLES.setdefault(id(bus), set()):
+        bus.queryable(keys.plan(rid), lambda q: q.reply(keys.plan(rid), plan_bytes(rid)))
+        _QUERYABLES[id(bus)].add(rid)
+    token = bus.token(keys.alive_robot(rid))
+    bus.session.put(keys.plan(rid), plan_bytes(rid))
+    if known is not None:
+        wait_for(known, 10, f"the coordinator to know {rid}")
+    for seq in range(steps):
+        bus.session.put(keys.belief(rid), belief_bytes(rid, seq, seq))
+    return token
+
+
+#: Plan queryables already declared per bus session (one per robot is enough).
+_QUERYABLES: dict[int, set[str]] = {}
+
+
+def online(url: str, rid: str) -> Callable[[], bool]:
+    def check() -> bool:
+        r = httpx.get(f"{url}/robots/{rid}", timeout=2).json()
+        return bool(r.get("online") and r.get("plan"))
+
+    return check
+
+
+def metrics(url: str) -> dict[str, float]:
+    out = {}
+    for line in httpx.get(f"{url}/metrics", timeout=2).text.splitlines():
+        if line and not line.startswith("#"):
+            name, value = line.rsplit(" ", 1)
+            out[name] = float(value)
+    return out
