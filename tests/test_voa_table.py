@@ -50,9 +50,12 @@ def cov_at(plan: Plan, step: int, start_cov: np.ndarray, start: int = 0) -> np.n
     return belief_covariances(plan, NOISE, start, start_cov)[step]
 
 
-def table(rid: str, step: int, cov: np.ndarray, s: CoordinatorSettings) -> VoaTable:
+def table(
+    rid: str, step: int, cov: np.ndarray, s: CoordinatorSettings, steps: tuple[int, ...] = ()
+) -> VoaTable:
+    """A table from the belief ``(step, cov)`` at ``steps`` (default: every step ahead)."""
     c = ((cov[0, 0], cov[0, 1]), (cov[1, 0], cov[1, 1]))
-    job = TableJob(rid, "p-" + rid, PLANS[rid], NOISE, step, c, step, all_ahead(rid, step))
+    job = TableJob(rid, "p-" + rid, PLANS[rid], NOISE, step, c, step, steps or all_ahead(rid, step))
     result = compute_table(s, CMAP, job)
     assert result.error is None and result.table is not None
     return result.table
@@ -66,7 +69,8 @@ def as_tuple(cov: np.ndarray) -> tuple[tuple[float, float], tuple[float, float]]
 @pytest.mark.parametrize("drone", [False, True])
 def test_a_decision_from_reused_tables_equals_one_from_scratch(method: str, drone: bool) -> None:
     s = settings(localization_method=method)
-    start_cov = np.array([[0.05, 0.01], [0.01, 0.03]])
+    # A correlated belief with the paper recipe; an isotropic one keeps exact's fast rule.
+    start_cov = np.array([[0.05, 0.01], [0.01, 0.03]]) if method == "paper" else 0.04 * np.eye(2)
     helper = DroneHelper((5.0, 7.0), (6.0, 6.0), 2.0, 900.0, reserve_s=30.0)
     tables = {rid: table(rid, 2, start_cov, s) for rid in PLANS}
     for later in (3, 5, 8):
@@ -77,7 +81,8 @@ def test_a_decision_from_reused_tables_equals_one_from_scratch(method: str, dron
             picks = intercepts_of(s, plan, later, 1.0, helper if drone else None)
             assert not tables[rid].missing(i.step for i in picks)
             old = score_table(s, tables[rid], plan, later, picks)
-            new = score_table(s, table(rid, later, cov, s), plan, later, picks)
+            fresh_table = table(rid, later, cov, s, tuple(i.step for i in picks))
+            new = score_table(s, fresh_table, plan, later, picks)
             for kind in s.kinds:
                 a, b = old[kind], new[kind]
                 assert a.steps == b.steps and a.steps and a.flight_s == b.flight_s
