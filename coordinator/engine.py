@@ -19,6 +19,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from coordinator import localization_fourier
 from coordinator.costmap import CostMap
 from coordinator.gaussian_cost import expected_costs
 from coordinator.localization_quadrature import (
@@ -251,7 +252,10 @@ def _localization_exact(
     of the sum gets the angular resolution its own kernel needs.  The rule is refined
     (level 0, 1, …) until two levels agree to ``rtol`` of the value.
 
-    Noise that does not turn with the heading (world frame, or isotropic) takes the fast
+    Isotropic inputs (``Q = q·I`` and ``Σ_l = σ_l²·I``) take the Fourier rule of
+    ``localization_fourier`` (same truncation at ``OUTER_SIGMAS``, one pass, error bound
+    1e-11 of max|M|), unless it would need too many frequencies.  Other noise that does not
+    turn with the heading (world frame, or isotropic) takes the fast
     rule of ``localization_quadrature`` (shared kernels ``K·Q``); noise in the path frame
     the general rule ``_localization_level``."""
     voa = np.zeros(len(steps))
@@ -261,10 +265,15 @@ def _localization_exact(
     floor = 1e-12 * scale * s.plan.m
     q = _constant_q(s.noise)
     fast: list[int] = []
+    fourier: list[int] = []
+    iso_q = FOURIER_ISOTROPIC and s.noise.is_isotropic and s.noise.q[0, 0] > 0
     for i, l in enumerate(steps):
         lam = np.linalg.eigvalsh(s.sigma[l])
         if lam[1] <= 0:
             continue  # x_l = p_l surely: localization changes nothing.
+        if iso_q and lam[1] - lam[0] <= 1e-13 * lam[1]:
+            fourier.append(i)  # Q = q·I and Σ_l = σ_l²·I: localization_fourier's rule
+            continue
         if q is not None and lam[0] > 1e-12 * lam[1]:
             fast.append(i)
             continue
@@ -278,6 +287,22 @@ def _localization_exact(
             level += 1
         voa[i] = current
         levels[i] = level
+    if fourier:
+        try:
+            var = [float(np.linalg.eigvalsh(s.sigma[steps[i]]).mean()) for i in fourier]
+            after = localization_fourier.expected_after(
+                s.cmap,
+                s.plan.points,
+                float(s.noise.q[0, 0]),
+                [steps[i] for i in fourier],
+                var,
+                [OUTER_SIGMAS * np.sqrt(v) + 0.5 for v in var],
+            )
+            for i, value in zip(fourier, after, strict=True):
+                voa[i] = _remaining(s, steps[i]) - value
+                levels[i] = 1
+        except localization_fourier.FrequencyBudgetError:
+            fast = sorted(fast + fourier)  # too many frequencies: the polar rule below
     if fast and q is not None:
         outers = [
             outer_density(steps[i], s.plan.points[steps[i]], s.sigma[steps[i]], OUTER_SIGMAS)
@@ -305,6 +330,10 @@ def _localization_exact(
             level += 1
     return voa, levels
 
+
+#: Isotropic inputs (``Q = q·I``, ``Σ_l = σ_l²·I``) take ``localization_fourier``'s rule,
+#: exact to 1e-11 of max|M| and faster on every map measured; False: the polar rules.
+FOURIER_ISOTROPIC = True
 
 #: A world-frame Q correlated beyond this takes the general rule: its mixture split
 #: (``localization_quadrature.StepQ``) would need more than ~270 nodes per kernel.

@@ -92,6 +92,10 @@ IntArray = NDArray[np.int64]
 
 #: Total error budget per candidate, relative to ``max|M|`` (see the module docstring).
 TOL = 1e-11
+#: Largest frequency lattice (half plane) the rule takes on; beyond it (a coarse map with
+#: a small q, where the Gaussian damping sets in far beyond the map's band) it raises
+#: ``FrequencyBudgetError`` and the caller uses a real-space rule.
+MAX_LATTICE_POINTS = 1_500_000
 #: Spectra of a map kept on it (one per FFT size).
 _SPECTRA_KEPT = 4
 #: Relative size below which a damped last-annulus term is left out of ĥ.
@@ -99,6 +103,10 @@ SKIP = 1e-17
 #: A Chebyshev fit is accepted once its last quarter of coefficients is below this fraction
 #: of its largest (the plateau of rounding).
 FIT_PLATEAU = 1e-14
+
+
+class FrequencyBudgetError(RuntimeError):
+    """The rule would need more than ``MAX_LATTICE_POINTS`` frequencies."""
 
 
 # --- the map's spectrum ----------------------------------------------------------------------
@@ -421,6 +429,10 @@ def expected_after(
     k_blocks = [_cutoff(b0 * q, b1 - b0, norm2, h, per_block) for b0, b1 in blocks]
     k_max = max([k_corr, *k_blocks])
     n_k = math.ceil(k_max / h)
+    if (n_k + 1) * (2 * n_k + 1) > MAX_LATTICE_POINTS:
+        raise FrequencyBudgetError(
+            f"{(n_k + 1) * (2 * n_k + 1)} frequencies needed (cut-off {k_max:.3g} rad/step)"
+        )
 
     # Lattice half-disc n_x ≥ 0, |n| ≤ n_k; rings by n_x² + n_y².
     nxs = np.arange(n_k + 1)

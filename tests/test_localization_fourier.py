@@ -234,3 +234,22 @@ def test_bad_inputs_are_refused() -> None:
         lf.expected_after(cmap, points, 0.0, [1], [1.0], [3.0])
     with pytest.raises(ValueError, match="positive variance"):
         lf.expected_after(cmap, points, 0.5, [1], [0.0], [3.0])
+
+
+def test_the_engine_takes_the_rule_for_isotropic_inputs(monkeypatch: pytest.MonkeyPatch) -> None:
+    """compute_voa's default exact localization is this rule (polar rules forbidden) and
+    agrees with the polar rules; with too many frequencies it falls back to them."""
+    cmap, plan, noise, steps, belief = random_case(2)
+    ref = polar_voa(cmap, plan, noise, steps, belief, monkeypatch)
+
+    def forbidden(*_: object) -> None:
+        raise AssertionError("a polar rule was used")
+
+    with monkeypatch.context() as mp:
+        mp.setattr(engine, "expected_after", forbidden)
+        mp.setattr(engine, "_localization_level", forbidden)
+        got = compute_voa(cmap, plan, noise, "localization", steps, belief=belief).voa
+    assert np.abs(got - ref).max() <= RTOL * scale_of(cmap, ref)
+    monkeypatch.setattr(lf, "MAX_LATTICE_POINTS", 10)
+    fallback = compute_voa(cmap, plan, noise, "localization", steps, belief=belief).voa
+    assert np.abs(fallback - ref).max() <= 1e-6 * scale_of(cmap, ref)
