@@ -354,6 +354,14 @@ def prometheus_text(service: Service, store: Store) -> str:
         f'voa_messages_rejected_total{{kind="{k}",reason="{r}"}} {n}'
         for (k, r), n in sorted(rejected.items())
     ]
+    with service._lock:
+        recovered = dict(service.fleet.recovered)
+    lines += [
+        "# HELP voa_messages_recovered_total Beliefs refused because their plan had not come"
+        " yet, taken when it came just after them.",
+        "# TYPE voa_messages_recovered_total counter",
+        *(f'voa_messages_recovered_total{{kind="{k}"}} {n}' for k, n in sorted(recovered.items())),
+    ]
     h = service.voa_seconds
     lines += [
         "# HELP voa_computation_seconds Time of one VOA engine call (one robot, one kind).",

@@ -6,10 +6,9 @@ payloads and liveliness changes under its own lock.  Beyond the wire schema
 
 ==================== =========================================================================
 ``key_mismatch``     the ``robot_id`` inside is not the robot of the key it arrived on
-``unknown_robot``    a belief before any plan of that robot.  It is **not kept**: without the
-                     plan its plan id and step cannot be checked, and the robot publishes a
-                     fresh belief several times a second, so nothing is lost once the plan
-                     arrives (the service asks the robot's plan queryable when this happens)
+``unknown_robot``    a belief before any plan of that robot: without the plan its plan id
+                     and step cannot be checked (the service asks the robot's plan
+                     queryable; the belief is taken if that plan follows, see below)
 ``plan_mismatch``    a belief for another plan id than the robot's current plan
 ``out_of_order``     a belief whose ``seq`` is not above the last accepted one
 ``step_out_of_range`` a belief step beyond the plan's ``m`` steps
@@ -19,6 +18,12 @@ payloads and liveliness changes under its own lock.  Beyond the wire schema
 
 A refused message never changes what is held.  A plan equal to the one held (the robot's
 reply to our start-up query racing its own publication) is accepted as a no-op.
+
+A robot publishes a new plan and then its first belief, but the two may reach the coordinator
+in either order (they come on different subscriber threads).  So the latest belief refused as
+``unknown_robot`` or ``plan_mismatch`` is remembered per robot for ``EARLY_BELIEF_S``: when
+the plan it names arrives in that time, the belief is taken then, as if it had come second
+(counted in ``recovered``; its refusal stays counted).
 """
 
 from __future__ import annotations
@@ -32,6 +37,11 @@ from robots.motion import ModelError, MotionNoise, Plan
 from robots.protocol import BeliefMsg, Keys, PlanMsg, ProtocolError, decode
 
 MsgKind = Literal["plan", "belief"]
+
+#: A belief that came before its plan is taken when the plan follows within this time (s).
+EARLY_BELIEF_S = 2.0
+#: At most this many robots' early beliefs are remembered (the oldest go first).
+EARLY_BELIEFS_MAX = 4096
 
 
 @dataclass(frozen=True)
@@ -54,6 +64,8 @@ class Verdict:
     detail: str = ""
     #: A new plan id replaced the robot's plan (its active decision no longer applies).
     new_plan: bool = False
+    #: With ``new_plan``: a belief that came before the plan was taken with it.
+    recovered_belief: bool = False
 
 
 @dataclass(frozen=True)
@@ -83,6 +95,9 @@ class FleetState:
         self._ids: list[str] | None = []
         self.received: Counter[MsgKind] = Counter()
         self.rejected: Counter[tuple[MsgKind, str]] = Counter()
+        #: Refused beliefs taken after all, when the plan they name came just after them.
+        self.recovered: Counter[MsgKind] = Counter()
+        self._early: dict[str, tuple[BeliefMsg, float]] = {}
 
     # --- ingest ------------------------------------------------------------------------------
 
@@ -124,7 +139,25 @@ class FleetState:
         self._last_seq.pop(robot_id, None)
         self._online.setdefault(robot_id, False)
         self._changed[robot_id] = now
+        early = self._early.pop(robot_id, None)
+        if (
+            early is not None
+            and early[0].plan_id == msg.plan_id
+            and now - early[1] <= EARLY_BELIEF_S
+        ):
+            if self._belief(robot_id, early[0], now).accepted:
+                self.recovered["belief"] += 1
+                return Verdict(True, robot_id, new_plan=True, recovered_belief=True)
         return Verdict(True, robot_id, new_plan=True)
+
+    def _remember_early(self, robot_id: str, msg: BeliefMsg, now: float) -> None:
+        """Keep ``msg`` (the robot's latest so far) in case its plan comes just after it."""
+        held = self._early.pop(robot_id, None)
+        if held is not None and held[0].plan_id == msg.plan_id and held[0].seq > msg.seq:
+            msg, now = held
+        self._early[robot_id] = (msg, now)
+        while len(self._early) > EARLY_BELIEFS_MAX:
+            del self._early[next(iter(self._early))]
 
     def _belief(self, robot_id: str | None, msg: BeliefMsg, now: float) -> Verdict:
         if msg.robot_id != robot_id:
@@ -133,8 +166,10 @@ class FleetState:
             )
         held = self._plans.get(robot_id)
         if held is None:
+            self._remember_early(robot_id, msg, now)
             return Verdict(False, robot_id, "unknown_robot", "belief before its plan")
         if msg.plan_id != held.msg.plan_id:
+            self._remember_early(robot_id, msg, now)
             return Verdict(
                 False, robot_id, "plan_mismatch", f"{msg.plan_id} is not {held.msg.plan_id}"
             )

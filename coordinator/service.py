@@ -47,7 +47,7 @@ from types import TracebackType
 from typing import Any, Protocol, runtime_checkable
 
 from coordinator.costmap import CostMap
-from coordinator.fleet import FleetState, MsgKind, RobotView
+from coordinator.fleet import EARLY_BELIEFS_MAX, FleetState, MsgKind, RobotView
 from coordinator.normalise import Intercept, Scored, choose
 from coordinator.records import decision_json, record_json, robot_fragment, robots_json
 from coordinator.scoring import (
@@ -246,6 +246,8 @@ class Service:
         #: Pieces of tables filled in after their first answer.
         self.table_fills = 0
         self._pending: dict[str, tuple[int, float]] = {}
+        #: Beliefs refused for want of their plan → (seq, received), in case it follows.
+        self._early_received: dict[str, tuple[int, float]] = {}
         #: Beliefs scored since the last decision cycle: (received, path); under the lock.
         self._to_decide: list[tuple[float, str]] = []
         #: Belief received → the first decision cycle whose inputs include it, by whether
@@ -365,6 +367,9 @@ class Service:
                 if verdict.new_plan:
                     if self._pending.pop(rid, None) is not None:
                         self.beliefs_superseded += 1  # its plan's belief will never be scored
+                    early = self._early_received.pop(rid, None)
+                    if verdict.recovered_belief and early is not None:
+                        self._pending[rid] = early  # it came first: timed from its arrival
                     plan_id = self.fleet.robot(rid).plan.msg.plan_id  # type: ignore[union-attr]
                     self._scores.pop(rid, None)
                     self._tables_stale[rid] = "plan"
@@ -373,6 +378,14 @@ class Service:
                     if held is not None and held.record.get("plan_id") != plan_id:
                         self._cancel(rid, "plan changed", now)
         if not verdict.accepted:
+            if kind == "belief" and rid is not None and verdict.reason in EARLY_REASONS:
+                with self._lock:  # its plan may be just behind it (FleetState keeps it)
+                    seq = _seq_of(payload)
+                    if seq is not None:
+                        self._early_received.pop(rid, None)
+                        self._early_received[rid] = (seq, received)
+                        if len(self._early_received) > EARLY_BELIEFS_MAX:
+                            del self._early_received[next(iter(self._early_received))]
             log.warning("%s on %s rejected: %s (%s)", kind, key, verdict.reason, verdict.detail)
             if verdict.reason == "unknown_robot" and rid is not None:
                 self._ask_plan_of(rid, now)
@@ -1027,6 +1040,20 @@ class Service:
                 Counter(self.fleet.rejected),
                 self.fleet.online_count(),
             )
+
+
+#: Refusals of a belief whose plan may still be on its way (FleetState keeps the belief).
+EARLY_REASONS = ("unknown_robot", "plan_mismatch")
+
+
+def _seq_of(payload: bytes) -> int | None:
+    """The ``seq`` of a belief payload that decoded (only such beliefs are kept early)."""
+    from robots.protocol import BeliefMsg, ProtocolError, decode
+
+    try:
+        return decode(payload, BeliefMsg).seq
+    except ProtocolError:
+        return None
 
 
 def _cov(c: Any) -> tuple[tuple[float, float], tuple[float, float]]:

@@ -132,3 +132,43 @@ def test_never_raises_and_every_message_is_counted(kind: Any, rid: str, payload:
     assert sum(f.rejected.values()) == (0 if verdict.accepted else 1)
     view = f.robot("r1")
     assert view is not None and view.plan is not None
+
+
+def test_a_belief_that_overtook_its_new_plan_is_taken_when_the_plan_comes(
+    fleet: FleetState,
+) -> None:
+    # The robot changes plan and says where it is on it; the belief comes first.
+    first = fleet.ingest("belief", KEYS.belief("r1"), belief(plan_id="p2", seq=0, step=1), 2.0)
+    assert not first.accepted and first.reason == "plan_mismatch"
+    got = fleet.ingest("plan", KEYS.plan("r1"), plan(plan_id="p2"), 2.5)
+    assert got.accepted and got.new_plan and got.recovered_belief
+    view = fleet.robot("r1")
+    assert view is not None and view.belief is not None
+    assert (view.belief.plan_id, view.belief.seq, view.belief.step) == ("p2", 0, 1)
+    assert fleet.recovered == {"belief": 1}
+    # The refusal stays counted; the next belief goes on from there.
+    assert fleet.rejected == {("belief", "plan_mismatch"): 1}
+    assert not fleet.ingest("belief", KEYS.belief("r1"), belief(plan_id="p2", seq=0), 3.0).accepted
+
+
+def test_an_early_belief_of_an_unknown_robot_is_taken_with_its_first_plan() -> None:
+    f = FleetState(KEYS)
+    for seq in (3, 1):  # the latest kept, an older one arriving late does not replace it
+        f.ingest("belief", KEYS.belief("r9"), belief(rid="r9", seq=seq, step=seq), 1.0)
+    assert f.ingest("plan", KEYS.plan("r9"), plan(rid="r9"), 1.5).recovered_belief
+    view = f.robot("r9")
+    assert view is not None and view.belief is not None and view.belief.seq == 3
+
+
+@pytest.mark.parametrize(
+    ("plan_id", "at", "why"),
+    [("p3", 2.5, "another plan came"), ("p2", 4.5, "its plan came too late")],
+)
+def test_an_early_belief_is_not_taken_with_another_plan_or_late(
+    fleet: FleetState, plan_id: str, at: float, why: str
+) -> None:
+    fleet.ingest("belief", KEYS.belief("r1"), belief(plan_id="p2", seq=0, step=1), 2.0)
+    got = fleet.ingest("plan", KEYS.plan("r1"), plan(plan_id=plan_id), at)
+    assert got.new_plan and not got.recovered_belief, why
+    view = fleet.robot("r1")
+    assert view is not None and view.belief is None and fleet.recovered == {}
