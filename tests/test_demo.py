@@ -111,18 +111,15 @@ def run_demo(tmp_path: Path, *args: str, timeout: float) -> tuple[str, set[int],
 def test_demo_on_a_floor_plan_brings_robots_online_and_decides(tmp_path: Path) -> None:
     """A small floor plan (8 m x 8 m at 0.05 m), 0.5 m steps. The paths are 30 m (through
     the doorways and back) because the helper needs ~12 m of lead (10 s of take-off overhead
-    at 1 m/s of robot speed) before a step is feasible. Relocation only: a localization VOA
-    on this map takes tens of seconds per robot today, longer than the run (both kinds are
-    the default with --map, see the next test)."""
+    at 1 m/s of robot speed) before a step is feasible.  Both kinds, the default with --map."""
     out, seen, code = run_demo(
         tmp_path,
         *("--map", "floorplan:3:8x8", "--robots", "2", "--seed", "2", "--duration", "30"),
         *("--path-length", "30", "--step-length", "0.5", "--time-scale", "0.5"),
-        *("--kinds", "relocation"),
         timeout=100,
     )
     assert code == 0, (tmp_path / "demo.log").read_text()[-3000:]
-    assert "running on floorplan:3:8x8 (relocation)" in out, out
+    assert "running on floorplan:3:8x8 (relocation,localization)" in out, out
     assert re.search(r"robots: 2 \(online 2\), decisions: [1-9]\d* ", out), out
     log = (tmp_path / "demo.log").read_text()
     assert "map floorplan:3:8x8" in log  # the coordinator loaded the same map
