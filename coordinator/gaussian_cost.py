@@ -111,6 +111,28 @@ def diagonal_expected_costs(
     )
 
 
+def shared_diagonal_costs(cmap: CostMap, means: ArrayLike, sx: float, sy: float) -> FloatArray:
+    """``E M(N(μ_g, diag(sx², sy²)))`` for means (G, 2) sharing one covariance → (G,): from
+    the map's smoothed map for that covariance (``SmoothedMap.at``, within ``SMOOTHED_EPS``
+    of ``max|M'|``) where the cost model prefers it — many means of a wide Gaussian, or
+    panels already built — else by ``diagonal_expected_costs``."""
+    mu = np.asarray(means, dtype=np.float64).reshape(-1, 2)
+    if SMOOTHED and len(mu) and sx > 0 and sy > 0:
+        smooth = smoothed_map(cmap, sx, sy, _grid_direct_rows)
+        build, query = smooth.point_cost(mu)
+        r = cmap.resolution
+        ny, nx = cmap.shape
+        wx = 2 * WINDOW_SIGMAS * sx / r + 3
+        wy = 2 * WINDOW_SIGMAS * sy / r + 3
+        # The separable rule per mean: a dense product or a gathered window, the cheaper
+        # (in products of a dense one: see ``_DENSE_NS_PER_CELL``).
+        per_mean = min(nx * ny, _WINDOW_NS_PER_CELL / _DENSE_NS_PER_CELL * wx * wy)
+        direct = len(mu) * per_mean
+        if query < direct and build + query <= SMOOTHED_BUILD_RATIO * direct:
+            return smooth.at(mu)
+    return diagonal_expected_costs(cmap, mu, np.full(len(mu), sx), np.full(len(mu), sy))
+
+
 def _edge_cdf(edges: FloatArray, mu: FloatArray, sigma: FloatArray) -> FloatArray:
     """``P(X < edge)`` for X ~ N(mu, sigma²) row-wise; sigma = 0 is a point mass."""
     mu, sigma = mu[:, None], sigma[:, None]

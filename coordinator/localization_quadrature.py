@@ -68,11 +68,11 @@ from scipy.special import erfc, erfcinv
 
 from coordinator.costmap import CostMap
 from coordinator.gaussian_cost import (
-    diagonal_expected_costs,
     expected_costs,
     grid_expected_costs,
     mixture_nodes,
     mixture_split,
+    shared_diagonal_costs,
 )
 
 FloatArray = NDArray[np.float64]
@@ -147,8 +147,18 @@ class StepQ:
     def point_costs(self, cmap: CostMap, means: FloatArray, k: FloatArray) -> FloatArray:
         """``E M(N(μ_g, k_g·Q))`` for means (G, 2) and multiples k (G,)."""
         if self.diagonal:
-            root = np.sqrt(k)
-            return diagonal_expected_costs(cmap, means, root * self.sd[0], root * self.sd[1])
+            # Means of one multiple share a covariance: ``shared_diagonal_costs`` may take
+            # them from the map's smoothed map for it (many means of wide kernels).
+            out = np.empty(len(means))
+            values, inverse = np.unique(k, return_inverse=True)
+            inverse = inverse.ravel()
+            for u, kk in enumerate(values):
+                sel = np.flatnonzero(inverse == u)
+                root = math.sqrt(float(kk))
+                out[sel] = shared_diagonal_costs(
+                    cmap, means[sel], root * self.sd[0], root * self.sd[1]
+                )
+            return out
         return expected_costs(cmap, means, k[:, None, None] * self.q)
 
 

@@ -78,15 +78,18 @@ def lagrange_weights(n: int, u: FloatArray) -> FloatArray:
     bary = (-1.0) ** j * np.sin((2 * j + 1) * np.pi / (2 * n))
     # (the nodes are −½·cos θ_j, a reflection of the classical ones: same weights up to a
     # common factor, which cancels)
-    diff = np.asarray(u, dtype=np.float64)[:, None] - nodes[None, :]
-    exact = diff == 0.0
-    safe = np.where(exact, 1.0, diff)
-    terms = bary / safe
-    out = terms / terms.sum(axis=1, keepdims=True)
-    hit = exact.any(axis=1)
+    u = np.asarray(u, dtype=np.float64).ravel()
+    # Four passes over (len(u), n) in place (scattered means need millions of rows); a
+    # point on a node divides by zero, which shows in its row's sum and is fixed after.
+    out = np.subtract(u[:, None], nodes[None, :])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        np.divide(bary, out, out=out)
+        total = out.sum(axis=1)
+        out /= total[:, None]
+    hit = ~np.isfinite(total)
     if hit.any():
-        out[hit] = exact[hit].astype(np.float64)
-    return np.asarray(out, dtype=np.float64)
+        out[hit] = (u[hit, None] == nodes[None, :]).astype(np.float64)
+    return out
 
 
 class SmoothedMap:
@@ -243,6 +246,62 @@ class SmoothedMap:
             ]
         return out
 
+    def at(self, means: FloatArray) -> FloatArray:
+        """S at scattered means (G, 2) → (G,): each mean's panel (built now if missing)
+        interpolated there.  The means are sorted by panel and cut into slots of at most
+        ``_SLOT`` means of one panel, so that each slot is one row of a batched product
+        ``W_y·T`` (a panel is read once per slot, not once per mean)."""
+        mu = np.asarray(means, dtype=np.float64).reshape(-1, 2)
+        g = len(mu)
+        if g == 0:
+            return np.zeros(0)
+        px, ux = self._locate(mu[:, 0], 0)
+        py, uy = self._locate(mu[:, 1], 1)
+        iy, ix = self._lattice(px, py, 1, 1)
+        iy, ix = iy[:, 0, 0], ix[:, 0, 0]
+        self._build(*self._missing(iy, ix))
+        slot = self._slots[iy, ix]
+        order = np.argsort(slot, kind="stable")
+        ordered = slot[order]
+        start = np.flatnonzero(np.r_[True, ordered[1:] != ordered[:-1]])
+        rank = np.arange(g) - np.repeat(start, np.diff(np.r_[start, g]))
+        first = np.flatnonzero(rank % _SLOT == 0)  # each slot's first mean (sorted order)
+        marker = np.zeros(g, dtype=np.int64)
+        marker[first] = 1
+        chunk = np.cumsum(marker) - 1
+        within = rank % _SLOT
+        n = self.n
+        wy = np.zeros((len(first), _SLOT, n))
+        wx = np.zeros((len(first), _SLOT, n))
+        wy[chunk, within] = lagrange_weights(n, uy[order])
+        wx[chunk, within] = lagrange_weights(n, ux[order])
+        out = np.empty(g)
+        step = max(1, _PIECE // (n * n))
+        for s in range(0, len(first), step):
+            c = slice(s, s + step)
+            rows = np.matmul(wy[c], self._store[ordered[first[c]]])  # (k, slot, n_x)
+            vals = np.einsum("ksa,ksa->ks", rows, wx[c])
+            sel = (chunk >= s) & (chunk < s + step)
+            out[order[sel]] = vals[chunk[sel] - s, within[sel]]
+        return out
+
+    def point_cost(self, means: FloatArray) -> tuple[float, float]:
+        """Work of ``at`` in the units of ``cost``: the panels still missing and the
+        per-mean interpolation (a slot row of n² products, and the weights)."""
+        mu = np.asarray(means, dtype=np.float64).reshape(-1, 2)
+        if len(mu) == 0:
+            return 0.0, 0.0
+        px = self._locate(mu[:, 0], 0)[0]
+        py = self._locate(mu[:, 1], 1)[0]
+        iy, ix = self._lattice(px, py, 1, 1)
+        miss_y = self._missing(iy[:, 0, 0], ix[:, 0, 0])[0]
+        r = self.cmap.resolution
+        ny, nx = self.cmap.shape
+        wx = min(nx, self.side[0] / r + 17 * self.sd[0] / r)
+        wy = min(ny, self.side[1] / r + 17 * self.sd[1] / r)
+        build = self.n * (len(np.unique(miss_y)) * wy * nx + len(miss_y) * wx * self.n)
+        return float(build), float(_INTERP_FACTOR * len(mu) * self.n * (self.n + 4))
+
     def cost(
         self, centres: FloatArray, offsets_x: FloatArray, offsets_y: FloatArray
     ) -> tuple[float, float]:
@@ -288,6 +347,8 @@ def _binned_weights(
 
 #: Elements of one gathered piece in ``SmoothedMap.grid``.
 _PIECE = 1 << 21
+#: Means of one panel per row of ``SmoothedMap.at``'s batched product.
+_SLOT = 32
 #: Relative cost of an interpolation product (small batched matrix products) against a
 #: cell product of a table's matrix product.
 _INTERP_FACTOR = 2.0

@@ -92,6 +92,42 @@ def test_panel_store_grows_across_distant_queries() -> None:
     assert smooth.nbytes == smooth.panel_count * smooth.n**2 * 8 > 0
 
 
+def test_scattered_means_within_the_bound() -> None:
+    """``SmoothedMap.at`` (means sorted into slots of one panel) against the direct sums:
+    means on and off the grid, many in one panel (several slots), one on a panel corner."""
+    rng = np.random.default_rng(7)
+    values = rng.normal(size=(60, 70))
+    cmap = CostMap(values, resolution=0.05, origin=(0.3, -0.2), outside_cost=-0.1)
+    sx, sy = 0.2, 0.15
+    smooth = smoothed_map(cmap, sx, sy, gaussian_cost._grid_direct_rows)
+    corner = [[0.3 + 2 * smooth.side[0], -0.2 + smooth.side[1]]]
+    means = np.concatenate(
+        [rng.uniform(-1.0, 4.5, (700, 2)), rng.normal([1.5, 1.0], 0.02, (100, 2)), corner]
+    )
+    got = smooth.at(means)
+    want = gaussian_cost.diagonal_expected_costs(
+        cmap, means, np.full(len(means), sx), np.full(len(means), sy)
+    )
+    assert np.abs(got - want).max() <= SMOOTHED_EPS * float(np.abs(values + 0.1).max())
+    np.testing.assert_array_equal(smooth.at(means[::-1]), got[::-1])
+
+
+def test_shared_diagonal_costs_and_step_kernels_agree_with_single_gaussians() -> None:
+    """The corrective steps' kernels (``StepQ.point_costs``, one covariance per multiple)
+    through ``shared_diagonal_costs``: the same values as one Gaussian at a time."""
+    from coordinator.localization_quadrature import StepQ
+
+    rng = np.random.default_rng(8)
+    cmap = CostMap(rng.random((150, 150)), resolution=0.05)
+    means = rng.uniform(0.5, 7.0, (3000, 2))
+    k = rng.integers(1, 4, len(means)).astype(np.float64)
+    q = np.diag([0.04, 0.09])
+    got = StepQ.of(q).point_costs(cmap, means, k)
+    assert smoothed_map(cmap, 0.2, 0.3, gaussian_cost._grid_direct_rows).panel_count
+    want = gaussian_cost.expected_costs(cmap, means, k[:, None, None] * q)
+    np.testing.assert_allclose(got, want, rtol=0, atol=SMOOTHED_EPS)
+
+
 def test_grid_expected_costs_take_panels_and_agree_with_single_gaussians() -> None:
     """Wide Gaussians on a fine map go through the panels (once built), and the public
     rule still agrees with one Gaussian at a time."""
