@@ -33,13 +33,14 @@ weights and ~3 200 resumed-plan Chebyshev tables (83 kernels).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
 import statistics
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
@@ -188,16 +189,20 @@ def run(args: argparse.Namespace) -> int:
         print("(oracle: per-Gaussian time × Gaussians of the direct formula; AECD: sampled runs)")
         print(f"(*_small: {doc['small_setting']})")
         print(f"\nfine setting: {fine['setting']}")
-        print(f"{'figure':<34}{'ms':>10}{'baseline ms':>14}{'ratio':>9}")
+        print(f"{'figure':<34}{'ms':>10}{'cpu ms':>10}{'baseline ms':>14}{'ratio':>11}")
         for name, base in _FINE_BASELINES.items():
             print(
-                f"{name:<34}{fine[name + '_ms']:>10.1f}{fine[base + '_ms']:>14.1f}"
-                f"{fine[base + '_ms'] / fine[name + '_ms']:>8.1f}×"
+                f"{name:<34}{fine[name + '_ms']:>10.1f}{fine[name + '_cpu_ms']:>10.1f}"
+                f"{fine[base + '_ms']:>14.1f}{fine[base + '_ms'] / fine[name + '_ms']:>10.1f}×"
             )
         print(
             "(baselines: relocation — the oracle's per-Gaussian time × its Gaussians; "
-            "localization — the same call with smoothed maps off, i.e. the dense path of "
-            "before; cold: panels built in the call, warm: kept from an earlier call)"
+            "localization — the polar rule with smoothed maps off, i.e. the dense path of "
+            "before; relocation and exact: the engine's default rules, separable and polar: "
+            "its rules without the Fourier ones (what anisotropic beliefs and noise take); "
+            "cold: per-map caches filled in the call, warm: kept from an earlier call; "
+            "cpu ms: this process's CPU time, which other jobs on a loaded machine inflate "
+            "far less than the wall time)"
         )
     return 0
 
@@ -205,8 +210,11 @@ def run(args: argparse.Namespace) -> int:
 #: Fine-map figures and the baseline each is printed against.
 _FINE_BASELINES = {
     "fine_relocation": "fine_relocation_oracle",
+    "fine_relocation_separable": "fine_relocation_oracle",
     "fine_localization_exact_cold": "fine_localization_exact_dense",
     "fine_localization_exact_warm": "fine_localization_exact_dense",
+    "fine_localization_polar_cold": "fine_localization_exact_dense",
+    "fine_localization_polar_warm": "fine_localization_exact_dense",
 }
 
 
@@ -215,8 +223,10 @@ def _fine_figures(repeats: int, log: Callable[[str], None]) -> dict[str, Any]:
     random 20 m waypoint path through its free space (seed 0) at 0.25 m steps (m = 80), the
     paper's noise per metre (Q = 0.05 m²·I per step), 15 paper candidates, one robot.
     Localization is timed cold (a fresh map object: every smoothed-map panel built in the
-    call), warm (a second call on the same map object, as a service keeps it) and with
-    smoothed maps off (the baseline); the slow ones once each, relocation as a median."""
+    call), warm (a second call on the same map object, as a service keeps it), by the
+    engine's default rule and by its polar rule only, and by the polar rule with smoothed
+    maps off (the baseline); the slow ones once each, relocation as a median
+    (wall time) and a minimum (CPU time) of its repeats."""
     from coordinator import gaussian_cost, oracle
     from coordinator.costmap import CostMap
     from coordinator.engine import compute_voa
@@ -233,20 +243,29 @@ def _fine_figures(repeats: int, log: Callable[[str], None]) -> dict[str, Any]:
     def fresh() -> CostMap:
         return CostMap(values, resolution=0.05, outside_cost=0.5)
 
-    def localization(cmap: CostMap) -> float:
-        t = time.perf_counter()
+    def localization(cmap: CostMap) -> tuple[float, float]:
+        """Wall and CPU time (ms) of one exact localization call."""
+        wall, cpu = time.perf_counter(), time.process_time()
         compute_voa(cmap, plan, noise, "localization", steps, method="exact")
-        return 1000 * (time.perf_counter() - t)
+        return 1000 * (time.perf_counter() - wall), 1000 * (time.process_time() - cpu)
 
     out: dict[str, Any] = {
         "setting": f"floorplan:7 (400x400 at 0.05 m), 20 m path (seed 0), step 0.25 m, "
         f"m={plan.m}, Q=0.05 m^2 I per step, 15 candidates"
     }
     cmap = fresh()
-    log("timing fine_relocation")
-    out["fine_relocation_ms"] = _median_ms(
-        lambda: compute_voa(cmap, plan, noise, "relocation", steps), repeats
-    )
+    log("timing fine_relocation (the default rule and the separable one)")
+    for rule, polar in (("relocation", False), ("relocation_separable", True)):
+        with _polar_rule(polar):
+            out[f"fine_{rule}_ms"] = _median_ms(
+                lambda: compute_voa(cmap, plan, noise, "relocation", steps), repeats
+            )
+            cpu = []
+            for _ in range(repeats):
+                t = time.process_time()
+                compute_voa(cmap, plan, noise, "relocation", steps)
+                cpu.append(1000 * (time.process_time() - t))
+        out[f"fine_{rule}_cpu_ms"] = min(cpu)
     sigma = belief_covariances(plan, noise)
 
     def oracle_at(k: int) -> Callable[[], float]:
@@ -254,21 +273,52 @@ def _fine_figures(repeats: int, log: Callable[[str], None]) -> dict[str, Any]:
 
     per_gaussian = statistics.median(_median_ms(oracle_at(k), 1) for k in (10, 40, 70))
     out["fine_relocation_oracle_ms"] = per_gaussian * sum(2 * (plan.m - l + 1) for l in steps)
-    log("timing fine localization (cold, warm, dense baseline)")
-    warm_map = fresh()
-    out["fine_localization_exact_cold_ms"] = localization(warm_map)
-    out["fine_localization_exact_warm_ms"] = localization(warm_map)
+    log("timing fine localization (the default rule and the polar rule cold and warm, dense)")
+    for rule, polar in (("exact", False), ("polar", True)):
+        warm_map = fresh()
+        with _polar_rule(polar):
+            for name in ("cold", "warm"):
+                wall, cpu_ms = localization(warm_map)
+                out[f"fine_localization_{rule}_{name}_ms"] = wall
+                out[f"fine_localization_{rule}_{name}_cpu_ms"] = cpu_ms
     gaussian_cost.SMOOTHED = False
     try:
-        out["fine_localization_exact_dense_ms"] = localization(fresh())
+        with _polar_rule(True):
+            wall, cpu_ms = localization(fresh())
     finally:
         gaussian_cost.SMOOTHED = True
+    out["fine_localization_exact_dense_ms"] = wall
+    out["fine_localization_exact_dense_cpu_ms"] = cpu_ms
     return out
+
+
+#: The engine's switches of its Fourier rules for isotropic inputs (localization and
+#: relocation); ``_polar_rule`` turns off those the engine has.
+_FOURIER_SWITCHES = ("FOURIER_ISOTROPIC", "FOURIER_RELOCATION")
+
+
+@contextlib.contextmanager
+def _polar_rule(on: bool) -> Iterator[None]:
+    """With ``on``, the engine without its Fourier rules for the block: exact localization
+    by the polar rules of ``localization_quadrature``, relocation by the separable sums of
+    ``gaussian_cost`` (what anisotropic beliefs and noise take)."""
+    from coordinator import engine
+
+    switches = [name for name in _FOURIER_SWITCHES if on and hasattr(engine, name)]
+    previous = {name: getattr(engine, name) for name in switches}
+    for name in switches:
+        setattr(engine, name, False)
+    try:
+        yield
+    finally:
+        for name, value in previous.items():
+            setattr(engine, name, value)
 
 
 def _paper_count(plan: Any, cov_l: np.ndarray, l: int, outer: float) -> int:
     """Gaussians in ``oracle_localization_paper``: m' per lattice cell, the resumed and the
-    remaining plan."""
+    remaining plan.  In the paper setting's units (1 m cells, steps of 1 m): only the paper
+    and small tables use it; the fine table's oracle counts only relocation terms."""
     p = plan.points[l]
     sd = np.sqrt(np.diag(cov_l))
     ix = np.arange(np.floor(p[0] - outer * sd[0]), np.floor(p[0] + outer * sd[0]) + 1)
@@ -280,7 +330,9 @@ def _paper_count(plan: Any, cov_l: np.ndarray, l: int, outer: float) -> int:
 
 def _exact_count(plan: Any, cov_l: np.ndarray, l: int, outer: float) -> int:
     """Gaussians in ``oracle_localization_exact`` at its default rule (10 radial nodes per
-    annulus, 128 angles): m'(r) + m − l per node, plus the remaining plan."""
+    annulus, 128 angles): m'(r) + m − l per node, plus the remaining plan.  Annuli of one
+    step of 1 m (the paper and small settings' units, where s = 1 and r = 1); not used by
+    the fine table."""
     r_max = outer * np.sqrt(np.linalg.eigvalsh(cov_l)[1])
     annuli = int(np.floor(r_max + 0.5)) + 1
     per_node = sum(n + (plan.m - l) for n in range(annuli))

@@ -45,12 +45,17 @@ def test_bench_json_has_every_figure_beside_its_oracle() -> None:
     fine = doc["fine"]
     for name in (
         "fine_relocation",
+        "fine_relocation_separable",
         "fine_relocation_oracle",
         "fine_localization_exact_cold",
         "fine_localization_exact_warm",
+        "fine_localization_polar_cold",
+        "fine_localization_polar_warm",
         "fine_localization_exact_dense",
     ):
         assert math.isfinite(fine[f"{name}_ms"]) and fine[f"{name}_ms"] > 0, name
+    for name in ("relocation", "relocation_separable", "localization_polar_warm"):
+        assert math.isfinite(fine[f"fine_{name}_cpu_ms"]) and fine[f"fine_{name}_cpu_ms"] > 0
     assert "400x400" in fine["setting"]
     # Progress goes to stderr, so stdout stays one JSON object.
     assert "timing relocation" in done.stderr
