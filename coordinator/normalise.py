@@ -40,12 +40,34 @@ class Intercept:
     flight_s: float
 
 
+def candidate_lattice(m: int, max_candidates: int) -> list[int]:
+    """The steps of a plan of ``m`` steps that may be candidates: every interior step when
+    there are at most ``max_candidates``, else that many spread evenly from step 1 to m − 1.
+
+    Fixed by the plan, not by where the robot is now (as the paper's 15 candidates are): the
+    candidates of a later belief are the same steps, minus those passed or out of reach, so the
+    robot's VOA table computed once at the lattice serves every belief that follows it."""
+    if m - 1 <= max_candidates:
+        return list(range(1, m))
+    if max_candidates == 1:
+        return [m // 2]
+    return sorted({1 + round(i * (m - 2) / (max_candidates - 1)) for i in range(max_candidates)})
+
+
+def _on_lattice(out: list[Intercept], m: int, max_candidates: int) -> list[Intercept]:
+    if m - 1 <= max_candidates:
+        return out
+    lattice = set(candidate_lattice(m, max_candidates))
+    return [i for i in out if i.step in lattice]
+
+
 def feasible_intercepts(
     plan: Plan, current_step: int, robot_speed: float, helper: Helper, max_candidates: int
 ) -> list[Intercept]:
     """Future steps ``l`` with ``c < l < m`` that the helper reaches no later than the robot
-    (flight time to ``p_l`` ≤ robot time to step ``l``) and within its range, thinned to at
-    most ``max_candidates`` evenly spaced ones (the engine's cost grows with their number)."""
+    (flight time to ``p_l`` ≤ robot time to step ``l``) and within its range, among the
+    plan's :func:`candidate_lattice` of ``max_candidates`` steps (the engine's cost grows with
+    their number)."""
     step_s = plan.length / plan.m / robot_speed
     home = np.asarray(helper.home, dtype=np.float64)
     out: list[Intercept] = []
@@ -54,10 +76,7 @@ def feasible_intercepts(
         flight = dist / helper.speed
         if flight <= (l - current_step) * step_s and 2.0 * dist <= helper.range_m:
             out.append(Intercept(l, flight))
-    if len(out) > max_candidates:
-        picks = sorted({round(i) for i in np.linspace(0, len(out) - 1, max_candidates)})
-        out = [out[i] for i in picks]
-    return out
+    return _on_lattice(out, plan.m, max_candidates)
 
 
 def drone_intercepts(
@@ -69,8 +88,9 @@ def drone_intercepts(
 ) -> list[Intercept]:
     """Like :func:`feasible_intercepts`, from the drone's real state: steps ``c < l < m``
     whose ``p_l`` the drone reaches from where it is before the robot reaches step ``l``,
-    and within its battery (drone/feasibility.py).  The robot's step takes
-    ``step_length / speed`` simulated seconds, the clock the drone flies on too."""
+    and within its battery (drone/feasibility.py), among the plan's :func:`candidate_lattice`.
+    The robot's step takes ``step_length / speed`` simulated seconds, the clock the drone flies
+    on too."""
     steps = np.arange(current_step + 1, plan.m, dtype=np.int64)
     if steps.size == 0:
         return []
@@ -80,10 +100,7 @@ def drone_intercepts(
         for l, t, ok in zip(f.steps, f.flight_s, f.eligible, strict=True)
         if ok
     ]
-    if len(out) > max_candidates:
-        picks = sorted({round(i) for i in np.linspace(0, len(out) - 1, max_candidates)})
-        out = [out[i] for i in picks]
-    return out
+    return _on_lattice(out, plan.m, max_candidates)
 
 
 def normalise(

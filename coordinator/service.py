@@ -48,7 +48,7 @@ from typing import Any, Protocol, runtime_checkable
 
 from coordinator.costmap import CostMap
 from coordinator.fleet import EARLY_BELIEFS_MAX, FleetState, MsgKind, RobotView
-from coordinator.normalise import Intercept, Scored, choose
+from coordinator.normalise import Intercept, Scored, candidate_lattice, choose
 from coordinator.records import decision_json, record_json, robot_fragment, robots_json
 from coordinator.scoring import (
     KindScores,
@@ -196,11 +196,9 @@ class Service:
         self._blocked: dict[str, float] = {}
         #: Why a robot's next table is computed, when not for its first belief (VOA thread).
         self._why_new: dict[str, str] = {}
-        #: Tables being filled in: robots with pieces queued or out, the queue, and robots
-        #: whose latest belief waits for the fill (VOA thread).
+        #: Tables being filled in: robots with pieces queued or out, and the queue (VOA thread).
         self._filling: set[str] = set()
         self._fill_queue: deque[tuple[str, str]] = deque()
-        self._awaiting_fill: set[str] = set()
         self._fills_out = 0
         self._chunks_out = 0
         self._max_chunks = 2 * max(1, settings.workers)
@@ -810,14 +808,13 @@ class Service:
                     self.table_hits += 1
                     self._scored_since_decide = True
                     continue
-                if rid in self._filling:  # the fill under way brings them: scored then
-                    self._awaiting_fill.add(rid)
-                    continue
-                job = fill_job(table, plan.plan, plan.noise, missing)
+                job = fill_job(table, plan.plan, plan.noise, missing)  # rare: a lattice step
             else:
                 if table is not None:
                     self._why_new[rid] = "departed"
-                job = job_of(view, (i.step for i in picks))  # type: ignore[assignment]
+                lattice = candidate_lattice(plan.plan.m, self.settings.max_candidates)
+                ahead = [l for l in lattice if l > b.step]
+                job = job_of(view, ahead)  # type: ignore[assignment]
             if job is not None:
                 jobs.append(job)
                 self._in_flight[rid] = view
@@ -835,11 +832,14 @@ class Service:
         self._submit_fills()
 
     def _submit_fills(self) -> None:
-        """Fill in the tables' other steps, a piece at a time and only where the pool has room
-        beside the robots waiting for a first answer (at most one piece per worker out)."""
+        """Fill in the tables' other steps (those off the candidate lattice), a piece at a
+        time and only while the pool is otherwise idle: no belief waits for them."""
         workers = max(1, self.settings.workers)
         while (
-            self._fill_queue and self._fills_out < workers and self._chunks_out < self._max_chunks
+            self._fill_queue
+            and not self._blocked
+            and self._fills_out < workers
+            and self._chunks_out == self._fills_out
         ):
             rid, tid = self._fill_queue.popleft()
             table, view = self._tables.get(rid), self.fleet.robot(rid)
@@ -859,12 +859,8 @@ class Service:
             self._pool.submit([job], self._on_results)  # type: ignore[union-attr]
 
     def _end_fill(self, rid: str) -> None:
-        """``rid``'s table is complete (or gone): a belief that waited for it is due now."""
+        """``rid``'s table is complete (or gone)."""
         self._filling.discard(rid)
-        if rid in self._awaiting_fill:
-            self._awaiting_fill.discard(rid)
-            with self._lock:
-                self._dirty.setdefault(rid, time.monotonic())
 
     def _scored(self, view: RobotView, table: VoaTable, picks: list[Intercept]) -> RobotScores:
         """``view``'s belief scored from ``table`` at ``picks`` (its candidates now)."""

@@ -13,7 +13,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from coordinator.dispatcher import CLIMB_MPS, DroneConfig, DroneDispatcher
-from coordinator.normalise import drone_intercepts
+from coordinator.normalise import candidate_lattice, drone_intercepts
 from coordinator.store import Decision, StatusChange
 from drone import telemetry
 from drone.feasibility import Helper
@@ -73,9 +73,12 @@ def test_drone_intercepts_battery_too_low() -> None:
     assert 0 < len(some) < len(full)
     assert max(i.step for i in some) < max(i.step for i in full)
     assert drone_intercepts(PLAN, 0, 1.0, helper(battery_left_s=60.0), max_candidates=1000) == []
-    # Thinned to at most max_candidates, evenly spaced, first and last kept.
+    # Thinned to the plan's lattice of max_candidates steps: the same steps from any step.
     thin = drone_intercepts(PLAN, 0, 1.0, helper(), max_candidates=5)
-    assert len(thin) == 5 and thin[0] == full[0] and thin[-1] == full[-1]
+    lattice = candidate_lattice(PLAN.m, 5)
+    assert thin and [i.step for i in thin] == [i.step for i in full if i.step in lattice]
+    later = drone_intercepts(PLAN, 7, 1.0, helper(), max_candidates=5)
+    assert {i.step for i in later} <= set(lattice)
 
 
 class FakePilot:

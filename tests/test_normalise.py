@@ -13,6 +13,7 @@ from coordinator.normalise import (
     MIN_FLIGHT_S,
     Helper,
     Scored,
+    candidate_lattice,
     choose,
     feasible_intercepts,
     normalise,
@@ -113,4 +114,17 @@ def test_feasible_intercepts_respect_time_and_range() -> None:
     assert steps == list(range(15, 26))  # out and back within 10 m
     thin = feasible_intercepts(plan, 0, 1.0, Helper((0, 0), 100.0, 1e6), max_candidates=5)
     steps = [i.step for i in thin]
-    assert len(steps) == 5 and steps[0] == 1 and steps[-1] == 39 and steps == sorted(steps)
+    assert steps == [1, 11, 20, 29, 39] == candidate_lattice(plan.m, 5)
+    # Later beliefs keep the same candidates, less those passed (so VOA tables stay valid).
+    later = feasible_intercepts(plan, 15, 1.0, Helper((0, 0), 100.0, 1e6), max_candidates=5)
+    assert [i.step for i in later] == [20, 29, 39]
+
+
+@pytest.mark.parametrize("k", [1, 2, 3, 5, 15, 40])
+def test_the_candidate_lattice_spreads_k_distinct_interior_steps(k: int) -> None:
+    for m in range(2, 200):
+        got = candidate_lattice(m, k)
+        assert got == sorted(set(got)) and all(0 < l < m for l in got)
+        assert len(got) == min(k, m - 1)
+        if k > 1 and m - 1 > k:
+            assert got[0] == 1 and got[-1] == m - 1

@@ -76,7 +76,8 @@ def test_a_robot_with_correlated_noise_is_scored_with_its_own_noise() -> None:
     belief = Belief(3, np.array(cov))
     for kind in ("relocation", "localization"):
         ks = kinds[kind]
-        assert len(ks.steps) == 4 and all(s > 3 for s in ks.steps)
+        # The plan's lattice of 4 candidates, less step 1 (passed).
+        assert len(ks.steps) == 3 and all(s > 3 for s in ks.steps)
         want = compute_voa(cmap, plan, noise, kind, ks.steps, belief=belief, method="paper").voa
         # The table holds every step ahead, computed in one call: the same values.
         np.testing.assert_allclose(ks.voa, want, rtol=1e-12, atol=1e-14)
