@@ -19,7 +19,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from coordinator import localization_fourier
+from coordinator import gaussian_fourier, localization_fourier
 from coordinator.costmap import CostMap
 from coordinator.gaussian_cost import expected_costs
 from coordinator.localization_quadrature import (
@@ -89,9 +89,10 @@ def _setup(
     noise: MotionNoise,
     belief: Belief,
     extra: Callable[[FloatArray], tuple[FloatArray, FloatArray]] | None = None,
+    costs: Callable[[CostMap, FloatArray, FloatArray], FloatArray] = expected_costs,
 ) -> tuple[_Setup, FloatArray]:
     """The unassisted belief and costs; ``extra`` (from ``S_k``) names more Gaussians
-    (means, covariances) to evaluate in the same ``expected_costs`` call, whose costs come
+    (means, covariances) to evaluate in the same ``costs`` call, whose costs come
     back second (one call has one fixed cost, and shares CDF rows across both sets)."""
     start = check_step(plan, belief.step, "current step", lo=0, hi=plan.m)
     # Σ_k = Σ_c + S_k − S_c (motion.belief_covariances, without a second pass over Q_k)
@@ -104,9 +105,9 @@ def _setup(
         more_means, more_covs = extra(cumq)
         means = np.concatenate([means, more_means])
         covs = np.concatenate([covs, more_covs])
-    costs = expected_costs(cmap, means, covs)
-    unassisted[start + 1 :] = costs[: plan.m - start]
-    return _Setup(cmap, plan, noise, start, sigma, cumq, unassisted), costs[plan.m - start :]
+    values = costs(cmap, means, covs)
+    unassisted[start + 1 :] = values[: plan.m - start]
+    return _Setup(cmap, plan, noise, start, sigma, cumq, unassisted), values[plan.m - start :]
 
 
 def compute_voa(
@@ -129,7 +130,12 @@ def compute_voa(
     if kind == "relocation":
         owner, ls, ks = _relocation_terms(plan.m, steps)
         s, assisted = _setup(
-            cmap, plan, noise, belief, lambda cumq: (plan.points[ks], cumq[ks] - cumq[ls])
+            cmap,
+            plan,
+            noise,
+            belief,
+            lambda cumq: (plan.points[ks], cumq[ks] - cumq[ls]),
+            _relocation_costs,
         )
         voa = _relocation(s, len(steps), owner, ks, assisted)
     elif kind == "localization":
@@ -195,6 +201,19 @@ def _relocation_terms(
     ls = ls_c[owner]
     ks = ls + np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
     return owner, ls, ks
+
+
+#: Relocation's isotropic Gaussians (``Q = q·I``, ``Σ_c ∝ I``) take ``gaussian_fourier``'s
+#: rule (bound 1e-10 of max|M| per Gaussian); False: ``expected_costs`` for every one.
+FOURIER_RELOCATION = True
+
+
+def _relocation_costs(cmap: CostMap, means: FloatArray, covs: FloatArray) -> FloatArray:
+    """Relocation's expected costs: isotropic covariances by ``gaussian_fourier`` where its
+    frequency budget covers them, every other Gaussian by ``expected_costs``."""
+    if FOURIER_RELOCATION:
+        return gaussian_fourier.expected_costs(cmap, means, covs)
+    return expected_costs(cmap, means, covs)
 
 
 def _relocation(

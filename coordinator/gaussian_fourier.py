@@ -171,6 +171,9 @@ def isotropic_costs(
     ny, nx = cmap.shape
     ox, oy = cmap.origin
     sd = np.sqrt(var)
+    norm2 = math.sqrt(float((m_prime * m_prime).sum()) * r * r)
+    if _best_saving(var, norm2 / budget, r, nx, ny) < FIXED_NS:
+        return out, covered  # the real-space rule is cheaper for all of them
 
     # Off the grid: mass on the grid's box times max|M'| below the budget → c, within it.
     box = (ndtr((ox + nx * r - mu[:, 0]) / sd) - ndtr((ox - mu[:, 0]) / sd)) * (
@@ -182,9 +185,6 @@ def isotropic_costs(
     todo = np.nonzero(~far)[0]
     if not len(todo):
         return out, covered
-    norm2 = math.sqrt(float((m_prime * m_prime).sum()) * r * r)
-    if _best_saving(var[todo], norm2 / budget, r, nx, ny) < FIXED_NS:
-        return out, covered  # the real-space rule is cheaper for all of them
 
     # Period: L ≥ D_g + z·σ_g with 4Φc(z) = (budget/2)/max|M'|.
     z = float(-ndtri(min(budget / (8 * max_mp), 0.25)))
@@ -279,6 +279,8 @@ def expected_costs(
     if iso.any():
         idx = np.nonzero(iso)[0]
         values, covered = isotropic_costs(cmap, mu[idx], 0.5 * (a[idx] + c[idx]), tol)
+        if not covered.any():
+            return gaussian_cost.expected_costs(cmap, mu, cov)  # no copies of the subsets
         out[idx[covered]] = values[covered]
         rest[idx[~covered]] = True
     if rest.any():

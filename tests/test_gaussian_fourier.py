@@ -1,14 +1,18 @@
 """The Fourier rule for isotropic Gaussians (coordinator/gaussian_fourier.py) against the
-real-space rule (gaussian_cost) and the direct-summation oracle."""
+real-space rule (gaussian_cost), the direct-summation oracle, and relocation VOA."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from coordinator import gaussian_cost, oracle
+from coordinator import engine, gaussian_cost, oracle
 from coordinator import gaussian_fourier as gf
 from coordinator.costmap import CostMap
+from coordinator.engine import Belief, compute_voa
+from coordinator.mapfiles import load_map
+from coordinator.mapgen import free_space_path
+from robots.motion import MotionNoise, Plan
 
 #: The accuracy asked: 1e-9 of max|M| per Gaussian (the rule's bound is TOL = 1e-10).
 RTOL = 1e-9
@@ -85,7 +89,9 @@ def test_a_loose_tolerance_stays_within_its_bound(tol: float, always_fourier: No
         assert err > 1e-9
 
 
-def test_far_off_gaussians_cost_the_outside_cost_and_others_fall_back() -> None:
+def test_far_off_gaussians_cost_the_outside_cost_and_others_fall_back(
+    always_fourier: None,
+) -> None:
     rng = np.random.default_rng(3)
     cmap = random_map(rng)
     far = np.array(cmap.origin) - 100 * cmap.resolution
@@ -108,3 +114,60 @@ def test_fft_sizes_come_from_the_ladder() -> None:
         while n >> e << e == n and (n >> e) not in gf._LADDER:
             e += 1
         assert (n >> e) in gf._LADDER and (n >> e) << e == n
+
+
+def random_relocation_case(seed: int) -> tuple[CostMap, Plan, MotionNoise, list[int], Belief]:
+    """A path from beyond one edge of the grid across it, a step length ≠ 1, isotropic Q and
+    an isotropic Σ_c ≠ 0 at c ≥ 0."""
+    rng = np.random.default_rng(seed)
+    cmap = random_map(rng)
+    ny, nx = cmap.shape
+    r = cmap.resolution
+    x0, y0 = cmap.origin
+    start = [x0 - rng.uniform(0.5, 2.0) * r, y0 + rng.uniform(0.1, 0.5) * ny * r]
+    end = [x0 + rng.uniform(0.6, 0.9) * nx * r, y0 + rng.uniform(0.6, 1.2) * ny * r]
+    plan = Plan.from_waypoints([start, end], step_length=float(rng.choice([0.4, 0.7])) * r)
+    noise = MotionNoise.isotropic(float(rng.uniform(0.05, 0.3)) * r * r)
+    c = int(rng.integers(0, 3))
+    belief = Belief(c, float(rng.uniform(0.05, 0.5)) * r * r * np.eye(2))
+    steps = sorted({c + 1, plan.m // 2, plan.m - 1})
+    return cmap, plan, noise, steps, belief
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_relocation_matches_todays_rule_and_the_oracle(
+    seed: int, always_fourier: None, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cmap, plan, noise, steps, belief = random_relocation_case(seed)
+    fourier = compute_voa(cmap, plan, noise, "relocation", steps, belief=belief)
+    monkeypatch.setattr(engine, "FOURIER_RELOCATION", False)
+    today = compute_voa(cmap, plan, noise, "relocation", steps, belief=belief)
+    # every term is within RTOL·max|M|, so VOA (2(m − l + 1) terms) within that many
+    terms = 2 * (plan.m + 1 - np.array(steps))
+    scale = scale_of(cmap)
+    assert (np.abs(fourier.voa - today.voa) <= RTOL * scale * terms).all()
+    assert np.abs(fourier.unassisted - today.unassisted).max() <= RTOL * scale
+    want = [oracle.oracle_relocation(cmap, plan, noise, l, belief) for l in steps]
+    assert (np.abs(fourier.voa - want) <= RTOL * scale * terms).all()
+
+
+def test_relocation_on_the_fine_floor_plan(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Issue 11's setting: 400×400 cells of 0.05 m, a 20 m path at 0.25 m steps, Q = 0.05 m²
+    per step, 15 candidates — most of its Gaussians taken by the Fourier rule (the cost model
+    leaves the narrowest to the real-space one), values as today's rule's."""
+    cmap = load_map("examples/floorplan_7.yaml")
+    plan = Plan.from_waypoints(free_space_path(cmap, np.random.default_rng(1), 20.0), 0.25)
+    noise = MotionNoise.isotropic(0.05)
+    steps = sorted(set(np.linspace(1, plan.m - 1, 15).round().astype(int).tolist()))
+    _, ls, ks = engine._relocation_terms(plan.m, steps)
+    var = 0.05 * (ks - ls)[ks > ls]  # the assisted terms (Σ_{l→k} = (k − l)·Q)
+    _, covered = gf.isotropic_costs(cmap, plan.points[ks[ks > ls]], var)
+    assert covered.mean() > 0.9
+    for belief in [Belief(), Belief(0, 0.02 * np.eye(2))]:
+        fourier = compute_voa(cmap, plan, noise, "relocation", steps, belief=belief)
+        monkeypatch.setattr(engine, "FOURIER_RELOCATION", False)
+        today = compute_voa(cmap, plan, noise, "relocation", steps, belief=belief)
+        monkeypatch.undo()
+        scale = max(float(np.abs(cmap.values).max()), float(np.abs(today.voa).max()))
+        assert np.abs(fourier.voa - today.voa).max() <= RTOL * scale
+        assert np.abs(fourier.unassisted - today.unassisted).max() <= RTOL * scale
