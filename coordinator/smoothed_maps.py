@@ -268,21 +268,23 @@ class SmoothedMap:
         first = np.flatnonzero(rank % _SLOT == 0)  # each slot's first mean (sorted order)
         marker = np.zeros(g, dtype=np.int64)
         marker[first] = 1
-        chunk = np.cumsum(marker) - 1
+        chunk = np.cumsum(marker) - 1  # each sorted mean's slot (ascending)
         within = rank % _SLOT
         n = self.n
-        wy = np.zeros((len(first), _SLOT, n))
-        wx = np.zeros((len(first), _SLOT, n))
-        wy[chunk, within] = lagrange_weights(n, uy[order])
-        wx[chunk, within] = lagrange_weights(n, ux[order])
         out = np.empty(g)
-        step = max(1, _PIECE // (n * n))
-        for s in range(0, len(first), step):
-            c = slice(s, s + step)
-            rows = np.matmul(wy[c], self._store[ordered[first[c]]])  # (k, slot, n_x)
-            vals = np.einsum("ksa,ksa->ks", rows, wx[c])
-            sel = (chunk >= s) & (chunk < s + step)
-            out[order[sel]] = vals[chunk[sel] - s, within[sel]]
+        # Blocks of _SLOTS_PER_BLOCK slots, so that the padded weights and the panels they
+        # read stay in cache (a whole call's would be tens of MB for a million means).
+        for s in range(0, len(first), _SLOTS_PER_BLOCK):
+            lo = first[s]
+            hi = first[s + _SLOTS_PER_BLOCK] if s + _SLOTS_PER_BLOCK < len(first) else g
+            k = min(_SLOTS_PER_BLOCK, len(first) - s)
+            c, w = chunk[lo:hi] - s, within[lo:hi]
+            wy = np.zeros((k, _SLOT, n))
+            wx = np.zeros((k, _SLOT, n))
+            wy[c, w] = lagrange_weights(n, uy[order[lo:hi]])
+            wx[c, w] = lagrange_weights(n, ux[order[lo:hi]])
+            rows = np.matmul(wy, self._store[ordered[first[s : s + k]]])  # (k, slot, n_x)
+            out[order[lo:hi]] = np.einsum("ksa,ksa->ks", rows, wx)[c, w]
         return out
 
     def point_cost(self, means: FloatArray) -> tuple[float, float]:
@@ -347,8 +349,9 @@ def _binned_weights(
 
 #: Elements of one gathered piece in ``SmoothedMap.grid``.
 _PIECE = 1 << 21
-#: Means of one panel per row of ``SmoothedMap.at``'s batched product.
+#: Means of one panel per row of ``SmoothedMap.at``'s batched product, and rows per block.
 _SLOT = 32
+_SLOTS_PER_BLOCK = 256
 #: Relative cost of an interpolation product (small batched matrix products) against a
 #: cell product of a table's matrix product.
 _INTERP_FACTOR = 2.0
