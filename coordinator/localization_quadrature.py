@@ -277,7 +277,7 @@ def _barycentric(n: int) -> tuple[FloatArray, FloatArray]:
     """Nodes and barycentric weights of ``lagrange_basis`` (cached, read-only)."""
     nodes = chebyshev_nodes(n)
     a = np.arange(n)
-    weights = (-1.0) ** a * np.sin((2 * a + 1) * np.pi / (2 * n))
+    weights = np.asarray((-1.0) ** a * np.sin((2 * a + 1) * np.pi / (2 * n)), dtype=np.float64)
     nodes.setflags(write=False)
     weights.setflags(write=False)
     return nodes, weights
