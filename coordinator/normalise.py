@@ -70,12 +70,11 @@ def feasible_intercepts(
     their number)."""
     step_s = plan.length / plan.m / robot_speed
     home = np.asarray(helper.home, dtype=np.float64)
-    out: list[Intercept] = []
-    for l in range(current_step + 1, plan.m):
-        dist = float(np.linalg.norm(plan.points[l] - home))
-        flight = dist / helper.speed
-        if flight <= (l - current_step) * step_s and 2.0 * dist <= helper.range_m:
-            out.append(Intercept(l, flight))
+    steps = np.arange(current_step + 1, plan.m)
+    dist = np.hypot(*(plan.points[steps] - home).T)
+    flight = dist / helper.speed
+    ok = (flight <= (steps - current_step) * step_s) & (2.0 * dist <= helper.range_m)
+    out = [Intercept(int(l), float(f)) for l, f in zip(steps[ok], flight[ok], strict=True)]
     return _on_lattice(out, plan.m, max_candidates)
 
 

@@ -138,12 +138,12 @@ class VoaTable:
 
     def missing(self, steps: Iterable[int]) -> list[int]:
         """Those of ``steps`` whose VOA is not in the table yet (for some kind)."""
-        return [
-            int(l)
-            for l in steps
-            if self.step < l < len(self.unassisted) - 1
-            and not all(np.isfinite(v[l]) for v in self.voa.values())
-        ]
+        ls = np.fromiter(steps, dtype=np.int64)
+        ls = ls[(ls > self.step) & (ls < len(self.unassisted) - 1)]
+        known = np.ones(ls.size, dtype=bool)
+        for v in self.voa.values():
+            known &= np.isfinite(v[ls])
+        return [int(l) for l in ls[~known]]
 
     def ahead_missing(self) -> list[int]:
         """Every step of the plan ahead of the table's belief not tabulated yet."""
