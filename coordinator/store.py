@@ -242,6 +242,25 @@ class Store:
                 self._readers.append(db)
         yield db
 
+    @contextmanager
+    def _transaction(self) -> Iterator[sqlite3.Connection]:
+        """One write transaction on the writer connection, under the writer lock: committed
+        when the block ends (also by ``return``), rolled back if it raises.  A transaction
+        that changed a row counts in ``decision_writes`` once committed (readers' caches key
+        on it, so it must not move before the data it stands for is visible)."""
+        with self._lock:
+            db = self._conn()
+            before = db.total_changes
+            db.execute("BEGIN IMMEDIATE")
+            try:
+                yield db
+            except BaseException:
+                db.execute("ROLLBACK")
+                raise
+            db.execute("COMMIT")
+            if db.total_changes != before:
+                self.decision_writes += 1
+
     def _migrate(self) -> None:
         db = self._conn()
         with self._lock:
@@ -279,35 +298,27 @@ class Store:
         instead of ``d.record``'s serialisation (which it may extend)."""
         record = {k: v for k, v in d.record.items() if k != "outcome"}
         outcome = d.record.get("outcome")
-        with self._lock:
-            db = self._conn()
-            db.execute("BEGIN IMMEDIATE")
-            try:
-                cur = db.execute(
-                    f"INSERT OR IGNORE INTO decisions ({_SUMMARY_COLUMNS}) "
-                    "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                    (
-                        d.id,
-                        d.robot_id,
-                        d.kind,
-                        d.step,
-                        d.status,
-                        d.created_at,
-                        d.updated_at,
-                        json.dumps([h.model_dump() for h in d.history]),
-                        json.dumps(d.record.get("choice", {})),
-                        None if outcome is None else json.dumps(outcome),
-                    ),
-                )
-                added = cur.rowcount == 1
-                if added:
-                    text = _record_text(record) if record_json is None else record_json.decode()
-                    db.execute("INSERT INTO decision_records VALUES (?, ?)", (d.id, text))
-                db.execute("COMMIT")
-            except BaseException:
-                db.execute("ROLLBACK")
-                raise
-            self.decision_writes += added
+        with self._transaction() as db:
+            cur = db.execute(
+                f"INSERT OR IGNORE INTO decisions ({_SUMMARY_COLUMNS}) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (
+                    d.id,
+                    d.robot_id,
+                    d.kind,
+                    d.step,
+                    d.status,
+                    d.created_at,
+                    d.updated_at,
+                    json.dumps([h.model_dump() for h in d.history]),
+                    json.dumps(d.record.get("choice", {})),
+                    None if outcome is None else json.dumps(outcome),
+                ),
+            )
+            added = cur.rowcount == 1
+            if added:
+                text = _record_text(record) if record_json is None else record_json.decode()
+                db.execute("INSERT INTO decision_records VALUES (?, ?)", (d.id, text))
         return added
 
     def set_status(
@@ -315,82 +326,53 @@ class Store:
     ) -> tuple[Decision | None, bool]:
         """Move a decision to ``status`` (appending to its history); ``(decision, changed)``.
         Setting the status it already has changes nothing, so replays are harmless."""
-        with self._lock:
-            db = self._conn()
-            db.execute("BEGIN IMMEDIATE")
-            try:
-                row = db.execute(
-                    "SELECT status, history FROM decisions WHERE id = ?", (decision_id,)
-                ).fetchone()
-                if row is None or row[0] == status:
-                    db.execute("COMMIT")
-                    return (None if row is None else self._get(decision_id)), False
-                history = json.loads(row[1])
-                history.append(StatusChange(status=status, at=at, reason=reason).model_dump())
-                db.execute(
-                    "UPDATE decisions SET status = ?, updated_at = ?, history = ? WHERE id = ?",
-                    (status, at, json.dumps(history), decision_id),
-                )
-                db.execute("COMMIT")
-            except BaseException:
-                db.execute("ROLLBACK")
-                raise
-            self.decision_writes += 1
+        with self._transaction() as db:
+            row = db.execute(
+                "SELECT status, history FROM decisions WHERE id = ?", (decision_id,)
+            ).fetchone()
+            if row is None or row[0] == status:
+                return (None if row is None else self._get(decision_id)), False
+            history = json.loads(row[1])
+            history.append(StatusChange(status=status, at=at, reason=reason).model_dump())
+            db.execute(
+                "UPDATE decisions SET status = ?, updated_at = ?, history = ? WHERE id = ?",
+                (status, at, json.dumps(history), decision_id),
+            )
             return self._get(decision_id), True
 
     def add_note(self, decision_id: str, at: float, reason: str) -> tuple[Decision | None, bool]:
         """Append a history entry with the decision's current status and ``reason`` (what
         happened without a change of status, e.g. a flight resumed after a restart);
         ``(decision, changed)``.  An entry equal to the last one is not repeated."""
-        with self._lock:
-            db = self._conn()
-            db.execute("BEGIN IMMEDIATE")
-            try:
-                row = db.execute(
-                    "SELECT status, history FROM decisions WHERE id = ?", (decision_id,)
-                ).fetchone()
-                if row is None:
-                    db.execute("COMMIT")
-                    return None, False
-                history = json.loads(row[1])
-                if history and (history[-1]["status"], history[-1]["reason"]) == (row[0], reason):
-                    db.execute("COMMIT")
-                    return self._get(decision_id), False
-                history.append(StatusChange(status=row[0], at=at, reason=reason).model_dump())
-                db.execute(
-                    "UPDATE decisions SET updated_at = ?, history = ? WHERE id = ?",
-                    (at, json.dumps(history), decision_id),
-                )
-                db.execute("COMMIT")
-            except BaseException:
-                db.execute("ROLLBACK")
-                raise
-            self.decision_writes += 1
+        with self._transaction() as db:
+            row = db.execute(
+                "SELECT status, history FROM decisions WHERE id = ?", (decision_id,)
+            ).fetchone()
+            if row is None:
+                return None, False
+            history = json.loads(row[1])
+            if history and (history[-1]["status"], history[-1]["reason"]) == (row[0], reason):
+                return self._get(decision_id), False
+            history.append(StatusChange(status=row[0], at=at, reason=reason).model_dump())
+            db.execute(
+                "UPDATE decisions SET updated_at = ?, history = ? WHERE id = ?",
+                (at, json.dumps(history), decision_id),
+            )
             return self._get(decision_id), True
 
     def set_outcome(self, decision_id: str, outcome: dict[str, Any]) -> Decision | None:
         """Merge ``outcome`` into the decision's ``outcome`` (the realised result, for
         evaluation only); the status and history are left alone."""
-        with self._lock:
-            db = self._conn()
-            db.execute("BEGIN IMMEDIATE")
-            try:
-                row = db.execute(
-                    "SELECT outcome FROM decisions WHERE id = ?", (decision_id,)
-                ).fetchone()
-                if row is None:
-                    db.execute("COMMIT")
-                    return None
-                merged = {**(json.loads(row[0]) if row[0] else {}), **outcome}
-                db.execute(
-                    "UPDATE decisions SET outcome = ? WHERE id = ?",
-                    (json.dumps(merged), decision_id),
-                )
-                db.execute("COMMIT")
-            except BaseException:
-                db.execute("ROLLBACK")
-                raise
-            self.decision_writes += 1
+        with self._transaction() as db:
+            row = db.execute(
+                "SELECT outcome FROM decisions WHERE id = ?", (decision_id,)
+            ).fetchone()
+            if row is None:
+                return None
+            merged = {**(json.loads(row[0]) if row[0] else {}), **outcome}
+            db.execute(
+                "UPDATE decisions SET outcome = ? WHERE id = ?", (json.dumps(merged), decision_id)
+            )
             return self._get(decision_id)
 
     def get_decision(self, decision_id: str) -> Decision | None:
