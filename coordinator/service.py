@@ -244,8 +244,8 @@ class Service:
         #: Pieces of tables filled in after their first answer.
         self.table_fills = 0
         self._pending: dict[str, tuple[int, float]] = {}
-        #: Beliefs refused for want of their plan → (seq, received), in case it follows.
-        self._early_received: dict[str, tuple[int, float]] = {}
+        #: When a belief refused for want of its plan came, per robot, in case the plan follows.
+        self._early_received: dict[str, float] = {}
         #: Beliefs scored since the last decision cycle: (received, path); under the lock.
         self._to_decide: list[tuple[float, str]] = []
         #: Belief received → the first decision cycle whose inputs include it, by whether
@@ -367,7 +367,8 @@ class Service:
                         self.beliefs_superseded += 1  # its plan's belief will never be scored
                     early = self._early_received.pop(rid, None)
                     if verdict.recovered_belief and early is not None:
-                        self._pending[rid] = early  # it came first: timed from its arrival
+                        b = self.fleet.robot(rid).belief  # type: ignore[union-attr]
+                        self._pending[rid] = (b.seq, early)  # type: ignore[union-attr]
                     plan_id = self.fleet.robot(rid).plan.msg.plan_id  # type: ignore[union-attr]
                     self._scores.pop(rid, None)
                     self._tables_stale[rid] = "plan"
@@ -378,12 +379,10 @@ class Service:
         if not verdict.accepted:
             if kind == "belief" and rid is not None and verdict.reason in EARLY_REASONS:
                 with self._lock:  # its plan may be just behind it (FleetState keeps it)
-                    seq = _seq_of(payload)
-                    if seq is not None:
-                        self._early_received.pop(rid, None)
-                        self._early_received[rid] = (seq, received)
-                        if len(self._early_received) > EARLY_BELIEFS_MAX:
-                            del self._early_received[next(iter(self._early_received))]
+                    self._early_received.pop(rid, None)
+                    self._early_received[rid] = received
+                    if len(self._early_received) > EARLY_BELIEFS_MAX:
+                        del self._early_received[next(iter(self._early_received))]
             log.warning("%s on %s rejected: %s (%s)", kind, key, verdict.reason, verdict.detail)
             if verdict.reason == "unknown_robot" and rid is not None:
                 self._ask_plan_of(rid, now)
@@ -843,24 +842,17 @@ class Service:
         ):
             rid, tid = self._fill_queue.popleft()
             table, view = self._tables.get(rid), self.fleet.robot(rid)
-            if table is None or table.id != tid or view is None or view.plan is None:
-                self._end_fill(rid)
-                continue
-            if view.plan.msg.plan_id != table.plan_id:
-                self._end_fill(rid)
-                continue
-            steps = table.ahead_missing()[:FILL_STEPS]
-            if not steps:
-                self._end_fill(rid)
+            plan = None if view is None else view.plan
+            steps: list[int] = []
+            if table is not None and table.id == tid and plan is not None:
+                steps = table.ahead_missing()[:FILL_STEPS]
+            if table is None or plan is None or not steps or plan.msg.plan_id != table.plan_id:
+                self._filling.discard(rid)  # complete, or no longer this robot's table
                 continue
             self._fills_out += 1
             self._chunks_out += 1
-            job = fill_job(table, view.plan.plan, view.plan.noise, steps, piece=True)
+            job = fill_job(table, plan.plan, plan.noise, steps, piece=True)
             self._pool.submit([job], self._on_results)  # type: ignore[union-attr]
-
-    def _end_fill(self, rid: str) -> None:
-        """``rid``'s table is complete (or gone)."""
-        self._filling.discard(rid)
 
     def _scored(self, view: RobotView, table: VoaTable, picks: list[Intercept]) -> RobotScores:
         """``view``'s belief scored from ``table`` at ``picks`` (its candidates now)."""
@@ -951,10 +943,10 @@ class Service:
         if result.table is None:
             self.compute_errors += 1
             log.warning("robot %s: VOA table fill failed: %s", rid, result.error)
-            self._end_fill(rid)
+            self._filling.discard(rid)
             return
         if held is None or held.id != result.fill_of:
-            self._end_fill(rid)
+            self._filling.discard(rid)
             return
         merged = held.merged(result.table)
         self._tables[rid] = merged
@@ -962,7 +954,7 @@ class Service:
         if merged.ahead_missing():
             self._fill_queue.append((rid, merged.id))
         else:
-            self._end_fill(rid)
+            self._filling.discard(rid)
 
     def _store_scores(self, scores: RobotScores, path: str = "recompute") -> None:
         """Keep ``scores`` if its robot is still online; time the belief it answers, to its
@@ -1040,16 +1032,6 @@ class Service:
 
 #: Refusals of a belief whose plan may still be on its way (FleetState keeps the belief).
 EARLY_REASONS = ("unknown_robot", "plan_mismatch")
-
-
-def _seq_of(payload: bytes) -> int | None:
-    """The ``seq`` of a belief payload that decoded (only such beliefs are kept early)."""
-    from robots.protocol import BeliefMsg, ProtocolError, decode
-
-    try:
-        return decode(payload, BeliefMsg).seq
-    except ProtocolError:
-        return None
 
 
 def _cov(c: Any) -> tuple[tuple[float, float], tuple[float, float]]:
