@@ -66,6 +66,15 @@ def voa(
             proc.wait(timeout=10)
 
 
+def coordinator_args(endpoint: str, fleet: str, api_port: int, db: Path) -> tuple[str, ...]:
+    """``voa coordinator`` on ``endpoint``'s router for ``fleet``, REST on ``api_port``."""
+    return (
+        "coordinator",
+        *("--connect", endpoint, "--fleet", fleet),
+        *("--api-port", str(api_port), "--db", str(db)),
+    )
+
+
 class Fleet:
     """A router and the endpoints of one test's fleet."""
 
@@ -83,15 +92,7 @@ class Fleet:
     def coordinator(self, db: Path, **env: str) -> Iterator[tuple[subprocess.Popen[bytes], str]]:
         port = free_port()
         with voa(
-            "coordinator",
-            "--connect",
-            self.endpoint,
-            "--fleet",
-            self.fleet,
-            "--api-port",
-            str(port),
-            "--db",
-            str(db),
+            *coordinator_args(self.endpoint, self.fleet, port, db),
             log=self.tmp / "coordinator.log",
             env={"VOA_DEBOUNCE_S": "0.05"} | env,
         ) as proc:

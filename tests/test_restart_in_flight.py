@@ -34,7 +34,7 @@ from typing import Any
 
 import httpx
 import pytest
-from processes import free_port, voa, wait_for
+from processes import coordinator_args, free_port, voa, wait_for
 
 #: Statuses in which a decision holds the helper (coordinator/store.py's ACTIVE).
 ACTIVE = {"proposed", "dispatched", "en_route", "assisting", "executing"}
@@ -81,15 +81,7 @@ class Loop:
         port = free_port()
         self.coordinator_log = self.tmp / f"{name}.log"
         cm = voa(
-            "coordinator",
-            "--connect",
-            self.endpoint,
-            "--fleet",
-            self.fleet,
-            "--api-port",
-            str(port),
-            "--db",
-            str(self.tmp / "voa.db"),
+            *coordinator_args(self.endpoint, self.fleet, port, self.tmp / "voa.db"),
             "--mavlink",
             f"tcp:127.0.0.1:{self.link_port or self.mavlink_port}",
             log=self.coordinator_log,
