@@ -82,6 +82,11 @@ class RobotScores:
 Cov = tuple[tuple[float, float], tuple[float, float]]
 
 
+def as_cov(c: Sequence[Sequence[float]]) -> Cov:
+    """A belief's 2×2 covariance as the hashable, picklable pair of rows tables keep."""
+    return ((c[0][0], c[0][1]), (c[1][0], c[1][1]))
+
+
 @dataclass(frozen=True)
 class TableJob:
     """What the engine needs to tabulate one robot's VOA at ``steps``: its plan, noise and
@@ -198,7 +203,7 @@ def job_of(view: RobotView, steps: Iterable[int]) -> TableJob | None:
         view.plan.plan,
         view.plan.noise,
         b.step,
-        ((cov[0][0], cov[0][1]), (cov[1][0], cov[1][1])),
+        as_cov(cov),
         b.seq,
         tuple(steps),
     )

@@ -55,6 +55,7 @@ from coordinator.scoring import (
     RobotScores,
     TableResult,
     VoaTable,
+    as_cov,
     best_candidate,
     fill_job,
     intercepts_of,
@@ -799,7 +800,7 @@ class Service:
             picks = intercepts_of(self.settings, plan.plan, b.step, plan.msg.speed, drone)
             table = self._tables.get(rid)
             if table is not None and table.follows(
-                b.plan_id, b.step, _cov(b.cov), self.settings.table_rtol
+                b.plan_id, b.step, as_cov(b.cov), self.settings.table_rtol
             ):
                 missing = table.missing(i.step for i in picks)
                 if not missing:
@@ -1032,10 +1033,6 @@ class Service:
 
 #: Refusals of a belief whose plan may still be on its way (FleetState keeps the belief).
 EARLY_REASONS = ("unknown_robot", "plan_mismatch")
-
-
-def _cov(c: Any) -> tuple[tuple[float, float], tuple[float, float]]:
-    return ((c[0][0], c[0][1]), (c[1][0], c[1][1]))
 
 
 @dataclass
