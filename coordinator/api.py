@@ -406,7 +406,7 @@ def prometheus_text(service: Service, store: Store) -> str:
             f"voa_belief_to_decision_{path}_seconds",
             "Belief received → the first decision cycle whose inputs include it, for beliefs"
             + (
-                " scored from their robot's VOA table."
+                " scored from a VOA table their robot already had when they came in."
                 if path == "table"
                 else " that waited for the engine (a new table or a piece of one)."
             ),

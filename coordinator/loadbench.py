@@ -35,9 +35,10 @@ Figures (the coordinator's from ``/metrics`` after the load has drained):
   kind belief, which counts accepted and rejected ones alike); ``lost = sent − counted``.
 - **belief → decision latency**, the issue's figure: from the coordinator's Zenoh callback
   receiving a belief to the first decision cycle whose inputs include that belief's seq,
-  split into beliefs scored from their robot's VOA table
+  split into beliefs scored from a VOA table their robot already had when they came in
   (``voa_belief_to_decision_table_seconds``) and those that waited for the engine
-  (``..._recompute_seconds``), each with its share; a belief replaced by a newer one of the
+  (``..._recompute_seconds``: a new table, a piece of one, or a job of their robot that
+  was out as they arrived), each with its share; a belief replaced by a newer one of the
   same robot before it was scored is *superseded* (counted, not timed), and every other
   accepted belief that no decision cycle took is *unaccounted*.
 - **table**: hits (``voa_table_hits_total``), tables computed by reason, fill pieces, and
@@ -45,8 +46,9 @@ Figures (the coordinator's from ``/metrics`` after the load has drained):
 - **belief → VOA latency** (``voa_belief_to_voa_seconds``): to the VOA from that belief
   being stored, i.e. visible to ``GET /robots/{id}/voa``.
 - **end-to-end probe latency** (a few robots): from this process publishing a belief to
-  ``GET /robots/{id}/voa`` answering with that belief's ``seq`` (polled every 5 ms, so it
-  includes the bus hop, the REST call and up to 5 ms of polling).
+  ``GET /robots/{id}/voa`` answering with that belief's ``seq`` (polled every 5 ms, after
+  0.25 s every 50 ms, so it includes the bus hop, the REST call and the polling period; one
+  probe per robot at a time).
 - **REST**: ``GET /robots`` (every robot), ``GET /decisions`` (first page) and, as the
   baseline, ``GET /health`` — each at ``--rest-rps`` open-loop (requests leave on schedule
   whatever the answers do; latency counts from the scheduled time) for ``--rest-seconds``
@@ -614,7 +616,7 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
                 load_wall = time.perf_counter() - wall0
                 cpu1 = cpu()
                 doc["load_average_after"] = list(os.getloadavg())
-                probe_lat, probe_missed = rest.probes(PROBE_TIMEOUT_S + 1)
+                probe_lat, probe_missed, probe_skipped = rest.probes(PROBE_TIMEOUT_S + 1)
                 sent = stats["sent"]
 
                 def settled() -> bool:
@@ -676,6 +678,7 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
         latency_p999_ms=q("voa_belief_to_voa_seconds", "0.999"),
         e2e_probe_n=len(probe_lat),
         e2e_probe_missed=probe_missed,
+        e2e_probe_skipped=probe_skipped,
         e2e_probe_p50_ms=_pct(probe_lat, 0.5),
         e2e_probe_p99_ms=_pct(probe_lat, 0.99),
         voa_computations=int(voa_n),
@@ -848,7 +851,8 @@ def _table(d: dict[str, Any]) -> None:
     )
     p50, p99 = d["e2e_probe_p50_ms"], d["e2e_probe_p99_ms"]
     print(
-        f"probes: {d['e2e_probe_n']} (missed {d['e2e_probe_missed']}), "
+        f"probes: {d['e2e_probe_n']} (missed {d['e2e_probe_missed']}, skipped "
+        f"{d['e2e_probe_skipped']} while their robot's last was out), "
         f"p50 {p50:.1f} ms, p99 {p99:.1f} ms"
     )
     print(

@@ -259,41 +259,42 @@ def _map_file(maps_dir: Path, index: int) -> Path:
 def _run_maps(config: Config, pending: list[int], maps_dir: Path, workers: int) -> None:
     from tqdm import tqdm
 
+    from coordinator.blas import one_thread_per_child
+
     bar = tqdm(total=config.maps, initial=config.maps - len(pending), unit="map", file=sys.stderr)
     # One BLAS thread per worker: the workers already fill the cores, and oversubscribed
     # BLAS threads made one map ~2.5× slower on this 2-core machine.
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
-    pool = ProcessPoolExecutor(
-        max_workers=workers, mp_context=get_context("spawn"), initializer=_ignore_sigint
-    )
-    futures: dict[Future[dict[str, Any]], int] = {}
-    queue = list(pending)
-    try:
-        while queue or futures:
-            while queue and len(futures) < 2 * workers:
-                i = queue.pop(0)
-                futures[pool.submit(run_map, config, i)] = i
-            done, _ = wait(futures, return_when=FIRST_COMPLETED)
-            for fut in done:
-                i = futures.pop(fut)
-                path = _map_file(maps_dir, i)
-                tmp = path.with_suffix(".tmp")
-                tmp.write_text(json.dumps(fut.result()))
-                tmp.replace(path)  # atomic: a map file is complete or absent
-                bar.update(1)
-    except BaseException:
-        # Ctrl-C (or a failed map): drop the maps in flight — they are redone on resume —
-        # instead of waiting for them; finished maps are already on disk.
-        workers_alive = getattr(pool, "_processes", None) or {}
-        for process in list(workers_alive.values()):
-            process.terminate()
-        pool.shutdown(wait=False, cancel_futures=True)
-        raise
-    else:
-        pool.shutdown(wait=True)
-    finally:
-        bar.close()
+    with one_thread_per_child():
+        pool = ProcessPoolExecutor(
+            max_workers=workers, mp_context=get_context("spawn"), initializer=_ignore_sigint
+        )
+        futures: dict[Future[dict[str, Any]], int] = {}
+        queue = list(pending)
+        try:
+            while queue or futures:
+                while queue and len(futures) < 2 * workers:
+                    i = queue.pop(0)
+                    futures[pool.submit(run_map, config, i)] = i
+                done, _ = wait(futures, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    i = futures.pop(fut)
+                    path = _map_file(maps_dir, i)
+                    tmp = path.with_suffix(".tmp")
+                    tmp.write_text(json.dumps(fut.result()))
+                    tmp.replace(path)  # atomic: a map file is complete or absent
+                    bar.update(1)
+        except BaseException:
+            # Ctrl-C (or a failed map): drop the maps in flight — they are redone on resume —
+            # instead of waiting for them; finished maps are already on disk.
+            workers_alive = getattr(pool, "_processes", None) or {}
+            for process in list(workers_alive.values()):
+                process.terminate()
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        else:
+            pool.shutdown(wait=True)
+        finally:
+            bar.close()
 
 
 def _example1(config: Config) -> dict[str, Any]:

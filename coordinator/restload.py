@@ -7,7 +7,8 @@ aiohttp and takes commands over a pipe:
 
 - ``load(path, rps, seconds)``: open-loop requests (each leaves on schedule whatever the
   answers do, and its latency counts from the scheduled time);
-- ``probe(rid, seq, t_sent)``: poll ``/robots/{rid}/voa`` until it shows belief ``seq``;
+- ``probe(rid, seq, t_sent)``: poll ``/robots/{rid}/voa`` until it shows belief ``seq``
+  (skipped, and counted, while a probe of that robot is still out);
   ``t_sent`` is the publisher's ``time.perf_counter()`` (CLOCK_MONOTONIC, the same clock
   in every process on Linux).
 """
@@ -21,8 +22,13 @@ import time
 from multiprocessing.connection import Connection
 from typing import Any
 
-#: Poll period of a probe and how long it waits for its belief to show.
+#: Poll period of a probe for its first ``PROBE_FAST_S``, then ``PROBE_SLOW_POLL_S``, and how
+#: long it waits for its belief to show.  A robot has one probe out at a time: a robot with
+#: no VOA yet (the fleet's start-up) would otherwise have five out, each polling at 200 Hz —
+#: thousands of requests a second from the benchmark itself, on the service it measures.
 PROBE_POLL_S = 0.005
+PROBE_FAST_S = 0.25
+PROBE_SLOW_POLL_S = 0.05
 PROBE_TIMEOUT_S = 5.0
 
 
@@ -77,10 +83,11 @@ class RestLoad:
     def probe(self, rid: str, seq: int, t_sent: float) -> None:
         self._send(("probe", rid, seq, t_sent))
 
-    def probes(self, timeout: float) -> tuple[list[float], int]:
-        """Wait for the probes in flight; their latencies (s) and how many timed out."""
-        lat, missed = self._call(("probes", timeout))
-        return list(lat), int(missed)
+    def probes(self, timeout: float) -> tuple[list[float], int, int]:
+        """Wait for the probes in flight; their latencies (s), how many timed out, and how
+        many were skipped (their robot's previous probe still out)."""
+        lat, missed, skipped = self._call(("probes", timeout))
+        return list(lat), int(missed), int(skipped)
 
 
 def _serve(conn: Connection, url: str) -> None:
@@ -95,7 +102,9 @@ async def _main(conn: Connection, url: str) -> None:
     loop.add_reader(conn.fileno(), lambda: inbox.put_nowait(conn.recv()))
     probe_lat: list[float] = []
     missed = [0]
+    skipped = [0]
     probes: set[asyncio.Task[None]] = set()
+    probing: set[str] = set()  # robots with a probe out
     loads: set[asyncio.Task[None]] = set()
     connector = aiohttp.TCPConnector(limit=64)
     timeout = aiohttp.ClientTimeout(total=10)
@@ -128,17 +137,20 @@ async def _main(conn: Connection, url: str) -> None:
             return out, len(bad)
 
         async def watch(rid: str, seq: int, t_sent: float) -> None:
-            while time.perf_counter() - t_sent < PROBE_TIMEOUT_S:
-                try:
-                    async with http.get(f"/robots/{rid}/voa") as r:
-                        belief = (await r.json()).get("belief") or {}
-                    if int(belief.get("seq", -1)) >= seq:
-                        probe_lat.append(time.perf_counter() - t_sent)
-                        return
-                except (TimeoutError, aiohttp.ClientError, ValueError):
-                    pass
-                await asyncio.sleep(PROBE_POLL_S)
-            missed[0] += 1
+            try:
+                while (age := time.perf_counter() - t_sent) < PROBE_TIMEOUT_S:
+                    try:
+                        async with http.get(f"/robots/{rid}/voa") as r:
+                            belief = (await r.json()).get("belief") or {}
+                        if int(belief.get("seq", -1)) >= seq:
+                            probe_lat.append(time.perf_counter() - t_sent)
+                            return
+                    except (TimeoutError, aiohttp.ClientError, ValueError):
+                        pass
+                    await asyncio.sleep(PROBE_POLL_S if age < PROBE_FAST_S else PROBE_SLOW_POLL_S)
+                missed[0] += 1
+            finally:
+                probing.discard(rid)
 
         while True:
             msg = await inbox.get()
@@ -147,6 +159,10 @@ async def _main(conn: Connection, url: str) -> None:
             if msg[0] == "ping":
                 conn.send("pong")
             elif msg[0] == "probe":
+                if msg[1] in probing:
+                    skipped[0] += 1
+                    continue
+                probing.add(msg[1])
                 task = asyncio.create_task(watch(*msg[1:]))
                 probes.add(task)
                 task.add_done_callback(probes.discard)
@@ -161,5 +177,5 @@ async def _main(conn: Connection, url: str) -> None:
             elif msg[0] == "probes":
                 if probes:
                     await asyncio.wait(set(probes), timeout=msg[1])
-                conn.send((probe_lat, missed[0] + len(probes)))
+                conn.send((probe_lat, missed[0] + len(probes), skipped[0]))
     loop.remove_reader(conn.fileno())

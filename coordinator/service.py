@@ -90,6 +90,13 @@ PLAN_QUERY_INTERVAL_S = 1.0
 #: Steps of a table computed per fill piece: a piece holds a worker about as long as a first
 #: answer does, so a robot waiting for one never queues behind a whole plan's worth.
 FILL_STEPS = 15
+#: A chunk of jobs for the pool holds about this much engine time: on a fine map a robot's
+#: table costs ~0.2 s, and a belief that arrives while its robot's job waits in a chunk waits
+#: for the whole chunk, so chunks shrink to one job there; on small maps, where a job costs a
+#: millisecond and the chunk's round trip as much, they grow to ``MAX_CHUNK``.
+CHUNK_BUDGET_S = 0.05
+#: Weight of the newest job in the running mean of a job's engine time.
+JOB_SECONDS_WEIGHT = 0.2
 #: After a restart, reloaded decisions of robots not seen online within this time are dropped.
 RELOAD_GRACE_S = 3.0
 
@@ -203,12 +210,17 @@ class Service:
         self._fills_out = 0
         self._chunks_out = 0
         self._max_chunks = 2 * max(1, settings.workers)
+        #: Running mean of one job's engine seconds (None until the first comes back).
+        self._job_seconds: float | None = None
         self._results: queue.SimpleQueue[list[TableResult]] = queue.SimpleQueue()
         self._last_decide = 0.0
         self._scored_since_decide = False
         self._scores: dict[str, RobotScores] = {}
         #: Each robot's VOA table (VOA thread only; ``_tables_stale`` says which to drop).
         self._tables: dict[str, VoaTable] = {}
+        #: When (perf_counter) each robot's table came back from the engine (VOA thread): a
+        #: belief received before then waited for the engine, whatever path scored it.
+        self._table_ready: dict[str, float] = {}
         #: Robots whose table an event made stale (plan, assist, offline) → why; any thread.
         self._tables_stale: dict[str, str] = {}
         self._active: dict[str, Decision] = {}
@@ -761,15 +773,21 @@ class Service:
         the table is scored here, at once, however busy the pool is.  One that needs a new
         table gets a job for its candidates now (the rest of its plan is filled in afterwards,
         ``_submit_fills``), while the pool has room: everything when it is idle, only full
-        chunks while it is busy (a chunk's round trip costs about as much as scoring a robot,
-        so trickling single robots would halve the throughput); the others stay due."""
-        room = (self._max_chunks - self._chunks_out) * MAX_CHUNK
+        chunks while it is busy (on a small map a chunk's round trip costs about as much as
+        scoring a robot, so trickling single robots would halve the throughput); the others
+        stay due, their jobs not built until there is room, and are built then from their
+        latest beliefs."""
+        chunk = self._chunk_size()
+        room = (self._max_chunks - self._chunks_out) * chunk
         due_before = time.monotonic() - self.settings.debounce_s
         with self._lock:
             if room > 0 and self._blocked:  # waiting for room, which there is now: oldest first
-                for rid, since in self._blocked.items():
+                # Only as many as there is room for: at a fleet's start-up hundreds wait, and
+                # going through all of them at every chunk's return kept the lock busy.
+                oldest = sorted(self._blocked.items(), key=lambda kv: kv[1])[:room]
+                for rid, since in oldest:
+                    del self._blocked[rid]
                     self._dirty[rid] = min(since, self._dirty.get(rid, since))
-                self._blocked.clear()
                 self._dirty = dict(sorted(self._dirty.items(), key=lambda kv: kv[1]))
             since_of: dict[str, float] = {}
             for rid, since in self._dirty.items():
@@ -797,8 +815,11 @@ class Service:
                 continue
             rid, b, plan = view.robot_id, view.belief, view.plan
             assert plan is not None
-            picks = intercepts_of(self.settings, plan.plan, b.step, plan.msg.speed, drone)
             table = self._tables.get(rid)
+            if table is None and len(jobs) >= room:  # no room for its job: due again later
+                self._block(rid, since_of[rid])
+                continue
+            picks = intercepts_of(self.settings, plan.plan, b.step, plan.msg.speed, drone)
             if table is not None and table.follows(
                 b.plan_id, b.step, as_cov(b.cov), self.settings.table_rtol
             ):
@@ -810,6 +831,9 @@ class Service:
                     continue
                 job = fill_job(table, plan.plan, plan.noise, missing)  # rare: a lattice step
             else:
+                if len(jobs) >= room:
+                    self._block(rid, since_of[rid])
+                    continue
                 if table is not None:
                     self._why_new[rid] = "departed"
                 lattice = candidate_lattice(plan.plan.m, self.settings.max_candidates)
@@ -821,15 +845,26 @@ class Service:
         assert self._pool is not None, "the service is not running"
         fits = min(len(jobs), max(0, room))
         if self._chunks_out:
-            fits = fits // MAX_CHUNK * MAX_CHUNK
+            fits = fits // chunk * chunk
         for job in jobs[fits:]:  # no room yet: due again once a chunk comes back
             self._in_flight.pop(job.robot_id, None)
-            self._blocked[job.robot_id] = since_of[job.robot_id]
+            self._block(job.robot_id, since_of[job.robot_id])
         jobs = jobs[:fits]
-        for i in range(0, len(jobs), MAX_CHUNK):
+        for i in range(0, len(jobs), chunk):
             self._chunks_out += 1
-            self._pool.submit(jobs[i : i + MAX_CHUNK], self._on_results)
+            self._pool.submit(jobs[i : i + chunk], self._on_results)
         self._submit_fills()
+
+    def _block(self, rid: str, since: float) -> None:
+        """``rid`` waits for room in the pool; a new belief meanwhile keeps its place."""
+        self._blocked[rid] = min(since, self._blocked.get(rid, since))
+
+    def _chunk_size(self) -> int:
+        """Jobs per chunk: about ``CHUNK_BUDGET_S`` of engine time, one until a job's cost
+        is known."""
+        if self._job_seconds is None:
+            return 1
+        return max(1, min(MAX_CHUNK, int(CHUNK_BUDGET_S / max(self._job_seconds, 1e-9))))
 
     def _submit_fills(self) -> None:
         """Fill in the tables' other steps (those off the candidate lattice), a piece at a
@@ -889,6 +924,10 @@ class Service:
             for result in batch:
                 for seconds in result.seconds:
                     self._observe(seconds)
+                if result.seconds and not result.piece:
+                    spent, w = sum(result.seconds), JOB_SECONDS_WEIGHT
+                    mean = self._job_seconds
+                    self._job_seconds = spent if mean is None else (1 - w) * mean + w * spent
                 if result.piece:  # a piece of a fill: no belief waits on it alone
                     self._fills_out -= 1
                     self._take_fill(result)
@@ -919,6 +958,7 @@ class Service:
                 else:
                     self.table_computations[self._why_new.pop(rid, "first")] += 1
                 self._tables[rid] = table
+                self._table_ready[rid] = time.perf_counter()
                 if table.ahead_missing() and rid not in self._filling:
                     self._filling.add(rid)
                     self._fill_queue.append((rid, table.id))
@@ -959,18 +999,23 @@ class Service:
 
     def _store_scores(self, scores: RobotScores, path: str = "recompute") -> None:
         """Keep ``scores`` if its robot is still online; time the belief it answers, to its
-        VOA now and to the next decision cycle (``path``: ``table`` when the scores came
-        from the robot's table at once, ``recompute`` when they waited for the engine)."""
+        VOA now and to the next decision cycle (``path``: ``table`` when the belief was
+        scored from a table its robot already had when the belief came in, ``recompute``
+        when it waited for the engine — also when a job of its robot was out as it arrived
+        and the table that job brought back scored it)."""
         scores.best_ahead  # noqa: B018 -- rank now, not under the lock when deciding
+        rid = scores.robot_id
         with self._lock:
-            current = self.fleet.robot(scores.robot_id)
+            current = self.fleet.robot(rid)
             if current is None or not current.online:
                 return
-            self._scores[scores.robot_id] = scores
-            pending = self._pending.get(scores.robot_id)
+            self._scores[rid] = scores
+            pending = self._pending.get(rid)
             if pending is not None and pending[0] == scores.belief.get("seq"):
-                del self._pending[scores.robot_id]
+                del self._pending[rid]
                 self.belief_latency.observe(time.perf_counter() - pending[1])
+                if pending[1] < self._table_ready.get(rid, -float("inf")):
+                    path = "recompute"
                 self._to_decide.append((pending[1], path))
 
     def _fragment(

@@ -22,6 +22,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
+from coordinator.blas import one_thread_per_child
 from coordinator.costmap import CostMap
 from coordinator.scoring import TableJob, TableResult, compute_table
 from coordinator.settings import CoordinatorSettings
@@ -91,8 +92,9 @@ class VoaPool:
             initializer=_init,
             initargs=(self.settings, self.cmap, os.getpid()),
         )
-        for _ in range(self.workers):
-            pool.submit(_warm)
+        with one_thread_per_child():  # the first submission spawns every worker
+            for _ in range(self.workers):
+                pool.submit(_warm)
         return pool
 
     def submit(self, jobs: Sequence[TableJob], done: Callable[[list[TableResult]], None]) -> None:

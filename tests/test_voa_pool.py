@@ -143,3 +143,24 @@ def test_in_process_submit_answers_at_once() -> None:
     got: list[TableResult] = []
     VoaPool(SETTINGS, CMAP, workers=0).submit([job(0)], got.extend)
     assert len(got) == 1 and got[0].table
+
+
+@pytest.mark.timeout(60)
+def test_workers_get_one_blas_thread_and_the_service_keeps_its_environment(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Idle OpenBLAS threads spin: a worker with one per core stole the service's CPU."""
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    monkeypatch.setenv("MKL_NUM_THREADS", "3")  # a choice of the user's: kept
+    pool = VoaPool(SETTINGS, CMAP, workers=1)
+    try:
+        got: queue.Queue[list[TableResult]] = queue.Queue()
+        pool.submit([job(0)], got.put)
+        assert got.get(timeout=30)[0].table is not None
+        (pid,) = pool.pids()
+        with open(f"/proc/{pid}/environ", "rb") as f:
+            env = dict(v.split(b"=", 1) for v in f.read().split(b"\0") if b"=" in v)
+    finally:
+        pool.close()
+    assert env[b"OPENBLAS_NUM_THREADS"] == b"1" and env[b"MKL_NUM_THREADS"] == b"3"
+    assert "OPENBLAS_NUM_THREADS" not in os.environ
