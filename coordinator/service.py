@@ -781,11 +781,19 @@ class Service:
         room = (self._max_chunks - self._chunks_out) * chunk
         due_before = time.monotonic() - self.settings.debounce_s
         with self._lock:
-            if room > 0 and self._blocked:  # waiting for room, which there is now: oldest first
-                # Only as many as there is room for: at a fleet's start-up hundreds wait, and
-                # going through all of them at every chunk's return kept the lock busy.
-                oldest = sorted(self._blocked.items(), key=lambda kv: kv[1])[:room]
-                for rid, since in oldest:
+            if room > 0 and self._blocked:  # waiting for room, which there is now
+                # Only as many as there is room for (at a fleet's start-up hundreds wait, and
+                # going through all of them at every chunk's return kept the lock busy), and
+                # those whose latest belief is the newest first: that belief is then scored
+                # about one job's time after it came in.  Oldest first, each robot's job would
+                # start from a belief up to a beat (1 s at 1 Hz) old, and the robot's next
+                # belief would not come before the table did.  Every waiting robot is served
+                # either way, one per slot: the order only decides which belief waits.
+                def newest(kv: tuple[str, float]) -> float:
+                    pending = self._pending.get(kv[0])  # (seq, perf_counter when it came)
+                    return float("inf") if pending is None else -pending[1]
+
+                for rid, since in sorted(self._blocked.items(), key=newest)[:room]:
                     del self._blocked[rid]
                     self._dirty[rid] = min(since, self._dirty.get(rid, since))
                 self._dirty = dict(sorted(self._dirty.items(), key=lambda kv: kv[1]))
