@@ -1,0 +1,36 @@
+"""The VOA pipeline's sizing rule: chunks hold about CHUNK_BUDGET_S of engine time."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from coordinator.costmap import CostMap
+from coordinator.service import CHUNK_BUDGET_S, Service
+from coordinator.settings import CoordinatorSettings
+from coordinator.store import Store
+from coordinator.voa_pool import MAX_CHUNK
+
+
+@pytest.mark.parametrize(
+    ("job_s", "chunk"),
+    [
+        (None, 1),  # nothing measured yet: one job, the first answer comes back early
+        (0.2, 1),  # a fine map's table: a belief must not wait behind 15 others
+        (CHUNK_BUDGET_S / 4, 4),
+        (1e-4, MAX_CHUNK),  # the small map: round trips would cost as much as the work
+        (0.0, MAX_CHUNK),
+    ],
+)
+def test_a_chunk_holds_about_the_budget_of_engine_time(
+    tmp_path: Path, job_s: float | None, chunk: int
+) -> None:
+    store = Store(tmp_path / "voa.db")
+    try:
+        service = Service(CoordinatorSettings(), store, CostMap(np.zeros((4, 4))))
+        service._job_seconds = job_s
+        assert service._chunk_size() == chunk
+    finally:
+        store.close()
