@@ -2,7 +2,7 @@
 
 Command-line options of ``voa coordinator`` win over the environment, which wins over the
 defaults below.  Lists (``VOA_CONNECT``, ``VOA_KINDS``) are comma-separated, the same way
-``robots/bus.py`` reads ``VOA_CONNECT``, so one environment configures the whole fleet.
+``robots/wire/bus.py`` reads ``VOA_CONNECT``, so one environment configures the whole fleet.
 
 ==========================  ==============================  =====================================
 variable                    default                         meaning
@@ -47,7 +47,7 @@ from typing import Annotated, Literal
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from robots.protocol import DEFAULT_FLEET, Keys
+from robots.wire.protocol import DEFAULT_FLEET, Keys
 
 Strategy = Literal["none", "path_length", "remaining_cost", "per_flight_second"]
 KindName = Literal["relocation", "localization"]
@@ -85,7 +85,7 @@ class CoordinatorSettings(BaseSettings):
     #: The engine's cost grows with the number of candidates; the paper itself uses 15.
     max_candidates: Annotated[int, Field(ge=1, le=1000)] = 15
     #: One engine process beside the service: the engine is most of the CPU, and kept out of
-    #: the service's interpreter it cannot delay ingest or REST (coordinator/voa_pool.py).
+    #: the service's interpreter it cannot delay ingest or REST (coordinator/service/voa_pool.py).
     workers: Annotated[int, Field(ge=0, le=64)] = 1
     helper_speed: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 5.0
     helper_range: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 1000.0

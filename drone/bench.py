@@ -1,7 +1,7 @@
 """``voa drone-bench``: latency from a decision handed to the pilot to its first COMMAND_ACK.
 
 Starts ``voa drone-sim`` with two TCP links on free loopback ports, connects a
-:class:`~drone.pilot.Pilot` to one and a bare pymavlink connection to the other, and times
+:class:`~drone.client.pilot.Pilot` to one and a bare pymavlink connection to the other, and times
 ``--repetitions`` cheap acknowledged commands on each, alternating so that both see the same
 machine load: the pilot from the call into :meth:`Pilot.command` to the ACK its reader thread
 received; the baseline from ``command_long_send`` to ``recv_match`` returning the ACK. The
@@ -52,7 +52,14 @@ def _free_port() -> int:
 def _simulator(ports: Sequence[int], time_scale: float) -> Iterator[None]:
     """A ``voa drone-sim`` subprocess listening on ``ports``, stopped on exit."""
     urls = [f"tcpin:127.0.0.1:{port}" for port in ports]
-    cmd = [sys.executable, "-m", "coordinator.cli", "drone-sim", "--time-scale", str(time_scale)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "coordinator.cli.main",
+        "drone-sim",
+        "--time-scale",
+        str(time_scale),
+    ]
     for url in urls:
         cmd += ["--mavlink", url]
     with tempfile.TemporaryDirectory() as tmp:
@@ -98,10 +105,10 @@ def run(args: argparse.Namespace) -> int:
     from pymavlink import mavutil
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+    from drone.client.mapframe import MapFrame
+    from drone.client.pilot import Pilot, PilotConfig
     from drone.frames import Geodetic
-    from drone.mapframe import MapFrame
-    from drone.pilot import Pilot, PilotConfig
-    from drone.sim import DEFAULT_HOME
+    from drone.vehicle.sim import DEFAULT_HOME
 
     if args.command == "set-mode":
         command = mavlink.MAV_CMD_DO_SET_MODE

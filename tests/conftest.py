@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from coordinator.costmap import CostMap
+from robots.model.costmap import CostMap
 
 
 @pytest.fixture(scope="session")

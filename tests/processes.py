@@ -18,8 +18,8 @@ from typing import Any
 
 import httpx
 
-from robots.bus import Bus, BusSettings, open_session
-from robots.protocol import Keys
+from robots.wire.bus import Bus, BusSettings, open_session
+from robots.wire.protocol import Keys
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -52,7 +52,7 @@ def voa(
     clean = {k: v for k, v in os.environ.items() if not k.startswith("VOA_")} | (env or {})
     with log.open("ab") as err:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "coordinator.cli", *args],
+            [sys.executable, "-m", "coordinator.cli.main", *args],
             cwd=ROOT,
             env=clean,
             stdout=subprocess.DEVNULL,

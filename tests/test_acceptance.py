@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 from scipy.stats import t as student_t
 
-from coordinator.aecd import AecdResult, agreement, run_aecd
-from coordinator.costmap import CostMap
-from coordinator.engine import Kind, compute_voa
-from coordinator.mapgen import paper_path, paper_random_map
-from robots.motion import MotionNoise, Plan
+from coordinator.voa.aecd import AecdResult, agreement, run_aecd
+from coordinator.voa.engine import Kind, compute_voa
+from robots.model.costmap import CostMap
+from robots.model.mapgen import paper_path, paper_random_map
+from robots.model.motion import MotionNoise, Plan
 
 MIN_RANGE = 0.1
 #: Required width of the Bonferroni-corrected interval, as a share of the VOA range.

@@ -23,7 +23,7 @@ REQUIRED = [
 def run_bench(*args: str) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     return subprocess.run(
-        [sys.executable, "-m", "coordinator.cli", "bench", *args],
+        [sys.executable, "-m", "coordinator.cli.main", "bench", *args],
         capture_output=True,
         text=True,
         timeout=300,

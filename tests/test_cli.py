@@ -10,15 +10,15 @@ from pathlib import Path
 
 import pytest
 
-from coordinator.cli import build_parser
-from robots.motion import Plan, paper_candidates, resolve_candidates
+from coordinator.cli.main import build_parser
+from robots.model.motion import Plan, paper_candidates, resolve_candidates
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def voa(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "coordinator.cli", *args],
+        [sys.executable, "-m", "coordinator.cli.main", *args],
         capture_output=True,
         text=True,
         cwd=ROOT,

@@ -25,8 +25,8 @@ import httpx
 import pytest
 from processes import Fleet, free_port, metrics, voa, wait_for
 
-from robots.motion import Plan
-from robots.protocol import BeliefMsg, decode
+from robots.model.motion import Plan
+from robots.wire.protocol import BeliefMsg, decode
 
 LIFECYCLE = ["proposed", "dispatched", "en_route", "assisting", "completed"]
 

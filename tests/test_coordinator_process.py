@@ -32,7 +32,7 @@ from processes import (
     wait_for,
 )
 
-from robots.bus import Bus
+from robots.wire.bus import Bus
 
 # --- hostile input --------------------------------------------------------------------------
 
@@ -212,10 +212,10 @@ def _online_in(service: Any, rid: str) -> bool:
 
 
 def test_an_attached_dispatcher_moves_decisions_on(tmp_path: Path) -> None:
-    from coordinator.mapfiles import load_map
-    from coordinator.service import Service
+    from coordinator.service.core import Service
+    from coordinator.service.store import Store
     from coordinator.settings import CoordinatorSettings
-    from coordinator.store import Store
+    from robots.model.mapfiles import load_map
 
     fleet = Fleet(tmp_path, "test/dispatch")
     conf = CoordinatorSettings(
@@ -239,8 +239,8 @@ def test_an_attached_dispatcher_moves_decisions_on(tmp_path: Path) -> None:
 def test_options_win_over_environment_which_wins_over_defaults(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    from coordinator.cli import build_parser
-    from coordinator.process import _settings
+    from coordinator.api.process import _settings
+    from coordinator.cli.main import build_parser
 
     def _parse(argv: list[str]) -> Any:
         return build_parser(argv).parse_args(argv)
@@ -288,7 +288,7 @@ def test_bad_configuration_exits_2(tmp_path: Path) -> None:
     ]:
         clean = {k: v for k, v in os.environ.items() if not k.startswith("VOA_")} | env
         done = subprocess.run(
-            [sys.executable, "-m", "coordinator.cli", "coordinator", *args],
+            [sys.executable, "-m", "coordinator.cli.main", "coordinator", *args],
             cwd=ROOT,
             env=clean,
             capture_output=True,

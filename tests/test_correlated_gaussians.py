@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from coordinator import gaussian_cost, oracle
-from coordinator.costmap import CostMap
-from coordinator.gaussian_cost import FULL_COV_RTOL, MIXTURE_RHO, expected_costs
-from coordinator.localization_quadrature import StepQ
+from coordinator.voa import gaussian_cost, oracle
+from coordinator.voa.gaussian_cost import FULL_COV_RTOL, MIXTURE_RHO, expected_costs
+from coordinator.voa.localization_quadrature import StepQ
+from robots.model.costmap import CostMap
 
 
 def correlated(rng: np.random.Generator, n: int, rho_max: float) -> np.ndarray:

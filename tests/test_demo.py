@@ -52,7 +52,7 @@ def test_demo_runs_compares_and_leaves_no_process(tmp_path: Path) -> None:
     env = {k: v for k, v in os.environ.items() if not k.startswith("VOA_")}
     args = ["--api-port", str(port), "--robots", "2", "--seed", "1", "--duration", "40"]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "coordinator.cli", "demo", *args, "--compare"],
+        [sys.executable, "-m", "coordinator.cli.main", "demo", *args, "--compare"],
         cwd=ROOT,
         env=env,
         stdout=subprocess.PIPE,
@@ -85,7 +85,7 @@ def run_demo(tmp_path: Path, *args: str, timeout: float) -> tuple[str, set[int],
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("VOA_")}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "coordinator.cli", "demo", "--api-port", str(port), *args],
+        [sys.executable, "-m", "coordinator.cli.main", "demo", "--api-port", str(port), *args],
         cwd=ROOT,
         env=env,
         stdout=subprocess.PIPE,
@@ -132,9 +132,9 @@ def test_demo_map_scenario_paths_in_free_space_and_both_kinds_by_default(tmp_pat
     on the coordinator's map spec, every path inside free space; both kinds by default."""
     import argparse
 
-    from coordinator.demo import _fleet_map, add_arguments, demo_kinds
-    from coordinator.mapfiles import load_map
-    from robots.scenario import build_robots, load_cost_map, load_scenario
+    from coordinator.cli.demo import _fleet_map, add_arguments, demo_kinds
+    from robots.model.mapfiles import load_map
+    from robots.sim.scenario import build_robots, load_cost_map, load_scenario
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)

@@ -13,12 +13,12 @@ from typing import Any
 import pytest
 import yaml
 
-from coordinator.cli import COMMANDS, build_parser
-from coordinator.launcher import Launcher, free_port, wait_for_port, wait_until
+from coordinator.cli.launcher import Launcher, free_port, wait_for_port, wait_until
+from coordinator.cli.main import COMMANDS, build_parser
 from coordinator.settings import CoordinatorSettings
 
 ROOT = Path(__file__).resolve().parents[1]
-VOA = [sys.executable, "-m", "coordinator.cli"]
+VOA = [sys.executable, "-m", "coordinator.cli.main"]
 
 
 def compose() -> dict[str, Any]:

@@ -13,7 +13,7 @@ from typing import Any
 
 import pytest
 
-from coordinator.dispatcher import (
+from coordinator.service.dispatcher import (
     RESTART,
     DroneConfig,
     DroneDispatcher,
@@ -21,12 +21,12 @@ from coordinator.dispatcher import (
     link_loss,
     take_back,
 )
-from coordinator.store import Decision, DecisionStatus, StatusChange
+from coordinator.service.store import Decision, DecisionStatus, StatusChange
+from drone.client.mapframe import MapFrame
+from drone.client.pilot import LinkLost, PilotConfig, PilotError
 from drone.frames import Geodetic
-from drone.mapframe import MapFrame
-from drone.pilot import LinkLost, PilotConfig, PilotError
-from robots.motion import Plan
-from robots.protocol import AssistMsg, BeliefMsg, PlanMsg
+from robots.model.motion import Plan
+from robots.wire.protocol import AssistMsg, BeliefMsg, PlanMsg
 
 WAYPOINTS = [[10.0, 30.0], [70.0, 30.0]]  # 60 m, 1 m steps, 1 m/s: p_l = (10 + l, 30)
 STEP = 40

@@ -1,6 +1,6 @@
 """The documents in docs/ match the code: every "§N" the code cites is a heading of
 docs/model.md (§1–§10 first, in order, later models from §11 on), and docs/mavlink.md's mode
-table gives every flight mode of drone/vehicle.py its number."""
+table gives every flight mode of drone/vehicle/copter.py its number."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from drone.vehicle import Mode
+from drone.vehicle.copter import Mode
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "docs" / "model.md"
@@ -73,4 +73,4 @@ def test_mavlink_mode_table_matches_vehicle(mode: Mode) -> None:
     text = MAVLINK.read_text(encoding="utf-8")
     row = re.search(rf"^\|\s*`{mode.name}`\s*\|\s*(\d+)\s*\|", text, re.MULTILINE)
     assert row is not None, f"docs/mavlink.md has no mode-table row for {mode.name}"
-    assert int(row.group(1)) == int(mode), f"{mode.name} is {int(mode)} in drone/vehicle.py"
+    assert int(row.group(1)) == int(mode), f"{mode.name} is {int(mode)} in drone/vehicle/copter.py"

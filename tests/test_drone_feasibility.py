@@ -12,16 +12,16 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from coordinator.dispatcher import CLIMB_MPS, DroneConfig, DroneDispatcher
-from coordinator.normalise import candidate_lattice, drone_intercepts
-from coordinator.store import Decision, StatusChange
-from drone import telemetry
+from coordinator.decide.normalise import candidate_lattice, drone_intercepts
+from coordinator.service.dispatcher import CLIMB_MPS, DroneConfig, DroneDispatcher
+from coordinator.service.store import Decision, StatusChange
+from drone.client.mapframe import MapFrame
+from drone.client.pilot import PilotConfig, PilotError
 from drone.feasibility import Helper
 from drone.frames import Geodetic
-from drone.mapframe import MapFrame
-from drone.pilot import PilotConfig, PilotError
-from drone.vehicle import Vehicle
-from robots.motion import Plan
+from drone.vehicle import telemetry
+from drone.vehicle.copter import Vehicle
+from robots.model.motion import Plan
 
 # A 60 m straight path 30 m north of the drone's home, 1 m steps; the robot at 1 m/s.
 PLAN = Plan.from_waypoints([[10.0, 30.0], [70.0, 30.0]])
@@ -82,7 +82,7 @@ def test_drone_intercepts_battery_too_low() -> None:
 
 
 class FakePilot:
-    """What helper_state/status read from a :class:`~drone.pilot.Pilot`."""
+    """What helper_state/status read from a :class:`~drone.client.pilot.Pilot`."""
 
     def __init__(self, config: PilotConfig) -> None:
         self.config = config

@@ -20,10 +20,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from drone.frames import Geodetic, geodetic_to_ned, ned_to_geodetic
-from drone.params import Params
-from drone.sim import Settings
-from drone.streams import StreamSchedule
-from drone.vehicle import (
+from drone.vehicle.copter import (
     ACCEPTED,
     DENIED,
     FAILED,
@@ -35,6 +32,9 @@ from drone.vehicle import (
     Vehicle,
     WaypointReached,
 )
+from drone.vehicle.params import Params
+from drone.vehicle.sim import Settings
+from drone.vehicle.streams import StreamSchedule
 
 HOME = Geodetic(-35.363261, 149.165230, 584.0)
 PREARM = mavlink.MAV_SYS_STATUS_PREARM_CHECK

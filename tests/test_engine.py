@@ -9,11 +9,11 @@ import pytest
 from scipy import integrate
 from scipy.stats import norm
 
-from coordinator import engine, oracle
-from coordinator.costmap import CostMap, MapError
-from coordinator.engine import Belief, compute_voa
-from coordinator.gaussian_cost import expected_costs
-from robots.motion import ModelError, MotionNoise, Plan, paper_candidates, resolve_candidates
+from coordinator.voa import engine, oracle
+from coordinator.voa.engine import Belief, compute_voa
+from coordinator.voa.gaussian_cost import expected_costs
+from robots.model.costmap import CostMap, MapError
+from robots.model.motion import ModelError, MotionNoise, Plan, paper_candidates, resolve_candidates
 
 RTOL = 1e-9
 

@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from coordinator.evaluation import agreement_share, cordiality, gap_table, rank_of_best_aecd, wilson
+from coordinator.evaluation.statistics import (
+    agreement_share,
+    cordiality,
+    gap_table,
+    rank_of_best_aecd,
+    wilson,
+)
 
 
 def test_rank_of_best_aecd() -> None:

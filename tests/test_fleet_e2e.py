@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 from processes import Fleet, metrics, voa, wait_for
 
-from coordinator.engine import Belief, compute_voa
-from coordinator.mapfiles import load_map
-from coordinator.normalise import Helper, Scored, choose, feasible_intercepts, normalise
-from robots.motion import MotionNoise, Plan
+from coordinator.decide.normalise import Helper, Scored, choose, feasible_intercepts, normalise
+from coordinator.voa.engine import Belief, compute_voa
+from robots.model.mapfiles import load_map
+from robots.model.motion import MotionNoise, Plan
 
 
 def recompute(record: dict[str, Any], cmap: Any) -> Scored | None:

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from coordinator.fleet import FleetState
-from robots.protocol import Keys
+from coordinator.service.fleet import FleetState
+from robots.wire.protocol import Keys
 
 KEYS = Keys("t/fleet")
 

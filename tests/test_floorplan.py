@@ -13,10 +13,10 @@ import pytest
 from scipy.ndimage import binary_erosion, label
 from scipy.spatial import cKDTree
 
-from coordinator.cli import main
-from coordinator.costmap import CostMap, MapError
-from coordinator.mapfiles import load_map, map_name
-from coordinator.mapgen import (
+from coordinator.cli.main import main
+from robots.model.costmap import CostMap, MapError
+from robots.model.mapfiles import load_map, map_name
+from robots.model.mapgen import (
     FLOOR_FREE,
     FLOOR_UNKNOWN,
     FLOOR_WALL,
@@ -81,7 +81,7 @@ def test_floorplan_spec_everywhere_a_map_is_taken() -> None:
 
 
 def test_robot_scenario_takes_a_floorplan_spec(tmp_path: Path) -> None:
-    from robots.scenario import load_cost_map
+    from robots.sim.scenario import load_cost_map
 
     np.testing.assert_array_equal(
         load_cost_map("floorplan:2:10x10", tmp_path).values, floorplan_map(2, (10.0, 10.0))
@@ -169,7 +169,7 @@ def test_voa_map_writes_map_server_files_that_load_back(
 def test_voa_map_refusals_are_one_line_exit_2(tmp_path: Path) -> None:
     for args in (["floorplan:x"], ["nowhere.yaml"], ["--name", "../up", "paper:0"]):
         done = subprocess.run(
-            [sys.executable, "-m", "coordinator.cli", "map", "--out", str(tmp_path), *args],
+            [sys.executable, "-m", "coordinator.cli.main", "map", "--out", str(tmp_path), *args],
             capture_output=True,
             text=True,
             cwd=ROOT,

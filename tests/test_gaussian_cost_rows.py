@@ -1,4 +1,4 @@
-"""The per-axis cell masses behind the separable expected costs (coordinator/axis_masses.py)
+"""The per-axis cell masses behind the separable expected costs (coordinator/voa/axis_masses.py)
 against the plain CDF differences they stand for, and the dense/windowed choice."""
 
 from __future__ import annotations
@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from scipy.special import ndtr
 
-from coordinator import oracle
-from coordinator.axis_masses import axis_masses, shared_axis_masses
-from coordinator.costmap import CostMap
-from coordinator.gaussian_cost import WINDOW_SIGMAS, diagonal_expected_costs
+from coordinator.voa import oracle
+from coordinator.voa.axis_masses import axis_masses, shared_axis_masses
+from coordinator.voa.gaussian_cost import WINDOW_SIGMAS, diagonal_expected_costs
+from robots.model.costmap import CostMap
 
 
 def direct_rows(t: np.ndarray, s: np.ndarray, n: np.ndarray, width: int) -> np.ndarray:
@@ -69,7 +69,7 @@ def test_many_diagonal_gaussians_match_oracle() -> None:
 def test_grid_expected_costs_equal_single_gaussians() -> None:
     # Offsets within half a s.d. (the Taylor rows), wider ones (direct rows), a centre on the
     # diagonal (both axes shared), centres near the map edge.
-    from coordinator.gaussian_cost import expected_costs, grid_expected_costs
+    from coordinator.voa.gaussian_cost import expected_costs, grid_expected_costs
 
     rng = np.random.default_rng(10)
     cmap = CostMap(rng.random((25, 25)) - 0.5, origin=(0.0, 0.0), outside_cost=0.2)
@@ -89,7 +89,7 @@ def test_grid_expected_costs_equal_single_gaussians() -> None:
 def test_tiled_batches_match_oracle() -> None:
     # Enough Gaussians of one window shape for the tiled batches: crowded in one tile (more
     # than one slot), spread over the map, past its edges, with a non-zero outside cost.
-    from coordinator.gaussian_cost import _TILED_MIN
+    from coordinator.voa.gaussian_cost import _TILED_MIN
 
     rng = np.random.default_rng(11)
     cmap = CostMap(rng.random((60, 50)) - 0.3, resolution=0.8, origin=(1.0, -2.0), outside_cost=0.4)
@@ -108,7 +108,7 @@ def test_tiled_batches_match_oracle() -> None:
 
 
 def test_rows_of_one_sd_equal_cdf_differences() -> None:
-    from coordinator.axis_masses import shared_rows_of_one_sd
+    from coordinator.voa.axis_masses import shared_rows_of_one_sd
 
     rng = np.random.default_rng(12)
     for s in (0.2, 0.45, 1.0, 3.3):
@@ -124,7 +124,7 @@ def test_rows_of_one_sd_equal_cdf_differences() -> None:
 def test_tiled_batches_far_off_the_grid(monkeypatch: pytest.MonkeyPatch) -> None:
     # Means many tiles off the grid (their tiles are clamped to the one next to the grid)
     # whose wide Gaussians still reach it, beside a crowd that makes the batch tiled.
-    from coordinator import gaussian_cost
+    from coordinator.voa import gaussian_cost
 
     tiled = []
     real = gaussian_cost._separable_tiled

@@ -1,4 +1,4 @@
-"""The Fourier rule for isotropic Gaussians (coordinator/gaussian_fourier.py) against the
+"""The Fourier rule for isotropic Gaussians (coordinator/voa/gaussian_fourier.py) against the
 real-space rule (gaussian_cost), the direct-summation oracle, and relocation VOA."""
 
 from __future__ import annotations
@@ -6,13 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from coordinator import engine, gaussian_cost, oracle
-from coordinator import gaussian_fourier as gf
-from coordinator.costmap import CostMap
-from coordinator.engine import Belief, compute_voa
-from coordinator.mapfiles import load_map
-from coordinator.mapgen import free_space_path
-from robots.motion import MotionNoise, Plan
+from coordinator.voa import engine, gaussian_cost, oracle
+from coordinator.voa import gaussian_fourier as gf
+from coordinator.voa.engine import Belief, compute_voa
+from robots.model.costmap import CostMap
+from robots.model.mapfiles import load_map
+from robots.model.mapgen import free_space_path
+from robots.model.motion import MotionNoise, Plan
 
 #: The accuracy asked: 1e-9 of max|M| per Gaussian (the rule's bound is TOL = 1e-10).
 RTOL = 1e-9

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coordinator.loadbench import (
+from coordinator.bench.load_bench import (
     cut_polyline,
     parse_kinds,
     plans_needed,
@@ -22,8 +22,8 @@ from coordinator.loadbench import (
     start_steps,
     targets,
 )
-from coordinator.service import Summary
-from robots.motion import MotionNoise, Plan, belief_covariances
+from coordinator.service.core import Summary
+from robots.model.motion import MotionNoise, Plan, belief_covariances
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -32,7 +32,7 @@ def test_load_bench_small_scale_loses_nothing_and_reports_every_field() -> None:
     t0 = time.monotonic()
     argv = ["load-bench", "--robots", "20", "--duration", "3", "--rest-rps", "50"]
     done = subprocess.run(
-        [sys.executable, "-m", "coordinator.cli", *argv, "--probes", "2", "--json"],
+        [sys.executable, "-m", "coordinator.cli.main", *argv, "--probes", "2", "--json"],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -67,7 +67,7 @@ def test_load_bench_real_setting_tiny_both_kinds_tables_and_targets() -> None:
         *("--robots", "3", "--duration", "5", "--rest-rps", "50", "--probes", "2", "--json"),
     ]
     done = subprocess.run(
-        [sys.executable, "-m", "coordinator.cli", *argv],
+        [sys.executable, "-m", "coordinator.cli.main", *argv],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -114,7 +114,7 @@ def test_load_bench_real_setting_tiny_both_kinds_tables_and_targets() -> None:
 )
 def test_load_bench_refuses_bad_settings_in_one_line(extra: list[str], message: str) -> None:
     done = subprocess.run(
-        [sys.executable, "-m", "coordinator.cli", "load-bench", "--robots", "2", *extra],
+        [sys.executable, "-m", "coordinator.cli.main", "load-bench", "--robots", "2", *extra],
         cwd=ROOT,
         capture_output=True,
         text=True,

@@ -1,4 +1,4 @@
-"""The Fourier rule for isotropic localization (coordinator/localization_fourier.py) against
+"""The Fourier rule for isotropic localization (coordinator/voa/localization_fourier.py) against
 the engine's polar rules and the direct-summation oracle, and its parts against their
 definitions."""
 
@@ -11,11 +11,11 @@ import pytest
 from scipy import integrate
 from scipy.special import j0
 
-from coordinator import engine, oracle
-from coordinator import localization_fourier as lf
-from coordinator.costmap import CostMap
-from coordinator.engine import OUTER_SIGMAS, Belief, compute_voa
-from robots.motion import MotionNoise, Plan
+from coordinator.voa import engine, oracle
+from coordinator.voa import localization_fourier as lf
+from coordinator.voa.engine import OUTER_SIGMAS, Belief, compute_voa
+from robots.model.costmap import CostMap
+from robots.model.motion import MotionNoise, Plan
 
 #: The accuracy asked of the rule: 1e-9 of max(max|VOA|, max|M|).
 RTOL = 1e-9

@@ -1,4 +1,4 @@
-"""Map files (coordinator.mapfiles) and the paper's map generators (coordinator.mapgen)."""
+"""Map files (robots.model.mapfiles) and the paper's map generators (robots.model.mapgen)."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import pytest
 from PIL import Image
 from scipy.ndimage import gaussian_filter
 
-from coordinator.costmap import CostMap, MapError
-from coordinator.mapfiles import load_map, save_map
-from coordinator.mapgen import (
+from robots.model.costmap import CostMap, MapError
+from robots.model.mapfiles import load_map, save_map
+from robots.model.mapgen import (
     distance_to_polyline,
     example1_reward_map,
     paper_impulses,
@@ -249,8 +249,8 @@ def test_rotated_map_gives_the_voa_of_the_same_geometry_unrotated(tmp_path: Path
     give the VOA of the unrotated grid with path and Q in grid axes (a rigid motion)."""
     import argparse
 
-    from coordinator.commands import add_compute_arguments, load_inputs
-    from coordinator.engine import compute_voa
+    from coordinator.cli.commands import add_compute_arguments, load_inputs
+    from coordinator.voa.engine import compute_voa
 
     values = np.where(np.random.default_rng(4).random((12, 16)) < 0.3, 1.0, 0.0)
     yaw, corner = 0.7, [0.4, -2.0]

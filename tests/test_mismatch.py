@@ -8,8 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from coordinator.costmap import CostMap
-from coordinator.mismatch import (
+from coordinator.evaluation.mismatch import (
     FloorMaps,
     MismatchResult,
     fit_growth,
@@ -17,7 +16,8 @@ from coordinator.mismatch import (
     run_mismatch_study,
     visit_difference,
 )
-from robots.diffdrive import (
+from robots.model.costmap import CostMap
+from robots.model.diffdrive import (
     LAB_COURSE,
     Course,
     DiffDriveNoise,
@@ -25,7 +25,7 @@ from robots.diffdrive import (
     position_errors,
     simulate,
 )
-from robots.motion import Plan
+from robots.model.motion import Plan
 
 
 @pytest.fixture(scope="module")

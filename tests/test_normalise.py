@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from coordinator.normalise import (
+from coordinator.decide.normalise import (
     MIN_FLIGHT_S,
     Helper,
     Scored,
@@ -18,7 +18,7 @@ from coordinator.normalise import (
     feasible_intercepts,
     normalise,
 )
-from robots.motion import Plan
+from robots.model.motion import Plan
 
 
 def test_strategies() -> None:

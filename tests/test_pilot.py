@@ -16,10 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drone.feasibility import Helper, battery_left_s, feasibility
-from drone.frames import Geodetic, geodetic_to_ned
-from drone.mapframe import MapFrame
-from drone.pilot import (
+from drone.client.mapframe import MapFrame
+from drone.client.pilot import (
     ArmRefused,
     CommandRejected,
     LinkLost,
@@ -27,6 +25,8 @@ from drone.pilot import (
     PilotConfig,
     TargetIgnored,
 )
+from drone.feasibility import Helper, battery_left_s, feasibility
+from drone.frames import Geodetic, geodetic_to_ned
 
 HOME = Geodetic(-35.363261, 149.165230, 584.0)  # the simulator's default boot position
 VOA = Path(sys.executable).with_name("voa")

@@ -7,11 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coordinator.costmap import CostMap
-from coordinator.service import CHUNK_BUDGET_S, Service
+from coordinator.service.core import CHUNK_BUDGET_S, Service
+from coordinator.service.store import Store
+from coordinator.service.voa_pool import MAX_CHUNK
 from coordinator.settings import CoordinatorSettings
-from coordinator.store import Store
-from coordinator.voa_pool import MAX_CHUNK
+from robots.model.costmap import CostMap
 
 
 @pytest.mark.parametrize(

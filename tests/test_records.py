@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from coordinator.records import record_json, robot_fragment, robots_json
-from coordinator.scoring import KindScores
+from coordinator.decide.scoring import KindScores
+from coordinator.service.records import record_json, robot_fragment, robots_json
 
 PLAN = {"plan_id": "p1", "waypoints": [[0.0, 0.0], [5.0, 0.0]], "speed": 1.0}
 BELIEF = {"seq": 3, "step": 2, "cov": [[0.4, 0.0], [0.0, 0.4]]}
@@ -56,8 +56,8 @@ def test_bad_assembly_is_refused() -> None:
 
 
 def test_a_decision_message_with_its_record_spliced_in_equals_the_one_built_whole() -> None:
-    from coordinator.records import decision_json
-    from coordinator.store import Decision, StatusChange
+    from coordinator.service.records import decision_json
+    from coordinator.service.store import Decision, StatusChange
 
     frag = robot_fragment(PLAN, BELIEF, 1.0, KINDS)
     header = {"plan_id": "p1", "choice": {"step": 4}}

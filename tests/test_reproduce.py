@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coordinator.aecd import run_aecd
-from coordinator.engine import compute_voa
-from coordinator.evaluation import cordiality
-from coordinator.reproduce import KINDS, QUICK, _seed, map_case
-from robots.motion import MotionNoise, paper_candidates
+from coordinator.evaluation.reproduce import KINDS, QUICK, _seed, map_case
+from coordinator.evaluation.statistics import cordiality
+from coordinator.voa.aecd import run_aecd
+from coordinator.voa.engine import compute_voa
+from robots.model.motion import MotionNoise, paper_candidates
 
 VOA = [str(Path(sys.executable).parent / "voa")]
 

@@ -36,7 +36,7 @@ import httpx
 import pytest
 from processes import coordinator_args, free_port, voa, wait_for
 
-#: Statuses in which a decision holds the helper (coordinator/store.py's ACTIVE).
+#: Statuses in which a decision holds the helper (coordinator/service/store.py's ACTIVE).
 ACTIVE = {"proposed", "dispatched", "en_route", "assisting", "executing"}
 #: The drone-sim's home, which is also the coordinator's default map origin.
 ORIGIN = (-35.363261, 149.165230, 584.0)
@@ -280,9 +280,9 @@ def test_a_decision_en_route_is_resumed_after_a_coordinator_restart(tmp_path: Pa
 def test_a_decision_whose_drone_left_the_job_fails_and_the_next_one_follows(
     tmp_path: Path,
 ) -> None:
+    from drone.client.mapframe import MapFrame
+    from drone.client.pilot import Pilot, PilotConfig
     from drone.frames import Geodetic
-    from drone.mapframe import MapFrame
-    from drone.pilot import Pilot, PilotConfig
 
     with fleet_loop(tmp_path, "ended", [("r1", 30.0), ("r2", 45.0)]) as loop:
         flying = _en_route(loop)

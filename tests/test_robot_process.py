@@ -20,10 +20,18 @@ import numpy as np
 import pytest
 from processes import voa
 
-from robots.bus import Bus, BusSettings, build_config, config_dict, open_session
-from robots.motion import Plan
-from robots.protocol import AssistMsg, BeliefMsg, PlanMsg, TruthMsg, decode, encode, encoding_of
-from robots.scenario import ScenarioError, build_robots, load_cost_map, load_scenario
+from robots.model.motion import Plan
+from robots.sim.scenario import ScenarioError, build_robots, load_cost_map, load_scenario
+from robots.wire.bus import Bus, BusSettings, build_config, config_dict, open_session
+from robots.wire.protocol import (
+    AssistMsg,
+    BeliefMsg,
+    PlanMsg,
+    TruthMsg,
+    decode,
+    encode,
+    encoding_of,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 

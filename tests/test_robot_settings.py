@@ -6,7 +6,7 @@ import argparse
 
 import pytest
 
-from robots.process import add_arguments, resolve_environment
+from robots.sim.process import add_arguments, resolve_environment
 
 
 def parse(*argv: str, env: dict[str, str] | None = None) -> argparse.Namespace:

@@ -8,10 +8,8 @@ import random
 
 import numpy as np
 
-from coordinator.costmap import CostMap
-from coordinator.engine import Belief, compute_voa
-from coordinator.normalise import Scored, choose
-from coordinator.scoring import (
+from coordinator.decide.normalise import Scored, choose
+from coordinator.decide.scoring import (
     KindScores,
     RobotScores,
     TableJob,
@@ -21,7 +19,9 @@ from coordinator.scoring import (
     score_table,
 )
 from coordinator.settings import CoordinatorSettings
-from robots.motion import MotionNoise, Plan
+from coordinator.voa.engine import Belief, compute_voa
+from robots.model.costmap import CostMap
+from robots.model.motion import MotionNoise, Plan
 
 
 def scores(rid: str, step: int, rng: random.Random) -> RobotScores:

@@ -1,5 +1,5 @@
 """The live robot simulator follows the motion model and the assistance rules of the spec
-(voa-model.md §3–6), and its cost differences agree with the AECD of coordinator.aecd."""
+(voa-model.md §3–6), and its cost differences agree with the AECD of coordinator.voa.aecd."""
 
 from __future__ import annotations
 
@@ -8,11 +8,11 @@ import math
 import numpy as np
 import pytest
 
-from coordinator.aecd import run_aecd
-from coordinator.costmap import CostMap
-from coordinator.mapgen import paper_random_map
-from robots.motion import MotionNoise, Plan, belief_covariances
-from robots.simulator import SimRobot
+from coordinator.voa.aecd import run_aecd
+from robots.model.costmap import CostMap
+from robots.model.mapgen import paper_random_map
+from robots.model.motion import MotionNoise, Plan, belief_covariances
+from robots.sim.simulator import SimRobot
 
 # A tiny map whose value tells its cell: M = ix + 10·iy on 10 × 10 cells of 1 m.
 TINY = CostMap(np.add.outer(10.0 * np.arange(10), np.arange(10.0)))

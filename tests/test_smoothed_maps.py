@@ -1,4 +1,4 @@
-"""Smoothed maps (coordinator/smoothed_maps.py): the interpolated expected costs against the
+"""Smoothed maps (coordinator/voa/smoothed_maps.py): the interpolated expected costs against the
 direct windowed sums they stand for, within the proven bound, and the cache around them."""
 
 from __future__ import annotations
@@ -6,9 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from coordinator import gaussian_cost, smoothed_maps
-from coordinator.costmap import CostMap
-from coordinator.smoothed_maps import (
+from coordinator.voa import gaussian_cost, smoothed_maps
+from coordinator.voa.smoothed_maps import (
     SMOOTHED_EPS,
     chebyshev_points,
     lagrange_weights,
@@ -16,6 +15,7 @@ from coordinator.smoothed_maps import (
     panel_nodes,
     smoothed_map,
 )
+from robots.model.costmap import CostMap
 
 
 def test_panel_nodes_meet_the_bound_and_the_bound_falls() -> None:
@@ -115,7 +115,7 @@ def test_scattered_means_within_the_bound() -> None:
 def test_shared_diagonal_costs_and_step_kernels_agree_with_single_gaussians() -> None:
     """The corrective steps' kernels (``StepQ.point_costs``, one covariance per multiple)
     through ``shared_diagonal_costs``: the same values as one Gaussian at a time."""
-    from coordinator.localization_quadrature import StepQ
+    from coordinator.voa.localization_quadrature import StepQ
 
     rng = np.random.default_rng(8)
     cmap = CostMap(rng.random((150, 150)), resolution=0.05)

@@ -15,12 +15,12 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from coordinator import oracle
-from coordinator.aecd import agreement, run_aecd
-from coordinator.costmap import CostMap
-from coordinator.engine import Belief, Kind, Method, compute_voa
-from coordinator.mapgen import paper_random_map
-from robots.motion import MotionNoise, Plan
+from coordinator.voa import oracle
+from coordinator.voa.aecd import agreement, run_aecd
+from coordinator.voa.engine import Belief, Kind, Method, compute_voa
+from robots.model.costmap import CostMap
+from robots.model.mapgen import paper_random_map
+from robots.model.motion import MotionNoise, Plan
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from coordinator.store import MIGRATIONS, Decision, RobotEvent, StatusChange, Store
+from coordinator.service.store import MIGRATIONS, Decision, RobotEvent, StatusChange, Store
 
 
 def decision(i: int, robot: str = "r1", kind: str = "relocation", at: float = 100.0) -> Decision:
@@ -93,7 +93,7 @@ def test_reopen_after_a_killed_writer(tmp_path: Path) -> None:
     path = tmp_path / "voa.db"
     script = textwrap.dedent(f"""
         import os, signal
-        from coordinator.store import Decision, Store
+        from coordinator.service.store import Decision, Store
         s = Store({str(path)!r}).open()
         for i in range(50):
             s.add_decision(Decision(id=f"d-{{i}}", robot_id="r1", kind="relocation", step=i,

@@ -11,11 +11,11 @@ import time
 import numpy as np
 import pytest
 
-from coordinator.costmap import CostMap
-from coordinator.scoring import TableJob, TableResult, compute_table
+from coordinator.decide.scoring import TableJob, TableResult, compute_table
+from coordinator.service.voa_pool import MAX_CHUNK, VoaPool
 from coordinator.settings import CoordinatorSettings
-from coordinator.voa_pool import MAX_CHUNK, VoaPool
-from robots.motion import MotionNoise, Plan
+from robots.model.costmap import CostMap
+from robots.model.motion import MotionNoise, Plan
 
 # The paper recipe: these tests are about the pool, and it is the cheaper method here.
 SETTINGS = CoordinatorSettings(
@@ -86,9 +86,9 @@ def test_workers_end_when_the_service_is_killed(tmp_path: object) -> None:
     script = textwrap.dedent(
         """
         import numpy as np
-        from coordinator.costmap import CostMap
+        from robots.model.costmap import CostMap
         from coordinator.settings import CoordinatorSettings
-        from coordinator.voa_pool import MAX_CHUNK, VoaPool
+        from coordinator.service.voa_pool import MAX_CHUNK, VoaPool
         pool = VoaPool(CoordinatorSettings(), CostMap(np.zeros((4, 4))), workers=2)
         import time
         time.sleep(2.0)  # let both warm up

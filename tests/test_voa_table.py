@@ -7,9 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from coordinator.costmap import CostMap
-from coordinator.normalise import choose
-from coordinator.scoring import (
+from coordinator.decide.normalise import choose
+from coordinator.decide.scoring import (
     RobotScores,
     TableJob,
     VoaTable,
@@ -21,7 +20,8 @@ from coordinator.scoring import (
 )
 from coordinator.settings import CoordinatorSettings
 from drone.feasibility import Helper as DroneHelper
-from robots.motion import MotionNoise, Plan, belief_covariances
+from robots.model.costmap import CostMap
+from robots.model.motion import MotionNoise, Plan, belief_covariances
 
 CMAP = CostMap(np.random.default_rng(11).random((24, 24)), resolution=0.5)
 NOISE = MotionNoise.isotropic(0.02)

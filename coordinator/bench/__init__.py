@@ -1,0 +1,1 @@
+"""Benchmarks: the engine against its oracle, the fleet under load."""

@@ -1,0 +1,332 @@
+"""``voa demo``: the whole fleet on this machine with embedded defaults — a Zenoh router, a
+robot process with a few robots, the SITL-style drone, and the coordinator with its REST
+API — all on loopback, with the bundled paper map.  Prints the API URL, runs until Ctrl-C or
+``--duration`` seconds, then stops every process and prints what the coordinator decided.
+The coordinator flies the drone (``--mavlink``), so decisions go on to ``completed``.
+
+``--map FILE|floorplan:SEED[:WxH]|paper:SEED`` runs the fleet on that map instead: the
+coordinator and the robots load the same spec, each robot drives a random waypoint path of
+``--path-length`` metres inside the map's free space (``robots.sim.scenario.free_space_scenario``,
+written to a scenario file the robot process reads) at ``--step-length`` metres per step with
+the paper's noise per metre, and both kinds of assistance are on unless ``--kinds`` says
+otherwise.
+
+``--compare`` also prints the realised effect of the assistance: the same seeded missions run
+without assistance (the same robot simulator, same seed, so the same noise — common random
+numbers), and the fleet's executed cost with minus without, beside the predicted VOA sum of the
+completed decisions.  With ``--compare`` the demo ends once every robot has finished its
+mission (or at ``--duration``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from robots.sim.scenario import Scenario
+
+MAP = str(Path(__file__).resolve().parents[2] / "examples" / "paper_map_seed0.npy")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--api-port", type=int, default=8080, help="REST port (default 8080)")
+    p.add_argument("--robots", type=int, default=3, help="number of robots (default 3)")
+    p.add_argument("--duration", type=float, help="stop after this many seconds (default: Ctrl-C)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the robots' missions")
+    p.add_argument("--time-scale", type=float, default=10.0, help="simulated s per wall s")
+    p.add_argument("--db", help="decision store (default: a temporary file)")
+    p.add_argument(
+        "--map",
+        help="run on this map: a file, floorplan:SEED[:WxH] or paper:SEED, robots on random "
+        "paths inside its free space (default: the bundled paper map, the paper's paths)",
+    )
+    p.add_argument(
+        "--path-length", type=float, default=20.0, help="with --map: metres per robot path (20)"
+    )
+    p.add_argument(
+        "--step-length",
+        type=float,
+        help="with --map: metres per step (default: 0.25, or the map's resolution if coarser)",
+    )
+    p.add_argument(
+        "--kinds",
+        help="assistance kinds (default relocation,localization with --map; relocation on the "
+        "bundled map, where localization VOA costs longer than the missions at time scale 10)",
+    )
+    p.add_argument(
+        "--compare",
+        action="store_true",
+        help="also run the missions unassisted and print the realised cost reduction",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    if (
+        args.robots < 1
+        or args.time_scale <= 0
+        or (args.duration is not None and args.duration <= 0)
+    ):
+        print("voa: error: --robots, --time-scale and --duration must be positive", file=sys.stderr)
+        return 2
+    kinds = demo_kinds(args)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with tempfile.TemporaryDirectory(prefix="voa-demo-") as tmp:
+        try:
+            fleet_map = _fleet_map(args, Path(tmp))
+        except ValueError as exc:  # MapError, ScenarioError, ModelError
+            print(f"voa: error: {exc}", file=sys.stderr)
+            return 2
+        return _run_fleet(args, Path(tmp), fleet_map, kinds, stop)
+
+
+def demo_kinds(args: argparse.Namespace) -> str:
+    """``--kinds``, else both kinds on a ``--map`` and relocation alone on the bundled map
+    (whose missions at time scale 10 end before a localization VOA would)."""
+    return str(args.kinds or ("relocation,localization" if args.map else "relocation"))
+
+
+@dataclass(frozen=True)
+class _FleetMap:
+    """What the coordinator and the robots run on: one map spec for both, the robots'
+    scenario, and the ``voa robot`` arguments that give it to them."""
+
+    spec: str
+    scenario: Scenario
+    robot_args: list[str]
+
+
+def _fleet_map(args: argparse.Namespace, tmp: Path) -> _FleetMap:
+    """The bundled paper map and the paper's paths, or ``--map`` and a scenario file of
+    paths inside its free space."""
+    from robots.model.mapfiles import is_generated, load_map
+    from robots.sim.scenario import free_space_scenario, generated_scenario
+
+    if not args.map:
+        scenario = generated_scenario(args.robots, args.seed)
+        return _FleetMap(MAP, scenario, ["--robots", str(args.robots), "--map", MAP])
+
+    spec = args.map if is_generated(args.map) else str(Path(args.map).resolve())
+    cmap = load_map(spec)
+    step = args.step_length or max(0.25, cmap.resolution)
+    if not (step > 0 and args.path_length > step):
+        raise ValueError("--step-length must be positive and shorter than --path-length")
+    scenario = free_space_scenario(
+        cmap, args.robots, args.seed, length_m=args.path_length, step_length=step, map_spec=spec
+    )
+    path = tmp / "scenario.json"
+    path.write_text(scenario.model_dump_json(indent=1), encoding="utf-8")
+    return _FleetMap(spec, scenario, ["--scenario", str(path)])
+
+
+def _run_fleet(
+    args: argparse.Namespace, tmp: Path, fleet_map: _FleetMap, kinds: str, stop: threading.Event
+) -> int:
+    import httpx
+
+    from coordinator.cli.launcher import Launcher, free_port, wait_for_port, wait_until
+
+    router_port, mavlink_port = free_port(), free_port()
+    endpoint = f"tcp/127.0.0.1:{router_port}"
+    api = f"http://127.0.0.1:{args.api_port}"
+    with Launcher() as fleet:
+        db = args.db or str(tmp / "voa.db")
+        fleet.start("router", "router", "--listen", endpoint)
+        if not wait_for_port(router_port, 10):
+            print("voa: error: the router did not start", file=sys.stderr)
+            return 1
+        fleet.start(
+            "drone",
+            "drone-sim",
+            "--mavlink",
+            f"tcpin:127.0.0.1:{mavlink_port}",
+            "--time-scale",
+            str(args.time_scale),
+        )
+        fleet.start(
+            "coordinator",
+            "coordinator",
+            "--connect",
+            endpoint,
+            "--api-port",
+            str(args.api_port),
+            "--db",
+            db,
+            "--map",
+            fleet_map.spec,
+            "--mavlink",
+            f"tcp:127.0.0.1:{mavlink_port}",
+            "--kinds",
+            kinds,
+        )
+        if not wait_until(lambda: _healthy(httpx, api), 30):
+            print("voa: error: the coordinator's API did not come up", file=sys.stderr)
+            return 1
+        if not wait_until(lambda: _drone_linked(httpx, api), 15):
+            print("voa: warning: no drone link yet; decisions wait for it", file=sys.stderr)
+        fleet.start(
+            "robots",
+            "robot",
+            "--connect",
+            endpoint,
+            *fleet_map.robot_args,
+            "--seed",
+            str(args.seed),
+            "--time-scale",
+            str(args.time_scale),
+        )
+        print(
+            f"VOA demo running on {fleet_map.spec} ({kinds}): API {api} (docs {api}/docs); "
+            "Ctrl-C to stop",
+            flush=True,
+        )
+        started = time.monotonic()
+        while not stop.is_set():
+            if args.duration is not None and time.monotonic() - started >= args.duration:
+                break
+            if args.compare and _all_finished(httpx, api, args.robots):
+                break
+            if not all(fleet.alive(name) for name in fleet.children):
+                dead = [n for n in fleet.children if not fleet.alive(n)]
+                print(f"voa: error: {', '.join(dead)} stopped unexpectedly", file=sys.stderr)
+                break
+            stop.wait(0.2)
+        summary = _summary(httpx, api)
+        if args.compare:
+            summary += "\n" + _comparison(httpx, api, fleet_map, args.seed)
+        codes = fleet.stop_all()
+    print(summary)
+    unclean = {n: c for n, c in codes.items() if c not in (0, -signal.SIGTERM)}
+    if unclean:
+        print(f"processes that did not stop cleanly: {unclean}", file=sys.stderr)
+    return 0
+
+
+def _healthy(httpx: Any, api: str) -> bool:
+    try:
+        return bool(httpx.get(f"{api}/health", timeout=1.0).status_code == 200)
+    except httpx.HTTPError:
+        return False
+
+
+def _drone_linked(httpx: Any, api: str) -> bool:
+    try:
+        return bool(httpx.get(f"{api}/drone", timeout=1.0).json().get("link"))
+    except (httpx.HTTPError, ValueError):
+        return False
+
+
+def _all_finished(httpx: Any, api: str, count: int) -> bool:
+    """Every robot's belief is at the last step of its plan, no drone job is open and every
+    completed decision has its final executed cost."""
+    try:
+        robots = httpx.get(f"{api}/robots", timeout=1.0).json()["items"]
+        busy = httpx.get(f"{api}/drone", timeout=1.0).json().get("job") is not None
+        done = httpx.get(
+            f"{api}/decisions", params={"status": "completed", "limit": 1000}, timeout=1.0
+        ).json()["items"]
+    except (httpx.HTTPError, ValueError, KeyError):
+        return False
+    if busy or len(robots) < count:
+        return False
+    if not all((d.get("outcome") or {}).get("finished") for d in done):
+        return False
+    return all(r.get("progress") is not None and r["progress"] >= 1.0 for r in robots)
+
+
+def unassisted_costs(scenario: Scenario, map_spec: str, seed: int) -> dict[str, float]:
+    """Each robot's executed cost on its mission without any assistance: the robot process's
+    own simulator, scenario and seed, run to the end here (deterministic)."""
+    from robots.sim.scenario import build_robots, load_cost_map
+
+    robots = build_robots(scenario, load_cost_map(map_spec), seed)
+    costs = {}
+    for robot in robots:
+        while not robot.finished:
+            robot.advance()
+        costs[robot.robot_id] = robot.truth().executed_cost
+    return costs
+
+
+def _comparison(httpx: Any, api: str, fleet_map: _FleetMap, seed: int) -> str:
+    """Realised cost reduction (unassisted − assisted) of the robots the drone assisted, beside
+    the predicted VOA sum of their completed decisions."""
+    try:
+        page = httpx.get(
+            f"{api}/decisions", params={"status": "completed", "limit": 1000}, timeout=2.0
+        ).json()
+    except (httpx.HTTPError, ValueError) as exc:
+        return f"compare: could not read the decisions: {exc}"
+    without = unassisted_costs(fleet_map.scenario, fleet_map.spec, seed)
+    count = len(fleet_map.scenario.robots)
+    predicted = 0.0
+    final: dict[str, float] = {}
+    unfinished = 0
+    for d in sorted(page["items"], key=lambda d: d["created_at"]):
+        outcome = d.get("outcome") or {}
+        predicted += float(outcome.get("predicted_voa") or 0.0)
+        if outcome.get("finished"):
+            final[d["robot_id"]] = float(outcome["executed_cost"])  # the last one counts
+        else:
+            unfinished += 1
+    realised = sum(without[rid] - cost for rid, cost in final.items())
+    lines = [
+        f"compare (seed {seed}, {count} robots): unassisted fleet cost {sum(without.values()):.4f}",
+        f"  completed decisions: {page['total']}, predicted VOA sum {predicted:.4f}",
+        f"  realised cost reduction {realised:.4f} over {len(final)} assisted robot(s)"
+        + (f" ({unfinished} mission(s) not finished yet)" if unfinished else ""),
+    ]
+    return "\n".join(lines)
+
+
+def _summary(httpx: Any, api: str) -> str:
+    try:
+        robots = httpx.get(f"{api}/robots", timeout=2.0).json()
+        decisions = httpx.get(f"{api}/decisions", params={"limit": 1000}, timeout=2.0).json()
+    except (httpx.HTTPError, ValueError) as exc:
+        return f"could not read the coordinator's results: {exc}"
+    by_status: dict[str, int] = {}
+    for d in decisions["items"]:
+        by_status[d["status"]] = by_status.get(d["status"], 0) + 1
+    online = sum(1 for r in robots["items"] if r.get("online"))
+    lines = [
+        f"robots: {robots['total']} (online {online}), decisions: {decisions['total']} "
+        f"({', '.join(f'{k} {v}' for k, v in sorted(by_status.items())) or 'none'})"
+    ]
+    for d in decisions["items"][:10]:
+        lines.append(
+            f"  {d['id']}: {d['robot_id']} {d['kind']} at step {d['step']} → {d['status']}"
+        )
+    ack = _first_ack(httpx, api)
+    if ack:
+        lines.append(ack)
+    return "\n".join(lines)
+
+
+def _first_ack(httpx: Any, api: str) -> str:
+    """The coordinator's decision → first COMMAND_ACK summary, from ``/metrics``."""
+    try:
+        text = httpx.get(f"{api}/metrics", timeout=2.0).text
+    except httpx.HTTPError:
+        return ""
+    name = "voa_decision_to_first_ack_seconds"
+    values = {}
+    for line in text.splitlines():
+        if line.startswith(name) and " " in line:
+            key, value = line.rsplit(" ", 1)
+            values[key] = float(value)
+    count = int(values.get(f"{name}_count", 0))
+    if not count:
+        return ""
+    p50 = values[f'{name}{{quantile="0.5"}}'] * 1000
+    p99 = values[f'{name}{{quantile="0.99"}}'] * 1000
+    return f"decision → first COMMAND_ACK over {count}: p50 {p50:.2f} ms, p99 {p99:.2f} ms"

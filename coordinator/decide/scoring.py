@@ -1,0 +1,327 @@
+"""One robot's VOA: tabulated by the engine, scored per belief (pure, picklable).
+
+A :class:`TableJob` is everything the engine needs about one robot — its plan, noise, current
+step and covariance — and nothing it does not (no bus, no lock, no helper), so it can be
+computed in this process or shipped to a worker process (``coordinator/service/voa_pool.py``) alike.
+:func:`compute_table` turns it into a :class:`VoaTable`: the VOA of every kind at every step
+still ahead.  Those values hold for as long as the robot's beliefs follow the model's
+prediction, so each new belief costs only :func:`score_table` — feasibility from the
+helper's state now, normalisation, a lookup — and the service wraps the result in
+:class:`RobotScores` with the belief and the table it came from.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, replace
+from functools import cached_property
+from typing import Any
+
+import numpy as np
+
+from coordinator.decide.normalise import (
+    Helper,
+    Intercept,
+    Scored,
+    choice_key,
+    drone_intercepts,
+    feasible_intercepts,
+    normalise,
+)
+from coordinator.settings import CoordinatorSettings
+from drone.feasibility import Helper as DroneHelper
+from robots.model.costmap import CostMap
+from robots.model.motion import MotionNoise, Plan, belief_covariances
+
+
+@dataclass(frozen=True)
+class KindScores:
+    expected_cost: float
+    path_length: float
+    steps: list[int]
+    flight_s: list[float]
+    voa: list[float]
+    score: list[float | None]
+
+
+@dataclass(frozen=True)
+class RobotScores:
+    robot_id: str
+    plan_id: str
+    belief: dict[str, Any]
+    computed_at: float
+    kinds: dict[str, KindScores]
+    #: This robot's part of a decision record, as JSON (``coordinator/service/records.py``).
+    fragment: bytes = b""
+    #: The table the VOA values came from (``VoaTable.describe()``).
+    table: dict[str, Any] | None = None
+
+    @cached_property
+    def ranked(self) -> tuple[Scored, ...]:
+        """Every candidate with a finite score, best first in the order of
+        :func:`coordinator.decide.normalise.choose` (score, then robot id, step, kind)."""
+        out = [
+            Scored(self.robot_id, kind, step, v, sc)
+            for kind, ks in self.kinds.items()
+            for step, v, sc in zip(ks.steps, ks.voa, ks.score, strict=True)
+            if sc is not None and math.isfinite(sc)
+        ]
+        return tuple(sorted(out, key=choice_key))
+
+    @cached_property
+    def best_ahead(self) -> Scored | None:
+        """The best-ranked candidate beyond the step these scores were computed at."""
+        step = self.belief.get("step", -1)
+        return next((c for c in self.ranked if c.step > step), None)
+
+
+Cov = tuple[tuple[float, float], tuple[float, float]]
+
+
+def as_cov(c: Sequence[Sequence[float]]) -> Cov:
+    """A belief's 2×2 covariance as the hashable, picklable pair of rows tables keep."""
+    return ((c[0][0], c[0][1]), (c[1][0], c[1][1]))
+
+
+@dataclass(frozen=True)
+class TableJob:
+    """What the engine needs to tabulate one robot's VOA at ``steps``: its plan, noise and
+    belief.  ``fill_of`` names the table whose missing steps these are (None: a new one)."""
+
+    robot_id: str
+    plan_id: str
+    plan: Plan
+    noise: MotionNoise
+    step: int
+    cov: Cov
+    seq: int = 0
+    steps: tuple[int, ...] = ()
+    fill_of: str | None = None
+    #: A piece of a table's fill-in, asked for by no belief (see ``Service._submit_fills``).
+    piece: bool = False
+
+
+@dataclass(frozen=True)
+class VoaTable:
+    """VOA of every future step of one robot's plan, from the belief ``(step, cov)``.
+
+    The VOA of a candidate ``l`` depends on the beliefs ``Σ_k`` for ``k ≥ l`` only, not on
+    the step the robot is at (spec §5–6): while the robot's later beliefs are the ones the
+    model predicts — ``Σ_c = Σ_{step} + Σ_{j=step+1..c} Q_j``, same plan, no assist since —
+    every value here stays exact, and only feasibility and normalisation, which depend on
+    the robot's and the helper's positions now, are evaluated afresh (:func:`score_table`).
+    """
+
+    id: str
+    robot_id: str
+    plan_id: str
+    step: int
+    seq: int
+    cov: Cov
+    computed_at: float
+    method: str
+    #: Σ_k the model predicts for k = 0…m (meaningful from ``step`` on), (m + 1, 2, 2).
+    predicted: np.ndarray
+    #: E M(N(p_k, Σ_k)) for k = 0…m (zero up to ``step``).
+    unassisted: np.ndarray
+    #: VOA per kind at steps 0…m (NaN where l ≤ step and at l = m: no candidate there).
+    voa: dict[str, np.ndarray]
+
+    def follows(self, plan_id: str, step: int, cov: Cov, rtol: float) -> bool:
+        """Whether a belief at ``step`` with ``cov`` on ``plan_id`` is the predicted one:
+        every entry of ``cov`` within ``rtol`` of the prediction, relative to its largest
+        entry (or to Q's when the prediction is zero)."""
+        if plan_id != self.plan_id or not self.step <= step < len(self.predicted):
+            return False
+        want = self.predicted[step]
+        scale = max(float(np.abs(want).max()), float(np.abs(self.predicted[-1]).max()), 1e-300)
+        return bool(np.abs(np.asarray(cov, dtype=np.float64) - want).max() <= rtol * scale)
+
+    def missing(self, steps: Iterable[int]) -> list[int]:
+        """Those of ``steps`` whose VOA is not in the table yet (for some kind)."""
+        ls = np.fromiter(steps, dtype=np.int64)
+        ls = ls[(ls > self.step) & (ls < len(self.unassisted) - 1)]
+        known = np.ones(ls.size, dtype=bool)
+        for v in self.voa.values():
+            known &= np.isfinite(v[ls])
+        return [int(l) for l in ls[~known]]
+
+    def ahead_missing(self) -> list[int]:
+        """Every step of the plan ahead of the table's belief not tabulated yet."""
+        return self.missing(range(self.step + 1, len(self.unassisted) - 1))
+
+    def merged(self, more: VoaTable) -> VoaTable:
+        """This table with the values ``more`` (the same belief's other steps) adds."""
+        voa = {k: np.where(np.isfinite(v), v, more.voa.get(k, v)) for k, v in self.voa.items()}
+        return replace(self, voa=voa)
+
+    def expected_cost(self, step: int) -> float:
+        """Expected unassisted cost of the rest of the plan from ``step`` (≥ ``self.step``)."""
+        return float(self.unassisted[step + 1 :].sum())
+
+    def describe(self) -> dict[str, Any]:
+        """Which table a decision used: for its record."""
+        return {
+            "id": self.id,
+            "computed_at": self.computed_at,
+            "step": self.step,
+            "seq": self.seq,
+            "cov": [list(self.cov[0]), list(self.cov[1])],
+            "method": self.method,
+        }
+
+
+@dataclass(frozen=True)
+class TableResult:
+    robot_id: str
+    plan_id: str
+    table: VoaTable | None
+    #: The job's ``fill_of``: the table these values complete (None: a new table).
+    fill_of: str | None = None
+    piece: bool = False
+    #: Engine seconds per kind computed (for the histogram).
+    seconds: tuple[float, ...] = ()
+    #: Why no table came back: the engine refused the inputs (a ModelError or MapError)
+    #: or, with ``worker_died``, the process computing it died; None on success.
+    error: str | None = None
+    worker_died: bool = False
+
+
+def fill_job(
+    table: VoaTable, plan: Plan, noise: MotionNoise, steps: Iterable[int], piece: bool = False
+) -> TableJob:
+    """The job that adds ``steps`` to ``table``: the same plan and belief it came from."""
+    return TableJob(
+        table.robot_id,
+        table.plan_id,
+        plan,
+        noise,
+        table.step,
+        table.cov,
+        table.seq,
+        tuple(steps),
+        table.id,
+        piece,
+    )
+
+
+def compute_table(settings: CoordinatorSettings, cmap: CostMap, job: TableJob) -> TableResult:
+    """VOA of every enabled kind at ``job.steps`` (each ``job.step < l < m``), the expected
+    unassisted cost of every step ahead and the predicted beliefs (the engine's work).
+
+    The engine takes the belief as centred on the plan (spec §3: x_c ~ N(p_c, Σ_c)); the
+    reported mean is recorded with the decision but does not enter the VOA."""
+    from coordinator.voa.engine import Belief, compute_voa
+
+    plan, m = job.plan, job.plan.m
+    steps = sorted(set(job.steps))
+    belief = Belief(job.step, np.asarray(job.cov, dtype=np.float64))
+    voa: dict[str, np.ndarray] = {}
+    seconds: list[float] = []
+    unassisted: np.ndarray | None = None
+    try:
+        for kind in settings.kinds:
+            values = np.full(m + 1, np.nan)
+            voa[kind] = values
+            if not steps:
+                continue
+            t0 = time.perf_counter()
+            result = compute_voa(
+                cmap,
+                plan,
+                job.noise,
+                kind,
+                steps,
+                belief=belief,
+                method=settings.localization_method,
+            )
+            seconds.append(time.perf_counter() - t0)
+            values[steps] = result.voa
+            unassisted = result.unassisted
+        if unassisted is None and job.step >= m:  # at the goal: nothing left to cost
+            unassisted = np.zeros(m + 1)
+        elif unassisted is None:  # no step left to assist: only the remaining cost is needed
+            from coordinator.voa.engine import unassisted_costs
+
+            unassisted = unassisted_costs(cmap, plan, job.noise, belief)
+        predicted = belief_covariances(plan, job.noise, job.step, belief.cov)
+    except ValueError as exc:  # ModelError / MapError are ValueErrors
+        return TableResult(
+            job.robot_id, job.plan_id, None, job.fill_of, job.piece, tuple(seconds), str(exc)
+        )
+    now = time.time()
+    tid = hashlib.sha256(
+        f"{job.robot_id}|{job.plan_id}|{job.step}|{job.seq}|{now:.6f}".encode()
+    ).hexdigest()[:12]
+    table = VoaTable(
+        job.fill_of or "t-" + tid,
+        job.robot_id,
+        job.plan_id,
+        job.step,
+        job.seq,
+        job.cov,
+        now,
+        settings.localization_method,
+        predicted,
+        unassisted,
+        voa,
+    )
+    return TableResult(job.robot_id, job.plan_id, table, job.fill_of, job.piece, tuple(seconds))
+
+
+def intercepts_of(
+    settings: CoordinatorSettings,
+    plan: Plan,
+    step: int,
+    speed: float,
+    drone: DroneHelper | None = None,
+) -> list[Intercept]:
+    """The candidates open to a robot at ``step`` now: with ``drone`` feasibility is
+    drone/feasibility.py's, else the configured helper's (spec §10)."""
+    if drone is not None:
+        return drone_intercepts(plan, step, speed, drone, settings.max_candidates)
+    helper = Helper(settings.helper_home, settings.helper_speed, settings.helper_range)
+    return feasible_intercepts(plan, step, speed, helper, settings.max_candidates)
+
+
+def score_table(
+    settings: CoordinatorSettings,
+    table: VoaTable,
+    plan: Plan,
+    step: int,
+    intercepts: Sequence[Intercept],
+) -> dict[str, KindScores]:
+    """Normalisation now, VOA from ``table``: the scores at ``intercepts`` (from
+    :func:`intercepts_of`, all in the table) of a robot at ``step`` (≥ ``table.step``, its
+    belief following the table's prediction)."""
+    steps = [i.step for i in intercepts]
+    flights = [i.flight_s for i in intercepts]
+    remaining = table.expected_cost(step)
+    kinds: dict[str, KindScores] = {}
+    for kind in settings.kinds:
+        voa = [float(table.voa[kind][l]) for l in steps]
+        score = normalise(
+            settings.normalisation,
+            voa,
+            path_length=plan.length,
+            remaining_cost=remaining,
+            flight_s=flights,
+        )
+        kinds[kind] = KindScores(remaining, plan.length, steps, flights, voa, score)
+    return kinds
+
+
+def best_candidate(scores: RobotScores, current_step: int, threshold: float) -> Scored | None:
+    """The robot's candidate a decision would pick: the best one still ahead of it and
+    strictly above ``threshold`` (what ``choose`` finds among this robot's candidates)."""
+    if current_step == scores.belief.get("step"):
+        best = scores.best_ahead  # the usual case: scored from the robot's latest step
+    else:
+        best = next((c for c in scores.ranked if c.step > current_step), None)
+    # Ranked by score: the first candidate ahead is the best one ahead.
+    if best is None or best.score is None or not best.score > threshold:
+        return None
+    return best

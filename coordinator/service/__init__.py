@@ -1,0 +1,1 @@
+"""The long-running coordinator: fleet state, the VOA pipeline, decisions, store, dispatcher."""

@@ -1,0 +1,514 @@
+"""The coordinator's memory: decisions and robot events in one SQLite file.
+
+A repository: callers see pydantic models, never SQL rows.  Writes are idempotent (a
+decision or event id is written once; a replay is ignored), so a restarted coordinator can
+re-publish or re-record without duplicating anything.
+
+Durability: WAL journal with ``synchronous=FULL``.  WAL with ``NORMAL`` already survives a
+killed process, but may lose the last commits on a power cut or OS crash; decisions are an
+audit trail, written a few times per second at most, so the fsync per commit is cheap.
+
+The schema is created by numbered migrations recorded in ``schema_migrations``; a new
+schema change is a new entry at the end of ``MIGRATIONS``, never an edit of an old one.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Generic, Literal, TypeVar
+
+import orjson
+from pydantic import BaseModel, Field
+
+#: The drone's lifecycle is ``proposed → dispatched → en_route → assisting → completed |
+#: failed | cancelled``; ``executing`` and ``done`` are the generic names a dispatcher without
+#: a flight phase may use.
+DecisionStatus = Literal[
+    "proposed",
+    "dispatched",
+    "en_route",
+    "assisting",
+    "executing",
+    "completed",
+    "done",
+    "failed",
+    "cancelled",
+]
+#: Statuses in which a decision still holds its robot and the helper.
+ACTIVE: tuple[DecisionStatus, ...] = (
+    "proposed",
+    "dispatched",
+    "en_route",
+    "assisting",
+    "executing",
+)
+EventKind = Literal["online", "offline", "plan"]
+
+MIGRATIONS: list[str] = [
+    """
+    CREATE TABLE decisions (
+        id TEXT PRIMARY KEY,
+        robot_id TEXT NOT NULL,
+        kind TEXT NOT NULL,
+        step INTEGER NOT NULL,
+        status TEXT NOT NULL,
+        created_at REAL NOT NULL,
+        updated_at REAL NOT NULL,
+        record TEXT NOT NULL
+    );
+    CREATE INDEX decisions_robot ON decisions (robot_id, created_at);
+    CREATE INDEX decisions_status ON decisions (status, created_at);
+    CREATE INDEX decisions_created ON decisions (created_at);
+    CREATE TABLE robot_events (
+        id TEXT PRIMARY KEY,
+        robot_id TEXT NOT NULL,
+        event TEXT NOT NULL,
+        at REAL NOT NULL,
+        detail TEXT NOT NULL
+    );
+    CREATE INDEX robot_events_robot ON robot_events (robot_id, at);
+    """,
+    # 2: the record in a table of its own, and history, choice and outcome in columns, so a
+    # status change or a list of decisions never reads or rewrites a record (a decision
+    # among a thousand robots records all of them: about a megabyte, which SQLite keeps in
+    # overflow pages that a query for any later column of the row would walk).
+    """
+    CREATE TABLE decision_records (id TEXT PRIMARY KEY, record TEXT NOT NULL);
+    INSERT INTO decision_records
+        SELECT id, json_remove(json_extract(record, '$.record'), '$.outcome') FROM decisions;
+    CREATE TABLE decisions_2 (
+        id TEXT PRIMARY KEY,
+        robot_id TEXT NOT NULL,
+        kind TEXT NOT NULL,
+        step INTEGER NOT NULL,
+        status TEXT NOT NULL,
+        created_at REAL NOT NULL,
+        updated_at REAL NOT NULL,
+        history TEXT NOT NULL,
+        choice TEXT NOT NULL,
+        outcome TEXT
+    );
+    INSERT INTO decisions_2
+        SELECT id, robot_id, kind, step, status, created_at, updated_at,
+               COALESCE(json_extract(record, '$.history'), '[]'),
+               COALESCE(json_extract(record, '$.record.choice'), '{}'),
+               json_extract(record, '$.record.outcome')
+        FROM decisions;
+    DROP TABLE decisions;
+    ALTER TABLE decisions_2 RENAME TO decisions;
+    CREATE INDEX decisions_robot ON decisions (robot_id, created_at);
+    CREATE INDEX decisions_status ON decisions (status, created_at);
+    CREATE INDEX decisions_created ON decisions (created_at)
+    """,
+]
+
+_SUMMARY_COLUMNS = (
+    "id, robot_id, kind, step, status, created_at, updated_at, history, choice, outcome"
+)
+_FULL_FROM = "decisions JOIN decision_records USING (id)"
+
+
+class StatusChange(BaseModel):
+    status: DecisionStatus
+    at: float
+    reason: str = ""
+
+
+class Decision(BaseModel):
+    """One decision.  ``record`` holds everything needed to recompute and explain it
+    (see ``coordinator/service/core.py``); ``history`` every status it went through."""
+
+    id: str
+    robot_id: str
+    kind: str
+    step: int
+    status: DecisionStatus
+    created_at: float
+    updated_at: float
+    record: dict[str, Any] = Field(default_factory=dict)
+    history: list[StatusChange] = Field(default_factory=list)
+
+
+class DecisionSummary(BaseModel):
+    """A decision without the bulk of its record: what it chose (``choice``: robot, kind,
+    step, voa, score), its status history and, once known, its realised ``outcome``."""
+
+    id: str
+    robot_id: str
+    kind: str
+    step: int
+    status: DecisionStatus
+    created_at: float
+    updated_at: float
+    choice: dict[str, Any] = Field(default_factory=dict)
+    outcome: dict[str, Any] | None = None
+    history: list[StatusChange] = Field(default_factory=list)
+
+
+class RobotEvent(BaseModel):
+    id: str
+    robot_id: str
+    event: EventKind
+    at: float
+    detail: dict[str, Any] = Field(default_factory=dict)
+
+
+T = TypeVar("T")
+
+
+class Page(BaseModel, Generic[T]):
+    items: list[T]
+    total: int
+
+
+class Store:
+    """Open with ``with Store(path) as store:``; safe to share between threads."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = str(path)
+        self._db: sqlite3.Connection | None = None
+        self._lock = threading.Lock()
+        # Readers get a connection per thread: in WAL mode they never wait for a writer,
+        # so a list request is not held up by a decision's fsync.
+        self._local = threading.local()
+        self._readers: list[sqlite3.Connection] = []
+        #: Committed changes to decisions by this store (read it before a query: answers
+        #: cached under an older count are stale).
+        self.decision_writes = 0
+
+    # --- lifecycle ---------------------------------------------------------------------------
+
+    def open(self) -> Store:
+        if self.path != ":memory:":
+            Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+        db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+        db.execute("PRAGMA journal_mode=WAL")
+        db.execute("PRAGMA synchronous=FULL")
+        db.execute("PRAGMA busy_timeout=5000")
+        self._db = db
+        self._migrate()
+        return self
+
+    def close(self) -> None:
+        with self._lock:
+            if self._db is not None:
+                self._db.close()
+                self._db = None
+            for reader in self._readers:
+                reader.close()
+            self._readers.clear()
+            self._local = threading.local()
+
+    def __enter__(self) -> Store:
+        return self.open()
+
+    def __exit__(
+        self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    @property
+    def is_open(self) -> bool:
+        return self._db is not None
+
+    def _conn(self) -> sqlite3.Connection:
+        if self._db is None:
+            raise RuntimeError("store is closed")
+        return self._db
+
+    @contextmanager
+    def _reading(self) -> Iterator[sqlite3.Connection]:
+        """A connection for queries: this thread's own, or the writer's (under its lock) for
+        an in-memory store, which other connections cannot see."""
+        if self.path == ":memory:":
+            with self._lock:
+                yield self._conn()
+            return
+        db = getattr(self._local, "db", None)
+        if db is None:
+            self._conn()  # refuse when closed
+            db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+            db.execute("PRAGMA query_only=ON")
+            db.execute("PRAGMA busy_timeout=5000")
+            self._local.db = db
+            with self._lock:
+                self._readers.append(db)
+        yield db
+
+    @contextmanager
+    def _transaction(self) -> Iterator[sqlite3.Connection]:
+        """One write transaction on the writer connection, under the writer lock: committed
+        when the block ends (also by ``return``), rolled back if it raises.  A transaction
+        that changed a row counts in ``decision_writes`` once committed (readers' caches key
+        on it, so it must not move before the data it stands for is visible)."""
+        with self._lock:
+            db = self._conn()
+            before = db.total_changes
+            db.execute("BEGIN IMMEDIATE")
+            try:
+                yield db
+            except BaseException:
+                db.execute("ROLLBACK")
+                raise
+            db.execute("COMMIT")
+            if db.total_changes != before:
+                self.decision_writes += 1
+
+    def _migrate(self) -> None:
+        db = self._conn()
+        with self._lock:
+            db.execute(
+                "CREATE TABLE IF NOT EXISTS schema_migrations "
+                "(version INTEGER PRIMARY KEY, applied_at REAL NOT NULL)"
+            )
+            row = db.execute("SELECT COALESCE(MAX(version), 0) FROM schema_migrations").fetchone()
+            for version, script in enumerate(MIGRATIONS, start=1):
+                if version <= row[0]:
+                    continue
+                db.execute("BEGIN IMMEDIATE")
+                try:
+                    for statement in script.split(";"):
+                        if statement.strip():
+                            db.execute(statement)
+                    db.execute(
+                        "INSERT INTO schema_migrations VALUES (?, ?)", (version, time.time())
+                    )
+                    db.execute("COMMIT")
+                except BaseException:
+                    db.execute("ROLLBACK")
+                    raise
+
+    def schema_version(self) -> int:
+        with self._lock:
+            row = self._conn().execute("SELECT MAX(version) FROM schema_migrations").fetchone()
+        return int(row[0] or 0)
+
+    # --- decisions ---------------------------------------------------------------------------
+
+    def add_decision(self, d: Decision, record_json: bytes | None = None) -> bool:
+        """Insert ``d``; False (and nothing written) if its id is already stored.
+        ``record_json``, when given, is the record as JSON (without ``outcome``) and is stored
+        instead of ``d.record``'s serialisation (which it may extend)."""
+        record = {k: v for k, v in d.record.items() if k != "outcome"}
+        outcome = d.record.get("outcome")
+        with self._transaction() as db:
+            cur = db.execute(
+                f"INSERT OR IGNORE INTO decisions ({_SUMMARY_COLUMNS}) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (
+                    d.id,
+                    d.robot_id,
+                    d.kind,
+                    d.step,
+                    d.status,
+                    d.created_at,
+                    d.updated_at,
+                    json.dumps([h.model_dump() for h in d.history]),
+                    json.dumps(d.record.get("choice", {})),
+                    None if outcome is None else json.dumps(outcome),
+                ),
+            )
+            added = cur.rowcount == 1
+            if added:
+                text = _record_text(record) if record_json is None else record_json.decode()
+                db.execute("INSERT INTO decision_records VALUES (?, ?)", (d.id, text))
+        return added
+
+    def set_status(
+        self, decision_id: str, status: DecisionStatus, at: float, reason: str = ""
+    ) -> tuple[Decision | None, bool]:
+        """Move a decision to ``status`` (appending to its history); ``(decision, changed)``.
+        Setting the status it already has changes nothing, so replays are harmless."""
+        with self._transaction() as db:
+            row = db.execute(
+                "SELECT status, history FROM decisions WHERE id = ?", (decision_id,)
+            ).fetchone()
+            if row is None or row[0] == status:
+                return (None if row is None else self._get(decision_id)), False
+            history = json.loads(row[1])
+            history.append(StatusChange(status=status, at=at, reason=reason).model_dump())
+            db.execute(
+                "UPDATE decisions SET status = ?, updated_at = ?, history = ? WHERE id = ?",
+                (status, at, json.dumps(history), decision_id),
+            )
+            return self._get(decision_id), True
+
+    def add_note(self, decision_id: str, at: float, reason: str) -> tuple[Decision | None, bool]:
+        """Append a history entry with the decision's current status and ``reason`` (what
+        happened without a change of status, e.g. a flight resumed after a restart);
+        ``(decision, changed)``.  An entry equal to the last one is not repeated."""
+        with self._transaction() as db:
+            row = db.execute(
+                "SELECT status, history FROM decisions WHERE id = ?", (decision_id,)
+            ).fetchone()
+            if row is None:
+                return None, False
+            history = json.loads(row[1])
+            if history and (history[-1]["status"], history[-1]["reason"]) == (row[0], reason):
+                return self._get(decision_id), False
+            history.append(StatusChange(status=row[0], at=at, reason=reason).model_dump())
+            db.execute(
+                "UPDATE decisions SET updated_at = ?, history = ? WHERE id = ?",
+                (at, json.dumps(history), decision_id),
+            )
+            return self._get(decision_id), True
+
+    def set_outcome(self, decision_id: str, outcome: dict[str, Any]) -> Decision | None:
+        """Merge ``outcome`` into the decision's ``outcome`` (the realised result, for
+        evaluation only); the status and history are left alone."""
+        with self._transaction() as db:
+            row = db.execute(
+                "SELECT outcome FROM decisions WHERE id = ?", (decision_id,)
+            ).fetchone()
+            if row is None:
+                return None
+            merged = {**(json.loads(row[0]) if row[0] else {}), **outcome}
+            db.execute(
+                "UPDATE decisions SET outcome = ? WHERE id = ?", (json.dumps(merged), decision_id)
+            )
+            return self._get(decision_id)
+
+    def get_decision(self, decision_id: str) -> Decision | None:
+        with self._reading() as db:
+            return self._get(decision_id, db)
+
+    def _get(self, decision_id: str, db: sqlite3.Connection | None = None) -> Decision | None:
+        row = (
+            (db or self._conn())
+            .execute(
+                f"SELECT {_SUMMARY_COLUMNS}, record FROM {_FULL_FROM} WHERE id = ?",
+                (decision_id,),
+            )
+            .fetchone()
+        )
+        return _decision(row) if row else None
+
+    def list_decisions(
+        self,
+        *,
+        robot_id: str | None = None,
+        status: str | None = None,
+        kind: str | None = None,
+        since: float | None = None,
+        until: float | None = None,
+        limit: int = 50,
+        offset: int = 0,
+        full: bool = False,
+    ) -> Page[Decision] | Page[DecisionSummary]:
+        """Newest first; ``since`` inclusive, ``until`` exclusive (on ``created_at``).
+        Summaries unless ``full`` (whole records: heavy with a large fleet)."""
+        where, args = _filters(
+            [
+                ("robot_id = ?", robot_id),
+                ("status = ?", status),
+                ("kind = ?", kind),
+                ("created_at >= ?", since),
+                ("created_at < ?", until),
+            ]
+        )
+        with self._reading() as db:
+            total = db.execute(f"SELECT COUNT(*) FROM decisions{where}", args).fetchone()[0]
+            source = (
+                f"{_SUMMARY_COLUMNS}, record FROM {_FULL_FROM}"
+                if full
+                else (f"{_SUMMARY_COLUMNS} FROM decisions")
+            )
+            rows = db.execute(
+                f"SELECT {source}{where} ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
+                [*args, limit, offset],
+            ).fetchall()
+        if full:
+            return Page[Decision](items=[_decision(r) for r in rows], total=int(total))
+        return Page[DecisionSummary](items=[_summary(r) for r in rows], total=int(total))
+
+    def active_decisions(self) -> list[Decision]:
+        marks = ",".join("?" * len(ACTIVE))
+        with self._lock:
+            rows = (
+                self._conn()
+                .execute(
+                    f"SELECT {_SUMMARY_COLUMNS}, record FROM {_FULL_FROM} "
+                    f"WHERE status IN ({marks}) "
+                    "ORDER BY created_at",
+                    ACTIVE,
+                )
+                .fetchall()
+            )
+        return [_decision(r) for r in rows]
+
+    def count_by_status(self) -> dict[str, int]:
+        with self._reading() as db:
+            rows = db.execute("SELECT status, COUNT(*) FROM decisions GROUP BY status").fetchall()
+        return {str(s): int(n) for s, n in rows}
+
+    # --- robot events ------------------------------------------------------------------------
+
+    def add_event(self, e: RobotEvent) -> bool:
+        with self._lock:
+            cur = self._conn().execute(
+                "INSERT OR IGNORE INTO robot_events VALUES (?, ?, ?, ?, ?)",
+                (e.id, e.robot_id, e.event, e.at, json.dumps(e.detail)),
+            )
+        return cur.rowcount == 1
+
+    def list_events(
+        self, *, robot_id: str | None = None, limit: int = 50, offset: int = 0
+    ) -> Page[RobotEvent]:
+        where, args = _filters([("robot_id = ?", robot_id)])
+        with self._reading() as db:
+            total = db.execute(f"SELECT COUNT(*) FROM robot_events{where}", args).fetchone()[0]
+            rows = db.execute(
+                f"SELECT id, robot_id, event, at, detail FROM robot_events{where} "
+                "ORDER BY at DESC, id LIMIT ? OFFSET ?",
+                [*args, limit, offset],
+            ).fetchall()
+        items = [
+            RobotEvent(id=i, robot_id=r, event=ev, at=at, detail=json.loads(det))
+            for i, r, ev, at, det in rows
+        ]
+        return Page[RobotEvent](items=items, total=int(total))
+
+
+def _filters(pairs: list[tuple[str, object]]) -> tuple[str, list[object]]:
+    used = [(sql, v) for sql, v in pairs if v is not None]
+    if not used:
+        return "", []
+    return " WHERE " + " AND ".join(sql for sql, _ in used), [v for _, v in used]
+
+
+def _record_text(record: dict[str, Any]) -> str:
+    """A record as JSON text.  orjson, because a record of a thousand robots is a megabyte and
+    the standard library takes ~25 ms over it, all of it holding the interpreter lock that
+    ingest and REST are waiting for (orjson: ~2.5 ms)."""
+    return orjson.dumps(record).decode()
+
+
+def _summary(row: tuple[Any, ...]) -> DecisionSummary:
+    did, robot_id, kind, step, status, created, updated, history, choice, outcome = row[:10]
+    return DecisionSummary(
+        id=did,
+        robot_id=robot_id,
+        kind=kind,
+        step=step,
+        status=status,
+        created_at=created,
+        updated_at=updated,
+        choice=json.loads(choice),
+        outcome=json.loads(outcome) if outcome else None,
+        history=json.loads(history),
+    )
+
+
+def _decision(row: tuple[Any, ...]) -> Decision:
+    s = _summary(row)
+    record = orjson.loads(row[10])
+    if s.outcome is not None:
+        record["outcome"] = s.outcome
+    return Decision(**s.model_dump(exclude={"choice", "outcome"}), record=record)

@@ -1,0 +1,312 @@
+"""``voa robot``: one process simulating one or many ground robots on the fleet bus.
+
+Per robot ``<id>`` (keys under the fleet prefix, see docs/protocol.md):
+
+- ``robots/<id>/plan``: published at start; a queryable on the same key answers late joiners
+  with the current plan;
+- ``robots/<id>/belief`` and ``robots/<id>/truth``: at every step and at least
+  ``--belief-rate`` times per wall-clock second;
+- ``robots/<id>/assist``: subscribed; a valid assist waits for the robot to reach its step;
+- ``alive/robots/<id>``: a liveliness token for as long as the process runs. The session's
+  link lease is 2000 ms, so a frozen process is seen gone in ~1.5 s.
+
+A robot whose mission is finished stops moving but keeps its token, its plan queryable and
+its belief/truth heartbeat: its belief then has ``step == m`` of its plan and its truth
+``finished: true`` with the final executed cost.
+
+Every option also comes from the environment when not given: ``VOA_ROBOTS``,
+``VOA_SCENARIO``, ``VOA_MAP``, ``VOA_SEED``, ``VOA_TIME_SCALE``, ``VOA_BELIEF_RATE`` (and the bus
+variables ``VOA_CONNECT`` / ``VOA_FLEET``).
+
+Simulated time runs ``--time-scale`` times faster than the wall clock; every stamp and the
+plan's speed are in simulated seconds. SIGTERM or SIGINT: undeclare everything, close, exit 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+log = logging.getLogger("voa.robot")
+
+
+#: Options that also come from the environment: (attribute, variable, type, default).
+ENVIRONMENT: tuple[tuple[str, str, type, Any], ...] = (
+    ("robots", "VOA_ROBOTS", int, None),
+    ("scenario", "VOA_SCENARIO", str, None),
+    ("map", "VOA_MAP", str, None),
+    ("seed", "VOA_SEED", int, 0),
+    ("time_scale", "VOA_TIME_SCALE", float, 1.0),
+    ("belief_rate", "VOA_BELIEF_RATE", float, 5.0),
+)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from robots.wire.bus import add_bus_arguments
+
+    fleet = parser.add_mutually_exclusive_group()
+    fleet.add_argument("--robots", type=int, help="simulate N generated robots r1…rN (VOA_ROBOTS)")
+    fleet.add_argument("--scenario", help="JSON or YAML file describing the robots (VOA_SCENARIO)")
+    parser.add_argument(
+        "--map",
+        help="cost map: .npy, .csv, ROS .yaml or paper:SEED (VOA_MAP; default: the scenario's, "
+        "else paper:0)",
+    )
+    parser.add_argument("--seed", type=int, help="random seed (VOA_SEED; default 0)")
+    parser.add_argument(
+        "--time-scale", type=float, help="simulated seconds per wall second (VOA_TIME_SCALE; 1)"
+    )
+    parser.add_argument(
+        "--belief-rate",
+        type=float,
+        help="publish each belief at least this often, Hz of wall time (VOA_BELIEF_RATE; 5)",
+    )
+    add_bus_arguments(parser)
+
+
+def resolve_environment(args: argparse.Namespace, environ: Mapping[str, str]) -> None:
+    """Fill options not given on the command line from ``VOA_*`` variables, then defaults.
+    A command-line ``--robots`` or ``--scenario`` shadows both variables."""
+    chosen = args.robots is not None or args.scenario is not None
+    for attr, var, kind, default in ENVIRONMENT:
+        if getattr(args, attr) is not None:
+            continue
+        raw = environ.get(var, "").strip()
+        if raw and not (chosen and attr in ("robots", "scenario")):
+            try:
+                setattr(args, attr, kind(raw))
+            except ValueError:
+                raise ValueError(f"{var}={raw!r} is not a valid {kind.__name__}") from None
+        else:
+            setattr(args, attr, default)
+    if args.robots is not None and args.scenario is not None:
+        raise ValueError("give either robots (--robots/VOA_ROBOTS) or a scenario, not both")
+
+
+@dataclass
+class _Link:
+    """One robot's Zenoh entities and publication state."""
+
+    robot: Any  # SimRobot
+    plan_bytes: bytes
+    plan_key: str
+    belief_pub: Any
+    truth_pub: Any
+    seq: int = 0
+    stamp: float = 0.0
+    last_wall: float = -1e9
+
+
+class RobotFleet:
+    """The imperative shell around a list of :class:`~robots.sim.simulator.SimRobot`."""
+
+    def __init__(
+        self,
+        bus: Any,
+        robots: list[Any],
+        time_scale: float,
+        belief_rate: float,
+        wake: threading.Event,
+    ) -> None:
+        from robots.sim.scenario import plan_message
+        from robots.wire.protocol import BeliefMsg, TruthMsg, encode, encoding_of
+
+        self._bus = bus
+        self._time_scale = time_scale
+        self._period = 1.0 / belief_rate
+        self._assists: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+        self.wake = wake  # set by assist callbacks and signals: the loop looks at once
+        self.links: dict[str, _Link] = {}
+        keys = bus.keys
+        for robot in robots:
+            rid = robot.robot_id
+            plan = plan_message(robot)
+            link = _Link(
+                robot,
+                encode(plan),
+                keys.plan(rid),
+                bus.publisher(keys.belief(rid), encoding_of("voa.belief/1")),
+                bus.publisher(keys.truth(rid), encoding_of("voa.truth/1")),
+            )
+            self.links[rid] = link
+            bus.queryable(link.plan_key, self._plan_replier(link))
+            bus.subscribe(keys.assist(rid), self._assist_receiver(rid))
+            bus.session.put(link.plan_key, link.plan_bytes, encoding=encoding_of(plan))
+            bus.token(keys.alive_robot(rid))
+            log.info("robot %s up: plan %s, m=%d steps", rid, robot.plan_id, robot.plan.m)
+        self._belief_msg, self._truth_msg = BeliefMsg, TruthMsg
+        self._encode = encode
+
+    def _plan_replier(self, link: _Link) -> Any:
+        from robots.wire.protocol import encoding_of
+
+        def reply(query: Any) -> None:
+            query.reply(link.plan_key, link.plan_bytes, encoding=encoding_of("voa.plan/1"))
+
+        return reply
+
+    def _assist_receiver(self, robot_id: str) -> Any:
+        def receive(sample: Any) -> None:
+            # Zenoh's thread: only hand the bytes over; the main loop owns the simulators.
+            self._assists.put((robot_id, sample.payload.to_bytes()))
+            self.wake.set()
+
+        return receive
+
+    def run(self, stop: threading.Event) -> None:
+        t0 = time.monotonic()
+        while not stop.is_set():
+            wall = time.monotonic()
+            now = (wall - t0) * self._time_scale
+            self._handle_assists(now, wall)
+            for link in self.links.values():
+                robot = link.robot
+                moved = False
+                while not robot.finished and robot.next_time <= now:
+                    for event in robot.advance():
+                        log.info("robot %s: %s", robot.robot_id, event)
+                    self._publish(link, robot.time, wall)
+                    moved = True
+                if not moved and wall - link.last_wall >= self._period:
+                    self._publish(link, now, wall)
+            self.wake.wait(self._sleep(t0))
+            self.wake.clear()
+
+    def _sleep(self, t0: float) -> float:
+        """Wall seconds until the next step or heartbeat is due."""
+        wall = time.monotonic()
+        due = min(link.last_wall + self._period for link in self.links.values())
+        for link in self.links.values():
+            if not link.robot.finished:
+                due = min(due, t0 + link.robot.next_time / self._time_scale)
+        return min(max(due - wall, 0.0), self._period)
+
+    def _handle_assists(self, now: float, wall: float) -> None:
+        from robots.wire.protocol import AssistMsg, ProtocolError, decode
+
+        while True:
+            try:
+                robot_id, payload = self._assists.get_nowait()
+            except queue.Empty:
+                return
+            link = self.links[robot_id]
+            try:
+                msg = decode(payload, AssistMsg)
+            except ProtocolError as exc:
+                log.warning("robot %s: assist rejected: %s (%s)", robot_id, exc.reason, exc.detail)
+                continue
+            outcome = link.robot.request_assist(msg.kind, msg.step, msg.robot_id, msg.plan_id)
+            verdict = "accepted" if outcome.accepted else f"refused: {outcome.reason}"
+            log.info(
+                "robot %s: assist %s %s at step %d %s (%s)",
+                robot_id,
+                msg.decision_id,
+                msg.kind,
+                msg.step,
+                verdict,
+                outcome.detail,
+            )
+            if outcome.accepted and link.robot.pending is None:
+                self._publish(link, now, wall)  # localized on the spot: show the new belief now
+
+    def _publish(self, link: _Link, stamp: float, wall: float) -> None:
+        robot = link.robot
+        belief, truth = robot.belief(), robot.truth()
+        c = belief.cov.astype(float)
+        link.stamp = max(link.stamp, stamp)
+        common = {"robot_id": robot.robot_id, "plan_id": robot.plan_id, "seq": link.seq}
+        b = self._belief_msg(
+            **common,
+            stamp=link.stamp,
+            step=belief.step,
+            mean=(float(belief.mean[0]), float(belief.mean[1])),
+            cov=((c[0, 0], c[0, 1]), (c[1, 0], c[1, 1])),
+            correcting=belief.correcting,
+        )
+        t = self._truth_msg(
+            **common,
+            stamp=link.stamp,
+            step=truth.step,
+            position=(float(truth.position[0]), float(truth.position[1])),
+            executed_cost=truth.executed_cost,
+            finished=truth.finished,
+        )
+        link.belief_pub.put(self._encode(b))
+        link.truth_pub.put(self._encode(t))
+        link.seq += 1
+        link.last_wall = wall
+
+
+def _robots_from(args: argparse.Namespace) -> list[Any]:
+    from robots.sim.scenario import (
+        DEFAULT_MAP,
+        build_robots,
+        generated_scenario,
+        load_cost_map,
+        load_scenario,
+    )
+
+    if args.scenario:
+        scenario, base = load_scenario(args.scenario)
+    else:
+        scenario, base = generated_scenario(args.robots or 1, args.seed), None
+    if args.map:
+        cmap = load_cost_map(args.map)
+    else:
+        cmap = load_cost_map(scenario.map or DEFAULT_MAP, base if scenario.map else None)
+    return build_robots(scenario, cmap, args.seed)
+
+
+def run(args: argparse.Namespace) -> int:
+    from robots.model.motion import ModelError
+    from robots.sim.scenario import ScenarioError
+    from robots.wire.bus import ROBOT_LEASE_MS, BusSettings, open_session
+
+    logging.basicConfig(
+        level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s %(message)s"
+    )
+    try:
+        resolve_environment(args, os.environ)
+    except ValueError as exc:
+        print(f"voa: error: {exc}", file=sys.stderr)
+        return 2
+    if not args.time_scale > 0 or not args.belief_rate > 0:
+        print("voa: error: --time-scale and --belief-rate must be positive", file=sys.stderr)
+        return 2
+    try:
+        robots = _robots_from(args)
+        settings = BusSettings.from_env(
+            "client", connect=args.connect, fleet=args.fleet, lease_ms=ROBOT_LEASE_MS
+        )
+    except (ScenarioError, ModelError, ValueError) as exc:
+        print(f"voa: error: {exc}", file=sys.stderr)
+        return 2
+    import zenoh
+
+    stop, wake = threading.Event(), threading.Event()
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        log.info("signal %s: stopping", signal.Signals(signum).name)
+        stop.set()
+        wake.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    log.info("connecting to %s (fleet %s)", ",".join(settings.connect_endpoints()), settings.fleet)
+    try:
+        with open_session(settings) as bus:
+            RobotFleet(bus, robots, args.time_scale, args.belief_rate, wake).run(stop)
+    except zenoh.ZError as exc:  # e.g. no router within connect/timeout_ms
+        log.error("bus failure: %s", exc)
+        return 1
+    log.info("stopped")
+    return 0

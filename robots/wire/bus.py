@@ -1,0 +1,216 @@
+"""The one place that turns fleet settings into a Zenoh session.
+
+Every process of the fleet (robots, router, coordinator, drone bridge) builds its Zenoh
+``Config`` here, so all of them agree on discovery and timing:
+
+- multicast scouting and gossip are **off** (no multicast on these networks or across a
+  Docker bridge): a client finds its router only through ``connect`` endpoints;
+- a client waits up to ``connect_timeout_ms`` (default 10 000 ms) for its router when it
+  opens, and after that reconnects by itself forever (e.g. across a router restart);
+- ``lease_ms`` sets ``transport/link/tx/lease``: the lease of the *departing* node decides
+  how fast others see it gone when it freezes; robots use 2000 ms (gone in ~1.5 s).
+
+Environment variables (command-line options win over them):
+
+``VOA_CONNECT``
+    comma-separated endpoints to connect to, e.g. ``tcp/127.0.0.1:7447``
+    (default for clients: ``tcp/127.0.0.1:7447``).
+``VOA_LISTEN``
+    comma-separated endpoints to listen on (routers; default ``tcp/127.0.0.1:7447``).
+``VOA_FLEET``
+    the key prefix of the fleet (default ``voa/default``).
+
+:func:`open_session` yields a :class:`Bus` that remembers what it declared and undeclares
+it all (subscribers first) before closing the session, on every exit path.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal
+
+from robots.wire.protocol import DEFAULT_FLEET, Keys
+
+Mode = Literal["client", "peer", "router"]
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+#: How long a client waits for its router when it opens, in milliseconds.
+DEFAULT_CONNECT_TIMEOUT_MS = 10_000
+#: Link lease for robots, in milliseconds: a frozen robot is seen gone after ~1.5 s.
+ROBOT_LEASE_MS = 2000
+#: Longest pause between reconnection attempts, in milliseconds (router restarts heal fast).
+RETRY_MAX_MS = 1000
+
+
+@dataclass(frozen=True)
+class BusSettings:
+    """How one process joins the fleet's Zenoh network."""
+
+    mode: Mode = "client"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    fleet: str = DEFAULT_FLEET
+    connect_timeout_ms: int = DEFAULT_CONNECT_TIMEOUT_MS
+    #: ``transport/link/tx/lease`` in milliseconds; ``None`` keeps Zenoh's 10 000 ms.
+    lease_ms: int | None = None
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_env(
+        cls, mode: Mode = "client", environ: Mapping[str, str] | None = None, **overrides: Any
+    ) -> BusSettings:
+        """Settings from ``VOA_CONNECT`` / ``VOA_LISTEN`` / ``VOA_FLEET``; ``overrides`` that
+        are not ``None`` or empty (e.g. command-line options) replace them."""
+        env = os.environ if environ is None else environ
+        base = cls(
+            mode=mode,
+            connect=_split(env.get("VOA_CONNECT", "")),
+            listen=_split(env.get("VOA_LISTEN", "")),
+            fleet=env.get("VOA_FLEET", "") or DEFAULT_FLEET,
+        )
+        given = {k: v for k, v in overrides.items() if v is not None and v != [] and v != ()}
+        for name in ("connect", "listen"):
+            if name in given:
+                given[name] = tuple(given[name])
+        settings = replace(base, **given)
+        Keys(settings.fleet)  # refuse a bad fleet prefix here, not at the first put
+        return settings
+
+    @property
+    def keys(self) -> Keys:
+        return Keys(self.fleet)
+
+    def connect_endpoints(self) -> tuple[str, ...]:
+        if self.connect or self.mode != "client":
+            return self.connect
+        return (DEFAULT_ENDPOINT,)
+
+    def listen_endpoints(self) -> tuple[str, ...]:
+        if self.listen or self.mode != "router":
+            return self.listen
+        return (DEFAULT_ENDPOINT,)
+
+
+def _split(text: str) -> tuple[str, ...]:
+    return tuple(part.strip() for part in text.split(",") if part.strip())
+
+
+def config_dict(settings: BusSettings) -> dict[str, Any]:
+    """The Zenoh configuration keys (``path/to/key`` → value) for ``settings``."""
+    conf: dict[str, Any] = {
+        "mode": settings.mode,
+        "connect/endpoints": list(settings.connect_endpoints()),
+        "listen/endpoints": list(settings.listen_endpoints()),
+        "scouting/multicast/enabled": False,
+        "scouting/gossip/enabled": False,
+        # Wait for the router at open, then keep retrying: never give up on the fleet.
+        "connect/timeout_ms": settings.connect_timeout_ms,
+        "connect/exit_on_failure": settings.mode == "client",
+        "connect/retry": {
+            "period_init_ms": 200,
+            "period_max_ms": RETRY_MAX_MS,
+            "period_increase_factor": 2,
+        },
+    }
+    if settings.lease_ms is not None:
+        conf["transport/link/tx/lease"] = int(settings.lease_ms)
+    conf.update(settings.extra)
+    return conf
+
+
+def build_config(settings: BusSettings) -> Any:
+    """A ``zenoh.Config`` for ``settings``."""
+    import zenoh
+
+    config = zenoh.Config()
+    for key, value in config_dict(settings).items():
+        config.insert_json5(key, json.dumps(value))
+    return config
+
+
+class Bus:
+    """An open Zenoh session that tracks what it declares, so closing it is clean."""
+
+    def __init__(self, session: Any, settings: BusSettings) -> None:
+        self.session = session
+        self.settings = settings
+        self.keys = settings.keys
+        self._subscribers: list[Any] = []
+        self._others: list[Any] = []
+
+    def subscribe(self, key: str, callback: Callable[[Any], None]) -> Any:
+        sub = self.session.declare_subscriber(key, callback)
+        self._subscribers.append(sub)
+        return sub
+
+    def subscribe_liveliness(
+        self, key: str, callback: Callable[[Any], None], history: bool = True
+    ) -> Any:
+        sub = self.session.liveliness().declare_subscriber(key, callback, history=history)
+        self._subscribers.append(sub)
+        return sub
+
+    def queryable(self, key: str, callback: Callable[[Any], None]) -> Any:
+        q = self.session.declare_queryable(key, callback)
+        self._subscribers.append(q)
+        return q
+
+    def publisher(self, key: str, encoding: str) -> Any:
+        pub = self.session.declare_publisher(key, encoding=encoding)
+        self._others.append(pub)
+        return pub
+
+    def token(self, key: str) -> Any:
+        tok = self.session.liveliness().declare_token(key)
+        self._others.append(tok)
+        return tok
+
+    def close(self) -> None:
+        """Undeclare subscribers and queryables (so no callback runs into a closing session),
+        then publishers and tokens, then close the session."""
+        for entity in [*reversed(self._subscribers), *reversed(self._others)]:
+            try:
+                entity.undeclare()
+            except Exception:  # already gone with a broken link: keep closing the rest
+                pass
+        self._subscribers.clear()
+        self._others.clear()
+        self.session.close()
+
+
+@contextmanager
+def open_session(settings: BusSettings) -> Iterator[Bus]:
+    """Open a session for ``settings``; always undeclare everything and close it on exit."""
+    import zenoh
+
+    bus = Bus(zenoh.open(build_config(settings)), settings)
+    try:
+        yield bus
+    finally:
+        bus.close()
+
+
+def add_bus_arguments(parser: Any, listen_default: Sequence[str] | None = None) -> None:
+    """The ``--connect`` / ``--listen`` / ``--fleet`` options every fleet process takes."""
+    parser.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to connect to, repeatable (env VOA_CONNECT; default "
+        f"{DEFAULT_ENDPOINT} for clients)",
+    )
+    if listen_default is not None:
+        parser.add_argument(
+            "--listen",
+            action="append",
+            metavar="ENDPOINT",
+            help="endpoint to listen on, repeatable (env VOA_LISTEN; default "
+            f"{', '.join(listen_default)})",
+        )
+    parser.add_argument(
+        "--fleet", help=f"fleet key prefix (env VOA_FLEET; default {DEFAULT_FLEET})"
+    )

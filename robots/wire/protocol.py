@@ -1,0 +1,245 @@
+"""The wire contract of the fleet: key expressions and JSON messages (one place for both).
+
+Every message is a JSON object carrying ``"schema": "<name>/<version>"`` and is published
+with encoding ``application/json;<schema>``.  Keys live under a fleet prefix
+(default ``voa/default``):
+
+==============================  ===================  ========================================
+key                             message              meaning
+==============================  ===================  ========================================
+``robots/<id>/plan``            :class:`PlanMsg`     waypoints, step length, noise, speed, plan id
+``robots/<id>/belief``          :class:`BeliefMsg`   plan id, seq, stamp, step, mean, covariance
+``robots/<id>/assist``          :class:`AssistMsg`   a decision's assistance (kind, step)
+``robots/<id>/truth``           :class:`TruthMsg`    simulator ground truth, evaluation only
+``decisions``                   decision record      each decision as made and as it changes
+``alive/robots/<id>``           liveliness token     the robot process is up
+``alive/coordinator``           liveliness token     the coordinator is up
+==============================  ===================  ========================================
+
+Decoding never trusts the sender: oversized, malformed, unknown-schema, NaN/inf, wrongly
+shaped or non-PSD messages raise :class:`ProtocolError` with a short machine-readable
+``reason`` that the receiver counts.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from typing import Annotated, Any, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from robots.model.motion import PSD_TOLERANCE
+
+#: Largest payload accepted, in bytes (a 1000-waypoint plan is ~40 kB).
+MAX_PAYLOAD = 64 * 1024
+DEFAULT_FLEET = "voa/default"
+_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+RobotId = Annotated[str, Field(pattern=_ID.pattern)]
+#: Plan and decision ids: opaque, non-empty, short.
+Label = Annotated[str, Field(min_length=1, max_length=64)]
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Point = tuple[Finite, Finite]
+Matrix = tuple[tuple[Finite, Finite], tuple[Finite, Finite]]
+
+
+class ProtocolError(ValueError):
+    """A message that is refused; ``reason`` is the counter label."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+def _psd(matrix: Matrix, name: str) -> Matrix:
+    # Closed form for 2×2 (every belief passes here: numpy's eigvalsh costs ~10× more).
+    (a, b1), (b2, c) = matrix
+    scale = max(abs(a), abs(b1), abs(b2), abs(c), 1e-300)
+    if abs(b1 - b2) > PSD_TOLERANCE * scale:
+        raise ValueError(f"{name} is not symmetric")
+    b = 0.5 * (b1 + b2)
+    smallest = 0.5 * (a + c) - math.hypot(0.5 * (a - c), b)
+    if smallest < -PSD_TOLERANCE * scale:
+        raise ValueError(f"{name} is not positive semi-definite")
+    return matrix
+
+
+class _Msg(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=False)
+
+
+class NoiseMsg(_Msg):
+    frame: Literal["world", "path"] = "world"
+    q: Matrix
+
+    @field_validator("q")
+    @classmethod
+    def _q_psd(cls, v: Matrix) -> Matrix:
+        return _psd(v, "noise q")
+
+
+class PlanMsg(_Msg):
+    schema_: Literal["voa.plan/1"] = Field("voa.plan/1", alias="schema")
+    robot_id: RobotId
+    plan_id: Label
+    waypoints: Annotated[list[Point], Field(min_length=2, max_length=1000)]
+    step_length: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 1.0
+    noise: NoiseMsg
+    #: Ground speed in m/s (one step takes step_length / speed seconds).
+    speed: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 1.0
+
+
+class BeliefMsg(_Msg):
+    schema_: Literal["voa.belief/1"] = Field("voa.belief/1", alias="schema")
+    robot_id: RobotId
+    plan_id: Label
+    seq: Annotated[int, Field(ge=0)]
+    #: Simulated time in seconds since the robot process started its clock.
+    stamp: Annotated[float, Field(ge=0, allow_inf_nan=False)]
+    step: Annotated[int, Field(ge=0)]
+    mean: Point
+    cov: Matrix
+    #: True while driving a corrective path after localization (the step does not advance).
+    correcting: bool = False
+
+    @field_validator("cov")
+    @classmethod
+    def _cov_psd(cls, v: Matrix) -> Matrix:
+        return _psd(v, "belief covariance")
+
+
+class AssistMsg(_Msg):
+    schema_: Literal["voa.assist/1"] = Field("voa.assist/1", alias="schema")
+    robot_id: RobotId
+    decision_id: Label
+    kind: Literal["relocation", "localization"]
+    step: Annotated[int, Field(ge=1)]
+    #: The plan the step refers to; a robot refuses an assist for another plan. Optional so
+    #: that senders written before it still validate.
+    plan_id: Label | None = None
+
+
+class TruthMsg(_Msg):
+    schema_: Literal["voa.truth/1"] = Field("voa.truth/1", alias="schema")
+    robot_id: RobotId
+    plan_id: str
+    seq: Annotated[int, Field(ge=0)]
+    stamp: Finite
+    step: Annotated[int, Field(ge=0)]
+    position: Point
+    executed_cost: Finite
+    finished: bool = False
+
+
+M = TypeVar("M", bound=_Msg)
+SCHEMAS: dict[str, type[_Msg]] = {
+    "voa.plan/1": PlanMsg,
+    "voa.belief/1": BeliefMsg,
+    "voa.assist/1": AssistMsg,
+    "voa.truth/1": TruthMsg,
+}
+
+
+def encode(msg: _Msg) -> bytes:
+    return msg.model_dump_json(by_alias=True).encode()
+
+
+def encoding_of(msg: _Msg | str) -> str:
+    """The Zenoh encoding string for a message (or a schema name)."""
+    schema = msg if isinstance(msg, str) else msg.schema_  # type: ignore[attr-defined]
+    return f"application/json;{schema}"
+
+
+def decode(payload: bytes | str, expected: type[M]) -> M:
+    """Parse and validate one message of type ``expected``; raise ProtocolError."""
+    raw = payload.encode() if isinstance(payload, str) else bytes(payload)
+    if len(raw) > MAX_PAYLOAD:
+        raise ProtocolError("oversized", f"{len(raw)} bytes > {MAX_PAYLOAD}")
+    try:
+        doc: Any = json.loads(raw, parse_constant=_refuse_constant)
+    except _NonFinite as exc:
+        raise ProtocolError("non_finite", str(exc)) from None
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ProtocolError("malformed", f"not JSON: {exc}") from None
+    if not isinstance(doc, dict):
+        raise ProtocolError("malformed", "not a JSON object")
+    schema = doc.get("schema")
+    wanted = expected.model_fields["schema_"].default
+    if schema != wanted:
+        raise ProtocolError("unknown_schema", f"schema {schema!r}, expected {wanted!r}")
+    try:
+        return expected.model_validate(doc)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        text = f"{'.'.join(str(p) for p in first['loc'])}: {first['msg']}"
+        if "semi-definite" in text or "symmetric" in text:
+            reason = "non_psd"
+        elif first["type"] == "finite_number":
+            reason = "non_finite"
+        else:
+            reason = "invalid"
+        raise ProtocolError(reason, text) from None
+
+
+class _NonFinite(ValueError):
+    pass
+
+
+def _refuse_constant(name: str) -> float:
+    raise _NonFinite(f"{name} is not a finite number")
+
+
+class Keys:
+    """Key expressions of one fleet."""
+
+    def __init__(self, fleet: str = DEFAULT_FLEET) -> None:
+        fleet = fleet.strip("/")
+        if not fleet or any(c in fleet for c in "*$?#"):
+            raise ValueError(f"bad fleet prefix {fleet!r}")
+        self.fleet = fleet
+
+    def plan(self, robot_id: str) -> str:
+        return f"{self.fleet}/robots/{robot_id}/plan"
+
+    def belief(self, robot_id: str) -> str:
+        return f"{self.fleet}/robots/{robot_id}/belief"
+
+    def assist(self, robot_id: str) -> str:
+        return f"{self.fleet}/robots/{robot_id}/assist"
+
+    def truth(self, robot_id: str) -> str:
+        return f"{self.fleet}/robots/{robot_id}/truth"
+
+    def all_plans(self) -> str:
+        return f"{self.fleet}/robots/*/plan"
+
+    def all_beliefs(self) -> str:
+        return f"{self.fleet}/robots/*/belief"
+
+    def all_truths(self) -> str:
+        return f"{self.fleet}/robots/*/truth"
+
+    @property
+    def decisions(self) -> str:
+        return f"{self.fleet}/decisions"
+
+    def alive_robot(self, robot_id: str) -> str:
+        return f"{self.fleet}/alive/robots/{robot_id}"
+
+    def all_alive_robots(self) -> str:
+        return f"{self.fleet}/alive/robots/*"
+
+    @property
+    def alive_coordinator(self) -> str:
+        return f"{self.fleet}/alive/coordinator"
+
+    def robot_of(self, key: str) -> str | None:
+        """The robot id in a ``.../robots/<id>/...`` or ``alive/robots/<id>`` key."""
+        parts = str(key).split("/")
+        for i, part in enumerate(parts[:-1]):
+            if part == "robots" and _ID.match(parts[i + 1]):
+                return parts[i + 1]
+        return None

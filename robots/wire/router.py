@@ -1,0 +1,72 @@
+"""``voa router``: a Zenoh router for the fleet, started from Python (routing only).
+
+It routes pub/sub, queries and liveliness between the fleet's client sessions; the REST and
+storage plugins of ``zenohd`` are not available from the Python wheel. It logs one line per
+event to stderr: listening, a robot or coordinator token appearing or going (under
+``<fleet>/alive/**``), stopping. SIGTERM or SIGINT: close and exit 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from typing import Any
+
+from robots.wire.bus import DEFAULT_ENDPOINT
+
+log = logging.getLogger("voa.router")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from robots.wire.bus import add_bus_arguments
+
+    add_bus_arguments(parser, listen_default=[DEFAULT_ENDPOINT])
+
+
+def run(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from robots.wire.bus import BusSettings, open_session
+
+    logging.basicConfig(
+        level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s %(message)s"
+    )
+    try:
+        settings = BusSettings.from_env(
+            "router", listen=args.listen, connect=args.connect, fleet=args.fleet
+        )
+    except ValueError as exc:
+        print(f"voa: error: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        log.info("signal %s: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+
+    def on_token(sample: Any) -> None:
+        state = "up" if sample.kind == zenoh.SampleKind.PUT else "gone"
+        log.info("token %s %s", sample.key_expr, state)
+
+    try:
+        with open_session(settings) as bus:
+            bus.subscribe_liveliness(f"{settings.fleet}/alive/**", on_token)
+            log.info(
+                "router %s listening on %s (fleet %s)",
+                bus.session.info.zid(),
+                ",".join(settings.listen_endpoints()),
+                settings.fleet,
+            )
+            while not stop.wait(0.5):
+                pass
+    except zenoh.ZError as exc:  # e.g. the port is taken
+        log.error("router failure: %s", exc)
+        return 1
+    log.info("stopped")
+    return 0
