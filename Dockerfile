@@ -5,7 +5,6 @@ COPY pyproject.toml README.md ./
 COPY coordinator coordinator
 COPY robots robots
 COPY drone drone
-COPY examples examples
 RUN pip install --no-cache-dir . && useradd --create-home voa && mkdir /data && chown voa /data
 USER voa
 ENTRYPOINT ["voa"]

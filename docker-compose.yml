@@ -44,7 +44,7 @@ services:
       VOA_API_HOST: 0.0.0.0
       VOA_API_PORT: "8080"
       VOA_DB: /data/voa.db
-      VOA_MAP: examples/paper_map_seed0.npy
+      VOA_MAP: example:paper_map_seed0
       VOA_MAVLINK: tcp:drone:5760
       VOA_KINDS: relocation
     volumes:
@@ -64,7 +64,7 @@ services:
 
   robots:
     <<: *voa
-    command: ["robot", "--robots", "3", "--time-scale", "10", "--map", "examples/paper_map_seed0.npy"]
+    command: ["robot", "--robots", "3", "--time-scale", "10", "--map", "example:paper_map_seed0"]
     depends_on:
       zenoh:
         condition: service_healthy

@@ -73,7 +73,7 @@ def test_every_variable_is_read_by_the_code() -> None:
 
 def test_dockerfile_installs_the_project() -> None:
     text = (ROOT / "Dockerfile").read_text()
-    for package in ("coordinator", "robots", "drone", "examples"):
+    for package in ("coordinator", "robots", "drone"):  # the maps are package data of robots
         assert f"COPY {package} {package}" in text
     assert "pip install" in text and 'ENTRYPOINT ["voa"]' in text
 

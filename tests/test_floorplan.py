@@ -180,6 +180,6 @@ def test_voa_map_refusals_are_one_line_exit_2(tmp_path: Path) -> None:
 
 
 def test_bundled_example_is_floorplan_7() -> None:
-    example = load_map(ROOT / "examples" / "floorplan_7.yaml")
+    example = load_map("example:floorplan_7")
     np.testing.assert_array_equal(example.values, floorplan_map(7))
     assert example.resolution == 0.05

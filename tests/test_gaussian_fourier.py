@@ -155,7 +155,7 @@ def test_relocation_on_the_fine_floor_plan(monkeypatch: pytest.MonkeyPatch) -> N
     """Issue 11's setting: 400×400 cells of 0.05 m, a 20 m path at 0.25 m steps, Q = 0.05 m²
     per step, 15 candidates — most of its Gaussians taken by the Fourier rule (the cost model
     leaves the narrowest to the real-space one), values as today's rule's."""
-    cmap = load_map("examples/floorplan_7.yaml")
+    cmap = load_map("example:floorplan_7")
     plan = Plan.from_waypoints(free_space_path(cmap, np.random.default_rng(1), 20.0), 0.25)
     noise = MotionNoise.isotropic(0.05)
     steps = sorted(set(np.linspace(1, plan.m - 1, 15).round().astype(int).tolist()))

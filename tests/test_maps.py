@@ -10,7 +10,7 @@ from PIL import Image
 from scipy.ndimage import gaussian_filter
 
 from robots.model.costmap import CostMap, MapError
-from robots.model.mapfiles import load_map, save_map
+from robots.model.mapfiles import example_names, is_named, load_map, map_name, save_map
 from robots.model.mapgen import (
     distance_to_polyline,
     example1_reward_map,
@@ -520,3 +520,35 @@ def test_paper_spec_generates_the_papers_map() -> None:
     assert (cmap.resolution, cmap.origin, cmap.outside_cost) == (0.5, (0.0, 0.0), 0.5)
     with pytest.raises(MapError, match="integer seed"):
         load_map("paper:x")
+
+
+def test_example_spec_loads_the_bundled_maps_from_any_directory(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)  # nothing relative to the repository
+    assert {"paper_map_seed0", "floorplan_7"} <= set(example_names())
+    paper = load_map("example:paper_map_seed0")
+    # Saved from paper:0 (float64 .npy): the same map up to the last bits of the blur.
+    np.testing.assert_allclose(paper.values, paper_random_map(0), rtol=0, atol=1e-12)
+    assert (paper.resolution, paper.origin) == (1.0, (0.0, 0.0))
+    floor = load_map("example:floorplan_7", resolution=0.1, outside_cost=0.5)
+    assert floor.values.shape == (400, 400)
+    assert (floor.resolution, floor.outside_cost) == (0.1, 0.5)  # overrides as for a file
+    assert is_named("example:floorplan_7") and is_named("paper:1") and is_named("floorplan:2")
+    assert not is_named("maps/floorplan_7.yaml")
+    assert map_name("example:floorplan_7") == "floorplan_7"
+    # A scenario file's map: a spec, not joined to the file's folder as a relative path is.
+    from robots.sim.scenario import load_cost_map
+
+    np.testing.assert_array_equal(
+        load_cost_map("example:paper_map_seed0", base=tmp_path).values, paper.values
+    )
+
+
+@pytest.mark.parametrize("name", ["nope", "", "floorplan_7.yaml", "../model/maps/floorplan_7"])
+def test_unknown_example_names_the_available_ones(name: str) -> None:
+    with pytest.raises(MapError) as err:
+        load_map(f"example:{name}")
+    message = str(err.value)
+    assert message.startswith(f"map example:{name}: no bundled map")
+    assert "example:floorplan_7" in message and "example:paper_map_seed0" in message

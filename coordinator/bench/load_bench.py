@@ -194,7 +194,7 @@ def build_setting(args: argparse.Namespace, log: Any = None) -> Setting:
 
     from coordinator.cli.commands import UsageError, noise_of
     from robots.model.costmap import CostMap, MapError
-    from robots.model.mapfiles import is_generated, load_map
+    from robots.model.mapfiles import is_named, load_map
     from robots.model.mapgen import FreeSpace
     from robots.model.motion import ModelError, MotionNoise, Plan
 
@@ -232,7 +232,7 @@ def build_setting(args: argparse.Namespace, log: Any = None) -> Setting:
             m = max(1, round(length / step))
             if m < 4:
                 raise BenchError(f"a plan needs at least 4 steps, got m = {m}")
-            spec = args.map if is_generated(args.map) else str(Path(args.map).resolve())
+            spec = args.map if is_named(args.map) else str(Path(args.map).resolve())
             cmap = load_map(spec)
             space = FreeSpace.of(cmap)
             firsts = start_steps(n, m)

@@ -4,7 +4,7 @@ API — all on loopback, with the bundled paper map.  Prints the API URL, runs u
 ``--duration`` seconds, then stops every process and prints what the coordinator decided.
 The coordinator flies the drone (``--mavlink``), so decisions go on to ``completed``.
 
-``--map FILE|floorplan:SEED[:WxH]|paper:SEED`` runs the fleet on that map instead: the
+``--map FILE|example:NAME|floorplan:SEED[:WxH]|paper:SEED`` runs the fleet on that map instead: the
 coordinator and the robots load the same spec, each robot drives a random waypoint path of
 ``--path-length`` metres inside the map's free space (``robots.sim.scenario.free_space_scenario``,
 written to a scenario file the robot process reads) at ``--step-length`` metres per step with
@@ -33,7 +33,9 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from robots.sim.scenario import Scenario
 
-MAP = str(Path(__file__).resolve().parents[2] / "examples" / "paper_map_seed0.npy")
+#: The paper's map for seed 0, shipped inside the package: found from any directory and from an
+#: installed wheel.
+MAP = "example:paper_map_seed0"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -45,8 +47,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--db", help="decision store (default: a temporary file)")
     p.add_argument(
         "--map",
-        help="run on this map: a file, floorplan:SEED[:WxH] or paper:SEED, robots on random "
-        "paths inside its free space (default: the bundled paper map, the paper's paths)",
+        help="run on this map: a file, example:NAME, floorplan:SEED[:WxH] or paper:SEED, robots "
+        "on random paths inside its free space (default: example:paper_map_seed0, the bundled "
+        "paper map, with the paper's paths)",
     )
     p.add_argument(
         "--path-length", type=float, default=20.0, help="with --map: metres per robot path (20)"
@@ -108,14 +111,14 @@ class _FleetMap:
 def _fleet_map(args: argparse.Namespace, tmp: Path) -> _FleetMap:
     """The bundled paper map and the paper's paths, or ``--map`` and a scenario file of
     paths inside its free space."""
-    from robots.model.mapfiles import is_generated, load_map
+    from robots.model.mapfiles import is_named, load_map
     from robots.sim.scenario import free_space_scenario, generated_scenario
 
     if not args.map:
         scenario = generated_scenario(args.robots, args.seed)
         return _FleetMap(MAP, scenario, ["--robots", str(args.robots), "--map", MAP])
 
-    spec = args.map if is_generated(args.map) else str(Path(args.map).resolve())
+    spec = args.map if is_named(args.map) else str(Path(args.map).resolve())
     cmap = load_map(spec)
     step = args.step_length or max(0.25, cmap.resolution)
     if not (step > 0 and args.path_length > step):

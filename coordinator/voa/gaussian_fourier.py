@@ -46,7 +46,7 @@ against the lattice) that the real-space rule is cheaper by the cost model
 grid with a large σ); and all of them when this rule would save less than its fixed cost
 ``FIXED_NS`` (small maps).
 
-On examples/floorplan_7.yaml (400×400 cells of 0.05 m) with a 20 m path at 0.25 m steps,
+On example:floorplan_7 (400×400 cells of 0.05 m) with a 20 m path at 0.25 m steps,
 ``Q = 0.05·I`` m² per step and 15 candidates, relocation's 680 Gaussians of positive
 variance take N = 640 (L = 32 m); the 16 of σ² = 0.05 m² stay with the real-space rule (a
 half-width of 172 frequencies would cost more than their 77×77-cell windows), the other 664

@@ -20,6 +20,12 @@ Formats, chosen by extension:
 ``floorplan:SEED[:WxH]``
     Not a file: a building floor plan ``W`` × ``H`` metres (default 20x20) at 0.05 m/cell
     (``mapgen.floorplan_map``): floor 0, walls 1, unknown space outside 0.5.
+``example:NAME``
+    A map file shipped inside the package (``robots/model/maps/NAME.*``, package data), found
+    through ``importlib.resources``, so it names the same map from any directory and from an
+    installed wheel: ``example:paper_map_seed0`` (the paper's map for seed 0, as ``paper:0``),
+    ``example:floorplan_7`` (``floorplan:7`` saved as a ROS map). :func:`example_names`
+    lists them.
 
 npy and csv carry no metadata: their resolution is 1 m and origin (0, 0) unless the
 caller passes ``resolution`` / ``origin``, which also override a ROS map's own values.
@@ -30,6 +36,7 @@ from __future__ import annotations
 
 import math
 import os
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +52,10 @@ _SUPPORTED = ".npy, .csv, .yaml, .yml"
 _ROS_REQUIRED = ("image", "resolution", "origin", "negate", "occupied_thresh", "free_thresh")
 _ROS_MODES = ("trinary", "scale", "raw")
 _GENERATED = ("paper:", "floorplan:")
+_EXAMPLE = "example:"
+# The extensions a bundled map's file may have, in the order a name is looked up (a ROS map's
+# image is not a map of its own).
+_EXAMPLE_EXTS = (".yaml", ".yml", ".npy", ".csv")
 
 # The pixel values and thresholds ROS map_saver writes: 205 reads back as
 # p = 50/255 = 0.19608, just above free_thresh 0.196, hence unknown.
@@ -62,8 +73,9 @@ def load_map(
     outside_cost: float = 0.0,
     unknown_cost: float = 0.5,
 ) -> CostMap:
-    """Read a cost map from ``path`` (.npy, .csv, .yaml/.yml by extension), or generate
-    the paper's map for ``paper:SEED`` or a floor plan for ``floorplan:SEED[:WxH]``.
+    """Read a cost map from ``path`` (.npy, .csv, .yaml/.yml by extension) or from the
+    bundled map ``example:NAME``, or generate the paper's map for ``paper:SEED`` or a floor
+    plan for ``floorplan:SEED[:WxH]``.
 
     ``resolution`` (m/cell) and ``origin`` (m, world position of the lower-left corner of
     cell (0, 0), in the file's frame like a ROS map's origin) override the file's metadata;
@@ -72,7 +84,9 @@ def load_map(
     :class:`MapError` naming the file and the problem.
     """
     spec = str(path)
-    if is_generated(spec):
+    if spec.startswith(_EXAMPLE):
+        path = example_path(spec.removeprefix(_EXAMPLE))
+    elif is_generated(spec):
         values, generated_res = _generate(spec, unknown_cost)
         return CostMap(
             values,
@@ -117,11 +131,51 @@ def is_generated(spec: PathLike) -> bool:
     return str(spec).startswith(_GENERATED)
 
 
+def is_named(spec: PathLike) -> bool:
+    """Whether ``spec`` names a map by a spec (generated, or ``example:…``) rather than by a
+    path: it means the same from any directory, so it is passed on as it is, never made
+    absolute or joined to a scenario file's folder."""
+    return is_generated(spec) or str(spec).startswith(_EXAMPLE)
+
+
+def _examples_dir() -> Path:
+    """The folder of the bundled maps (package data of ``robots.model``)."""
+    root = resources.files("robots.model") / "maps"
+    # A ROS map is two files read by path (the YAML names its image), so the maps must be
+    # real files: true of every install pip makes, not of a zip import.
+    if not isinstance(root, Path):
+        raise MapError(f"bundled maps are not files on disk ({root}); install the package")
+    return root
+
+
+def example_names() -> list[str]:
+    """The names ``example:NAME`` accepts, sorted: the stems of the bundled map files."""
+    folder = _examples_dir()
+    if not folder.is_dir():
+        return []
+    return sorted({f.stem for f in folder.iterdir() if f.suffix in _EXAMPLE_EXTS})
+
+
+def example_path(name: str) -> Path:
+    """The file of the bundled map ``name`` (``example:NAME`` without the prefix); raises
+    :class:`MapError` listing the available names for an unknown one."""
+    names = example_names()
+    if name not in names:  # also keeps a name like "../x" from leaving the folder
+        available = ", ".join(f"{_EXAMPLE}{n}" for n in names) or "none"
+        raise MapError(f"map {_EXAMPLE}{name}: no bundled map {name!r} (available: {available})")
+    folder = _examples_dir()
+    return next(
+        folder / f"{name}{ext}" for ext in _EXAMPLE_EXTS if (folder / f"{name}{ext}").is_file()
+    )
+
+
 def map_name(spec: PathLike) -> str:
     """A file name stem for a map spec: ``floorplan:7`` → ``floorplan_7``,
-    ``floorplan:7:30x12`` → ``floorplan_7_30x12``, ``paper:0`` → ``paper_0``, a file → its
-    stem."""
+    ``floorplan:7:30x12`` → ``floorplan_7_30x12``, ``paper:0`` → ``paper_0``,
+    ``example:NAME`` → ``NAME``, a file → its stem."""
     text = str(spec)
+    if text.startswith(_EXAMPLE):
+        return text.removeprefix(_EXAMPLE)
     if is_generated(text):
         return text.replace(":", "_")
     return Path(text).stem

@@ -35,7 +35,7 @@ from robots.model.motion import MotionNoise, Plan
 from robots.sim.simulator import SimRobot
 from robots.wire.protocol import Matrix, NoiseMsg, PlanMsg, Point, RobotId
 
-#: The default map: the paper's random map for seed 0 (as examples/paper_map_seed0.npy).
+#: The default map: the paper's random map for seed 0 (as example:paper_map_seed0).
 DEFAULT_MAP = "paper:0"
 PAPER_DELTA_SIGMA = 0.2
 
@@ -160,12 +160,12 @@ def free_space_scenario(
 
 
 def load_cost_map(spec: str, base: Path | None = None) -> CostMap:
-    """A cost map from a file (.npy, .csv, ROS .yaml), ``paper:SEED`` or
-    ``floorplan:SEED[:WxH]`` (generated)."""
-    from robots.model.mapfiles import is_generated, load_map
+    """A cost map from a file (.npy, .csv, ROS .yaml; relative to ``base`` if given), a
+    bundled ``example:NAME``, or ``paper:SEED`` / ``floorplan:SEED[:WxH]`` (generated)."""
+    from robots.model.mapfiles import is_named, load_map
 
     path: str | Path = spec
-    if base is not None and not is_generated(spec) and not Path(spec).is_absolute():
+    if base is not None and not is_named(spec) and not Path(spec).is_absolute():
         path = base / spec
     try:
         return load_map(path)
