@@ -193,14 +193,14 @@ def test_router_restart_is_survived(tmp_path: Path) -> None:
 
 
 class RecordingDispatcher:
-    """A stand-in for the drone side: accepts at once, then reports done."""
+    """A stand-in for a dispatcher without flight phases: accepts at once, then completes."""
 
     def __init__(self) -> None:
         self.cancelled: list[tuple[str, str]] = []
 
     def dispatch(self, decision: Any, report: Callable[[str, Any, str], None]) -> None:
         report(decision.id, "dispatched", "helper on its way")
-        report(decision.id, "done", "assisted")
+        report(decision.id, "completed", "assisted")
 
     def cancel(self, decision_id: str, reason: str) -> None:
         self.cancelled.append((decision_id, reason))
@@ -229,9 +229,11 @@ def test_an_attached_dispatcher_moves_decisions_on(tmp_path: Path) -> None:
         with Service(conf, store, load_map(conf.map), RecordingDispatcher()) as service:
             with fleet.session() as bus:
                 fake_robot(bus, "r1", steps=2, known=lambda: _online_in(service, "r1"))
-                done = wait_for(lambda: store.list_decisions(status="done").items, 10, "done")
+                done = wait_for(
+                    lambda: store.list_decisions(status="completed").items, 10, "completed"
+                )
         d = done[0]
-        assert [h.status for h in d.history] == ["proposed", "dispatched", "done"]
+        assert [h.status for h in d.history] == ["proposed", "dispatched", "completed"]
         assert d.history[1].reason == "helper on its way"
         assert service.active() == {}
 

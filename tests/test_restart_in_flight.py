@@ -37,7 +37,7 @@ import pytest
 from processes import coordinator_args, free_port, voa, wait_for
 
 #: Statuses in which a decision holds the helper (coordinator/service/store.py's ACTIVE).
-ACTIVE = {"proposed", "dispatched", "en_route", "assisting", "executing"}
+ACTIVE = {"proposed", "dispatched", "en_route", "assisting"}
 #: The drone-sim's home, which is also the coordinator's default map origin.
 ORIGIN = (-35.363261, 149.165230, 584.0)
 

@@ -74,7 +74,7 @@ def test_idempotent_writes(store: Store) -> None:
     assert not changed and d is not None
     assert [h.status for h in d.history] == ["proposed", "cancelled"]
     assert d.history[1].reason == "robot offline" and d.history[1].at == 200.0
-    assert store.set_status("nope", "done", 1.0) == (None, False)
+    assert store.set_status("nope", "completed", 1.0) == (None, False)
     assert store.count_by_status() == {"proposed": 9, "cancelled": 1}
     assert {a.id for a in store.active_decisions()} == {f"d-{i}" for i in range(10)} - {"d-3"}
 

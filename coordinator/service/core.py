@@ -68,6 +68,7 @@ from coordinator.service.store import (
     RobotEvent,
     StatusChange,
     Store,
+    TransitionError,
 )
 from coordinator.service.voa_pool import MAX_CHUNK, VoaPool
 from coordinator.settings import CoordinatorSettings
@@ -221,6 +222,8 @@ class Service:
         #: When (perf_counter) each robot's table came back from the engine (VOA thread): a
         #: belief received before then waited for the engine, whatever path scored it.
         self._table_ready: dict[str, float] = {}
+        #: Status changes the lifecycle does not allow, refused (``store.TRANSITIONS``).
+        self.refused_transitions = 0
         #: Robots whose table an event made stale (plan, assist, offline) → why; any thread.
         self._tables_stale: dict[str, str] = {}
         self._active: dict[str, Decision] = {}
@@ -532,7 +535,7 @@ class Service:
                         self._publish(noted)
                 return
             d = self._set_status(decision_id, status, reason, self._clock())
-            if d is not None and status in ("completed", "done"):
+            if d is not None and status == "completed":
                 d = self._record_outcome(d)
             if d is not None and d.status not in ACTIVE:
                 current = self._active.get(d.robot_id)
@@ -569,7 +572,12 @@ class Service:
     def _set_status(
         self, did: str, status: DecisionStatus, reason: str, now: float
     ) -> Decision | None:
-        d, changed = self.store.set_status(did, status, now, reason)
+        try:
+            d, changed = self.store.set_status(did, status, now, reason)
+        except TransitionError as exc:  # a confused report must not end the caller's thread
+            self.refused_transitions += 1
+            log.warning("%s (%s): refused", exc, reason or "-")
+            return None
         if d is not None and changed:
             log.info("decision %s %s (%s)", did, status, reason or "-")
             self._publish(d)
@@ -837,7 +845,7 @@ class Service:
                     self.table_hits += 1
                     self._scored_since_decide = True
                     continue
-                job = fill_job(table, plan.plan, plan.noise, missing)  # rare: a lattice step
+                job: TableJob | None = fill_job(table, plan.plan, plan.noise, missing)  # rare
             else:
                 if len(jobs) >= room:
                     self._block(rid, since_of[rid])

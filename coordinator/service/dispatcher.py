@@ -60,8 +60,8 @@ CLIMB_MPS = 2.5
 GROUND_M = 0.5
 #: A belief covariance trace this close to its expected value after a reset counts as reset.
 RESET_TOL = 1e-6
-#: Statuses of a job the drone may be busy with (``executing``: a generic dispatcher's).
-FLYING: tuple[DecisionStatus, ...] = ("dispatched", "en_route", "assisting", "executing")
+#: Statuses of a job the drone may be busy with.
+FLYING: tuple[DecisionStatus, ...] = ("dispatched", "en_route", "assisting")
 
 
 class FleetLink(Protocol):

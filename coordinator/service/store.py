@@ -27,28 +27,47 @@ from typing import Any, Generic, Literal, TypeVar
 import orjson
 from pydantic import BaseModel, Field
 
-#: The drone's lifecycle is ``proposed → dispatched → en_route → assisting → completed |
-#: failed | cancelled``; ``executing`` and ``done`` are the generic names a dispatcher without
-#: a flight phase may use.
+#: A decision's lifecycle: ``proposed → dispatched → en_route → assisting → completed``, or
+#: ``failed`` / ``cancelled`` from any status before the end.
 DecisionStatus = Literal[
     "proposed",
     "dispatched",
     "en_route",
     "assisting",
-    "executing",
     "completed",
-    "done",
     "failed",
     "cancelled",
 ]
-#: Statuses in which a decision still holds its robot and the helper.
-ACTIVE: tuple[DecisionStatus, ...] = (
-    "proposed",
-    "dispatched",
-    "en_route",
-    "assisting",
-    "executing",
-)
+
+
+def _to(*statuses: DecisionStatus) -> frozenset[DecisionStatus]:
+    return frozenset(statuses)
+
+
+_ENDS = _to("failed", "cancelled")
+#: Where each status may go next.  The flight phases also step back: a link that drops and
+#: comes back, or a restart, finds the drone where it is (``dispatched`` again while it
+#: re-takes the job, ``en_route`` when it must fly to the target once more); a dispatcher
+#: without flight phases (the service takes any) goes from ``dispatched`` to ``completed``.
+#: A decision without a dispatcher stays ``proposed`` (it stops being active when its robot
+#: passes the step).  The last three have no way out: an ended decision stays ended.
+TRANSITIONS: dict[DecisionStatus, frozenset[DecisionStatus]] = {
+    "proposed": _to("dispatched") | _ENDS,
+    "dispatched": _to("en_route", "assisting", "completed") | _ENDS,
+    "en_route": _to("dispatched", "assisting") | _ENDS,
+    "assisting": _to("dispatched", "en_route", "completed") | _ENDS,
+    "completed": _to(),
+    "failed": _to(),
+    "cancelled": _to(),
+}
+#: Statuses in which a decision still holds its robot and the helper: those it can leave.
+ACTIVE: tuple[DecisionStatus, ...] = tuple(s for s, nexts in TRANSITIONS.items() if nexts)
+
+
+class TransitionError(ValueError):
+    """A status change the lifecycle (``TRANSITIONS``) does not have."""
+
+
 EventKind = Literal["online", "offline", "plan"]
 
 MIGRATIONS: list[str] = [
@@ -325,13 +344,17 @@ class Store:
         self, decision_id: str, status: DecisionStatus, at: float, reason: str = ""
     ) -> tuple[Decision | None, bool]:
         """Move a decision to ``status`` (appending to its history); ``(decision, changed)``.
-        Setting the status it already has changes nothing, so replays are harmless."""
+        Setting the status it already has changes nothing, so replays are harmless; a change
+        ``TRANSITIONS`` does not allow (e.g. out of an ended status) raises TransitionError
+        and changes nothing."""
         with self._transaction() as db:
             row = db.execute(
                 "SELECT status, history FROM decisions WHERE id = ?", (decision_id,)
             ).fetchone()
             if row is None or row[0] == status:
                 return (None if row is None else self._get(decision_id)), False
+            if status not in TRANSITIONS.get(row[0], frozenset()):
+                raise TransitionError(f"decision {decision_id}: {row[0]} → {status} not allowed")
             history = json.loads(row[1])
             history.append(StatusChange(status=status, at=at, reason=reason).model_dump())
             db.execute(
