@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from coordinator.cli.main import build_parser
+from coordinator.cli.main import COMMANDS, build_parser
 from robots.model.motion import Plan, paper_candidates, resolve_candidates
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -103,3 +103,13 @@ def test_paper_candidates_for_every_plan_length() -> None:
     assert paper_candidates(85) == [12, 16, 20, 24, 28, 32, 36, 40, 44, 48, 52, 56, 60, 64, 68]
     assert paper_candidates(2) == [1]
     assert paper_candidates(1) == []
+
+
+@pytest.mark.parametrize("name", [c[0] for c in COMMANDS])
+def test_every_registered_command_loads_and_prints_its_help(
+    name: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as stop:
+        build_parser([name, "--help"]).parse_args([name, "--help"])
+    assert stop.value.code == 0
+    assert f"usage: voa {name}" in capsys.readouterr().out
