@@ -33,9 +33,9 @@ def known_variables() -> set[str]:
     """Every VOA_* variable some module reads."""
     names = {f"VOA_{field.upper()}" for field in CoordinatorSettings.model_fields}
     for path in [
-        *ROOT.glob("robots/*.py"),
-        *ROOT.glob("drone/*.py"),
-        *ROOT.glob("coordinator/*.py"),
+        *ROOT.glob("robots/**/*.py"),
+        *ROOT.glob("drone/**/*.py"),
+        *ROOT.glob("coordinator/**/*.py"),
     ]:
         names |= set(re.findall(r'"(VOA_[A-Z0-9_]+)"', path.read_text()))
     return names
