@@ -22,7 +22,7 @@ from coordinator.bench.load_bench import (
     start_steps,
     targets,
 )
-from coordinator.service.core import Summary
+from coordinator.service.metrics import Summary
 from robots.model.motion import MotionNoise, Plan, belief_covariances
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -9,17 +9,27 @@ an unknown id is 404, a bad parameter 422 with a message.
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Iterable, Iterator
 from contextlib import asynccontextmanager
 from typing import Annotated, Any
 
 from fastapi import FastAPI, HTTPException, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import PlainTextResponse
+from prometheus_client import CollectorRegistry, GCCollector, PlatformCollector, ProcessCollector
+from prometheus_client.core import (
+    CounterMetricFamily,
+    GaugeMetricFamily,
+    HistogramMetricFamily,
+    Metric,
+    SummaryMetricFamily,
+)
+from prometheus_client.exposition import choose_encoder
 from pydantic import BaseModel
 
-from coordinator.service.core import Dispatcher, Service, Summary
+from coordinator.service.core import Dispatcher, Service
 from coordinator.service.fleet import RobotView
+from coordinator.service.metrics import QUANTILES, Summary
 from coordinator.service.store import (
     Decision,
     DecisionStatus,
@@ -107,6 +117,7 @@ def create_app(
         with Store(settings.db) as store, Service(settings, store, cmap, dispatcher) as service:
             app.state.store = store
             app.state.service = service
+            app.state.metrics = metrics_registry(service, store)
             yield
 
     app = FastAPI(
@@ -341,118 +352,152 @@ def _routes(app: FastAPI) -> None:
         return Drone(**status())
 
     @app.get("/metrics", response_class=PlainTextResponse)
-    def metrics(request: Request) -> str:
-        return prometheus_text(_service(request), _store(request))
+    def metrics(request: Request) -> Response:
+        """Prometheus exposition: text format 0.0.4, or OpenMetrics when ``Accept`` asks."""
+        encode, content_type = choose_encoder(request.headers.get("accept", ""))
+        return Response(encode(request.app.state.metrics), media_type=content_type)
 
 
-def prometheus_text(service: Service, store: Store) -> str:
-    """The Prometheus text exposition format (version 0.0.4)."""
-    received, rejected, online = service.counters()
-    lines = [
-        "# HELP voa_messages_total Messages received from the bus, by kind.",
-        "# TYPE voa_messages_total counter",
-    ]
-    lines += [f'voa_messages_total{{kind="{k}"}} {n}' for k, n in sorted(received.items())]
-    lines += [
-        "# HELP voa_messages_rejected_total Messages refused, by kind and reason.",
-        "# TYPE voa_messages_rejected_total counter",
-    ]
-    lines += [
-        f'voa_messages_rejected_total{{kind="{k}",reason="{r}"}} {n}'
-        for (k, r), n in sorted(rejected.items())
-    ]
-    with service._lock:
-        recovered = dict(service.fleet.recovered)
-    lines += [
-        "# HELP voa_messages_recovered_total Beliefs refused because their plan had not come"
-        " yet, taken when it came just after them.",
-        "# TYPE voa_messages_recovered_total counter",
-        *(f'voa_messages_recovered_total{{kind="{k}"}} {n}' for k, n in sorted(recovered.items())),
-    ]
-    h = service.voa_seconds
-    lines += [
-        "# HELP voa_computation_seconds Time of one VOA engine call (one robot, one kind).",
-        "# TYPE voa_computation_seconds histogram",
-    ]
-    lines += [
-        f'voa_computation_seconds_bucket{{le="{b}"}} {c}'
-        for b, c in zip(h.buckets, h.counts, strict=True)
-    ]
-    lines += [
-        f'voa_computation_seconds_bucket{{le="+Inf"}} {h.total}',
-        f"voa_computation_seconds_sum {h.sum:.6f}",
-        f"voa_computation_seconds_count {h.total}",
-        "# HELP voa_decisions Decisions in the store, by status.",
-        "# TYPE voa_decisions gauge",
-    ]
-    lines += [
-        f'voa_decisions{{status="{s}"}} {n}' for s, n in sorted(store.count_by_status().items())
-    ]
-    lines += [
-        "# HELP voa_robots_online Robots whose liveliness token is present.",
-        "# TYPE voa_robots_online gauge",
-        f"voa_robots_online {online}",
-        "# HELP voa_compute_errors_total VOA computations that failed.",
-        "# TYPE voa_compute_errors_total counter",
-        f"voa_compute_errors_total {service.compute_errors}",
-    ]
-    first_ack = getattr(service.dispatcher, "first_ack", None)
-    if first_ack is not None:
-        lines += _summary_lines(
-            "voa_decision_to_first_ack_seconds",
-            "Decision handed to the drone → the vehicle's first COMMAND_ACK for it.",
-            first_ack,
+def metrics_registry(service: Service, store: Store) -> CollectorRegistry:
+    """This coordinator's metrics and the process's own (CPU, memory, descriptors, GC).
+
+    A registry per app rather than prometheus_client's global one: a test process builds
+    several apps, and each must expose its own service's figures."""
+    registry = CollectorRegistry()
+    registry.register(_VoaCollector(service, store))
+    ProcessCollector(registry=registry)
+    PlatformCollector(registry=registry)
+    GCCollector(registry=registry)
+    return registry
+
+
+class _VoaCollector:
+    """Reads the service, its dispatcher and the store at each scrape; owns no state."""
+
+    def __init__(self, service: Service, store: Store) -> None:
+        self._service, self._store = service, store
+
+    def collect(self) -> Iterator[Metric]:
+        service = self._service
+        received, rejected, online = service.counters()
+        with service._lock:
+            recovered = dict(service.fleet.recovered)
+        yield _counter(
+            "voa_messages_total",
+            "Messages received from the bus, by kind.",
+            received.items(),
+            "kind",
         )
-    lines += _summary_lines(
-        "voa_belief_to_voa_seconds",
-        "Belief received → VOA from it stored (quantiles over the latest samples).",
-        service.belief_latency,
-    )
-    for path, summary in service.decision_latency.items():
-        lines += _summary_lines(
-            f"voa_belief_to_decision_{path}_seconds",
-            "Belief received → the first decision cycle whose inputs include it, for beliefs"
-            + (
-                " scored from a VOA table their robot already had when they came in."
-                if path == "table"
-                else " that waited for the engine (a new table or a piece of one)."
-            ),
-            summary,
+        messages_rejected = CounterMetricFamily(
+            "voa_messages_rejected_total",
+            "Messages refused, by kind and reason.",
+            labels=["kind", "reason"],
         )
-    lines += [
-        "# HELP voa_beliefs_superseded_total Beliefs replaced by a newer one before a VOA from"
-        " them was stored.",
-        "# TYPE voa_beliefs_superseded_total counter",
-        f"voa_beliefs_superseded_total {service.beliefs_superseded}",
-        "# HELP voa_table_hits_total Beliefs scored from their robot's VOA table (the belief"
-        " followed the model's prediction).",
-        "# TYPE voa_table_hits_total counter",
-        f"voa_table_hits_total {service.table_hits}",
-        "# HELP voa_table_computations_total VOA tables computed, by why the previous one"
-        " could not serve (first, plan, assist, departed, offline).",
-        "# TYPE voa_table_computations_total counter",
-        *(
-            f'voa_table_computations_total{{reason="{why}"}} {n}'
-            for why, n in sorted(service.table_computations.items())
-        ),
-        "# HELP voa_table_fills_total Pieces of VOA tables filled in after their first answer.",
-        "# TYPE voa_table_fills_total counter",
-        f"voa_table_fills_total {service.table_fills}",
-    ]
-    return "\n".join(lines) + "\n"
+        for (k, r), n in sorted(rejected.items()):
+            messages_rejected.add_metric([k, r], n)
+        yield messages_rejected
+        yield _counter(
+            "voa_messages_recovered_total",
+            "Beliefs refused because their plan had not come yet, taken when it came just"
+            " after them.",
+            recovered.items(),
+            "kind",
+        )
+        h = service.voa_seconds.snapshot()
+        yield HistogramMetricFamily(
+            "voa_computation_seconds",
+            "Time of one VOA engine call (one robot, one kind).",
+            buckets=[
+                *((str(b), c) for b, c in zip(h.buckets, h.counts, strict=True)),
+                ("+Inf", h.total),
+            ],
+            sum_value=h.sum,
+        )
+        yield _gauge(
+            "voa_decisions",
+            "Decisions in the store, by status.",
+            self._store.count_by_status().items(),
+            "status",
+        )
+        yield GaugeMetricFamily(
+            "voa_robots_online", "Robots whose liveliness token is present.", value=online
+        )
+        yield CounterMetricFamily(
+            "voa_compute_errors_total",
+            "VOA computations that failed.",
+            value=service.compute_errors,
+        )
+        first_ack = getattr(service.dispatcher, "first_ack", None)
+        if isinstance(first_ack, Summary):
+            yield _latency(
+                "voa_decision_to_first_ack_seconds",
+                "Decision handed to the drone → the vehicle's first COMMAND_ACK for it.",
+                first_ack,
+            )
+        yield _latency(
+            "voa_belief_to_voa_seconds",
+            "Belief received → VOA from it stored (quantiles over the latest samples).",
+            service.belief_latency,
+        )
+        for path, latency in service.decision_latency.items():
+            yield _latency(
+                f"voa_belief_to_decision_{path}_seconds",
+                "Belief received → the first decision cycle whose inputs include it, for beliefs"
+                + (
+                    " scored from a VOA table their robot already had when they came in."
+                    if path == "table"
+                    else " that waited for the engine (a new table or a piece of one)."
+                ),
+                latency,
+            )
+        yield CounterMetricFamily(
+            "voa_beliefs_superseded_total",
+            "Beliefs replaced by a newer one before a VOA from them was stored.",
+            value=service.beliefs_superseded,
+        )
+        yield CounterMetricFamily(
+            "voa_table_hits_total",
+            "Beliefs scored from their robot's VOA table (the belief followed the model's"
+            " prediction).",
+            value=service.table_hits,
+        )
+        yield _counter(
+            "voa_table_computations_total",
+            "VOA tables computed, by why the previous one could not serve (first, plan, assist,"
+            " departed, offline).",
+            service.table_computations.items(),
+            "reason",
+        )
+        yield CounterMetricFamily(
+            "voa_table_fills_total",
+            "Pieces of VOA tables filled in after their first answer.",
+            value=service.table_fills,
+        )
 
 
-def _summary_lines(name: str, help_text: str, summary: Summary) -> list[str]:
-    """A Prometheus summary: quantiles of the kept samples, sum and count of all."""
-    qs = (0.5, 0.9, 0.99, 0.999)
-    quantiles = [
-        f'{name}{{quantile="{q}"}} {v:.6f}'.replace("nan", "NaN")
-        for q, v in zip(qs, summary.quantiles(qs), strict=True)
-    ]
-    return [
-        f"# HELP {name} {help_text}",
-        f"# TYPE {name} summary",
-        *quantiles,
-        f"{name}_sum {summary.sum:.6f}",
-        f"{name}_count {summary.total}",
-    ]
+def _counter(name: str, help_text: str, counts: Iterable[tuple[str, int]], label: str) -> Metric:
+    """A counter with one label, its samples in label order."""
+    family = CounterMetricFamily(name, help_text, labels=[label])
+    for k, n in sorted(counts):
+        family.add_metric([k], n)
+    return family
+
+
+def _gauge(name: str, help_text: str, values: Iterable[tuple[str, int]], label: str) -> Metric:
+    """A gauge with one label, its samples in label order."""
+    family = GaugeMetricFamily(name, help_text, labels=[label])
+    for k, n in sorted(values):
+        family.add_metric([k], n)
+    return family
+
+
+def _latency(name: str, help_text: str, latency: Summary) -> Metric:
+    """A Prometheus summary: nearest-rank quantiles of the kept samples (NaN while there are
+    none), sum and count of all.  prometheus_client's own Summary keeps no quantiles, so they
+    are added here as the samples the text format defines for them."""
+    snap = latency.snapshot(QUANTILES)
+    family = SummaryMetricFamily(name, help_text, labels=[])
+    for q, v in zip(snap.quantiles, snap.values, strict=True):
+        family.add_sample(name, {"quantile": str(q)}, v)
+    family.add_metric([], snap.total, snap.sum)
+    return family

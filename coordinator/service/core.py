@@ -42,7 +42,7 @@ import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Protocol, runtime_checkable
 
@@ -60,6 +60,7 @@ from coordinator.decide.scoring import (
     score_table,
 )
 from coordinator.service.fleet import EARLY_BELIEFS_MAX, FleetState, MsgKind, RobotView
+from coordinator.service.metrics import Histogram, Summary
 from coordinator.service.records import decision_json, record_json, robot_fragment, robots_json
 from coordinator.service.store import (
     ACTIVE,
@@ -78,10 +79,6 @@ from robots.model.costmap import CostMap
 log = logging.getLogger("voa.coordinator")
 
 DECISION_SCHEMA = "voa.decision/1"
-#: Histogram buckets of one robot's VOA computation, in seconds.
-BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
-#: The belief → VOA latency summary keeps this many of the most recent samples.
-LATENCY_SAMPLES = 100_000
 #: Decisions are taken at most this often while scores change, and at least this often
 #: otherwise (active decisions are released as their robots pass their step).
 DECIDE_INTERVAL_S = 0.02
@@ -126,46 +123,6 @@ class Resumer(Protocol):
     stopped (it reads the drone's real state and resumes or ends it)."""
 
     def resume(self, decision: Decision, report: StatusReport) -> None: ...
-
-
-@dataclass
-class Histogram:
-    buckets: tuple[float, ...] = BUCKETS
-    counts: list[int] = field(default_factory=lambda: [0] * len(BUCKETS))
-    total: int = 0
-    sum: float = 0.0
-
-    def observe(self, seconds: float) -> None:
-        self.total += 1
-        self.sum += seconds
-        for i, b in enumerate(self.buckets):
-            if seconds <= b:
-                self.counts[i] += 1
-
-
-@dataclass
-class Summary:
-    """Quantiles over the most recent ``LATENCY_SAMPLES`` observations; count and sum over
-    all of them (a Prometheus summary)."""
-
-    samples: deque[float] = field(default_factory=lambda: deque(maxlen=LATENCY_SAMPLES))
-    total: int = 0
-    sum: float = 0.0
-    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
-
-    def observe(self, seconds: float) -> None:
-        with self._lock:
-            self.total += 1
-            self.sum += seconds
-            self.samples.append(seconds)
-
-    def quantiles(self, qs: tuple[float, ...]) -> list[float]:
-        """Nearest-rank quantiles of the kept samples (NaN when there are none)."""
-        with self._lock:
-            data = sorted(self.samples)
-        if not data:
-            return [float("nan") for _ in qs]
-        return [data[min(len(data) - 1, max(0, int(q * len(data) + 0.5) - 1))] for q in qs]
 
 
 def decision_id(robot_id: str, plan_id: str, kind: str, step: int, seq: int, epoch: float) -> str:

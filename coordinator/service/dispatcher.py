@@ -44,7 +44,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from coordinator.service.core import Summary
+from coordinator.service.metrics import Summary
 from coordinator.service.store import Decision, DecisionStatus
 from drone.client.mapframe import MapFrame
 from drone.client.pilot import ArmRefused, LinkLost, Pilot, PilotConfig, PilotError, PilotTimeout
