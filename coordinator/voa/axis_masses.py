@@ -128,7 +128,7 @@ def shared_rows_of_one_sd(t: FloatArray, s: float, h: int) -> FloatArray:
     g = len(t)
     n_ref = max(1, math.ceil(1.0 / (2 * TAYLOR_REACH * s)))
     reach = 1.0 / (2 * n_ref * s)
-    terms = _terms_for(reach)
+    terms = taylor_terms(reach)
     frac = t - np.floor(t)
     which = np.minimum((frac * n_ref).astype(np.int64), n_ref - 1)
     k = np.arange(-h, h + 2, dtype=np.float64)  # edges relative to floor(t)
@@ -143,10 +143,7 @@ def shared_rows_of_one_sd(t: FloatArray, s: float, h: int) -> FloatArray:
         # powers (1, τ/s, (τ/s)², …).
         coef = np.empty((terms + 1, z.size))
         coef[0] = ndtr(z)
-        he_prev, he = np.zeros_like(z), np.ones_like(z)
-        for m in range(1, terms + 1):
-            coef[m] = he * phi * (-1.0 / factorial[m - 1])
-            he_prev, he = he, z * he - (m - 1) * he_prev
+        coef[1:] = hermite_series(z, phi, terms) * (-1.0 / factorial)[:, None]
         coef = np.diff(coef, axis=1)
         if out is None:
             return np.asarray(np.vander((frac - f_ref) / s, terms + 1, increasing=True) @ coef)
@@ -157,9 +154,23 @@ def shared_rows_of_one_sd(t: FloatArray, s: float, h: int) -> FloatArray:
     return out
 
 
-def _terms_for(reach: float) -> int:
-    """Terms M with ``reach^M / √(M!) ≤ 1e-17`` (see ``shared_rows_of_one_sd``)."""
+def taylor_terms(reach: float) -> int:
+    """Terms M of a CDF's Taylor expansion in its mean, for shifts within ``reach`` s.d., that
+    leave a remainder below 1e-17: ``reach^M / √(M!) ≤ 1e-17`` (|He_{M−1}(z)·φ(z)| ≤
+    √((M−1)!)); used here and by ``gaussian_cost``."""
     m = 1
     while m < 80 and m * math.log(max(reach, 1e-300)) - 0.5 * math.lgamma(m + 1) > -39.1:
         m += 1  # e^−39.1 ≈ 1e-17
     return m
+
+
+def hermite_series(z: FloatArray, phi: FloatArray, terms: int) -> FloatArray:
+    """``φ(z)·He_{m−1}(z)`` for m = 1…``terms`` (``phi`` = φ(z)), shape (terms, *z.shape):
+    the derivatives of Φ in its mean, by the probabilists' Hermite recurrence
+    He_m = z·He_{m−1} − (m − 1)·He_{m−2}."""
+    series = np.empty((terms, *z.shape))
+    he_prev, he = np.zeros_like(z), np.ones_like(z)  # He_{−1} := 0, He_0 = 1
+    for m in range(1, terms + 1):
+        np.multiply(he, phi, out=series[m - 1])
+        he_prev, he = he, z * he - (m - 1) * he_prev
+    return series

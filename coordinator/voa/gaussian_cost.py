@@ -43,7 +43,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.special import ndtr
 
-from coordinator.voa.axis_masses import axis_masses, shared_axis_masses, shared_rows_of_one_sd
+from coordinator.voa.axis_masses import (
+    axis_masses,
+    hermite_series,
+    shared_axis_masses,
+    shared_rows_of_one_sd,
+    taylor_terms,
+)
 from coordinator.voa.smoothed_maps import smoothed_map
 from robots.model.costmap import CostMap
 
@@ -584,11 +590,7 @@ def _taylor_masses(
     mid = 0.5 * float(offsets.max() + offsets.min())
     z = (edges - (centre + mid)[:, None]) / sd  # (K, E)
     phi = np.exp(-0.5 * z * z) / np.sqrt(2 * np.pi)
-    series = np.empty((terms, *z.shape))  # φ(z)·He_{m−1}(z), m = 1…M
-    he_prev, he = np.zeros_like(z), np.ones_like(z)  # He_{−1} := 0, He_0 = 1
-    for m in range(1, terms + 1):
-        np.multiply(he, phi, out=series[m - 1])
-        he_prev, he = he, z * he - (m - 1) * he_prev
+    series = hermite_series(z, phi, terms)  # φ(z)·He_{m−1}(z), m = 1…M
     powers = ((offsets - mid)[:, None] / sd) ** np.arange(1, terms + 1) / np.cumprod(
         np.arange(1.0, terms + 1)
     )  # (N, M): (t/sd)^m / m!
@@ -604,14 +606,9 @@ _TAYLOR_REACH = 0.5
 
 
 def _taylor_terms(reach: float) -> int | None:
-    """Terms M of ``_taylor_masses`` for offsets within ``reach`` s.d.: the remainder after M
-    terms is below ``reach^M / √(M!)`` (|He_{M−1}(z)·φ(z)| ≤ √((M−1)!)), taken ≤ 1e-17."""
-    if reach > _TAYLOR_REACH:
-        return None
-    m = 1
-    while m < 60 and m * math.log(max(reach, 1e-300)) - 0.5 * math.lgamma(m + 1) > -39.1:
-        m += 1  # e^−39.1 ≈ 1e-17
-    return m
+    """Terms M of ``_taylor_masses`` for offsets within ``reach`` s.d. (None beyond
+    ``_TAYLOR_REACH``: direct CDFs then)."""
+    return None if reach > _TAYLOR_REACH else taylor_terms(reach)
 
 
 def _line(cmap: CostMap, mu: FloatArray, cov: FloatArray) -> float:

@@ -296,11 +296,8 @@ def _table_level(level: int) -> int:
 
 
 def _table_size(sigma: float, level: int) -> int:
-    eps = TABLE_EPS * 0.01 ** _table_level(level)
-    n = 4
-    while _interpolation_error(n, sigma) > eps and n < 40:
-        n += 2
-    return n
+    """Interpolation-table size N for kernels of s.d. ``sigma`` at ``level`` (at most 40)."""
+    return min(40, _box_size(sigma, TABLE_EPS * 0.01 ** _table_level(level)))
 
 
 def _resumed(
