@@ -25,7 +25,7 @@ BoolArray = NDArray[np.bool_]
 
 
 @dataclass(frozen=True)
-class Helper:
+class DroneState:
     """The helper drone's state and performance, in map metres and seconds.
 
     ``takeoff_overhead_s`` is added to every outbound flight (climb, or a takeoff when
@@ -73,7 +73,7 @@ def battery_left_s(remaining_pct: float, capacity_s: float) -> float:
 
 
 def feasibility(
-    helper: Helper,
+    helper: DroneState,
     current_step: int,
     step_duration_s: float,
     steps: ArrayLike,

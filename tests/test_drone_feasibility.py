@@ -17,7 +17,7 @@ from coordinator.service.dispatcher import CLIMB_MPS, DroneConfig, DroneDispatch
 from coordinator.service.store import Decision, StatusChange
 from drone.client.mapframe import MapFrame
 from drone.client.pilot import PilotConfig, PilotError
-from drone.feasibility import Helper
+from drone.feasibility import DroneState
 from drone.frames import Geodetic
 from drone.vehicle import telemetry
 from drone.vehicle.copter import Vehicle
@@ -27,7 +27,7 @@ from robots.model.motion import Plan
 PLAN = Plan.from_waypoints([[10.0, 30.0], [70.0, 30.0]])
 
 
-def helper(**kw: Any) -> Helper:
+def helper(**kw: Any) -> DroneState:
     base: dict[str, Any] = {
         "position": (0.0, 0.0),
         "home": (0.0, 0.0),
@@ -37,7 +37,7 @@ def helper(**kw: Any) -> Helper:
         "reserve_s": 60.0,
         "wait_in_air": True,
     }
-    return Helper(**{**base, **kw})
+    return DroneState(**{**base, **kw})
 
 
 def test_drone_intercepts_reachable_steps_only() -> None:

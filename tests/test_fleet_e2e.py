@@ -17,7 +17,13 @@ import numpy as np
 import pytest
 from processes import Fleet, metrics, voa, wait_for
 
-from coordinator.decide.normalise import Helper, Scored, choose, feasible_intercepts, normalise
+from coordinator.decide.normalise import (
+    HelperConfig,
+    Scored,
+    choose,
+    feasible_intercepts,
+    normalise,
+)
 from coordinator.voa.engine import Belief, compute_voa
 from robots.model.mapfiles import load_map
 from robots.model.motion import MotionNoise, Plan
@@ -26,7 +32,7 @@ from robots.model.motion import MotionNoise, Plan
 def recompute(record: dict[str, Any], cmap: Any) -> Scored | None:
     """The decision its record's inputs give, computed here from scratch."""
     model = record["model"]
-    helper = Helper(
+    helper = HelperConfig(
         tuple(model["helper"]["home"]), model["helper"]["speed"], model["helper"]["range"]
     )
     scored: list[Scored] = []

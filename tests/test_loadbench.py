@@ -22,7 +22,7 @@ from coordinator.bench.load_bench import (
     start_steps,
     targets,
 )
-from coordinator.service.metrics import Summary
+from coordinator.service.metrics import LatencyWindow
 from robots.model.motion import MotionNoise, Plan, belief_covariances
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -186,7 +186,7 @@ def test_targets_are_the_issues_and_a_missed_figure_fails_its_own() -> None:
 
 
 def test_summary_quantiles_are_nearest_rank() -> None:
-    s = Summary()
+    s = LatencyWindow()
     assert all(math.isnan(v) for v in s.quantiles((0.5,)))
     for v in range(1, 101):
         s.observe(v / 1000)

@@ -24,7 +24,7 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from coordinator.api.app import metrics_registry
 from coordinator.service.core import Service
-from coordinator.service.metrics import QUANTILES, Histogram, Summary, nearest_rank
+from coordinator.service.metrics import QUANTILES, Histogram, LatencyWindow, nearest_rank
 from coordinator.service.store import Store
 from coordinator.settings import CoordinatorSettings
 from robots.model.costmap import CostMap
@@ -39,6 +39,7 @@ FAMILIES = {
     "voa_decisions": "gauge",
     "voa_robots_online": "gauge",
     "voa_compute_errors": "counter",
+    "voa_refused_transitions": "counter",
     "voa_belief_to_voa_seconds": "summary",
     "voa_belief_to_decision_table_seconds": "summary",
     "voa_belief_to_decision_recompute_seconds": "summary",
@@ -60,7 +61,7 @@ class AckTimer:
     """The one attribute of a drone dispatcher that ``/metrics`` reads."""
 
     def __init__(self) -> None:
-        self.first_ack = Summary()
+        self.first_ack = LatencyWindow()
 
 
 @pytest.fixture
@@ -95,7 +96,7 @@ def test_nearest_rank_rounds_half_up_and_clamps() -> None:
 
 
 def test_summary_quantiles_are_over_the_window_count_and_sum_over_all() -> None:
-    s = Summary(samples=deque(maxlen=10))
+    s = LatencyWindow(samples=deque(maxlen=10))
     for v in range(1, 101):
         s.observe(v / 1000)
     snap = s.snapshot((0.5, 1.0))

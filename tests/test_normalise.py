@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from coordinator.decide.normalise import (
     MIN_FLIGHT_S,
-    Helper,
+    HelperConfig,
     Scored,
     candidate_lattice,
     choose,
@@ -100,7 +100,7 @@ def test_choose_is_order_independent_and_maximal(rows: list[tuple[str, str, int,
 
 def test_feasible_intercepts_respect_time_and_range() -> None:
     plan = Plan.from_waypoints([[0.0, 0.0], [40.0, 0.0]])  # m = 40, 1 m steps
-    slow = Helper(home=(20.0, 10.0), speed=1.0, range_m=1000.0)
+    slow = HelperConfig(home=(20.0, 10.0), speed=1.0, range_m=1000.0)
     got = feasible_intercepts(
         plan, current_step=0, robot_speed=1.0, helper=slow, max_candidates=100
     )
@@ -109,14 +109,14 @@ def test_feasible_intercepts_respect_time_and_range() -> None:
         assert i.flight_s == pytest.approx(dist) and dist <= i.step
     assert got and all(0 < i.step < plan.m for i in got)
     assert got[0].step == 13  # √((20−x)² + 10²) ≤ x from x = 12.5 on
-    short = Helper(home=(20.0, 0.0), speed=100.0, range_m=10.0)
+    short = HelperConfig(home=(20.0, 0.0), speed=100.0, range_m=10.0)
     steps = [i.step for i in feasible_intercepts(plan, 10, 1.0, short, 100)]
     assert steps == list(range(15, 26))  # out and back within 10 m
-    thin = feasible_intercepts(plan, 0, 1.0, Helper((0, 0), 100.0, 1e6), max_candidates=5)
+    thin = feasible_intercepts(plan, 0, 1.0, HelperConfig((0, 0), 100.0, 1e6), max_candidates=5)
     steps = [i.step for i in thin]
     assert steps == [1, 11, 20, 29, 39] == candidate_lattice(plan.m, 5)
     # Later beliefs keep the same candidates, less those passed (so VOA tables stay valid).
-    later = feasible_intercepts(plan, 15, 1.0, Helper((0, 0), 100.0, 1e6), max_candidates=5)
+    later = feasible_intercepts(plan, 15, 1.0, HelperConfig((0, 0), 100.0, 1e6), max_candidates=5)
     assert [i.step for i in later] == [20, 29, 39]
 
 

@@ -25,7 +25,7 @@ from drone.client.pilot import (
     PilotConfig,
     TargetIgnored,
 )
-from drone.feasibility import Helper, battery_left_s, feasibility
+from drone.feasibility import DroneState, battery_left_s, feasibility
 from drone.frames import Geodetic, geodetic_to_ned
 
 HOME = Geodetic(-35.363261, 149.165230, 584.0)  # the simulator's default boot position
@@ -63,7 +63,7 @@ def test_map_frame_around_an_ekf_origin_agrees_with_global() -> None:
 # --------------------------------------------------------------- feasibility
 
 
-def _helper(**kw: object) -> Helper:
+def _helper(**kw: object) -> DroneState:
     base: dict[str, object] = {
         "position": (0.0, 0.0),
         "home": (0.0, 0.0),
@@ -72,7 +72,7 @@ def _helper(**kw: object) -> Helper:
         "takeoff_overhead_s": 5.0,
         "reserve_s": 30.0,
     }
-    return Helper(**{**base, **kw})  # type: ignore[arg-type]
+    return DroneState(**{**base, **kw})  # type: ignore[arg-type]
 
 
 def test_feasibility_reachable_too_late_and_past_steps() -> None:

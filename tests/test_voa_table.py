@@ -19,7 +19,7 @@ from coordinator.decide.scoring import (
     score_table,
 )
 from coordinator.settings import CoordinatorSettings
-from drone.feasibility import Helper as DroneHelper
+from drone.feasibility import DroneState
 from robots.model.costmap import CostMap
 from robots.model.motion import MotionNoise, Plan, belief_covariances
 
@@ -71,7 +71,7 @@ def test_a_decision_from_reused_tables_equals_one_from_scratch(method: str, dron
     s = settings(localization_method=method)
     # A correlated belief with the paper recipe; an isotropic one keeps exact's fast rule.
     start_cov = np.array([[0.05, 0.01], [0.01, 0.03]]) if method == "paper" else 0.04 * np.eye(2)
-    helper = DroneHelper((5.0, 7.0), (6.0, 6.0), 2.0, 900.0, reserve_s=30.0)
+    helper = DroneState((5.0, 7.0), (6.0, 6.0), 2.0, 900.0, reserve_s=30.0)
     tables = {rid: table(rid, 2, start_cov, s) for rid in PLANS}
     for later in (3, 5, 8):
         reused, fresh = [], []

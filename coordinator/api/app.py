@@ -29,7 +29,7 @@ from pydantic import BaseModel
 
 from coordinator.service.core import Dispatcher, Service
 from coordinator.service.fleet import RobotView
-from coordinator.service.metrics import QUANTILES, Summary
+from coordinator.service.metrics import QUANTILES, LatencyWindow
 from coordinator.service.store import (
     Decision,
     DecisionStatus,
@@ -427,8 +427,13 @@ class _VoaCollector:
             "VOA computations that failed.",
             value=service.compute_errors,
         )
+        yield CounterMetricFamily(
+            "voa_refused_transitions_total",
+            "Decision status changes the lifecycle does not allow, refused (store.TRANSITIONS).",
+            value=service.refused_transitions,
+        )
         first_ack = getattr(service.dispatcher, "first_ack", None)
-        if isinstance(first_ack, Summary):
+        if isinstance(first_ack, LatencyWindow):
             yield _latency(
                 "voa_decision_to_first_ack_seconds",
                 "Decision handed to the drone → the vehicle's first COMMAND_ACK for it.",
@@ -491,7 +496,7 @@ def _gauge(name: str, help_text: str, values: Iterable[tuple[str, int]], label: 
     return family
 
 
-def _latency(name: str, help_text: str, latency: Summary) -> Metric:
+def _latency(name: str, help_text: str, latency: LatencyWindow) -> Metric:
     """A Prometheus summary: nearest-rank quantiles of the kept samples (NaN while there are
     none), sum and count of all.  prometheus_client's own Summary keeps no quantiles, so they
     are added here as the samples the text format defines for them."""

@@ -14,8 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from coordinator.settings import Strategy
-from drone.feasibility import Helper as DroneHelper
-from drone.feasibility import feasibility
+from drone.feasibility import DroneState, feasibility
 from robots.model.motion import Plan
 
 STRATEGIES: tuple[Strategy, ...] = ("none", "path_length", "remaining_cost", "per_flight_second")
@@ -25,7 +24,7 @@ MIN_FLIGHT_S = 1.0
 
 
 @dataclass(frozen=True)
-class Helper:
+class HelperConfig:
     """The assisting drone as the decision sees it: where it waits, how fast and how far
     it flies (``range_m`` is an out-and-back budget: it must come home)."""
 
@@ -62,7 +61,7 @@ def _on_lattice(out: list[Intercept], m: int, max_candidates: int) -> list[Inter
 
 
 def feasible_intercepts(
-    plan: Plan, current_step: int, robot_speed: float, helper: Helper, max_candidates: int
+    plan: Plan, current_step: int, robot_speed: float, helper: HelperConfig, max_candidates: int
 ) -> list[Intercept]:
     """Future steps ``l`` with ``c < l < m`` that the helper reaches no later than the robot
     (flight time to ``p_l`` ≤ robot time to step ``l``) and within its range, among the
@@ -82,7 +81,7 @@ def drone_intercepts(
     plan: Plan,
     current_step: int,
     robot_speed: float,
-    drone: DroneHelper,
+    drone: DroneState,
     max_candidates: int,
 ) -> list[Intercept]:
     """Like :func:`feasible_intercepts`, from the drone's real state: steps ``c < l < m``

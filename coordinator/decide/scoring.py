@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from coordinator.decide.normalise import (
-    Helper,
+    HelperConfig,
     Intercept,
     Scored,
     choice_key,
@@ -32,7 +32,7 @@ from coordinator.decide.normalise import (
     normalise,
 )
 from coordinator.settings import CoordinatorSettings
-from drone.feasibility import Helper as DroneHelper
+from drone.feasibility import DroneState
 from robots.model.costmap import CostMap
 from robots.model.motion import MotionNoise, Plan, belief_covariances
 
@@ -277,13 +277,13 @@ def intercepts_of(
     plan: Plan,
     step: int,
     speed: float,
-    drone: DroneHelper | None = None,
+    drone: DroneState | None = None,
 ) -> list[Intercept]:
     """The candidates open to a robot at ``step`` now: with ``drone`` feasibility is
     drone/feasibility.py's, else the configured helper's (spec §10)."""
     if drone is not None:
         return drone_intercepts(plan, step, speed, drone, settings.max_candidates)
-    helper = Helper(settings.helper_home, settings.helper_speed, settings.helper_range)
+    helper = HelperConfig(settings.helper_home, settings.helper_speed, settings.helper_range)
     return feasible_intercepts(plan, step, speed, helper, settings.max_candidates)
 
 

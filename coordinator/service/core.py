@@ -60,7 +60,7 @@ from coordinator.decide.scoring import (
     score_table,
 )
 from coordinator.service.fleet import EARLY_BELIEFS_MAX, FleetState, MsgKind, RobotView
-from coordinator.service.metrics import Histogram, Summary
+from coordinator.service.metrics import Histogram, LatencyWindow
 from coordinator.service.records import decision_json, record_json, robot_fragment, robots_json
 from coordinator.service.store import (
     ACTIVE,
@@ -73,7 +73,7 @@ from coordinator.service.store import (
 )
 from coordinator.service.voa_pool import MAX_CHUNK, VoaPool
 from coordinator.settings import CoordinatorSettings
-from drone.feasibility import Helper as DroneHelper
+from drone.feasibility import DroneState
 from robots.model.costmap import CostMap
 
 log = logging.getLogger("voa.coordinator")
@@ -114,7 +114,7 @@ class Dispatcher(Protocol):
 class HelperSource(Protocol):
     """A dispatcher that knows its drone's real state (``None``: it cannot take a job)."""
 
-    def helper_state(self) -> DroneHelper | None: ...
+    def helper_state(self) -> DroneState | None: ...
 
 
 @runtime_checkable
@@ -207,7 +207,7 @@ class Service:
         self._awaiting_outcome: dict[str, list[_PendingOutcome]] = {}
         self.voa_seconds = Histogram()
         #: Belief received (callback entry) → VOA from it stored, per belief that got there.
-        self.belief_latency = Summary()
+        self.belief_latency = LatencyWindow()
         #: Accepted beliefs replaced by a newer one before a VOA from them was stored.
         self.beliefs_superseded = 0
         #: Beliefs scored from their robot's table (it followed the model's prediction).
@@ -223,7 +223,7 @@ class Service:
         self._to_decide: list[tuple[float, str]] = []
         #: Belief received → the first decision cycle whose inputs include it, by whether
         #: its scores came from the robot's table (``table``) or waited for the engine.
-        self.decision_latency = {"table": Summary(), "recompute": Summary()}
+        self.decision_latency = {"table": LatencyWindow(), "recompute": LatencyWindow()}
         self.compute_errors = 0
         self.published: Counter[str] = Counter()
 
@@ -709,7 +709,7 @@ class Service:
                 return
             try:
                 self._take_results()
-                self._dispatch()
+                self._feed_pool()
                 now = time.monotonic()
                 due = DECIDE_INTERVAL_S if self._scored_since_decide else IDLE_DECIDE_S
                 if now - self._last_decide >= due:
@@ -731,7 +731,7 @@ class Service:
             wait = min(wait, first + self.settings.debounce_s - now)
         return max(0.0, wait)
 
-    def _dispatch(self) -> None:
+    def _feed_pool(self) -> None:
         """Score the due robots, oldest first.
 
         A robot whose belief follows its table's prediction and whose candidates are all in
@@ -875,7 +875,7 @@ class Service:
             view.robot_id, table.plan_id, belief, self._clock(), kinds, fragment, described
         )
 
-    def _drone_state(self) -> DroneHelper | None:
+    def _drone_state(self) -> DroneState | None:
         """The drone's real state (None without a drone dispatcher or when it cannot fly)."""
         if isinstance(self.dispatcher, HelperSource):
             return self.dispatcher.helper_state()

@@ -44,11 +44,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from coordinator.service.metrics import Summary
+from coordinator.service.metrics import LatencyWindow
 from coordinator.service.store import Decision, DecisionStatus
 from drone.client.mapframe import MapFrame
 from drone.client.pilot import ArmRefused, LinkLost, Pilot, PilotConfig, PilotError, PilotTimeout
-from drone.feasibility import Helper, feasibility
+from drone.feasibility import DroneState, feasibility
 from robots.wire.protocol import AssistMsg, BeliefMsg, PlanMsg
 
 log = logging.getLogger("voa.dispatcher")
@@ -175,7 +175,7 @@ class DroneDispatcher:
         #: perf_counter time each decision was handed over (for the decision-to-ACK figure).
         self.handed_over: dict[str, float] = {}
         #: Decision handed over → the vehicle's first COMMAND_ACK for it (``/metrics``).
-        self.first_ack = Summary()
+        self.first_ack = LatencyWindow()
 
     # --- lifecycle ---------------------------------------------------------------------------
 
@@ -222,7 +222,7 @@ class DroneDispatcher:
 
     # --- read side ---------------------------------------------------------------------------
 
-    def helper_state(self) -> Helper | None:
+    def helper_state(self) -> DroneState | None:
         """The helper for feasibility (drone/feasibility.py) from the vehicle's real state, or
         None when it cannot take a job now (no link, no position, or busy)."""
         with self._lock:
@@ -236,7 +236,7 @@ class DroneDispatcher:
         c = self.config
         pct = pilot.battery_remaining()
         overhead = c.overhead_s + (c.takeoff_alt / CLIMB_MPS if alt < GROUND_M else 0.0)
-        return Helper(
+        return DroneState(
             position=(x, y),
             home=c.home,
             cruise_speed_mps=c.cruise_mps,
@@ -703,7 +703,7 @@ def take_back(
     if not on_job:
         return "failed", f"{why.ended}; drone not on the job"
     pct = 100.0 if vehicle.battery_pct is None else vehicle.battery_pct
-    helper = Helper(
+    helper = DroneState(
         position=(x, y),
         home=config.home,
         cruise_speed_mps=config.cruise_mps,

@@ -1,6 +1,6 @@
 """What the service and its dispatcher measure about themselves, in seconds.
 
-A :class:`Histogram` of the VOA engine's call times and :class:`Summary` latency windows
+A :class:`Histogram` of the VOA engine's call times and :class:`LatencyWindow` latency windows
 (belief → VOA, belief → decision, decision → first COMMAND_ACK).  Any thread observes into
 them; a reader takes a consistent :meth:`~Histogram.snapshot`.  They know nothing of
 Prometheus: the API (``coordinator/api/app.py``) turns snapshots into its samples.
@@ -32,7 +32,7 @@ class HistogramSnapshot:
 
 
 @dataclass(frozen=True)
-class SummarySnapshot:
+class WindowSnapshot:
     """``values[i]``: the nearest-rank ``quantiles[i]`` of the kept samples (s, NaN when there
     are none); ``total`` and ``sum`` (s) over every observation, taken together."""
 
@@ -66,7 +66,7 @@ class Histogram:
 
 
 @dataclass
-class Summary:
+class LatencyWindow:
     """Quantiles over the most recent ``LATENCY_SAMPLES`` observations; count and sum over
     all of them (a Prometheus summary)."""
 
@@ -85,13 +85,13 @@ class Summary:
         """Nearest-rank quantiles of the kept samples (NaN when there are none)."""
         return list(self.snapshot(qs).values)
 
-    def snapshot(self, qs: tuple[float, ...] = QUANTILES) -> SummarySnapshot:
+    def snapshot(self, qs: tuple[float, ...] = QUANTILES) -> WindowSnapshot:
         # Sort outside the lock: observers (the VOA and decision threads) wait only for the
         # copy, not for sorting up to LATENCY_SAMPLES values.
         with self._lock:
             data, total, total_sum = list(self.samples), self.total, self.sum
         data.sort()
-        return SummarySnapshot(qs, nearest_rank(data, qs), total, total_sum)
+        return WindowSnapshot(qs, nearest_rank(data, qs), total, total_sum)
 
 
 def nearest_rank(data: list[float], qs: tuple[float, ...]) -> tuple[float, ...]:
