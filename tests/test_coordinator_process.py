@@ -241,11 +241,15 @@ def test_an_attached_dispatcher_moves_decisions_on(tmp_path: Path) -> None:
 def test_options_win_over_environment_which_wins_over_defaults(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    from coordinator.api.process import _settings
     from coordinator.cli.main import build_parser
+    from coordinator.settings import CoordinatorSettings
+    from robots.wire.config import load
 
     def _parse(argv: list[str]) -> Any:
         return build_parser(argv).parse_args(argv)
+
+    def _settings(args: Any) -> CoordinatorSettings:
+        return load(CoordinatorSettings, args)
 
     for name in list(os.environ):
         if name.startswith("VOA_"):
@@ -275,10 +279,13 @@ def test_options_win_over_environment_which_wins_over_defaults(
         "a.db",
         "--map",
         "paper:3",
+        "--helper-home",
+        "-1.5,2",
     ]
     cli = _settings(_parse(args))
     assert cli.connect == ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"] and cli.api_port == 9100
     assert (cli.fleet, cli.db, cli.map, cli.kinds) == ("x/y", "a.db", "paper:3", ["relocation"])
+    assert cli.helper_home == (-1.5, 2.0)
 
 
 def test_bad_configuration_exits_2(tmp_path: Path) -> None:

@@ -15,7 +15,7 @@ import yaml
 
 from coordinator.cli.launcher import Launcher, free_port, wait_for_port, wait_until
 from coordinator.cli.main import COMMANDS, build_parser
-from coordinator.settings import CoordinatorSettings
+from robots.wire.config import FleetSettings, env_names
 
 ROOT = Path(__file__).resolve().parents[1]
 VOA = [sys.executable, "-m", "coordinator.cli.main"]
@@ -30,8 +30,16 @@ def voa_services() -> dict[str, dict[str, Any]]:
 
 
 def known_variables() -> set[str]:
-    """Every VOA_* variable some module reads."""
-    names = {f"VOA_{field.upper()}" for field in CoordinatorSettings.model_fields}
+    """Every VOA_* variable some process reads: its settings class's fields (each process
+    loads its settings through robots/wire/config.py), and any name a module spells out."""
+    for _name, _help, loader in COMMANDS:
+        loader()  # imports the command's module, and with it its settings class
+    names: set[str] = set()
+    classes: list[type[FleetSettings]] = [FleetSettings]
+    while classes:
+        cls = classes.pop()
+        names |= set(env_names(cls).values())
+        classes.extend(cls.__subclasses__())
     for path in [
         *ROOT.glob("robots/**/*.py"),
         *ROOT.glob("drone/**/*.py"),

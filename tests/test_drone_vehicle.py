@@ -33,8 +33,9 @@ from drone.vehicle.copter import (
     WaypointReached,
 )
 from drone.vehicle.params import Params
-from drone.vehicle.sim import Settings
+from drone.vehicle.sim import Settings, add_arguments
 from drone.vehicle.streams import StreamSchedule
+from robots.wire.config import ConfigError, load
 
 HOME = Geodetic(-35.363261, 149.165230, 584.0)
 PREARM = mavlink.MAV_SYS_STATUS_PREARM_CHECK
@@ -378,26 +379,43 @@ def test_params_are_typed_and_indexed() -> None:
     assert [p.name_at(p.index(n)) for n in names] == names and p.name_at(len(p)) is None
 
 
-def test_settings_from_options_environment_and_defaults() -> None:
-    blank = argparse.Namespace(
-        mavlink=None, time_scale=None, home=None, battery_capacity_s=None, sysid=None
-    )
-    assert Settings.from_sources(blank, {}) == Settings()
+def test_settings_from_options_environment_and_defaults(monkeypatch: pytest.MonkeyPatch) -> None:
+    for name in list(os.environ):
+        if name.startswith("VOA_"):
+            monkeypatch.delenv(name)
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    blank = parser.parse_args([])
+    assert load(Settings, blank) == Settings()
+    assert Settings().mavlink == ("tcpin:127.0.0.1:5760",) and Settings().sysid == 1
     env = {
         "VOA_DRONE_MAVLINK": "tcpin:127.0.0.1:5760, udpout:127.0.0.1:14550",
         "VOA_DRONE_TIME_SCALE": "5",
         "VOA_DRONE_HOME": "47.1,8.5,400",
         "VOA_DRONE_SYSID": "7",
     }
-    s = Settings.from_sources(blank, env)
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    s = load(Settings, blank)
     assert s.mavlink == ("tcpin:127.0.0.1:5760", "udpout:127.0.0.1:14550")
     assert (s.time_scale, s.home, s.sysid) == (5.0, (47.1, 8.5, 400.0), 7)
-    args = argparse.Namespace(**{**vars(blank), "time_scale": 2.0, "mavlink": ["udpout:h:1"]})
-    s = Settings.from_sources(args, env)
-    assert s.time_scale == 2.0 and s.mavlink == ("udpout:h:1",)
-    for bad in ({"VOA_DRONE_TIME_SCALE": "0"}, {"VOA_DRONE_HOME": "1,2"}, {"VOA_DRONE_SYSID": "x"}):
-        with pytest.raises(ValueError):
-            Settings.from_sources(blank, bad)
+    args = parser.parse_args(["--time-scale", "2", "--mavlink", "udpout:h:1"])
+    s = load(Settings, args)
+    assert s.time_scale == 2.0 and s.mavlink == ("udpout:h:1",) and s.sysid == 7
+    for name in env:
+        monkeypatch.delenv(name)
+    for bad in (
+        {"VOA_DRONE_TIME_SCALE": "0"},
+        {"VOA_DRONE_HOME": "1,2"},
+        {"VOA_DRONE_HOME": "91,0,0"},
+        {"VOA_DRONE_SYSID": "x"},
+        {"VOA_DRONE_MAVLINK": " , "},
+    ):
+        with monkeypatch.context() as patch:
+            for name, value in bad.items():
+                patch.setenv(name, value)
+            with pytest.raises(ConfigError, match=next(iter(bad))):
+                load(Settings, blank)
 
 
 # ------------------------------------------------------- voa drone-sim, for real

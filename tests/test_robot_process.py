@@ -6,6 +6,8 @@ prefix so that one test's robots never show up in another's subscriptions.
 
 from __future__ import annotations
 
+import argparse
+import os
 import signal
 import socket
 import threading
@@ -22,7 +24,16 @@ from processes import voa
 
 from robots.model.motion import Plan
 from robots.sim.scenario import ScenarioError, build_robots, load_cost_map, load_scenario
-from robots.wire.bus import Bus, BusSettings, build_config, config_dict, open_session
+from robots.wire.bus import (
+    Bus,
+    BusOptions,
+    BusSettings,
+    RouterOptions,
+    build_config,
+    config_dict,
+    open_session,
+)
+from robots.wire.config import load
 from robots.wire.protocol import (
     AssistMsg,
     BeliefMsg,
@@ -212,23 +223,32 @@ def test_router_restart_beliefs_resume(tmp_path: Path) -> None:
                 wait_for(lambda: w.alive == {"r1"}, 5, "the token back")
 
 
-def test_settings_come_from_env_and_options() -> None:
-    env = {"VOA_CONNECT": "tcp/10.0.0.1:7447, tcp/10.0.0.2:7447", "VOA_FLEET": "site/a"}
-    s = BusSettings.from_env("client", environ=env, lease_ms=2000)
+def test_settings_come_from_env_and_options(monkeypatch: pytest.MonkeyPatch) -> None:
+    for name in list(os.environ):
+        if name.startswith("VOA_"):
+            monkeypatch.delenv(name)
+    monkeypatch.setenv("VOA_CONNECT", "tcp/10.0.0.1:7447, tcp/10.0.0.2:7447")
+    monkeypatch.setenv("VOA_FLEET", "site/a")
+    given = argparse.Namespace(connect=None, fleet=None)
+    s = load(BusOptions, given).bus(lease_ms=2000)
     assert s.connect == ("tcp/10.0.0.1:7447", "tcp/10.0.0.2:7447") and s.fleet == "site/a"
-    s = BusSettings.from_env("client", environ=env, connect=["tcp/127.0.0.1:1"], fleet=None)
+    given = argparse.Namespace(connect=["tcp/127.0.0.1:1"], fleet=None)
+    s = load(BusOptions, given).bus()
     assert s.connect == ("tcp/127.0.0.1:1",) and s.fleet == "site/a"
-    conf = config_dict(BusSettings.from_env("client", environ={}, lease_ms=2000))
+    monkeypatch.delenv("VOA_CONNECT")
+    conf = config_dict(load(BusOptions, argparse.Namespace()).bus(lease_ms=2000))
     assert conf["scouting/multicast/enabled"] is False
     assert conf["scouting/gossip/enabled"] is False
     assert conf["connect/endpoints"] == ["tcp/127.0.0.1:7447"]
     assert conf["connect/timeout_ms"] == 10_000 and conf["transport/link/tx/lease"] == 2000
-    routed = config_dict(BusSettings.from_env("router", environ={"VOA_LISTEN": "tcp/[::]:9"}))
-    assert routed["listen/endpoints"] == ["tcp/[::]:9"]
+    monkeypatch.setenv("VOA_LISTEN", "tcp/[::]:9")
+    routed = config_dict(load(RouterOptions, argparse.Namespace()).bus())
+    assert routed["listen/endpoints"] == ["tcp/[::]:9"] and routed["connect/endpoints"] == []
     assert "transport/link/tx/lease" not in routed  # Zenoh's default lease for the router
     build_config(BusSettings())  # Zenoh accepts every key
+    monkeypatch.setenv("VOA_FLEET", "a/*")
     with pytest.raises(ValueError, match="fleet"):
-        BusSettings.from_env(environ={"VOA_FLEET": "a/*"})
+        load(BusOptions, argparse.Namespace())
 
 
 SCENARIO = """

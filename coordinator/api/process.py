@@ -1,13 +1,9 @@
 """``voa coordinator``: the coordinator service (ingest, VOA, decisions, store, REST).
 
-Every option also comes from the environment (``coordinator/settings.py`` lists them all):
-``--connect`` ``VOA_CONNECT`` (repeatable / comma-separated), ``--fleet`` ``VOA_FLEET``,
-``--api-host`` ``VOA_API_HOST``, ``--api-port`` ``VOA_API_PORT``, ``--db`` ``VOA_DB``,
-``--map`` ``VOA_MAP``, ``--normalisation`` ``VOA_NORMALISATION``, ``--threshold``
-``VOA_THRESHOLD``, ``--kinds`` ``VOA_KINDS``, ``--workers`` ``VOA_WORKERS`` (processes
-computing VOA), ``--mavlink`` ``VOA_MAVLINK`` (the drone, e.g. ``tcp:127.0.0.1:5760``;
-without it no drone is attached and decisions stay ``proposed``).
-Options win over the environment.
+Every option also comes from the environment, options winning over variables: the fields of
+:class:`~coordinator.settings.CoordinatorSettings` (``voa coordinator --help`` lists each with
+its ``VOA_*`` variable and default).  ``--mavlink`` (``VOA_MAVLINK``) attaches the helper drone,
+e.g. ``tcp:127.0.0.1:5760``; without it decisions stay ``proposed``.
 
 SIGTERM or SIGINT: uvicorn stops accepting requests, waits at most ``shutdown_timeout_s`` for
 open ones, then the lifespan closes the service (worker, bus) and the store; exit 0.
@@ -21,63 +17,15 @@ import signal
 import sys
 from typing import Any
 
+from coordinator.settings import CoordinatorSettings
+from robots.wire.config import add_options, load
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--connect",
-        action="append",
-        metavar="ENDPOINT",
-        help="Zenoh router endpoint, repeatable (env VOA_CONNECT; default tcp/127.0.0.1:7447)",
-    )
-    parser.add_argument("--fleet", help="fleet key prefix (env VOA_FLEET; default voa/default)")
-    parser.add_argument("--api-host", help="REST bind address (env VOA_API_HOST; 127.0.0.1)")
-    parser.add_argument("--api-port", type=int, help="REST port (env VOA_API_PORT; 8080)")
-    parser.add_argument("--db", help="SQLite file (env VOA_DB; default voa.db)")
-    parser.add_argument("--map", help="cost map file or paper:SEED (env VOA_MAP; paper:0)")
-    parser.add_argument(
-        "--normalisation",
-        choices=["none", "path_length", "remaining_cost", "per_flight_second"],
-        help="score normalisation (env VOA_NORMALISATION; default path_length)",
-    )
-    parser.add_argument("--threshold", type=float, help="minimum score (env VOA_THRESHOLD; 0)")
-    parser.add_argument("--kinds", help="relocation,localization (env VOA_KINDS; default both)")
-    parser.add_argument(
-        "--workers",
-        type=int,
-        help="processes computing VOA, 0 = in this process (env VOA_WORKERS; default 1)",
-    )
-    parser.add_argument(
-        "--mavlink",
-        metavar="URL",
-        help="the helper drone's pymavlink connection, e.g. tcp:127.0.0.1:5760 "
-        "(env VOA_MAVLINK; default: no drone)",
-    )
+    add_options(parser, CoordinatorSettings)
 
 
-def _settings(args: argparse.Namespace) -> Any:
-    from coordinator.settings import CoordinatorSettings
-
-    given = {
-        name: getattr(args, name)
-        for name in (
-            "connect",
-            "fleet",
-            "api_host",
-            "api_port",
-            "db",
-            "map",
-            "normalisation",
-            "threshold",
-            "kinds",
-            "workers",
-            "mavlink",
-        )
-        if getattr(args, name, None) is not None
-    }
-    return CoordinatorSettings(**given)
-
-
-def drone_dispatcher(settings: Any) -> Any:
+def drone_dispatcher(settings: CoordinatorSettings) -> Any:
     """The DroneDispatcher ``settings`` describe, or None without ``mavlink``."""
     if not settings.mavlink:
         return None
@@ -101,7 +49,6 @@ def drone_dispatcher(settings: Any) -> Any:
 
 def run(args: argparse.Namespace) -> int:
     import uvicorn
-    from pydantic import ValidationError
 
     from coordinator.api.app import create_app
     from robots.model.costmap import MapError
@@ -111,13 +58,9 @@ def run(args: argparse.Namespace) -> int:
         level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s %(message)s"
     )
     try:
-        settings = _settings(args)
+        settings = load(CoordinatorSettings, args)
         cmap = load_map(settings.map)
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        print(f"voa: error: {first['loc'][0]}: {first['msg']}", file=sys.stderr)
-        return 2
-    except (MapError, ValueError, OSError) as exc:
+    except (MapError, ValueError, OSError) as exc:  # ConfigError is a ValueError
         print(f"voa: error: {exc}", file=sys.stderr)
         return 2
     config = uvicorn.Config(

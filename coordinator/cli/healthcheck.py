@@ -13,24 +13,31 @@ from __future__ import annotations
 import argparse
 import sys
 
+from robots.wire.bus import BusOptions, BusSettings
+from robots.wire.config import ConfigError, add_options, load
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--http", help="URL that must answer 200")
     p.add_argument("--alive", help="liveliness key under <fleet>/alive/, e.g. robots/*")
     p.add_argument("--mavlink", help="pymavlink connection string that must hear a HEARTBEAT")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds per check (default 5)")
-    p.add_argument("--connect", action="append", help="Zenoh endpoint (env VOA_CONNECT)")
-    p.add_argument("--fleet", help="fleet key prefix (env VOA_FLEET)")
+    add_options(p, BusOptions)
 
 
 def run(args: argparse.Namespace) -> int:
     if not (args.http or args.alive or args.mavlink):
         print("voa: error: give at least one of --http, --alive, --mavlink", file=sys.stderr)
         return 2
+    try:
+        bus = load(BusOptions, args).bus()
+    except ConfigError as exc:
+        print(f"voa: error: {exc}", file=sys.stderr)
+        return 2
     failures = []
     if args.http and not _http(args.http, args.timeout):
         failures.append(f"{args.http} did not answer 200")
-    if args.alive and not _alive(args, args.timeout):
+    if args.alive and not _alive(bus, args.alive, args.timeout):
         failures.append(f"no liveliness token matches alive/{args.alive}")
     if args.mavlink and not _heartbeat(args.mavlink, args.timeout):
         failures.append(f"no HEARTBEAT on {args.mavlink}")
@@ -48,16 +55,12 @@ def _http(url: str, timeout: float) -> bool:
         return False
 
 
-def _alive(args: argparse.Namespace, timeout: float) -> bool:
-    from robots.wire.bus import BusSettings, open_session
+def _alive(settings: BusSettings, key: str, timeout: float) -> bool:
+    from robots.wire.bus import open_session
 
-    overrides = {k: v for k, v in (("connect", args.connect), ("fleet", args.fleet)) if v}
-    settings = BusSettings.from_env(**overrides)
     try:
         with open_session(settings) as bus:
-            replies = bus.session.liveliness().get(
-                f"{settings.fleet}/alive/{args.alive}", timeout=timeout
-            )
+            replies = bus.session.liveliness().get(f"{settings.fleet}/alive/{key}", timeout=timeout)
             return any(getattr(r, "ok", None) is not None for r in replies)
     except Exception:  # any failure to reach the bus means unhealthy
         return False

@@ -7,20 +7,13 @@ model on a simulated clock running ``--time-scale`` times wall time, and sends H
 wall time on every link, the telemetry each link asked for, and what the vehicle announces.
 SIGTERM or SIGINT ends it cleanly within a tick. One log line per event goes to stderr.
 
-Options, each overriding its environment variable, which overrides the default:
-
-- ``--mavlink URL`` / ``VOA_DRONE_MAVLINK``: a pymavlink connection string, such as
-  ``tcpin:127.0.0.1:5760`` (SITL's SERIAL0, the default) or ``udpout:127.0.0.1:14550``;
-  repeat the option, or comma-separate the variable, for several links.
-- ``--time-scale F`` / ``VOA_DRONE_TIME_SCALE``: simulated seconds per wall second (1).
-- ``--home LAT,LON,ALT`` / ``VOA_DRONE_HOME``: the boot position in degrees and metres AMSL
-  (SITL's -35.363261,149.165230,584).
-- ``--battery-capacity-s S`` / ``VOA_DRONE_BATTERY_CAPACITY_S``: flight time on a full
-  battery (1200).
-- ``--sysid N`` / ``VOA_DRONE_SYSID``: the MAVLink system id (1).
-- ``--prearm-fail TEXT`` / ``VOA_DRONE_PREARM_FAIL``: a pre-arm check that always fails with
-  this text (arming is refused with STATUSTEXT "Arm: TEXT" unless ``ARMING_CHECK`` is 0);
-  for testing a ground station's refusal handling.
+Options, each overriding its environment variable ``VOA_DRONE_*``, which overrides the default
+(:class:`Settings`; ``voa drone-sim --help`` lists them with their variables and defaults):
+``--mavlink URL`` (repeatable, or comma-separated: one link each, e.g. ``tcpin:127.0.0.1:5760``,
+SITL's SERIAL0 and the default, or ``udpout:127.0.0.1:14550``), ``--time-scale F``, ``--home
+LAT,LON,ALT``, ``--battery-capacity-s S``, ``--sysid N``, ``--prearm-fail TEXT`` (a pre-arm check
+that always fails with this text: arming is refused with STATUSTEXT "Arm: TEXT" unless
+``ARMING_CHECK`` is 0; for testing a ground station's refusal handling).
 
 The vehicle's parameters (``drone/vehicle/params.py``) are ArduCopter's: a ground station sets, for
 example, ``SYSID_MYGCS`` (whose heartbeats count for the GCS failsafe, default 255) and
@@ -34,15 +27,18 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
 import os
 import signal
 import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Annotated
+
+from pydantic import Field
+from pydantic_settings import SettingsConfigDict
+
+from robots.wire.config import ConfigError, FleetSettings, Metavar, add_options, load
 
 if TYPE_CHECKING:
     from drone.vehicle.copter import Vehicle
@@ -57,115 +53,47 @@ TICK_S = 0.01  # the loop wakes at least this often, so ACKs go out within ~10 m
 MAX_WALL_DT_S = 0.5  # a stalled process resumes instead of jumping the simulation ahead
 HEARTBEAT_PERIOD_S = 1.0
 
-
-@dataclass(frozen=True)
-class Settings:
-    """The process's configuration: options over environment variables over defaults."""
-
-    mavlink: tuple[str, ...] = DEFAULT_MAVLINK
-    time_scale: float = 1.0
-    home: tuple[float, float, float] = DEFAULT_HOME
-    battery_capacity_s: float = DEFAULT_BATTERY_CAPACITY_S
-    sysid: int = 1
-    prearm_fail: str | None = None
-
-    def __post_init__(self) -> None:
-        if not self.mavlink or any(not url.strip() for url in self.mavlink):
-            raise ValueError("--mavlink needs at least one non-empty connection string")
-        if not (math.isfinite(self.time_scale) and 0 < self.time_scale <= 1000):
-            raise ValueError(f"--time-scale must be in (0, 1000], got {self.time_scale}")
-        lat, lon, alt = self.home
-        if not (-90 <= lat <= 90 and -180 <= lon <= 180 and math.isfinite(alt)):
-            raise ValueError(f"--home is not a position: {self.home}")
-        if not (math.isfinite(self.battery_capacity_s) and self.battery_capacity_s > 0):
-            raise ValueError(
-                f"--battery-capacity-s must be positive, got {self.battery_capacity_s}"
-            )
-        if not 1 <= self.sysid <= 254:
-            raise ValueError(f"--sysid must be 1…254, got {self.sysid}")
-
-    @classmethod
-    def from_sources(cls, args: argparse.Namespace, environ: Mapping[str, str]) -> Settings:
-        """Resolve each setting: the option if given, else ``VOA_DRONE_*``, else the default."""
-
-        def pick(option: Any, variable: str) -> Any:
-            if option is not None:
-                return option
-            value = environ.get(variable, "").strip()
-            return value or None
-
-        urls = pick(args.mavlink, "VOA_DRONE_MAVLINK")
-        if isinstance(urls, str):
-            urls = [u.strip() for u in urls.split(",")]
-        home = pick(args.home, "VOA_DRONE_HOME")
-        scale = pick(args.time_scale, "VOA_DRONE_TIME_SCALE")
-        battery = pick(args.battery_capacity_s, "VOA_DRONE_BATTERY_CAPACITY_S")
-        sysid = pick(args.sysid, "VOA_DRONE_SYSID")
-        prearm_fail = pick(getattr(args, "prearm_fail", None), "VOA_DRONE_PREARM_FAIL")
-        try:
-            return cls(
-                mavlink=tuple(urls) if urls else DEFAULT_MAVLINK,
-                time_scale=1.0 if scale is None else float(scale),
-                home=DEFAULT_HOME if home is None else _parse_home(home),
-                battery_capacity_s=DEFAULT_BATTERY_CAPACITY_S
-                if battery is None
-                else float(battery),
-                sysid=1 if sysid is None else int(sysid),
-                prearm_fail=prearm_fail,
-            )
-        except (TypeError, ValueError) as exc:
-            raise ValueError(str(exc)) from exc
+Latitude = Annotated[float, Field(ge=-90, le=90)]
+Longitude = Annotated[float, Field(ge=-180, le=180)]
 
 
-def _parse_home(text: str) -> tuple[float, float, float]:
-    parts = [p.strip() for p in str(text).split(",")]
-    if len(parts) != 3:
-        raise ValueError(f"--home wants LAT,LON,ALT, got {text!r}")
-    lat, lon, alt = (float(p) for p in parts)
-    return lat, lon, alt
+class Settings(FleetSettings):
+    """The process's configuration: options over ``VOA_DRONE_*`` variables over defaults."""
+
+    model_config = SettingsConfigDict(env_prefix="VOA_DRONE_", frozen=True)
+
+    mavlink: Annotated[tuple[str, ...], Field(min_length=1), Metavar("URL")] = Field(
+        DEFAULT_MAVLINK, description="pymavlink connection string, one link each"
+    )
+    time_scale: Annotated[float, Field(gt=0, le=1000, allow_inf_nan=False), Metavar("F")] = Field(
+        1.0, description="simulated seconds per wall second"
+    )
+    home: Annotated[
+        tuple[Latitude, Longitude, Annotated[float, Field(allow_inf_nan=False)]],
+        Metavar("LAT,LON,ALT"),
+    ] = Field(
+        DEFAULT_HOME, description="boot position in degrees and metres AMSL; SITL's by default"
+    )
+    battery_capacity_s: Annotated[float, Field(gt=0, allow_inf_nan=False), Metavar("SECONDS")] = (
+        Field(DEFAULT_BATTERY_CAPACITY_S, description="flight time on a full battery")
+    )
+    sysid: Annotated[int, Field(ge=1, le=254), Metavar("N")] = Field(
+        1, description="MAVLink system id"
+    )
+    prearm_fail: Annotated[str | None, Metavar("TEXT")] = Field(
+        None, description="a pre-arm check that always fails with TEXT, for tests"
+    )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--mavlink",
-        action="append",
-        metavar="URL",
-        help="pymavlink connection string, repeatable (default tcpin:127.0.0.1:5760; "
-        "env VOA_DRONE_MAVLINK, comma-separated)",
-    )
-    parser.add_argument(
-        "--time-scale",
-        type=float,
-        metavar="F",
-        help="simulated seconds per wall second (default 1; env VOA_DRONE_TIME_SCALE)",
-    )
-    parser.add_argument(
-        "--home",
-        metavar="LAT,LON,ALT",
-        help="boot position in degrees and metres AMSL (default SITL's "
-        "-35.363261,149.165230,584; env VOA_DRONE_HOME)",
-    )
-    parser.add_argument(
-        "--battery-capacity-s",
-        type=float,
-        metavar="SECONDS",
-        help="flight time on a full battery (default 1200; env VOA_DRONE_BATTERY_CAPACITY_S)",
-    )
-    parser.add_argument(
-        "--sysid", type=int, metavar="N", help="MAVLink system id (default 1; env VOA_DRONE_SYSID)"
-    )
-    parser.add_argument(
-        "--prearm-fail",
-        metavar="TEXT",
-        help="a pre-arm check that always fails with TEXT, for tests (env VOA_DRONE_PREARM_FAIL)",
-    )
+    add_options(parser, Settings)
 
 
 def run(args: argparse.Namespace) -> int:
     try:
-        settings = Settings.from_sources(args, os.environ)
-    except ValueError as exc:
-        print(f"voa drone-sim: error: {exc}", file=sys.stderr)
+        settings = load(Settings, args)
+    except ConfigError as exc:
+        print(f"voa: error: {exc}", file=sys.stderr)
         return 2
     logging.basicConfig(stream=sys.stderr, format="%(asctime)s %(name)s: %(message)s")
     log.setLevel(logging.INFO)

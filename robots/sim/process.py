@@ -14,9 +14,8 @@ A robot whose mission is finished stops moving but keeps its token, its plan que
 its belief/truth heartbeat: its belief then has ``step == m`` of its plan and its truth
 ``finished: true`` with the final executed cost.
 
-Every option also comes from the environment when not given: ``VOA_ROBOTS``,
-``VOA_SCENARIO``, ``VOA_MAP``, ``VOA_SEED``, ``VOA_TIME_SCALE``, ``VOA_BELIEF_RATE`` (and the bus
-variables ``VOA_CONNECT`` / ``VOA_FLEET``).
+Every option also comes from the environment when not given (:class:`RobotSettings`;
+``voa robot --help`` lists each with its ``VOA_*`` variable and default).
 
 Simulated time runs ``--time-scale`` times faster than the wall clock; every stamp and the
 plan's speed are in simulated seconds. SIGTERM or SIGINT: undeclare everything, close, exit 0.
@@ -26,70 +25,65 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import queue
 import signal
 import sys
 import threading
 import time
-from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
+
+from pydantic import Field, model_validator
+
+from robots.wire.bus import BusOptions
+from robots.wire.config import Metavar, add_options, load
 
 log = logging.getLogger("voa.robot")
 
 
-#: Options that also come from the environment: (attribute, variable, type, default).
-ENVIRONMENT: tuple[tuple[str, str, type, Any], ...] = (
-    ("robots", "VOA_ROBOTS", int, None),
-    ("scenario", "VOA_SCENARIO", str, None),
-    ("map", "VOA_MAP", str, None),
-    ("seed", "VOA_SEED", int, 0),
-    ("time_scale", "VOA_TIME_SCALE", float, 1.0),
-    ("belief_rate", "VOA_BELIEF_RATE", float, 5.0),
-)
+class RobotSettings(BusOptions):
+    """``voa robot``'s configuration: options over ``VOA_*`` variables over defaults."""
+
+    robots: Annotated[int | None, Field(ge=1), Metavar("N")] = Field(
+        None, description="simulate N generated robots r1…rN"
+    )
+    scenario: Annotated[str | None, Metavar("FILE")] = Field(
+        None, description="JSON or YAML file describing the robots"
+    )
+    map: Annotated[str | None, Metavar("SPEC")] = Field(
+        None,
+        description="cost map: .npy, .csv, ROS .yaml, example:NAME, floorplan:SEED or "
+        "paper:SEED; without one the scenario's, else paper:0",
+    )
+    seed: int = Field(0, description="random seed")
+    time_scale: Annotated[float, Field(gt=0, allow_inf_nan=False), Metavar("F")] = Field(
+        1.0, description="simulated seconds per wall second"
+    )
+    belief_rate: Annotated[float, Field(gt=0, allow_inf_nan=False), Metavar("HZ")] = Field(
+        5.0, description="publish each belief at least this often, Hz of wall time"
+    )
+
+    @model_validator(mode="after")
+    def _one_fleet(self) -> RobotSettings:
+        if self.robots is not None and self.scenario is not None:
+            raise ValueError("give either robots (--robots/VOA_ROBOTS) or a scenario, not both")
+        return self
+
+
+#: The two ways of saying which robots to simulate: one chosen on the command line shadows
+#: both variables, so ``--scenario`` works in an environment that sets ``VOA_ROBOTS``.
+CHOICE = ("robots", "scenario")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from robots.wire.bus import add_bus_arguments
-
-    fleet = parser.add_mutually_exclusive_group()
-    fleet.add_argument("--robots", type=int, help="simulate N generated robots r1…rN (VOA_ROBOTS)")
-    fleet.add_argument("--scenario", help="JSON or YAML file describing the robots (VOA_SCENARIO)")
-    parser.add_argument(
-        "--map",
-        help="cost map: .npy, .csv, ROS .yaml or paper:SEED (VOA_MAP; default: the scenario's, "
-        "else paper:0)",
-    )
-    parser.add_argument("--seed", type=int, help="random seed (VOA_SEED; default 0)")
-    parser.add_argument(
-        "--time-scale", type=float, help="simulated seconds per wall second (VOA_TIME_SCALE; 1)"
-    )
-    parser.add_argument(
-        "--belief-rate",
-        type=float,
-        help="publish each belief at least this often, Hz of wall time (VOA_BELIEF_RATE; 5)",
-    )
-    add_bus_arguments(parser)
+    add_options(parser.add_mutually_exclusive_group(), RobotSettings, only=CHOICE)
+    add_options(parser, RobotSettings, skip=CHOICE)
 
 
-def resolve_environment(args: argparse.Namespace, environ: Mapping[str, str]) -> None:
-    """Fill options not given on the command line from ``VOA_*`` variables, then defaults.
-    A command-line ``--robots`` or ``--scenario`` shadows both variables."""
-    chosen = args.robots is not None or args.scenario is not None
-    for attr, var, kind, default in ENVIRONMENT:
-        if getattr(args, attr) is not None:
-            continue
-        raw = environ.get(var, "").strip()
-        if raw and not (chosen and attr in ("robots", "scenario")):
-            try:
-                setattr(args, attr, kind(raw))
-            except ValueError:
-                raise ValueError(f"{var}={raw!r} is not a valid {kind.__name__}") from None
-        else:
-            setattr(args, attr, default)
-    if args.robots is not None and args.scenario is not None:
-        raise ValueError("give either robots (--robots/VOA_ROBOTS) or a scenario, not both")
+def settings_from(args: argparse.Namespace) -> RobotSettings:
+    """The settings ``args`` and the environment give; raises ConfigError."""
+    chosen = any(getattr(args, name) is not None for name in CHOICE)
+    return load(RobotSettings, args, ignore_env=CHOICE if chosen else ())
 
 
 @dataclass
@@ -246,7 +240,7 @@ class RobotFleet:
         link.last_wall = wall
 
 
-def _robots_from(args: argparse.Namespace) -> list[Any]:
+def _robots_from(settings: RobotSettings) -> list[Any]:
     from robots.sim.scenario import (
         DEFAULT_MAP,
         build_robots,
@@ -255,38 +249,29 @@ def _robots_from(args: argparse.Namespace) -> list[Any]:
         load_scenario,
     )
 
-    if args.scenario:
-        scenario, base = load_scenario(args.scenario)
+    if settings.scenario:
+        scenario, base = load_scenario(settings.scenario)
     else:
-        scenario, base = generated_scenario(args.robots or 1, args.seed), None
-    if args.map:
-        cmap = load_cost_map(args.map)
+        scenario, base = generated_scenario(settings.robots or 1, settings.seed), None
+    if settings.map:
+        cmap = load_cost_map(settings.map)
     else:
         cmap = load_cost_map(scenario.map or DEFAULT_MAP, base if scenario.map else None)
-    return build_robots(scenario, cmap, args.seed)
+    return build_robots(scenario, cmap, settings.seed)
 
 
 def run(args: argparse.Namespace) -> int:
     from robots.model.motion import ModelError
     from robots.sim.scenario import ScenarioError
-    from robots.wire.bus import ROBOT_LEASE_MS, BusSettings, open_session
+    from robots.wire.bus import ROBOT_LEASE_MS, open_session
 
     logging.basicConfig(
         level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s %(message)s"
     )
     try:
-        resolve_environment(args, os.environ)
-    except ValueError as exc:
-        print(f"voa: error: {exc}", file=sys.stderr)
-        return 2
-    if not args.time_scale > 0 or not args.belief_rate > 0:
-        print("voa: error: --time-scale and --belief-rate must be positive", file=sys.stderr)
-        return 2
-    try:
-        robots = _robots_from(args)
-        settings = BusSettings.from_env(
-            "client", connect=args.connect, fleet=args.fleet, lease_ms=ROBOT_LEASE_MS
-        )
+        config = settings_from(args)
+        robots = _robots_from(config)
+        settings = config.bus(lease_ms=ROBOT_LEASE_MS)
     except (ScenarioError, ModelError, ValueError) as exc:
         print(f"voa: error: {exc}", file=sys.stderr)
         return 2
@@ -304,7 +289,7 @@ def run(args: argparse.Namespace) -> int:
     log.info("connecting to %s (fleet %s)", ",".join(settings.connect_endpoints()), settings.fleet)
     try:
         with open_session(settings) as bus:
-            RobotFleet(bus, robots, args.time_scale, args.belief_rate, wake).run(stop)
+            RobotFleet(bus, robots, config.time_scale, config.belief_rate, wake).run(stop)
     except zenoh.ZError as exc:  # e.g. no router within connect/timeout_ms
         log.error("bus failure: %s", exc)
         return 1

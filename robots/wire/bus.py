@@ -10,15 +10,10 @@ Every process of the fleet (robots, router, coordinator, drone bridge) builds it
 - ``lease_ms`` sets ``transport/link/tx/lease``: the lease of the *departing* node decides
   how fast others see it gone when it freezes; robots use 2000 ms (gone in ~1.5 s).
 
-Environment variables (command-line options win over them):
-
-``VOA_CONNECT``
-    comma-separated endpoints to connect to, e.g. ``tcp/127.0.0.1:7447``
-    (default for clients: ``tcp/127.0.0.1:7447``).
-``VOA_LISTEN``
-    comma-separated endpoints to listen on (routers; default ``tcp/127.0.0.1:7447``).
-``VOA_FLEET``
-    the key prefix of the fleet (default ``voa/default``).
+A process's bus options are :class:`BusOptions` (``--connect`` / ``VOA_CONNECT``, ``--fleet`` /
+``VOA_FLEET``) or, for the router, :class:`RouterOptions` (also ``--listen`` / ``VOA_LISTEN``),
+read like every setting of the fleet (``robots/wire/config.py``: options over variables over
+defaults, lists comma-separated); :meth:`BusOptions.bus` turns them into :class:`BusSettings`.
 
 :func:`open_session` yields a :class:`Bus` that remembers what it declared and undeclares
 it all (subscribers first) before closing the session, on every exit path.
@@ -27,12 +22,14 @@ it all (subscribers first) before closing the session, on every exit path.
 from __future__ import annotations
 
 import json
-import os
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import dataclass, field, replace
-from typing import Any, Literal
+from dataclasses import dataclass, field
+from typing import Annotated, Any, Literal
 
+from pydantic import Field, field_validator
+
+from robots.wire.config import FleetSettings, Metavar
 from robots.wire.protocol import DEFAULT_FLEET, Keys
 
 Mode = Literal["client", "peer", "router"]
@@ -59,27 +56,6 @@ class BusSettings:
     lease_ms: int | None = None
     extra: Mapping[str, Any] = field(default_factory=dict)
 
-    @classmethod
-    def from_env(
-        cls, mode: Mode = "client", environ: Mapping[str, str] | None = None, **overrides: Any
-    ) -> BusSettings:
-        """Settings from ``VOA_CONNECT`` / ``VOA_LISTEN`` / ``VOA_FLEET``; ``overrides`` that
-        are not ``None`` or empty (e.g. command-line options) replace them."""
-        env = os.environ if environ is None else environ
-        base = cls(
-            mode=mode,
-            connect=_split(env.get("VOA_CONNECT", "")),
-            listen=_split(env.get("VOA_LISTEN", "")),
-            fleet=env.get("VOA_FLEET", "") or DEFAULT_FLEET,
-        )
-        given = {k: v for k, v in overrides.items() if v is not None and v != [] and v != ()}
-        for name in ("connect", "listen"):
-            if name in given:
-                given[name] = tuple(given[name])
-        settings = replace(base, **given)
-        Keys(settings.fleet)  # refuse a bad fleet prefix here, not at the first put
-        return settings
-
     @property
     def keys(self) -> Keys:
         return Keys(self.fleet)
@@ -95,8 +71,39 @@ class BusSettings:
         return (DEFAULT_ENDPOINT,)
 
 
-def _split(text: str) -> tuple[str, ...]:
-    return tuple(part.strip() for part in text.split(",") if part.strip())
+class BusOptions(FleetSettings):
+    """How a client process finds the fleet (``VOA_CONNECT``, ``VOA_FLEET``); every process's
+    settings class derives from it, so the whole fleet shares one spelling of both."""
+
+    connect: Annotated[list[str], Metavar("ENDPOINT")] = Field(
+        default_factory=lambda: [DEFAULT_ENDPOINT], description="Zenoh endpoint to connect to"
+    )
+    fleet: str = Field(DEFAULT_FLEET, description="key prefix of the fleet")
+
+    @field_validator("fleet")
+    @classmethod
+    def _fleet(cls, value: str) -> str:
+        return Keys(value).fleet  # refuse a bad prefix at start-up, not at the first put
+
+    def bus(self, mode: Mode = "client", **session: Any) -> BusSettings:
+        """The session these options describe; ``session``: the other :class:`BusSettings`
+        fields (``lease_ms``, ...)."""
+        return BusSettings(mode=mode, connect=tuple(self.connect), fleet=self.fleet, **session)
+
+
+class RouterOptions(BusOptions):
+    """A router's bus options: where it listens (``VOA_LISTEN``) and, by default, no other
+    router to connect to."""
+
+    connect: Annotated[list[str], Metavar("ENDPOINT")] = Field(
+        default_factory=list, description="another router to connect to"
+    )
+    listen: Annotated[list[str], Metavar("ENDPOINT")] = Field(
+        default_factory=lambda: [DEFAULT_ENDPOINT], description="endpoint to listen on"
+    )
+
+    def bus(self, mode: Mode = "router", **session: Any) -> BusSettings:
+        return super().bus(mode, listen=tuple(self.listen), **session)
 
 
 def config_dict(settings: BusSettings) -> dict[str, Any]:
@@ -192,25 +199,3 @@ def open_session(settings: BusSettings) -> Iterator[Bus]:
         yield bus
     finally:
         bus.close()
-
-
-def add_bus_arguments(parser: Any, listen_default: Sequence[str] | None = None) -> None:
-    """The ``--connect`` / ``--listen`` / ``--fleet`` options every fleet process takes."""
-    parser.add_argument(
-        "--connect",
-        action="append",
-        metavar="ENDPOINT",
-        help="Zenoh endpoint to connect to, repeatable (env VOA_CONNECT; default "
-        f"{DEFAULT_ENDPOINT} for clients)",
-    )
-    if listen_default is not None:
-        parser.add_argument(
-            "--listen",
-            action="append",
-            metavar="ENDPOINT",
-            help="endpoint to listen on, repeatable (env VOA_LISTEN; default "
-            f"{', '.join(listen_default)})",
-        )
-    parser.add_argument(
-        "--fleet", help=f"fleet key prefix (env VOA_FLEET; default {DEFAULT_FLEET})"
-    )

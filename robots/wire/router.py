@@ -15,30 +15,27 @@ import sys
 import threading
 from typing import Any
 
-from robots.wire.bus import DEFAULT_ENDPOINT
+from robots.wire.bus import RouterOptions
+from robots.wire.config import ConfigError, add_options, load
 
 log = logging.getLogger("voa.router")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from robots.wire.bus import add_bus_arguments
-
-    add_bus_arguments(parser, listen_default=[DEFAULT_ENDPOINT])
+    add_options(parser, RouterOptions)
 
 
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
-    from robots.wire.bus import BusSettings, open_session
+    from robots.wire.bus import open_session
 
     logging.basicConfig(
         level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s %(message)s"
     )
     try:
-        settings = BusSettings.from_env(
-            "router", listen=args.listen, connect=args.connect, fleet=args.fleet
-        )
-    except ValueError as exc:
+        settings = load(RouterOptions, args).bus()
+    except ConfigError as exc:
         print(f"voa: error: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
