@@ -32,6 +32,7 @@ from processes import (
     wait_for,
 )
 
+from coordinator.service.shared import BaseDispatcher
 from robots.wire.bus import Bus
 
 # --- hostile input --------------------------------------------------------------------------
@@ -192,7 +193,7 @@ def test_router_restart_is_survived(tmp_path: Path) -> None:
         assert proc.poll() is None
 
 
-class RecordingDispatcher:
+class RecordingDispatcher(BaseDispatcher):
     """A stand-in for a dispatcher without flight phases: accepts at once, then completes."""
 
     def __init__(self) -> None:

@@ -124,7 +124,8 @@ def test_every_metric_parses_with_its_type_and_the_figures_observed(service: Ser
     assert isinstance(service.dispatcher, AckTimer)
     service.dispatcher.first_ack.observe(0.04)
     service.table_computations["first"] += 2
-    service.table_hits, service.table_fills, service.beliefs_superseded = 5, 3, 1
+    pipeline = service.pipeline
+    pipeline.table_hits, pipeline.table_fills, pipeline.beliefs_superseded = 5, 3, 1
 
     fams = families(generate_latest(metrics_registry(service, service.store)).decode())
     expected = FAMILIES | {"voa_decision_to_first_ack_seconds": "summary"} | PROCESS_FAMILIES
@@ -178,7 +179,7 @@ def test_each_app_has_its_own_registry(tmp_path: Path) -> None:
     with Store(tmp_path / "a.db") as a, Store(tmp_path / "b.db") as b:
         cmap = CostMap(np.zeros((4, 4)))
         one, two = (Service(CoordinatorSettings(), st, cmap) for st in (a, b))
-        one.table_hits = 7
+        one.pipeline.table_hits = 7
         texts = [generate_latest(metrics_registry(s, s.store)).decode() for s in (one, two)]
     hits = [value(families(t)["voa_table_hits"], "voa_table_hits_total") for t in texts]
     assert hits == [7, 0]

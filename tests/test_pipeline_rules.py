@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coordinator.service.core import CHUNK_BUDGET_S, Service
+from coordinator.service.core import Service
+from coordinator.service.pipeline import CHUNK_BUDGET_S
 from coordinator.service.store import Store
 from coordinator.service.voa_pool import MAX_CHUNK
 from coordinator.settings import CoordinatorSettings
@@ -30,7 +31,7 @@ def test_a_chunk_holds_about_the_budget_of_engine_time(
     store = Store(tmp_path / "voa.db")
     try:
         service = Service(CoordinatorSettings(), store, CostMap(np.zeros((4, 4))))
-        service._job_seconds = job_s
-        assert service._chunk_size() == chunk
+        service.pipeline._job_seconds = job_s
+        assert service.pipeline._chunk_size() == chunk
     finally:
         store.close()

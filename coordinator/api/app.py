@@ -27,9 +27,10 @@ from prometheus_client.core import (
 from prometheus_client.exposition import choose_encoder
 from pydantic import BaseModel
 
-from coordinator.service.core import Dispatcher, Service
+from coordinator.service.core import Service
 from coordinator.service.fleet import RobotView
 from coordinator.service.metrics import QUANTILES, LatencyWindow
+from coordinator.service.shared import Dispatcher
 from coordinator.service.store import (
     Decision,
     DecisionStatus,
@@ -380,7 +381,7 @@ class _VoaCollector:
     def collect(self) -> Iterator[Metric]:
         service = self._service
         received, rejected, online = service.counters()
-        with service._lock:
+        with service.lock:
             recovered = dict(service.fleet.recovered)
         yield _counter(
             "voa_messages_total",

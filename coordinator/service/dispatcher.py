@@ -42,9 +42,10 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 from coordinator.service.metrics import LatencyWindow
+from coordinator.service.shared import FleetLink, StatusReport
 from coordinator.service.store import Decision, DecisionStatus
 from drone.client.mapframe import MapFrame
 from drone.client.pilot import ArmRefused, LinkLost, Pilot, PilotConfig, PilotError, PilotTimeout
@@ -53,7 +54,6 @@ from robots.wire.protocol import AssistMsg, BeliefMsg, PlanMsg
 
 log = logging.getLogger("voa.dispatcher")
 
-StatusReport = Callable[[str, DecisionStatus, str], None]
 #: Vertical speed assumed when estimating a takeoff (ArduCopter's WPNAV_SPEED_UP, m/s).
 CLIMB_MPS = 2.5
 #: Below this map altitude the drone counts as on the ground.
@@ -62,18 +62,6 @@ GROUND_M = 0.5
 RESET_TOL = 1e-6
 #: Statuses of a job the drone may be busy with.
 FLYING: tuple[DecisionStatus, ...] = ("dispatched", "en_route", "assisting")
-
-
-class FleetLink(Protocol):
-    """What the dispatcher needs from the fleet (the service's view of the bus)."""
-
-    def belief_of(self, robot_id: str) -> BeliefMsg | None: ...
-
-    def plan_of(self, robot_id: str) -> PlanMsg | None: ...
-
-    def is_online(self, robot_id: str) -> bool: ...
-
-    def send_assist(self, msg: AssistMsg) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -150,7 +138,7 @@ class Job:
 
 
 class DroneDispatcher:
-    """The :class:`~coordinator.service.core.Dispatcher` of a MAVLink drone.
+    """The :class:`~coordinator.service.shared.Dispatcher` of a MAVLink drone.
 
     ``bind(fleet)`` then ``start()``; ``close()`` ends the thread and the link.
     ``pilot_factory`` opens the link (a test may substitute it).
@@ -160,6 +148,7 @@ class DroneDispatcher:
         self, config: DroneConfig, pilot_factory: Callable[[PilotConfig], Pilot] = Pilot
     ) -> None:
         self.config = config
+        self.has_drone = True
         self._pilot_factory = pilot_factory
         self._fleet: FleetLink | None = None
         self._jobs: queue.SimpleQueue[Job] = queue.SimpleQueue()

@@ -1,0 +1,214 @@
+"""Deciding: choose over the fleet's latest scores (spec §10), and keep each decision's
+status as the dispatcher and the fleet move it on.
+
+A decision is *active* while its status is in ``store.ACTIVE`` and its robot is online on
+the decision's plan.  An active decision holds its robot (one decision per robot) and the
+helper (one helper).  Without a dispatcher a decision ends ``proposed``; it stops being
+active when the robot passes the step.  With one, the dispatcher ends it (completed,
+failed or cancelled).  After a restart the decisions reloaded active go back to the
+dispatcher before any new one, and those whose robot never comes back are let go.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+from typing import Any
+
+from coordinator.decide.normalise import Scored, choose
+from coordinator.decide.scoring import best_candidate
+from coordinator.service.outcomes import Outcomes
+from coordinator.service.shared import Shared, decision_id
+from coordinator.service.store import (
+    ACTIVE,
+    Decision,
+    DecisionStatus,
+    StatusChange,
+    TransitionError,
+)
+
+log = logging.getLogger("voa.coordinator")
+
+#: After a restart, reloaded decisions of robots not seen online within this time are dropped.
+RELOAD_GRACE_S = 3.0
+
+#: (robot, record fragment, current step) of each robot a decision considered.
+Inputs = list[tuple[str, bytes, int]]
+
+
+class Decisions:
+    """Chooses (on the VOA thread), moves statuses on (any thread), cancels."""
+
+    def __init__(self, shared: Shared, outcomes: Outcomes) -> None:
+        self.shared = shared
+        self.outcomes = outcomes
+        #: Chosen decisions for the recorder thread, in order (None: stop).
+        self.to_record: queue.Queue[tuple[Decision, Inputs] | None] = queue.Queue()
+        #: Decisions chosen but not stored yet → the reason of a cancellation that reached
+        #: them meanwhile (None: none did); under the lock.
+        self.unrecorded: dict[str, str | None] = {}
+        #: Decisions reloaded active at start-up, and when that was.
+        self.reloaded: set[str] = set()
+        self.started = 0.0
+        #: Status changes the lifecycle does not allow, refused (``store.TRANSITIONS``).
+        self.refused_transitions = 0
+
+    def reload(self) -> list[Decision]:
+        """Take back the decisions stored active (at start-up, before anything else)."""
+        sh = self.shared
+        self.started = sh.clock()
+        reloaded = sh.store.active_decisions()
+        for d in reloaded:
+            sh.active[d.robot_id] = d
+            self.reloaded.add(d.id)
+        if reloaded:
+            log.info("reloaded %d active decision(s) from the store", len(reloaded))
+        return reloaded
+
+    def cancel(self, rid: str, reason: str, now: float) -> None:
+        """Cancel ``rid``'s active decision (caller holds the lock)."""
+        sh = self.shared
+        d = sh.active.pop(rid, None)
+        if d is None:
+            return
+        if d.id in self.unrecorded:  # not stored yet: the recorder cancels it once it is
+            self.unrecorded[d.id] = reason
+            return
+        self.set_status(d.id, "cancelled", reason, now)
+        if sh.dispatcher is not None:
+            sh.dispatcher.cancel(d.id, reason)
+
+    def report(self, decision_id: str, status: DecisionStatus, reason: str = "") -> None:
+        """Status from the dispatcher (any thread).  A decision that has ended stays ended: a
+        late report (e.g. after the service cancelled it) changes nothing."""
+        sh = self.shared
+        with sh.lock:
+            known = sh.store.get_decision(decision_id)
+            if known is None or known.status not in ACTIVE:
+                return
+            if status == known.status:  # e.g. resumed after a restart: said in the history
+                if reason:
+                    noted, changed = sh.store.add_note(decision_id, sh.clock(), reason)
+                    if noted is not None and changed:
+                        log.info("decision %s %s (%s)", decision_id, status, reason)
+                        sh.publish(noted)
+                return
+            d = self.set_status(decision_id, status, reason, sh.clock())
+            if d is not None and status == "completed":
+                d = self.outcomes.completed(d)
+            if d is not None and d.status not in ACTIVE:
+                current = sh.active.get(d.robot_id)
+                if current is not None and current.id == d.id:
+                    del sh.active[d.robot_id]
+
+    def set_status(
+        self, did: str, status: DecisionStatus, reason: str, now: float
+    ) -> Decision | None:
+        """Store and publish a status change; a change the lifecycle refuses is logged and
+        counted (a confused report must not end the reporting thread)."""
+        sh = self.shared
+        try:
+            d, changed = sh.store.set_status(did, status, now, reason)
+        except TransitionError as exc:
+            self.refused_transitions += 1
+            log.warning("%s (%s): refused", exc, reason or "-")
+            return None
+        if d is not None and changed:
+            log.info("decision %s %s (%s)", did, status, reason or "-")
+            sh.publish(d)
+        return d
+
+    def _refresh_active(self, now: float) -> None:
+        """Forget active decisions that no longer hold their robot (caller holds the lock)."""
+        sh = self.shared
+        for rid, d in list(sh.active.items()):
+            view = sh.fleet.robot(rid)
+            plan_id = d.record.get("plan_id")
+            if view is not None and view.online and view.belief is not None:
+                if view.belief.plan_id != plan_id:
+                    self.cancel(rid, "plan changed", now)
+                elif view.belief.step >= d.step and sh.dispatcher is None:
+                    del sh.active[rid]
+                    log.info("decision %s: robot %s reached step %d", d.id, rid, d.step)
+            elif (
+                d.id in self.reloaded
+                and (view is None or not view.online)
+                and now - self.started > RELOAD_GRACE_S
+            ):
+                # Its robot never came back after our restart: nothing holds it any more.  (One
+                # that is back but has not sent a belief yet still holds it.)
+                del sh.active[rid]
+
+    def decide(self, now: float) -> Decision | None:
+        """Choose over the fleet's latest scores (spec §10); the recorder thread records it.
+
+        Only choosing happens here, under the lock: with a thousand robots the record (every
+        robot considered, about a megabyte), its fsync and its publication take tens of
+        milliseconds, which would hold up the VOA of every belief behind them.  The decision
+        holds its robot and the helper from now on; it is stored before it is published or
+        dispatched (:mod:`coordinator.service.recorder`)."""
+        sh = self.shared
+        s = sh.settings
+        with sh.lock:
+            self._refresh_active(now)
+            if len(sh.active) >= 1:  # the one helper is taken: nothing to choose
+                return None
+            inputs: Inputs = []
+            candidates: list[Scored] = []
+            fleet = sh.fleet
+            for rid, scores in sh.scores.items():
+                belief = fleet.belief_of(rid)
+                if belief is None or not fleet.is_online(rid):
+                    continue
+                if rid in sh.active or belief.correcting or belief.plan_id != scores.plan_id:
+                    continue
+                best = best_candidate(scores, belief.step, s.threshold)
+                if best is not None:
+                    candidates.append(best)
+                inputs.append((rid, scores.fragment, belief.step))
+            choice = choose(candidates, s.threshold, sh.active, 1 - len(sh.active))
+            if choice is None:
+                return None
+            chosen = sh.scores[choice.robot_id]
+            seq = int(chosen.belief["seq"])
+            epoch = fleet.robot(choice.robot_id).last_change  # type: ignore[union-attr]
+            did = decision_id(choice.robot_id, chosen.plan_id, choice.kind, choice.step, seq, epoch)
+            record: dict[str, Any] = {
+                "plan_id": chosen.plan_id,
+                "strategy": s.normalisation,
+                "threshold": s.threshold,
+                "map": s.map,
+                "map_version": sh.cmap.version,
+                "model": {
+                    "kinds": list(s.kinds),
+                    "localization_method": s.localization_method,
+                    "max_candidates": s.max_candidates,
+                    "helper": {
+                        "home": list(s.helper_home),
+                        "speed": s.helper_speed,
+                        "range": s.helper_range,
+                    },
+                },
+                "choice": {
+                    "robot_id": choice.robot_id,
+                    "kind": choice.kind,
+                    "step": choice.step,
+                    "voa": choice.voa,
+                    "score": choice.score,
+                },
+            }
+            d = Decision(
+                id=did,
+                robot_id=choice.robot_id,
+                kind=choice.kind,
+                step=choice.step,
+                status="proposed",
+                created_at=now,
+                updated_at=now,
+                record=record,
+                history=[StatusChange(status="proposed", at=now, reason="")],
+            )
+            sh.active[d.robot_id] = d
+            self.unrecorded[d.id] = None
+        self.to_record.put((d, inputs))
+        return d

@@ -1,0 +1,141 @@
+"""What the service's parts share, and the contract of the dispatcher they hand decisions to.
+
+The parts (``ingest``, ``pipeline``, ``decisions``, ``recorder``, ``outcomes``) run on
+different threads — zenoh's callbacks, the VOA thread, the recorder thread, the dispatcher's
+and the REST handlers — and meet in :class:`Shared`: the fleet's state, the latest scores,
+the active decisions, all under one lock, each taken for microseconds to milliseconds.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import threading
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from coordinator.decide.scoring import RobotScores
+from coordinator.service.fleet import FleetState
+from coordinator.service.records import decision_json
+from coordinator.service.store import Decision, DecisionStatus, Store
+from coordinator.settings import CoordinatorSettings
+from drone.feasibility import DroneState
+from robots.model.costmap import CostMap
+from robots.wire.protocol import AssistMsg, BeliefMsg, PlanMsg
+
+DECISION_SCHEMA = "voa.decision/1"
+
+#: ``report(decision_id, status, reason)``: a dispatcher's progress, from any thread.
+StatusReport = Callable[[str, DecisionStatus, str], None]
+
+
+class FleetLink(Protocol):
+    """What a dispatcher needs from the fleet (the service's view of the bus)."""
+
+    def belief_of(self, robot_id: str) -> BeliefMsg | None: ...
+
+    def plan_of(self, robot_id: str) -> PlanMsg | None: ...
+
+    def is_online(self, robot_id: str) -> bool: ...
+
+    def send_assist(self, msg: AssistMsg) -> None: ...
+
+
+class Dispatcher(Protocol):
+    """Takes decisions to a helper.  The service calls, in this order: ``bind`` (once, with
+    its view of the fleet), ``resume`` for each decision reloaded active after a restart,
+    ``start``; then ``dispatch``/``cancel`` as it decides; ``close`` when it stops.
+    ``has_drone``: the dispatcher flies a real vehicle, whose state ``helper_state()`` gives
+    (None while it cannot take a job) and which then decides what is feasible; otherwise
+    the configured helper (``VOA_HELPER_*``) does."""
+
+    has_drone: bool
+
+    def bind(self, fleet: FleetLink) -> None: ...
+
+    def resume(self, decision: Decision, report: StatusReport) -> None: ...
+
+    def start(self) -> None: ...
+
+    def dispatch(self, decision: Decision, report: StatusReport) -> None: ...
+
+    def cancel(self, decision_id: str, reason: str) -> None: ...
+
+    def helper_state(self) -> DroneState | None: ...
+
+    def close(self) -> None: ...
+
+
+class BaseDispatcher:
+    """A :class:`Dispatcher` without a vehicle: subclasses give ``dispatch`` (and whatever
+    else they need).  It takes no reloaded decision back: those stay as they were stored."""
+
+    has_drone = False
+
+    def bind(self, fleet: FleetLink) -> None:
+        pass
+
+    def resume(self, decision: Decision, report: StatusReport) -> None:
+        pass
+
+    def start(self) -> None:
+        pass
+
+    def dispatch(self, decision: Decision, report: StatusReport) -> None:
+        raise NotImplementedError
+
+    def cancel(self, decision_id: str, reason: str) -> None:
+        pass
+
+    def helper_state(self) -> DroneState | None:
+        return None
+
+    def close(self) -> None:
+        pass
+
+
+@dataclass
+class Shared:
+    """The service's common state; ``lock`` guards ``fleet``, ``scores`` and ``active``."""
+
+    settings: CoordinatorSettings
+    store: Store
+    cmap: CostMap
+    fleet: FleetState
+    clock: Callable[[], float]
+    dispatcher: Dispatcher | None
+    lock: threading.RLock = field(default_factory=threading.RLock)
+    #: The latest scores of each robot (the VOA thread writes, deciding and REST read).
+    scores: dict[str, RobotScores] = field(default_factory=dict)
+    #: Decisions holding their robot (one per robot) and the helper.
+    active: dict[str, Decision] = field(default_factory=dict)
+    #: Wakes the VOA thread (new inputs, results back, shutting down).
+    wake: threading.Event = field(default_factory=threading.Event)
+    #: The bus's decision publisher, once the session is open.
+    publisher: Any = None
+    #: Decision messages published, by status.
+    published: Counter[str] = field(default_factory=Counter)
+
+    def drone_state(self) -> DroneState | None:
+        """The drone's real state (None without a drone or while it cannot fly)."""
+        d = self.dispatcher
+        return d.helper_state() if d is not None and d.has_drone else None
+
+    def flies_a_drone(self) -> bool:
+        return self.dispatcher is not None and self.dispatcher.has_drone
+
+    def publish(self, d: Decision, record_json: bytes | None = None) -> None:
+        """``d`` on the decisions key (its record as stored when ``record_json`` is given)."""
+        if self.publisher is None:
+            return
+        self.publisher.put(decision_json(d, DECISION_SCHEMA, record_json))
+        self.published[d.status] += 1
+
+
+def decision_id(robot_id: str, plan_id: str, kind: str, step: int, seq: int, epoch: float) -> str:
+    """Deterministic: the same inputs name the same decision, so replays are no-ops.
+    ``epoch`` (when the robot last came online or changed plan) separates a restarted robot
+    process, whose seeded simulation repeats the very same (plan, seq, step) sequence."""
+    text = f"{robot_id}|{plan_id}|{kind}|{step}|{seq}|{epoch:.6f}"
+    return "d-" + hashlib.sha256(text.encode()).hexdigest()[:16]
