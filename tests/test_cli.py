@@ -105,7 +105,7 @@ def test_paper_candidates_for_every_plan_length() -> None:
     assert paper_candidates(1) == []
 
 
-@pytest.mark.parametrize("name", [c[0] for c in COMMANDS])
+@pytest.mark.parametrize("name", [c.name for c in COMMANDS])
 def test_every_registered_command_loads_and_prints_its_help(
     name: str, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -65,7 +65,7 @@ def test_services_and_policies() -> None:
 @pytest.mark.parametrize("name", ["coordinator", "robots", "drone"])
 def test_commands_exist_and_parse(name: str) -> None:
     service = voa_services()[name]
-    commands = {c[0] for c in COMMANDS}
+    commands = {c.name for c in COMMANDS}
     for argv in (service["command"], service["healthcheck"]["test"][2:]):
         assert argv[0] in commands
         build_parser(argv).parse_args(argv)  # exits (fails the test) on an unknown option

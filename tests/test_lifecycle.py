@@ -97,7 +97,7 @@ def test_the_service_refuses_a_report_the_lifecycle_does_not_allow(tmp_path: Pat
         store.add_decision(decision())
         service.report("d-1", "dispatched", "took it")
         service.report("d-1", "proposed", "confused dispatcher")  # no way back
-        assert service.refused_transitions == 1
+        assert service.decisions.refused_transitions == 1
         d = store.get_decision("d-1")
         assert d is not None and d.status == "dispatched"
     finally:

@@ -117,13 +117,13 @@ def test_every_metric_parses_with_its_type_and_the_figures_observed(service: Ser
     fleet.ingest("belief", service.keys.belief("r1"), b"{not json", 0.0)
     fleet.ingest("plan", service.keys.plan("r1"), b"[]", 0.0)
     for ms in range(1, 101):
-        service.belief_latency.observe(ms / 1000)
+        service.pipeline.belief_latency.observe(ms / 1000)
     for s in (0.003, 0.02, 0.02, 7.0):
-        service.voa_seconds.observe(s)
-    service.decision_latency["table"].observe(0.25)
+        service.pipeline.voa_seconds.observe(s)
+    service.pipeline.decision_latency["table"].observe(0.25)
     assert isinstance(service.dispatcher, AckTimer)
     service.dispatcher.first_ack.observe(0.04)
-    service.table_computations["first"] += 2
+    service.pipeline.table_computations["first"] += 2
     pipeline = service.pipeline
     pipeline.table_hits, pipeline.table_fills, pipeline.beliefs_superseded = 5, 3, 1
 
@@ -186,7 +186,7 @@ def test_each_app_has_its_own_registry(tmp_path: Path) -> None:
 
 
 def test_openmetrics_when_the_scraper_asks_for_it(service: Service) -> None:
-    service.belief_latency.observe(0.01)
+    service.pipeline.belief_latency.observe(0.01)
     encode, content_type = choose_encoder("application/openmetrics-text; version=1.0.0")
     assert content_type.startswith("application/openmetrics-text")
     text = encode(metrics_registry(service, service.store)).decode()

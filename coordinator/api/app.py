@@ -404,7 +404,7 @@ class _VoaCollector:
             recovered.items(),
             "kind",
         )
-        h = service.voa_seconds.snapshot()
+        h = service.pipeline.voa_seconds.snapshot()
         yield HistogramMetricFamily(
             "voa_computation_seconds",
             "Time of one VOA engine call (one robot, one kind).",
@@ -426,12 +426,12 @@ class _VoaCollector:
         yield CounterMetricFamily(
             "voa_compute_errors_total",
             "VOA computations that failed.",
-            value=service.compute_errors,
+            value=service.pipeline.compute_errors,
         )
         yield CounterMetricFamily(
             "voa_refused_transitions_total",
             "Decision status changes the lifecycle does not allow, refused (store.TRANSITIONS).",
-            value=service.refused_transitions,
+            value=service.decisions.refused_transitions,
         )
         first_ack = getattr(service.dispatcher, "first_ack", None)
         if isinstance(first_ack, LatencyWindow):
@@ -443,9 +443,9 @@ class _VoaCollector:
         yield _latency(
             "voa_belief_to_voa_seconds",
             "Belief received → VOA from it stored (quantiles over the latest samples).",
-            service.belief_latency,
+            service.pipeline.belief_latency,
         )
-        for path, latency in service.decision_latency.items():
+        for path, latency in service.pipeline.decision_latency.items():
             yield _latency(
                 f"voa_belief_to_decision_{path}_seconds",
                 "Belief received → the first decision cycle whose inputs include it, for beliefs"
@@ -459,25 +459,25 @@ class _VoaCollector:
         yield CounterMetricFamily(
             "voa_beliefs_superseded_total",
             "Beliefs replaced by a newer one before a VOA from them was stored.",
-            value=service.beliefs_superseded,
+            value=service.pipeline.beliefs_superseded,
         )
         yield CounterMetricFamily(
             "voa_table_hits_total",
             "Beliefs scored from their robot's VOA table (the belief followed the model's"
             " prediction).",
-            value=service.table_hits,
+            value=service.pipeline.table_hits,
         )
         yield _counter(
             "voa_table_computations_total",
             "VOA tables computed, by why the previous one could not serve (first, plan, assist,"
             " departed, offline).",
-            service.table_computations.items(),
+            service.pipeline.table_computations.items(),
             "reason",
         )
         yield CounterMetricFamily(
             "voa_table_fills_total",
             "Pieces of VOA tables filled in after their first answer.",
-            value=service.table_fills,
+            value=service.pipeline.table_fills,
         )
 
 

@@ -1,118 +1,96 @@
 """The ``voa`` command: one sub-command per job or process.
 
-Each sub-command is registered below with a loader that imports its module and returns its
-argument adder and runner; only the command being run is loaded, and those modules keep
-heavy imports inside the runner, so ``voa --help`` and the numeric commands start fast.
+Each sub-command is registered below with its module and the names of its argument adder
+and runner there; only the command being run is imported, and those modules keep heavy
+imports inside the runner, so ``voa --help`` and the numeric commands start fast.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import re
 import sys
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
-#: A sub-command's argument adder and runner.
-Handlers = tuple[
-    Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], "int | None"]
-]
+
+@dataclass(frozen=True)
+class Command:
+    """A sub-command: its module (imported only when the command runs) and the names of
+    its argument adder and runner there."""
+
+    name: str
+    help: str
+    module: str
+    add: str = "add_arguments"
+    run: str = "run"
+
+    def load(
+        self,
+    ) -> tuple[Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], Any]]:
+        module = importlib.import_module(self.module)
+        return getattr(module, self.add), getattr(module, self.run)
 
 
-# One loader per sub-command: it imports the command's module only when that command runs.
-def _compute() -> Handlers:
-    from coordinator.cli import commands
-
-    return commands.add_compute_arguments, commands.run_compute
-
-
-def _aecd() -> Handlers:
-    from coordinator.cli import commands
-
-    return commands.add_aecd_arguments, commands.run_aecd
-
-
-def _map() -> Handlers:
-    from coordinator.cli import commands
-
-    return commands.add_map_arguments, commands.run_map
-
-
-def _bench() -> Handlers:
-    from coordinator.bench import voa_bench
-
-    return voa_bench.add_arguments, voa_bench.run
-
-
-def _reproduce() -> Handlers:
-    from coordinator.evaluation import reproduce
-
-    return reproduce.add_arguments, reproduce.run
-
-
-def _demo() -> Handlers:
-    from coordinator.cli import demo
-
-    return demo.add_arguments, demo.run
-
-
-def _healthcheck() -> Handlers:
-    from coordinator.cli import healthcheck
-
-    return healthcheck.add_arguments, healthcheck.run
-
-
-def _drone_sim() -> Handlers:
-    from drone.vehicle import sim
-
-    return sim.add_arguments, sim.run
-
-
-def _drone_bench() -> Handlers:
-    from drone import bench
-
-    return bench.add_arguments, bench.run
-
-
-def _load_bench() -> Handlers:
-    from coordinator.bench import load_bench
-
-    return load_bench.add_arguments, load_bench.run
-
-
-def _router() -> Handlers:
-    from robots.wire import router
-
-    return router.add_arguments, router.run
-
-
-def _robot() -> Handlers:
-    from robots.sim import process
-
-    return process.add_arguments, process.run
-
-
-def _coordinator() -> Handlers:
-    from coordinator.api import process
-
-    return process.add_arguments, process.run
-
-
-#: (name, one-line help, loader), in the order ``voa --help`` lists them.
-COMMANDS: list[tuple[str, str, Callable[[], Handlers]]] = [
-    ("compute", "VOA for every candidate step of one path", _compute),
-    ("aecd", "Monte Carlo AECD (the ground truth VOA must match)", _aecd),
-    ("map", "write a map (floorplan:SEED, paper:SEED, a file) for map_server", _map),
-    ("bench", "benchmark the engine against the direct-summation oracle", _bench),
-    ("reproduce", "the paper's evaluation, reproduced in one command", _reproduce),
-    ("demo", "the whole fleet on loopback: router, robots, drone, coordinator", _demo),
-    ("healthcheck", "container health probes (HTTP, bus, MAVLink)", _healthcheck),
-    ("drone-sim", "the SITL-style MAVLink drone vehicle", _drone_sim),
-    ("drone-bench", "latency from decision to first COMMAND_ACK", _drone_bench),
-    ("load-bench", "fleet load: belief ingest, decision latency, REST latency", _load_bench),
-    ("router", "a Zenoh router for the fleet (routing only)", _router),
-    ("robot", "simulated ground robots publishing their beliefs", _robot),
-    ("coordinator", "the coordinator service: ingest, VOA, decisions, store, REST", _coordinator),
+#: Every sub-command, in the order ``voa --help`` lists them.
+COMMANDS: list[Command] = [
+    Command(
+        "compute",
+        "VOA for every candidate step of one path",
+        "coordinator.cli.commands",
+        "add_compute_arguments",
+        "run_compute",
+    ),
+    Command(
+        "aecd",
+        "Monte Carlo AECD (the ground truth VOA must match)",
+        "coordinator.cli.commands",
+        "add_aecd_arguments",
+        "run_aecd",
+    ),
+    Command(
+        "map",
+        "write a map (floorplan:SEED, paper:SEED, example:NAME, a file) for map_server",
+        "coordinator.cli.commands",
+        "add_map_arguments",
+        "run_map",
+    ),
+    Command(
+        "bench",
+        "benchmark the engine against the direct-summation oracle",
+        "coordinator.bench.voa_bench",
+    ),
+    Command(
+        "reproduce",
+        "the paper's evaluation, reproduced in one command",
+        "coordinator.evaluation.reproduce",
+    ),
+    Command(
+        "demo",
+        "the whole fleet on loopback: router, robots, drone, coordinator",
+        "coordinator.cli.demo",
+    ),
+    Command(
+        "healthcheck",
+        "container health probes (HTTP, bus, MAVLink)",
+        "coordinator.cli.healthcheck",
+    ),
+    Command("drone-sim", "the SITL-style MAVLink drone vehicle", "drone.vehicle.sim"),
+    Command("drone-bench", "latency from decision to first COMMAND_ACK", "drone.bench"),
+    Command(
+        "load-bench",
+        "fleet load: belief ingest, decision latency, REST latency",
+        "coordinator.bench.load_bench",
+    ),
+    Command("router", "a Zenoh router for the fleet (routing only)", "robots.wire.router"),
+    Command("robot", "simulated ground robots publishing their beliefs", "robots.sim.process"),
+    Command(
+        "coordinator",
+        "the coordinator service: ingest, VOA, decisions, store, REST",
+        "coordinator.api.process",
+    ),
 ]
 
 
@@ -142,11 +120,11 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     chosen = next((w for w in words if not w.startswith("-")), None)
     parser = _Parser(prog="voa", description=(__doc__ or "").splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    for name, help_text, load in COMMANDS:
-        p = sub.add_parser(name, help=help_text, description=help_text)
-        if name != chosen:
+    for command in COMMANDS:
+        p = sub.add_parser(command.name, help=command.help, description=command.help)
+        if command.name != chosen:
             continue
-        add, run = load()
+        add, run = command.load()
         add(p)
         p.set_defaults(_run=run)
     return parser

@@ -31,7 +31,6 @@ from coordinator.decide.scoring import RobotScores
 from coordinator.service.decisions import Decisions
 from coordinator.service.fleet import FleetState, MsgKind, RobotView
 from coordinator.service.ingest import Ingest
-from coordinator.service.metrics import Histogram, LatencyWindow
 from coordinator.service.outcomes import Outcomes
 from coordinator.service.pipeline import VoaPipeline
 from coordinator.service.recorder import Recorder
@@ -218,45 +217,3 @@ class Service:
                 Counter(self.fleet.rejected),
                 self.fleet.online_count(),
             )
-
-    # --- figures (read by /metrics) ------------------------------------------------------------
-
-    @property
-    def voa_seconds(self) -> Histogram:
-        return self.pipeline.voa_seconds
-
-    @property
-    def belief_latency(self) -> LatencyWindow:
-        return self.pipeline.belief_latency
-
-    @property
-    def decision_latency(self) -> dict[str, LatencyWindow]:
-        return self.pipeline.decision_latency
-
-    @property
-    def beliefs_superseded(self) -> int:
-        return self.pipeline.beliefs_superseded
-
-    @property
-    def table_hits(self) -> int:
-        return self.pipeline.table_hits
-
-    @property
-    def table_computations(self) -> Counter[str]:
-        return self.pipeline.table_computations
-
-    @property
-    def table_fills(self) -> int:
-        return self.pipeline.table_fills
-
-    @property
-    def compute_errors(self) -> int:
-        return self.pipeline.compute_errors
-
-    @property
-    def refused_transitions(self) -> int:
-        return self.decisions.refused_transitions
-
-    @property
-    def published(self) -> Counter[str]:
-        return self.shared.published
