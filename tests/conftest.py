@@ -46,7 +46,9 @@ SLOW_MODULES = {"test_acceptance", "test_bench", "test_reproduce", "test_mismatc
 @pytest.hookimpl(tryfirst=True)  # before ``-m`` selects on the markers set here
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """Mark every test ``process``, ``slow`` or else ``unit`` (``pytest -m unit``: the fast
-    in-process subset), by its module unless the test says so itself."""
+    in-process subset, under a minute), by its module, or by its own ``@pytest.mark.process``
+    / ``@pytest.mark.slow`` (an in-process oracle or Monte Carlo check of more than about a
+    second in an otherwise fast module); a test with either is never ``unit``."""
     for item in items:
         module = item.module.__name__.rsplit(".", 1)[-1] if item.module else ""
         if module in PROCESS_MODULES:

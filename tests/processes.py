@@ -1,12 +1,14 @@
 """Helpers for the tests that start real processes on 127.0.0.1: free ports, bounded waits,
-``voa`` sub-commands run as processes (killed on the way out whatever happened), a test
-fleet (router, coordinator, the test's own Zenoh session) and robots played by that session.
+``voa`` sub-commands run as processes (killed on the way out whatever happened), a
+``voa drone-sim`` vehicle, a test fleet (router, coordinator, the test's own Zenoh session)
+and robots played by that session.  The one copy of each: test modules import them from here.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -24,13 +26,17 @@ from robots.wire.protocol import Keys
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def free_port() -> int:
-    with socket.socket() as s:
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A port on 127.0.0.1 that is free now for ``kind`` (TCP by default, or
+    ``socket.SOCK_DGRAM``); the OS picks it, so parallel tests do not collide."""
+    with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
 
 
 def wait_for(condition: Callable[[], Any], timeout: float, what: str) -> Any:
+    """Poll ``condition`` every 50 ms until it returns something true, and return that; an
+    HTTP error or a missing key or index counts as "not yet".  Fails after ``timeout`` s."""
     deadline = time.monotonic() + timeout
     while True:
         try:
@@ -44,17 +50,22 @@ def wait_for(condition: Callable[[], Any], timeout: float, what: str) -> Any:
         time.sleep(0.05)
 
 
+def _clean_env(env: dict[str, str] | None = None) -> dict[str, str]:
+    """This environment without the caller's ``VOA_*`` settings, plus ``env``: a process under
+    test sees only what its test gives it."""
+    return {k: v for k, v in os.environ.items() if not k.startswith("VOA_")} | (env or {})
+
+
 @contextmanager
 def voa(
     *args: str, log: Path, env: dict[str, str] | None = None
 ) -> Iterator[subprocess.Popen[bytes]]:
     """Run ``voa <args>``; kill it on the way out whatever happened."""
-    clean = {k: v for k, v in os.environ.items() if not k.startswith("VOA_")} | (env or {})
     with log.open("ab") as err:
         proc = subprocess.Popen(
             [sys.executable, "-m", "coordinator.cli.main", *args],
             cwd=ROOT,
-            env=clean,
+            env=_clean_env(env),
             stdout=subprocess.DEVNULL,
             stderr=err,
         )
@@ -64,6 +75,47 @@ def voa(
             if proc.poll() is None:
                 proc.kill()
             proc.wait(timeout=10)
+
+
+class DroneSim:
+    """A ``voa drone-sim`` process serving MAVLink on ``urls``, its stderr in ``log_path``;
+    started on construction and awaited (≤ 20 s) until it logs its last link open."""
+
+    def __init__(self, log_path: Path, *urls: str, time_scale: float) -> None:
+        self.log_path = log_path
+        cmd = [sys.executable, "-m", "coordinator.cli.main", "drone-sim"]
+        cmd += ["--time-scale", str(time_scale)]
+        for url in urls:
+            cmd += ["--mavlink", url]
+        self._log = log_path.open("w")
+        self.proc = subprocess.Popen(
+            cmd, cwd=ROOT, env=_clean_env(), stdout=subprocess.DEVNULL, stderr=self._log
+        )
+        self.wait_log(f"link {urls[-1]} open", 20.0)
+
+    def wait_log(self, text: str, timeout: float) -> None:
+        """Wait up to ``timeout`` s for ``text`` in the log; fail at once if the process exits."""
+        deadline = time.monotonic() + timeout
+        while text not in self.log_path.read_text():
+            if self.proc.poll() is not None:
+                raise AssertionError(f"drone-sim exited: {self.log_path.read_text()}")
+            assert time.monotonic() < deadline, f"no {text!r} in {self.log_path.read_text()}"
+            time.sleep(0.02)
+
+    def stop(self) -> float:
+        """SIGTERM (after SIGCONT, in case a test froze it), SIGKILL if it is not gone within
+        5 s; how long it took to exit, in seconds."""
+        t = time.monotonic()
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGCONT)
+            self.proc.terminate()
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        self._log.close()
+        return time.monotonic() - t
 
 
 def coordinator_args(endpoint: str, fleet: str, api_port: int, db: Path) -> tuple[str, ...]:

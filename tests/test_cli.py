@@ -29,6 +29,7 @@ def voa(*args: str) -> subprocess.CompletedProcess[str]:
 MAP = ["--map", "floorplan:1:8x8", "--origin", "-4", "-4"]
 
 
+@pytest.mark.process  # two real ``voa compute`` runs
 def test_compute_takes_a_path_with_a_leading_negative_coordinate() -> None:
     done = voa(
         "compute", *MAP, "--path", "-2.0,0.55;2.0,0.55", "--step-length", "0.25",
@@ -58,6 +59,7 @@ def test_every_negative_value_parses_in_every_command_that_takes_a_path(command:
     assert args.origin == [-4.0, -4.0] and args.outside_cost == -1.5
 
 
+@pytest.mark.process  # nine real ``voa compute`` runs, about a second each
 def test_refusals_stay_one_line_with_exit_2() -> None:
     cases = [
         ["compute", *MAP, "--path", "-2.0,0.55", "--delta-sigma", "0.1", "--kind", "relocation"],

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import zlib
 
 import numpy as np
 import pytest
@@ -40,7 +41,9 @@ def random_cov(rng: np.random.Generator, kind: str) -> np.ndarray:
 
 @pytest.mark.parametrize("kind", ["diagonal", "full", "correlated", "axis-degenerate", "zero"])
 def test_expected_cost_matches_oracle(kind: str) -> None:
-    rng = np.random.default_rng(hash(kind) % 2**32)
+    # A seed fixed by the kind's name: ``hash`` of a str is salted per process (PYTHONHASHSEED),
+    # so seeding with it drew different data on every run.
+    rng = np.random.default_rng(zlib.crc32(kind.encode()))
     cmap = CostMap(rng.random((9, 11)) - 0.4, resolution=0.7, origin=(-2.0, 1.0), outside_cost=0.4)
     # Means inside, near and beyond the map edge, so the outside cost matters.
     means = rng.uniform([-5.0, -2.0], [9.0, 10.0], size=(12, 2))
@@ -99,7 +102,14 @@ EDGE_PATH = [[0.6, 0.8], [6.0, 9.0], [13.2, 4.0]]
 BELIEF = Belief(1, np.array([[0.3, 0.1], [0.1, 0.2]]))
 
 
-@pytest.mark.parametrize("noise_name", list(NOISES))
+#: Correlated kernels: the oracle integrates each one cell by cell, seconds per case.
+SLOW_NOISES = {"full", "path-frame"}
+
+
+@pytest.mark.parametrize(
+    "noise_name",
+    [pytest.param(n, marks=pytest.mark.slow) if n in SLOW_NOISES else n for n in NOISES],
+)
 def test_relocation_matches_oracle(noise_name: str) -> None:
     cmap = random_map(1)
     plan = Plan.from_waypoints(EDGE_PATH)
@@ -110,6 +120,7 @@ def test_relocation_matches_oracle(noise_name: str) -> None:
     np.testing.assert_allclose(fast, slow, rtol=RTOL, atol=1e-12)
 
 
+@pytest.mark.slow  # the oracle's cell-by-cell sums: 5–20 s per case
 @pytest.mark.parametrize("noise_name", list(NOISES))
 def test_localization_paper_matches_oracle(noise_name: str) -> None:
     noise = NOISES[noise_name]
@@ -128,6 +139,7 @@ def test_localization_paper_matches_oracle(noise_name: str) -> None:
     np.testing.assert_allclose(fast.voa, slow, rtol=RTOL, atol=1e-12)
 
 
+@pytest.mark.slow  # the oracle's polar rule node by node: 30–45 s per case
 @pytest.mark.parametrize("noise_name", ["isotropic", "path-frame", "full"])
 def test_localization_exact_matches_oracle(
     noise_name: str, monkeypatch: pytest.MonkeyPatch

@@ -166,6 +166,7 @@ def test_voa_map_writes_map_server_files_that_load_back(
     np.testing.assert_array_equal(load_map(tmp_path / "copy.yaml").values, paper)
 
 
+@pytest.mark.process  # three real ``voa map`` runs
 def test_voa_map_refusals_are_one_line_exit_2(tmp_path: Path) -> None:
     for args in (["floorplan:x"], ["nowhere.yaml"], ["--name", "../up", "paper:0"]):
         done = subprocess.run(

@@ -88,6 +88,7 @@ def test_agrees_with_the_polar_rule_on_random_maps(
     assert np.abs(new - ref).max() <= RTOL * scale_of(cmap, ref)
 
 
+@pytest.mark.slow  # the oracle's polar rule node by node: ~8 s
 def test_agrees_with_the_oracle() -> None:
     rng = np.random.default_rng(4)
     cmap = CostMap(rng.random((8, 9)) - 0.3, resolution=0.6, origin=(-0.5, 0.3), outside_cost=0.6)

@@ -6,8 +6,6 @@ from __future__ import annotations
 import math
 import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -15,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from processes import DroneSim, free_port
 
 from drone.client.mapframe import MapFrame
 from drone.client.pilot import (
@@ -29,7 +28,6 @@ from drone.feasibility import DroneState, battery_left_s, feasibility
 from drone.frames import Geodetic, geodetic_to_ned
 
 HOME = Geodetic(-35.363261, 149.165230, 584.0)  # the simulator's default boot position
-VOA = Path(sys.executable).with_name("voa")
 
 # ------------------------------------------------------------------ map frame
 
@@ -115,38 +113,16 @@ def test_feasibility_rejects_bad_input() -> None:
 # ----------------------------------------------------- the pilot, for real
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-class Sim:
-    """A ``voa drone-sim`` subprocess on a free loopback TCP port."""
+class Sim(DroneSim):
+    """A ``voa drone-sim`` process on a free loopback TCP port, and pilots that fly it."""
 
     def __init__(self, log_path: Path, time_scale: float) -> None:
-        self.port = _free_port()
-        url = f"tcpin:127.0.0.1:{self.port}"
-        self.log_path = log_path
-        self._log = log_path.open("w")
-        cmd = [str(VOA), "drone-sim", "--mavlink", url, "--time-scale", str(time_scale)]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=self._log)
-        deadline = time.monotonic() + 20.0
-        while f"link {url} open" not in log_path.read_text():
-            assert self.proc.poll() is None, log_path.read_text()
-            assert time.monotonic() < deadline, log_path.read_text()
-            time.sleep(0.02)
+        self.port = free_port()
+        super().__init__(log_path, f"tcpin:127.0.0.1:{self.port}", time_scale=time_scale)
 
     def pilot(self, **kw: object) -> Pilot:
         url = f"tcp:127.0.0.1:{self.port}"
         return Pilot(PilotConfig(url, MapFrame(HOME), **kw))  # type: ignore[arg-type]
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGCONT)  # in case a test froze it
-            self.proc.kill()
-        self.proc.wait(5)
-        self._log.close()
 
 
 @pytest.fixture
@@ -176,9 +152,10 @@ def _fly_up(pilot: Pilot) -> None:
 def test_no_vehicle_is_a_lost_link() -> None:
     frame = MapFrame(HOME)
     with pytest.raises(LinkLost, match="cannot open"):
-        Pilot(PilotConfig(f"tcp:127.0.0.1:{_free_port()}", frame))
+        Pilot(PilotConfig(f"tcp:127.0.0.1:{free_port()}", frame))
+    udp = free_port(socket.SOCK_DGRAM)
     with pytest.raises(LinkLost, match="no vehicle HEARTBEAT"):
-        Pilot(PilotConfig(f"udpin:127.0.0.1:{_free_port()}", frame, connect_timeout_s=0.3))
+        Pilot(PilotConfig(f"udpin:127.0.0.1:{udp}", frame, connect_timeout_s=0.3))
 
 
 @pytest.mark.timeout(40)

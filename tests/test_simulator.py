@@ -169,6 +169,7 @@ def test_deterministic_for_a_seed() -> None:
     assert not np.array_equal(np.array(a), np.array(c))
 
 
+@pytest.mark.slow  # a Monte Carlo of 1000–2000 live robot pairs against 20 000 AECD runs: 5–10 s
 @pytest.mark.parametrize(
     ("kind", "runs", "resolution"),
     [("relocation", 2000, 1.0), ("localization", 1000, 1.0), ("localization", 1000, 0.5)],

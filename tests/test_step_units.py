@@ -147,6 +147,7 @@ def small_problem() -> Problem:
     return Problem(cmap, plan, MotionNoise.isotropic(0.03), belief, [2])
 
 
+@pytest.mark.slow  # the oracle's polar rule node by node: ~2.5 s per case
 @pytest.mark.parametrize(
     "noise", [MotionNoise.isotropic(0.03), MotionNoise.world(0.04, 0.0, 0.02)], ids=str
 )
@@ -161,7 +162,13 @@ def test_exact_localization_matches_oracle_at_step_length_0_4(noise: MotionNoise
 
 
 @pytest.mark.parametrize(
-    "noise", [MotionNoise.isotropic(0.03), MotionNoise.path_frame(0.05, 0.02)], ids=str
+    "noise",
+    [
+        MotionNoise.isotropic(0.03),
+        # Correlated kernels, which the oracle integrates cell by cell: ~3.5 s.
+        pytest.param(MotionNoise.path_frame(0.05, 0.02), marks=pytest.mark.slow),
+    ],
+    ids=str,
 )
 def test_paper_localization_and_relocation_match_oracle_at_step_length_0_4(
     noise: MotionNoise,
@@ -196,6 +203,7 @@ def test_oracle_corrective_path_has_round_d_over_s_steps_of_length_s() -> None:
 # --- the Monte Carlo at s ≠ 1 -----------------------------------------------------------------
 
 
+@pytest.mark.slow  # Monte Carlo runs until the intervals are tight enough: 1.5–3 s per kind
 @pytest.mark.parametrize("kind", ["relocation", "localization"])
 def test_aecd_agrees_with_the_engine_at_step_length_0_75(kind: Kind) -> None:
     # Paper map 2 at 0.5 m, 0.75 m steps, ΔΣ = 0.1 m² per step: VOA inside every
