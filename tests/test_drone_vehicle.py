@@ -8,8 +8,6 @@ import argparse
 import math
 import os
 import socket
-import subprocess
-import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -17,6 +15,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from processes import DroneSim, free_port
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from drone.frames import Geodetic, geodetic_to_ned, ned_to_geodetic
@@ -420,55 +419,13 @@ def test_settings_from_options_environment_and_defaults(monkeypatch: pytest.Monk
 
 # ------------------------------------------------------- voa drone-sim, for real
 
-VOA = Path(sys.executable).with_name("voa")
-
-
-def _free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-class Sim:
-    """A ``voa drone-sim`` subprocess with its stderr log in a file."""
-
-    def __init__(self, log_path: Path, *urls: str, time_scale: float) -> None:
-        self.log_path = log_path
-        cmd = [str(VOA), "drone-sim", "--time-scale", str(time_scale)]
-        for url in urls:
-            cmd += ["--mavlink", url]
-        self._log = log_path.open("w")
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=self._log)
-        self.wait_log(f"link {urls[-1]} open", 20.0)
-
-    def wait_log(self, text: str, timeout: float) -> None:
-        deadline = time.monotonic() + timeout
-        while text not in self.log_path.read_text():
-            if self.proc.poll() is not None:
-                raise AssertionError(f"drone-sim exited: {self.log_path.read_text()}")
-            assert time.monotonic() < deadline, f"no {text!r} in {self.log_path.read_text()}"
-            time.sleep(0.02)
-
-    def stop(self) -> float:
-        """SIGTERM, and how long the process took to exit."""
-        t = time.monotonic()
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        self._log.close()
-        return time.monotonic() - t
-
 
 @pytest.fixture
-def start_sim(tmp_path: Path) -> Iterator[Callable[..., Sim]]:
-    sims: list[Sim] = []
+def start_sim(tmp_path: Path) -> Iterator[Callable[..., DroneSim]]:
+    sims: list[DroneSim] = []
 
-    def start(*urls: str, time_scale: float = 5.0) -> Sim:
-        sims.append(Sim(tmp_path / f"sim{len(sims)}.log", *urls, time_scale=time_scale))
+    def start(*urls: str, time_scale: float = 5.0) -> DroneSim:
+        sims.append(DroneSim(tmp_path / f"sim{len(sims)}.log", *urls, time_scale=time_scale))
         return sims[-1]
 
     try:
@@ -481,8 +438,10 @@ def start_sim(tmp_path: Path) -> Iterator[Callable[..., Sim]]:
 @pytest.fixture(scope="module")
 def tcp_sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[int]:
     """One vehicle for the TCP tests, which run in file order (telemetry first, then fly)."""
-    port = _free_port()
-    sim = Sim(tmp_path_factory.mktemp("sim") / "tcp.log", f"tcpin:127.0.0.1:{port}", time_scale=5)
+    port = free_port()
+    sim = DroneSim(
+        tmp_path_factory.mktemp("sim") / "tcp.log", f"tcpin:127.0.0.1:{port}", time_scale=5
+    )
     try:
         yield port
     finally:
@@ -728,9 +687,9 @@ def test_guided_flight_with_pymavlink_tools(tcp_sim: int) -> None:
 
 
 @pytest.mark.timeout(60)
-def test_udp_and_tcp_links_and_arming_before_ready(start_sim: Callable[..., Sim]) -> None:
+def test_udp_and_tcp_links_and_arming_before_ready(start_sim: Callable[..., DroneSim]) -> None:
     mavutil = _mavutil()
-    udp_port, tcp_port = _free_port(socket.SOCK_DGRAM), _free_port()
+    udp_port, tcp_port = free_port(socket.SOCK_DGRAM), free_port()
     udp = mavutil.mavlink_connection(f"udpin:127.0.0.1:{udp_port}", source_system=245)
     tcp = None
     try:
@@ -768,8 +727,8 @@ def test_udp_and_tcp_links_and_arming_before_ready(start_sim: Callable[..., Sim]
 
 
 @pytest.mark.timeout(60)
-def test_gcs_failsafe_over_the_wire(start_sim: Callable[..., Sim]) -> None:
-    port = _free_port()
+def test_gcs_failsafe_over_the_wire(start_sim: Callable[..., DroneSim]) -> None:
+    port = free_port()
     start_sim(f"tcpin:127.0.0.1:{port}", time_scale=10)
     m = _connect(port)
     try:

@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import os
 import signal
-import socket
 import threading
 import time
 from collections import defaultdict
@@ -20,7 +19,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from processes import voa
+from processes import free_port, voa, wait_for
 
 from robots.model.motion import Plan
 from robots.sim.scenario import ScenarioError, build_robots, load_cost_map, load_scenario
@@ -45,20 +44,6 @@ from robots.wire.protocol import (
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def wait_for(condition: Callable[[], bool], timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.02)
 
 
 def router(port: int, tmp: Path, name: str = "router") -> Any:
