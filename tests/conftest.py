@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -22,6 +24,15 @@ def fine_floor_map() -> CostMap:
     grid[70:82, 20:36] = 1.0  # table
     grid[12:20, 85:110] = 1.0  # shelf
     return CostMap(grid, resolution=0.05, origin=(-1.0, -2.0), outside_cost=0.5)
+
+
+@pytest.fixture
+def no_voa_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    """No ``VOA_*`` variable from the caller's environment for the test's duration (settings
+    read from the environment see only what the test sets)."""
+    for name in list(os.environ):
+        if name.startswith("VOA_"):
+            monkeypatch.delenv(name)
 
 
 #: Modules whose tests start real processes (router, robots, drone-sim, coordinator, workers).

@@ -50,7 +50,7 @@ def wait_for(condition: Callable[[], Any], timeout: float, what: str) -> Any:
         time.sleep(0.05)
 
 
-def _clean_env(env: dict[str, str] | None = None) -> dict[str, str]:
+def clean_env(env: dict[str, str] | None = None) -> dict[str, str]:
     """This environment without the caller's ``VOA_*`` settings, plus ``env``: a process under
     test sees only what its test gives it."""
     return {k: v for k, v in os.environ.items() if not k.startswith("VOA_")} | (env or {})
@@ -65,7 +65,7 @@ def voa(
         proc = subprocess.Popen(
             [sys.executable, "-m", "coordinator.cli.main", *args],
             cwd=ROOT,
-            env=_clean_env(env),
+            env=clean_env(env),
             stdout=subprocess.DEVNULL,
             stderr=err,
         )
@@ -89,7 +89,7 @@ class DroneSim:
             cmd += ["--mavlink", url]
         self._log = log_path.open("w")
         self.proc = subprocess.Popen(
-            cmd, cwd=ROOT, env=_clean_env(), stdout=subprocess.DEVNULL, stderr=self._log
+            cmd, cwd=ROOT, env=clean_env(), stdout=subprocess.DEVNULL, stderr=self._log
         )
         self.wait_log(f"link {urls[-1]} open", 20.0)
 

@@ -48,11 +48,7 @@ class Example(FleetSettings):
     label: str | None = Field(None, description="a label")
 
 
-@pytest.fixture(autouse=True)
-def no_voa_environment(monkeypatch: pytest.MonkeyPatch) -> None:
-    for name in list(os.environ):
-        if name.startswith("VOA_"):
-            monkeypatch.delenv(name)
+pytestmark = pytest.mark.usefixtures("no_voa_environment")  # tests/conftest.py
 
 
 def parse(*argv: str) -> argparse.Namespace:

@@ -6,7 +6,6 @@ fleet on a floor plan, robots on paths inside its free space."""
 from __future__ import annotations
 
 import itertools
-import os
 import re
 import subprocess
 import sys
@@ -15,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from processes import ROOT, free_port
+from processes import ROOT, clean_env, free_port
 
 
 def children_of(pid: int) -> set[int]:
@@ -49,7 +48,7 @@ def alive(pid: int) -> bool:
 @pytest.mark.timeout(90)
 def test_demo_runs_compares_and_leaves_no_process(tmp_path: Path) -> None:
     port = free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("VOA_")}
+    env = clean_env()
     args = ["--api-port", str(port), "--robots", "2", "--seed", "1", "--duration", "40"]
     proc = subprocess.Popen(
         [sys.executable, "-m", "coordinator.cli.main", "demo", *args, "--compare"],
@@ -83,7 +82,7 @@ def run_demo(tmp_path: Path, *args: str, timeout: float) -> tuple[str, set[int],
     """Run ``voa demo`` with ``args`` on a free port; its stdout, every process it started
     and its exit status."""
     port = free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("VOA_")}
+    env = clean_env()
     proc = subprocess.Popen(
         [sys.executable, "-m", "coordinator.cli.main", "demo", "--api-port", str(port), *args],
         cwd=ROOT,

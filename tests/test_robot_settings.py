@@ -3,18 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import os
 
 import pytest
 
 from robots.sim.process import RobotSettings, add_arguments, settings_from
 
-
-@pytest.fixture(autouse=True)
-def no_voa_environment(monkeypatch: pytest.MonkeyPatch) -> None:
-    for name in list(os.environ):
-        if name.startswith("VOA_"):
-            monkeypatch.delenv(name)
+pytestmark = pytest.mark.usefixtures("no_voa_environment")  # tests/conftest.py
 
 
 def parse(*argv: str, env: dict[str, str] | None = None) -> RobotSettings:
