@@ -11,7 +11,7 @@ key                             message              meaning
 ``robots/<id>/belief``          :class:`BeliefMsg`   plan id, seq, stamp, step, mean, covariance
 ``robots/<id>/assist``          :class:`AssistMsg`   a decision's assistance (kind, step)
 ``robots/<id>/truth``           :class:`TruthMsg`    simulator ground truth, evaluation only
-``decisions``                   decision record      each decision as made and as it changes
+``decisions``                   :class:`DecisionMsg` each decision as made and as it changes
 ``alive/robots/<id>``           liveliness token     the robot process is up
 ``alive/coordinator``           liveliness token     the coordinator is up
 ==============================  ===================  ========================================
@@ -26,7 +26,7 @@ from __future__ import annotations
 import json
 import math
 import re
-from typing import Annotated, Any, Literal, TypeVar
+from typing import Annotated, Any, ClassVar, Final, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
@@ -34,6 +34,9 @@ from robots.model.motion import PSD_TOLERANCE
 
 #: Largest payload accepted, in bytes (a 1000-waypoint plan is ~40 kB).
 MAX_PAYLOAD = 64 * 1024
+#: Largest decision message accepted: its record holds every robot considered, 1–3 kB each
+#: (plan, belief, every candidate of every kind), so a thousand robots make 1–3 MB.
+MAX_DECISION_PAYLOAD = 64 * 1024 * 1024
 DEFAULT_FLEET = "voa/default"
 _ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
@@ -43,6 +46,8 @@ Label = Annotated[str, Field(min_length=1, max_length=64)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Point = tuple[Finite, Finite]
 Matrix = tuple[tuple[Finite, Finite], tuple[Finite, Finite]]
+#: The two kinds of assistance (spec §5 relocation, §6 localization).
+Kind = Literal["relocation", "localization"]
 
 
 class ProtocolError(ValueError):
@@ -68,7 +73,11 @@ def _psd(matrix: Matrix, name: str) -> Matrix:
 
 
 class _Msg(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=False)
+    # Dumped by alias everywhere (``"schema"``, also inside a decision record's plan and
+    # belief), whoever serialises: ``encode``, FastAPI, ``model_dump_json``.
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=False, serialize_by_alias=True)
+    #: Largest payload :func:`decode` accepts for this message, bytes.
+    max_payload: ClassVar[int] = MAX_PAYLOAD
 
 
 class NoiseMsg(_Msg):
@@ -115,7 +124,7 @@ class AssistMsg(_Msg):
     schema_: Literal["voa.assist/1"] = Field("voa.assist/1", alias="schema")
     robot_id: RobotId
     decision_id: Label
-    kind: Literal["relocation", "localization"]
+    kind: Kind
     step: Annotated[int, Field(ge=1)]
     #: The plan the step refers to; a robot refuses an assist for another plan. Optional so
     #: that senders written before it still validate.
@@ -134,12 +143,172 @@ class TruthMsg(_Msg):
     finished: bool = False
 
 
+# --- decisions -------------------------------------------------------------------------------
+#
+# What the coordinator publishes on ``decisions`` (and stores, and serves over REST): each
+# decision with its record, everything needed to recompute and explain it.
+
+#: A decision's lifecycle (the coordinator's ``store.TRANSITIONS`` says which change is
+#: allowed): ``proposed → dispatched → en_route → assisting → completed``, or ``failed`` /
+#: ``cancelled`` before the end.
+DecisionStatus = Literal[
+    "proposed",
+    "dispatched",
+    "en_route",
+    "assisting",
+    "completed",
+    "failed",
+    "cancelled",
+]
+DECISION_SCHEMA: Final = "voa.decision/1"
+
+
+class StatusChange(_Msg):
+    status: DecisionStatus
+    #: Unix seconds.
+    at: float
+    reason: str = ""
+
+
+class CandidateScore(_Msg):
+    """One candidate step of one kind: the helper's flight to its intercept, the raw VOA
+    (spec §5–6, cost units) and the normalised score (spec §10; None where the strategy
+    gives none; a non-finite score is written as null)."""
+
+    step: int
+    #: Seconds of flight from the helper to the intercept point.
+    flight_s: float
+    voa: float
+    score: float | None = None
+
+
+class KindScores(_Msg):
+    """One kind's candidates of one robot, with the quantities the scores were normalised by:
+    the expected unassisted cost of the rest of the plan and the plan's length (m)."""
+
+    expected_cost: float
+    path_length: float
+    candidates: tuple[CandidateScore, ...] = ()
+
+
+class VoaTableRef(_Msg):
+    """Which VOA table a robot's values came from: its id, when it was computed (unix s) and
+    the belief (``step``, ``seq``, ``cov`` in m²) it was computed from, by ``method``."""
+
+    id: str
+    computed_at: float
+    step: int
+    seq: int
+    cov: Matrix
+    method: str
+
+
+class RobotInputs(_Msg):
+    """One robot as a decision considered it: its plan and belief as received, when it came
+    online (unix s), the table its VOA came from and its scores per kind."""
+
+    plan: PlanMsg
+    belief: BeliefMsg
+    online_since: float
+    table: VoaTableRef | None = None
+    kinds: dict[Kind, KindScores]
+
+
+class RobotRecord(RobotInputs):
+    """:class:`RobotInputs` and the step the robot was at when the decision was made (its
+    candidates with a larger step were open to the choice)."""
+
+    current_step: int
+
+
+class HelperParams(_Msg):
+    """The configured helper: where it waits (map m), its speed (m/s), its out-and-back
+    flight budget (m)."""
+
+    home: Point
+    speed: float
+    range: float
+
+
+class ModelParams(_Msg):
+    kinds: list[Kind]
+    localization_method: str
+    max_candidates: int
+    helper: HelperParams
+
+
+class Choice(_Msg):
+    """The candidate chosen: robot, kind, step, its VOA and score."""
+
+    robot_id: RobotId
+    kind: Kind
+    step: int
+    voa: float
+    score: float | None
+
+
+class Outcome(_Msg):
+    """What a completed assist realised (from the robot's truth, evaluation only) beside the
+    VOA predicted for it; fields are null until known."""
+
+    predicted_voa: float | None = None
+    executed_cost_at_assist: float | None = None
+    truth_step_at_assist: int | None = None
+    executed_cost: float | None = None
+    finished: bool = False
+
+
+def _absent(value: object) -> bool:
+    return value is None
+
+
+class DecisionRecord(_Msg):
+    """A decision's inputs and choice: the plan it is for, the normalisation (spec §10
+    ``strategy``) and ``threshold``, the map and its version, the model's parameters, the
+    choice, every robot considered (``robots``, by id) and, once a completed assist has
+    one, its ``outcome`` (left out until then)."""
+
+    plan_id: Label
+    strategy: str
+    threshold: float
+    map: str
+    map_version: str
+    model: ModelParams
+    choice: Choice
+    robots: dict[RobotId, RobotRecord] = Field(default_factory=dict)
+    outcome: Outcome | None = Field(default=None, exclude_if=_absent)
+
+
+class Decision(_Msg):
+    """One decision: what it assigns, its status now and every status it went through."""
+
+    id: Label
+    robot_id: RobotId
+    kind: Kind
+    step: int
+    status: DecisionStatus
+    #: Unix seconds.
+    created_at: float
+    updated_at: float
+    record: DecisionRecord
+    history: list[StatusChange] = Field(default_factory=list)
+
+
+class DecisionMsg(Decision):
+    """A :class:`Decision` on the ``decisions`` key: published when it is made and at every
+    change of status, history or outcome."""
+
+    max_payload: ClassVar[int] = MAX_DECISION_PAYLOAD
+    schema_: Literal["voa.decision/1"] = Field(DECISION_SCHEMA, alias="schema")
+
+
 M = TypeVar("M", bound=_Msg)
 SCHEMAS: dict[str, type[_Msg]] = {
     "voa.plan/1": PlanMsg,
     "voa.belief/1": BeliefMsg,
     "voa.assist/1": AssistMsg,
     "voa.truth/1": TruthMsg,
+    DECISION_SCHEMA: DecisionMsg,
 }
 
 
@@ -156,8 +325,8 @@ def encoding_of(msg: _Msg | str) -> str:
 def decode(payload: bytes | str, expected: type[M]) -> M:
     """Parse and validate one message of type ``expected``; raise ProtocolError."""
     raw = payload.encode() if isinstance(payload, str) else bytes(payload)
-    if len(raw) > MAX_PAYLOAD:
-        raise ProtocolError("oversized", f"{len(raw)} bytes > {MAX_PAYLOAD}")
+    if len(raw) > expected.max_payload:
+        raise ProtocolError("oversized", f"{len(raw)} bytes > {expected.max_payload}")
     try:
         doc: Any = json.loads(raw, parse_constant=_refuse_constant)
     except _NonFinite as exc:
