@@ -13,6 +13,8 @@ from typing import Any
 
 import pytest
 
+from coordinator.decide.normalise import Scored
+from coordinator.service.decisions import decision_record
 from coordinator.service.dispatcher import (
     RESTART,
     DroneConfig,
@@ -22,6 +24,7 @@ from coordinator.service.dispatcher import (
     take_back,
 )
 from coordinator.service.store import Decision, DecisionStatus, StatusChange
+from coordinator.settings import CoordinatorSettings
 from drone.client.mapframe import MapFrame
 from drone.client.pilot import LinkLost, PilotConfig, PilotError
 from drone.frames import Geodetic
@@ -280,7 +283,9 @@ def decision(status: DecisionStatus) -> Decision:
         status=status,
         created_at=0.0,
         updated_at=0.0,
-        record={"plan_id": "p1"},
+        record=decision_record(
+            CoordinatorSettings(), "v", "p1", Scored("r1", "relocation", STEP, 0.5, 0.1)
+        ),
         history=[StatusChange(status="proposed", at=0.0, reason="")],
     )
 

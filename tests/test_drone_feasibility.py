@@ -12,9 +12,11 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from coordinator.decide.normalise import candidate_lattice, drone_intercepts
+from coordinator.decide.normalise import Scored, candidate_lattice, drone_intercepts
+from coordinator.service.decisions import decision_record
 from coordinator.service.dispatcher import CLIMB_MPS, DroneConfig, DroneDispatcher
 from coordinator.service.store import Decision, StatusChange
+from coordinator.settings import CoordinatorSettings
 from drone.client.mapframe import MapFrame
 from drone.client.pilot import PilotConfig, PilotError
 from drone.feasibility import DroneState
@@ -141,7 +143,9 @@ def decision() -> Decision:
         status="proposed",
         created_at=0.0,
         updated_at=0.0,
-        record={"plan_id": "p1"},
+        record=decision_record(
+            CoordinatorSettings(), "v", "p1", Scored("r1", "relocation", 20, 0.5, 0.1)
+        ),
         history=[StatusChange(status="proposed", at=0.0, reason="")],
     )
 

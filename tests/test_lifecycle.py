@@ -9,7 +9,9 @@ from typing import get_args
 import numpy as np
 import pytest
 
+from coordinator.decide.normalise import Scored
 from coordinator.service.core import Service
+from coordinator.service.decisions import decision_record
 from coordinator.service.dispatcher import FLYING
 from coordinator.service.store import (
     ACTIVE,
@@ -36,7 +38,9 @@ def decision(did: str = "d-1") -> Decision:
         status="proposed",
         created_at=0.0,
         updated_at=0.0,
-        record={"plan_id": "p1"},
+        record=decision_record(
+            CoordinatorSettings(), "v", "p1", Scored("r1", "relocation", 5, 0.5, 0.1)
+        ),
         history=[StatusChange(status="proposed", at=0.0, reason="")],
     )
 

@@ -10,7 +10,6 @@ import numpy as np
 
 from coordinator.decide.normalise import Scored, choose
 from coordinator.decide.scoring import (
-    KindScores,
     RobotScores,
     TableJob,
     best_candidate,
@@ -22,24 +21,35 @@ from coordinator.settings import CoordinatorSettings
 from coordinator.voa.engine import Belief, compute_voa
 from robots.model.costmap import CostMap
 from robots.model.motion import MotionNoise, Plan
+from robots.wire.protocol import BeliefMsg, CandidateScore, Kind, KindScores
+
+
+def belief(step: int, seq: int = 1) -> BeliefMsg:
+    return BeliefMsg(
+        robot_id="r1", plan_id="p", seq=seq, stamp=0.0, step=step, mean=(0, 0), cov=((0, 0), (0, 0))
+    )
 
 
 def scores(rid: str, step: int, rng: random.Random) -> RobotScores:
-    kinds = {}
+    kinds: dict[Kind, KindScores] = {}
     for kind in ("relocation", "localization"):
         steps = sorted(rng.sample(range(1, 30), rng.randint(0, 6)))
         voa = [rng.choice([0.0, 0.5, 1.0, rng.random()]) for _ in steps]
         score = [rng.choice([v, v / 2, None, float("nan")]) for v in voa]
-        kinds[kind] = KindScores(1.0, 10.0, steps, [1.0] * len(steps), voa, score)
-    return RobotScores(rid, "p", {"step": step, "seq": 1}, 0.0, kinds)
+        candidates = tuple(
+            CandidateScore(step=st, flight_s=1.0, voa=v, score=sc)
+            for st, v, sc in zip(steps, voa, score, strict=True)
+        )
+        kinds[kind] = KindScores(expected_cost=1.0, path_length=10.0, candidates=candidates)
+    return RobotScores(rid, "p", belief(step), 0.0, kinds)
 
 
 def every_candidate(sc: RobotScores, current: int) -> list[Scored]:
     return [
-        Scored(sc.robot_id, kind, st, v, s)
+        Scored(sc.robot_id, kind, c.step, c.voa, c.score)
         for kind, ks in sc.kinds.items()
-        for st, v, s in zip(ks.steps, ks.voa, ks.score, strict=True)
-        if st > current
+        for c in ks.candidates
+        if c.step > current
     ]
 
 
@@ -49,7 +59,7 @@ def test_best_candidate_then_choose_equals_choose_over_everything() -> None:
         fleet = [scores(f"r{i}", rng.randint(0, 10), rng) for i in range(rng.randint(1, 6))]
         threshold = rng.choice([0.0, 0.2, -1.0])
         # The robot may have moved on since its scores were computed (current ≠ scored step).
-        current = {sc.robot_id: sc.belief["step"] + rng.choice([0, 0, 1, 5]) for sc in fleet}
+        current = {sc.robot_id: sc.belief.step + rng.choice([0, 0, 1, 5]) for sc in fleet}
         busy = {sc.robot_id for sc in fleet if rng.random() < 0.2}
         everything = [c for sc in fleet for c in every_candidate(sc, current[sc.robot_id])]
         want = choose(everything, threshold, busy)
@@ -73,16 +83,17 @@ def test_a_robot_with_correlated_noise_is_scored_with_its_own_noise() -> None:
     result = compute_table(settings, cmap, job)
     assert result.error is None and result.table is not None
     kinds = score_table(settings, result.table, plan, 3, picks)
-    belief = Belief(3, np.array(cov))
+    start = Belief(3, np.array(cov))
     for kind in ("relocation", "localization"):
-        ks = kinds[kind]
+        steps = [c.step for c in kinds[kind].candidates]
+        voa = [c.voa for c in kinds[kind].candidates]
         # The plan's lattice of 4 candidates, less step 1 (passed).
-        assert len(ks.steps) == 3 and all(s > 3 for s in ks.steps)
-        want = compute_voa(cmap, plan, noise, kind, ks.steps, belief=belief, method="paper").voa
+        assert len(steps) == 3 and all(s > 3 for s in steps)
+        want = compute_voa(cmap, plan, noise, kind, steps, belief=start, method="paper").voa
         # The table holds every step ahead, computed in one call: the same values.
-        np.testing.assert_allclose(ks.voa, want, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(voa, want, rtol=1e-12, atol=1e-14)
         # Scored with isotropic noise instead, the values differ: the noise model matters.
         other = compute_voa(
-            cmap, plan, MotionNoise.isotropic(0.2), kind, ks.steps, belief=belief, method="paper"
+            cmap, plan, MotionNoise.isotropic(0.2), kind, steps, belief=start, method="paper"
         ).voa
-        assert not np.allclose(ks.voa, other)
+        assert not np.allclose(voa, other)

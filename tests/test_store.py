@@ -10,10 +10,18 @@ from pathlib import Path
 
 import pytest
 
+from coordinator.decide.normalise import Scored
+from coordinator.service.decisions import decision_record
 from coordinator.service.store import MIGRATIONS, Decision, RobotEvent, StatusChange, Store
+from coordinator.settings import CoordinatorSettings
+from robots.wire.protocol import DecisionRecord, Kind, Outcome
 
 
-def decision(i: int, robot: str = "r1", kind: str = "relocation", at: float = 100.0) -> Decision:
+def record(robot: str = "r1", kind: Kind = "relocation", step: int = 10) -> DecisionRecord:
+    return decision_record(CoordinatorSettings(), "v", "p1", Scored(robot, kind, step, 0.5, 0.1))
+
+
+def decision(i: int, robot: str = "r1", kind: Kind = "relocation", at: float = 100.0) -> Decision:
     return Decision(
         id=f"d-{i}",
         robot_id=robot,
@@ -22,7 +30,7 @@ def decision(i: int, robot: str = "r1", kind: str = "relocation", at: float = 10
         status="proposed",
         created_at=at + i,
         updated_at=at + i,
-        record={"choice": {"step": 10 + i}, "n": i},
+        record=record(robot, kind, 10 + i),
         history=[StatusChange(status="proposed", at=at + i)],
     )
 
@@ -94,10 +102,12 @@ def test_reopen_after_a_killed_writer(tmp_path: Path) -> None:
     script = textwrap.dedent(f"""
         import os, signal
         from coordinator.service.store import Decision, Store
+        from robots.wire.protocol import DecisionRecord
+        record = DecisionRecord.model_validate_json({record().model_dump_json()!r})
         s = Store({str(path)!r}).open()
         for i in range(50):
             s.add_decision(Decision(id=f"d-{{i}}", robot_id="r1", kind="relocation", step=i,
-                                    status="proposed", created_at=i, updated_at=i))
+                                    status="proposed", created_at=i, updated_at=i, record=record))
         s.set_status("d-7", "cancelled", 99.0, "x")
         os.kill(os.getpid(), signal.SIGKILL)
     """)
@@ -115,6 +125,7 @@ def test_reopen_after_a_killed_writer(tmp_path: Path) -> None:
                 status="proposed",
                 created_at=1,
                 updated_at=1,
+                record=record(),
             )
         )
         assert s.list_decisions(limit=1000).total == 50
@@ -134,8 +145,8 @@ def test_migration_2_moves_history_choice_and_outcome_out_of_old_records(tmp_pat
         {"status": "proposed", "at": 1.0, "reason": ""},
         {"status": "completed", "at": 2.0, "reason": "done"},
     ]
-    record = {"choice": {"step": 4, "voa": 0.5}, "outcome": {"executed_cost": 3.0}, "n": 1}
-    doc = json.dumps({"record": record, "history": history})
+    old = record(step=4).model_dump() | {"outcome": {"executed_cost": 3.0}}
+    doc = json.dumps({"record": old, "history": history})
     db.execute(
         "INSERT INTO decisions VALUES ('d-old', 'r1', 'relocation', 4, 'completed', 1, 2, ?)",
         (doc,),
@@ -144,19 +155,19 @@ def test_migration_2_moves_history_choice_and_outcome_out_of_old_records(tmp_pat
     with Store(path) as s:
         assert s.schema_version() == len(MIGRATIONS)
         full = s.get_decision("d-old")
-        assert full is not None and full.record == record
+        assert full is not None and full.record == DecisionRecord.model_validate(old)
+        assert full.record.outcome == Outcome(executed_cost=3.0)
         assert [h.status for h in full.history] == ["proposed", "completed"]
         summary = s.list_decisions().items[0]
-        assert summary.choice == record["choice"] and summary.outcome == record["outcome"]
+        assert summary.choice == full.record.choice and summary.outcome == full.record.outcome
         assert not hasattr(summary, "record")
         # Later changes go to the new columns and leave the record alone.
-        s.set_outcome("d-old", {"finished": True})
+        s.set_outcome("d-old", Outcome(executed_cost=3.0, finished=True))
         again = s.get_decision("d-old")
-        assert again is not None and again.record["outcome"] == {
-            "executed_cost": 3.0,
-            "finished": True,
-        }
-        assert again.record["n"] == 1
+        assert again is not None and again.record.outcome == Outcome(
+            executed_cost=3.0, finished=True
+        )
+        assert again.record.model_copy(update={"outcome": None}) == record(step=4)
 
 
 def test_readers_see_every_commit_while_a_writer_works(store: Store) -> None:
@@ -195,8 +206,77 @@ def test_every_committed_decision_change_counts_as_a_write(store: Store) -> None
     store.set_status("d-42", "cancelled", 200.0, "x")
     store.set_status("d-42", "cancelled", 201.0, "x")  # no change
     assert store.decision_writes == before + 2
-    store.set_outcome("d-42", {"finished": True})
+    store.set_outcome("d-42", Outcome(finished=True))
     assert store.decision_writes == before + 3
     store.list_decisions()
     store.get_decision("d-42")
     assert store.decision_writes == before + 3
+
+
+def test_a_whole_decision_is_its_stored_record_spliced_into_its_header(tmp_path: Path) -> None:
+    """Decisions read from the store carry their record's header (what the service works
+    with); a whole one — every robot considered — comes as JSON straight from the stored text,
+    and that JSON is the typed Decision, outcome and all."""
+    import json
+
+    from coordinator.service.records import record_json, robot_fragment, robots_json
+    from robots.wire.protocol import (
+        BeliefMsg,
+        CandidateScore,
+        KindScores,
+        NoiseMsg,
+        PlanMsg,
+        RobotInputs,
+        RobotRecord,
+    )
+
+    inputs = RobotInputs(
+        plan=PlanMsg(
+            robot_id="r1",
+            plan_id="p1",
+            waypoints=[(0.0, 0.0), (4.0, 0.0)],
+            noise=NoiseMsg(q=((0.1, 0.0), (0.0, 0.1))),
+        ),
+        belief=BeliefMsg(
+            robot_id="r1",
+            plan_id="p1",
+            seq=1,
+            stamp=1.0,
+            step=1,
+            mean=(1.0, 0.0),
+            cov=((0.1, 0.0), (0.0, 0.1)),
+        ),
+        online_since=1.0,
+        kinds={
+            "relocation": KindScores(
+                expected_cost=1.0,
+                path_length=4.0,
+                candidates=(CandidateScore(step=2, flight_s=1.0, voa=0.5, score=0.125),),
+            )
+        },
+    )
+    frag = robot_fragment(inputs)
+    raw = record_json(decision(1).record, robots_json([("r1", frag, 1), ("r2", frag, 0)]))
+    with Store(tmp_path / "voa.db") as s:
+        with pytest.raises(ValueError, match="not this decision's record"):
+            s.add_decision(decision(2), raw)
+        assert s.add_decision(decision(1), raw)
+        s.set_outcome("d-1", Outcome(predicted_voa=0.5))
+        d = s.get_decision("d-1")
+        assert d is not None and d.record.robots == {}
+        assert d.record.choice == decision(1).record.choice
+        assert d.record.outcome == Outcome(predicted_voa=0.5)
+        assert s.record_text("d-1") == raw
+        body = s.decision_json("d-1")
+        assert body is not None
+        whole = Decision.model_validate_json(body)
+        assert whole.record.robots["r2"] == RobotRecord(**dict(inputs), current_step=0)
+        robots = whole.record.robots
+        assert whole == d.model_copy(
+            update={"record": d.record.model_copy(update={"robots": robots})}
+        )
+        page = json.loads(s.decisions_json(full=True))
+        assert page["total"] == 1 and Decision.model_validate(page["items"][0]) == whole
+        summaries = json.loads(s.decisions_json())
+        assert summaries == json.loads(s.list_decisions().model_dump_json())
+        assert s.decision_json("nope") is None and s.record_text("nope") is None

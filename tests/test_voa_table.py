@@ -22,6 +22,7 @@ from coordinator.settings import CoordinatorSettings
 from drone.feasibility import DroneState
 from robots.model.costmap import CostMap
 from robots.model.motion import MotionNoise, Plan, belief_covariances
+from robots.wire.protocol import BeliefMsg, KindScores
 
 CMAP = CostMap(np.random.default_rng(11).random((24, 24)), resolution=0.5)
 NOISE = MotionNoise.isotropic(0.02)
@@ -65,6 +66,12 @@ def as_tuple(cov: np.ndarray) -> tuple[tuple[float, float], tuple[float, float]]
     return ((float(cov[0, 0]), float(cov[0, 1])), (float(cov[1, 0]), float(cov[1, 1])))
 
 
+def columns(ks: KindScores) -> tuple[list[int], list[float], list[float], list[float | None]]:
+    """One kind's candidates as columns: steps, flight times, VOA, scores."""
+    c = ks.candidates
+    return [x.step for x in c], [x.flight_s for x in c], [x.voa for x in c], [x.score for x in c]
+
+
 @pytest.mark.parametrize("method", ["exact", "paper"])
 @pytest.mark.parametrize("drone", [False, True])
 def test_a_decision_from_reused_tables_equals_one_from_scratch(method: str, drone: bool) -> None:
@@ -84,13 +91,24 @@ def test_a_decision_from_reused_tables_equals_one_from_scratch(method: str, dron
             fresh_table = table(rid, later, cov, s, tuple(i.step for i in picks))
             new = score_table(s, fresh_table, plan, later, picks)
             for kind in s.kinds:
-                a, b = old[kind], new[kind]
-                assert a.steps == b.steps and a.steps and a.flight_s == b.flight_s
-                scale = max(np.abs(b.voa).max(), np.abs(CMAP.values).max())
-                np.testing.assert_allclose(a.voa, b.voa, rtol=0, atol=1e-9 * scale)
-                np.testing.assert_allclose(a.expected_cost, b.expected_cost, rtol=1e-12)
-                np.testing.assert_allclose(a.score, b.score, rtol=1e-8, atol=1e-12)  # type: ignore[arg-type]
-            belief = {"step": later, "seq": later}
+                (a_steps, a_flight, a_voa, a_score) = columns(old[kind])
+                (b_steps, b_flight, b_voa, b_score) = columns(new[kind])
+                assert a_steps == b_steps and a_steps and a_flight == b_flight
+                scale = max(np.abs(b_voa).max(), np.abs(CMAP.values).max())
+                np.testing.assert_allclose(a_voa, b_voa, rtol=0, atol=1e-9 * scale)
+                np.testing.assert_allclose(
+                    old[kind].expected_cost, new[kind].expected_cost, rtol=1e-12
+                )
+                np.testing.assert_allclose(a_score, b_score, rtol=1e-8, atol=1e-12)  # type: ignore[arg-type]
+            belief = BeliefMsg(
+                robot_id=rid,
+                plan_id="p-" + rid,
+                seq=later,
+                stamp=float(later),
+                step=later,
+                mean=tuple(plan.points[later]),
+                cov=as_tuple(cov),
+            )
             reused.append(RobotScores(rid, "p-" + rid, belief, 0.0, old))
             fresh.append(RobotScores(rid, "p-" + rid, belief, 0.0, new))
         pick = [best_candidate(r, later, s.threshold) for r in reused]
@@ -121,7 +139,7 @@ def test_the_table_sees_every_departure_from_the_prediction() -> None:
     assert not t.follows("p-r1", plan.m + 1, ok, s.table_rtol)
     assert t.expected_cost(9) == pytest.approx(float(t.unassisted[10:].sum()))
     described = t.describe()
-    assert described["id"] == t.id and described["step"] == 3 and described["seq"] == 3
+    assert (described.id, described.step, described.seq, described.cov) == (t.id, 3, 3, t.cov)
 
 
 def test_a_table_covers_every_step_ahead_and_the_last_step_has_none() -> None:
@@ -136,7 +154,7 @@ def test_a_table_covers_every_step_ahead_and_the_last_step_has_none() -> None:
     assert end.expected_cost(plan.m - 1) > 0
     picks = intercepts_of(s, plan, plan.m - 1, 1.0)
     assert picks == [] and not end.ahead_missing()
-    assert all(ks.steps == [] for ks in score_table(s, end, plan, plan.m - 1, picks).values())
+    assert all(ks.candidates == () for ks in score_table(s, end, plan, plan.m - 1, picks).values())
     # At the goal there is nothing left: no candidate, no remaining cost, and no engine error.
     at_goal = compute_table(
         s, CMAP, TableJob("r2", "p-r2", plan, NOISE, plan.m, ((0.1, 0), (0, 0.1)))

@@ -41,6 +41,7 @@ from coordinator.service.store import (
 )
 from coordinator.settings import CoordinatorSettings, KindName
 from robots.model.costmap import CostMap
+from robots.wire.protocol import BeliefMsg, Kind, KindScores, VoaTableRef
 
 RobotIdPath = Annotated[str, Path(pattern=r"^[A-Za-z0-9_-]{1,64}$")]
 
@@ -75,28 +76,18 @@ class Robot(RobotSummary):
     plan: dict[str, Any] | None
 
 
-class Candidate(BaseModel):
-    step: int
-    flight_s: float
-    voa: float
-    score: float | None
-
-
-class KindVoa(BaseModel):
-    expected_cost: float
-    path_length: float
-    candidates: list[Candidate]
-
-
 class RobotVoa(BaseModel):
+    """A robot's latest scores: per kind its candidates (``protocol.KindScores``, the shape a
+    decision record holds too) and the belief they answer."""
+
     robot_id: str
     plan_id: str | None
     strategy: str
     computed_at: float | None
-    belief: dict[str, Any] | None
-    kinds: dict[str, KindVoa]
+    belief: BeliefMsg | None
+    kinds: dict[Kind, KindScores]
     #: The VOA table the values came from: id, when it was computed, from which belief.
-    table: dict[str, Any] | None = None
+    table: VoaTableRef | None = None
 
 
 class Drone(BaseModel):
@@ -245,24 +236,13 @@ def _routes(app: FastAPI) -> None:
                 belief=None,
                 kinds={},
             )
-        kinds = {
-            kind: KindVoa(
-                expected_cost=ks.expected_cost,
-                path_length=ks.path_length,
-                candidates=[
-                    Candidate(step=st, flight_s=f, voa=v, score=sc)
-                    for st, f, v, sc in zip(ks.steps, ks.flight_s, ks.voa, ks.score, strict=True)
-                ],
-            )
-            for kind, ks in scores.kinds.items()
-        }
         return RobotVoa(
             robot_id=robot_id,
             plan_id=scores.plan_id,
             strategy=strategy,
             computed_at=scores.computed_at,
             belief=scores.belief,
-            kinds=kinds,
+            kinds=scores.kinds,
             table=scores.table,
         )
 
@@ -301,20 +281,15 @@ def _routes(app: FastAPI) -> None:
             raise HTTPException(422, "until must not be before since")
 
         def page() -> bytes:
-            return (
-                _store(request)
-                .list_decisions(
-                    robot_id=robot,
-                    status=status,
-                    kind=kind,
-                    since=since,
-                    until=until,
-                    limit=limit,
-                    offset=offset,
-                    full=full,
-                )
-                .model_dump_json()
-                .encode()
+            return _store(request).decisions_json(
+                robot_id=robot,
+                status=status,
+                kind=kind,
+                since=since,
+                until=until,
+                limit=limit,
+                offset=offset,
+                full=full,
             )
 
         # Whole records (a megabyte each with a large fleet) are read in the thread pool.  A
@@ -336,12 +311,17 @@ def _routes(app: FastAPI) -> None:
                 decision_pages[key] = (writes, body)
         return Response(body, media_type="application/json")
 
-    @app.get("/decisions/{decision_id}", responses={404: {"description": "unknown decision"}})
-    def decision(request: Request, decision_id: Annotated[str, Path(max_length=64)]) -> Decision:
-        d = _store(request).get_decision(decision_id)
-        if d is None:
+    @app.get(
+        "/decisions/{decision_id}",
+        response_model=Decision,
+        responses={404: {"description": "unknown decision"}},
+    )
+    def decision(request: Request, decision_id: Annotated[str, Path(max_length=64)]) -> Response:
+        """One decision with its whole record (every robot considered), as stored."""
+        body = _store(request).decision_json(decision_id)
+        if body is None:
             raise HTTPException(404, f"unknown decision {decision_id!r}")
-        return d
+        return Response(body, media_type="application/json")
 
     @app.get("/drone")
     def drone(request: Request) -> Drone:

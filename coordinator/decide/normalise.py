@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from coordinator.settings import Strategy
+from coordinator.settings import KindName, Strategy
 from drone.feasibility import DroneState, feasibility
 from robots.model.motion import Plan
 
@@ -129,7 +129,7 @@ class Scored:
     """One (robot, kind, candidate step) with its raw VOA and normalised score."""
 
     robot_id: str
-    kind: str
+    kind: KindName
     step: int
     voa: float
     score: float | None

@@ -7,7 +7,9 @@ computed in this process or shipped to a worker process (``coordinator/service/v
 still ahead.  Those values hold for as long as the robot's beliefs follow the model's
 prediction, so each new belief costs only :func:`score_table` — feasibility from the
 helper's state now, normalisation, a lookup — and the service wraps the result in
-:class:`RobotScores` with the belief and the table it came from.
+:class:`RobotScores` with the belief and the table it came from.  The scores of one kind are
+the wire contract's :class:`~robots.wire.protocol.KindScores` — the shape a decision record
+and ``/robots/{id}/voa`` carry too, so there is one definition of it.
 """
 
 from __future__ import annotations
@@ -18,7 +20,6 @@ import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 from functools import cached_property
-from typing import Any
 
 import numpy as np
 
@@ -35,46 +36,40 @@ from coordinator.settings import CoordinatorSettings
 from drone.feasibility import DroneState
 from robots.model.costmap import CostMap
 from robots.model.motion import MotionNoise, Plan, belief_covariances
-
-
-@dataclass(frozen=True)
-class KindScores:
-    expected_cost: float
-    path_length: float
-    steps: list[int]
-    flight_s: list[float]
-    voa: list[float]
-    score: list[float | None]
+from robots.wire.protocol import BeliefMsg, Kind, KindScores, VoaTableRef
 
 
 @dataclass(frozen=True)
 class RobotScores:
+    """One robot's latest scores: the belief they answer, per kind its candidates, and the
+    record fragment and table they came with."""
+
     robot_id: str
     plan_id: str
-    belief: dict[str, Any]
+    belief: BeliefMsg
     computed_at: float
-    kinds: dict[str, KindScores]
+    kinds: dict[Kind, KindScores]
     #: This robot's part of a decision record, as JSON (``coordinator/service/records.py``).
     fragment: bytes = b""
-    #: The table the VOA values came from (``VoaTable.describe()``).
-    table: dict[str, Any] | None = None
+    #: The table the VOA values came from.
+    table: VoaTableRef | None = None
 
     @cached_property
     def ranked(self) -> tuple[Scored, ...]:
         """Every candidate with a finite score, best first in the order of
         :func:`coordinator.decide.normalise.choose` (score, then robot id, step, kind)."""
         out = [
-            Scored(self.robot_id, kind, step, v, sc)
+            Scored(self.robot_id, kind, c.step, c.voa, c.score)
             for kind, ks in self.kinds.items()
-            for step, v, sc in zip(ks.steps, ks.voa, ks.score, strict=True)
-            if sc is not None and math.isfinite(sc)
+            for c in ks.candidates
+            if c.score is not None and math.isfinite(c.score)
         ]
         return tuple(sorted(out, key=choice_key))
 
     @cached_property
     def best_ahead(self) -> Scored | None:
         """The best-ranked candidate beyond the step these scores were computed at."""
-        step = self.belief.get("step", -1)
+        step = self.belief.step
         return next((c for c in self.ranked if c.step > step), None)
 
 
@@ -162,16 +157,16 @@ class VoaTable:
         """Expected unassisted cost of the rest of the plan from ``step`` (≥ ``self.step``)."""
         return float(self.unassisted[step + 1 :].sum())
 
-    def describe(self) -> dict[str, Any]:
+    def describe(self) -> VoaTableRef:
         """Which table a decision used: for its record."""
-        return {
-            "id": self.id,
-            "computed_at": self.computed_at,
-            "step": self.step,
-            "seq": self.seq,
-            "cov": [list(self.cov[0]), list(self.cov[1])],
-            "method": self.method,
-        }
+        return VoaTableRef(
+            id=self.id,
+            computed_at=self.computed_at,
+            step=self.step,
+            seq=self.seq,
+            cov=self.cov,
+            method=self.method,
+        )
 
 
 @dataclass(frozen=True)
@@ -293,14 +288,14 @@ def score_table(
     plan: Plan,
     step: int,
     intercepts: Sequence[Intercept],
-) -> dict[str, KindScores]:
+) -> dict[Kind, KindScores]:
     """Normalisation now, VOA from ``table``: the scores at ``intercepts`` (from
     :func:`intercepts_of`, all in the table) of a robot at ``step`` (≥ ``table.step``, its
     belief following the table's prediction)."""
     steps = [i.step for i in intercepts]
     flights = [i.flight_s for i in intercepts]
     remaining = table.expected_cost(step)
-    kinds: dict[str, KindScores] = {}
+    kinds: dict[Kind, KindScores] = {}
     for kind in settings.kinds:
         voa = [float(table.voa[kind][l]) for l in steps]
         score = normalise(
@@ -310,14 +305,24 @@ def score_table(
             remaining_cost=remaining,
             flight_s=flights,
         )
-        kinds[kind] = KindScores(remaining, plan.length, steps, flights, voa, score)
+        # Validated in one call from plain values: per belief, the cheapest way to the model.
+        kinds[kind] = KindScores.model_validate(
+            {
+                "expected_cost": remaining,
+                "path_length": plan.length,
+                "candidates": [
+                    {"step": st, "flight_s": f, "voa": v, "score": sc}
+                    for st, f, v, sc in zip(steps, flights, voa, score, strict=True)
+                ],
+            }
+        )
     return kinds
 
 
 def best_candidate(scores: RobotScores, current_step: int, threshold: float) -> Scored | None:
     """The robot's candidate a decision would pick: the best one still ahead of it and
     strictly above ``threshold`` (what ``choose`` finds among this robot's candidates)."""
-    if current_step == scores.belief.get("step"):
+    if current_step == scores.belief.step:
         best = scores.best_ahead  # the usual case: scored from the robot's latest step
     else:
         best = next((c for c in scores.ranked if c.step > current_step), None)

@@ -34,11 +34,11 @@ from coordinator.service.ingest import Ingest
 from coordinator.service.outcomes import Outcomes
 from coordinator.service.pipeline import VoaPipeline
 from coordinator.service.recorder import Recorder
-from coordinator.service.shared import DECISION_SCHEMA, Dispatcher, Shared
+from coordinator.service.shared import Dispatcher, Shared
 from coordinator.service.store import Decision, DecisionStatus, Store
 from coordinator.settings import CoordinatorSettings
 from robots.model.costmap import CostMap
-from robots.wire.protocol import AssistMsg, BeliefMsg, Keys, PlanMsg
+from robots.wire.protocol import DECISION_SCHEMA, AssistMsg, BeliefMsg, Keys, PlanMsg
 
 log = logging.getLogger("voa.coordinator")
 

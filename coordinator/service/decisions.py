@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import logging
 import queue
-from typing import Any
 
 from coordinator.decide.normalise import Scored, choose
 from coordinator.decide.scoring import best_candidate
@@ -26,6 +25,8 @@ from coordinator.service.store import (
     StatusChange,
     TransitionError,
 )
+from coordinator.settings import CoordinatorSettings
+from robots.wire.protocol import Choice, DecisionRecord, HelperParams, ModelParams
 
 log = logging.getLogger("voa.coordinator")
 
@@ -34,6 +35,34 @@ RELOAD_GRACE_S = 3.0
 
 #: (robot, record fragment, current step) of each robot a decision considered.
 Inputs = list[tuple[str, bytes, int]]
+
+
+def decision_record(
+    settings: CoordinatorSettings, map_version: str, plan_id: str, choice: Scored
+) -> DecisionRecord:
+    """The record of ``choice`` (on the robot's plan ``plan_id``) under ``settings`` on the
+    map of ``map_version``, without the robots considered (the recorder splices them in)."""
+    s = settings
+    return DecisionRecord(
+        plan_id=plan_id,
+        strategy=s.normalisation,
+        threshold=s.threshold,
+        map=s.map,
+        map_version=map_version,
+        model=ModelParams(
+            kinds=s.kinds,
+            localization_method=s.localization_method,
+            max_candidates=s.max_candidates,
+            helper=HelperParams(home=s.helper_home, speed=s.helper_speed, range=s.helper_range),
+        ),
+        choice=Choice(
+            robot_id=choice.robot_id,
+            kind=choice.kind,
+            step=choice.step,
+            voa=choice.voa,
+            score=choice.score,
+        ),
+    )
 
 
 class Decisions:
@@ -123,7 +152,7 @@ class Decisions:
         sh = self.shared
         for rid, d in list(sh.active.items()):
             view = sh.fleet.robot(rid)
-            plan_id = d.record.get("plan_id")
+            plan_id = d.record.plan_id
             if view is not None and view.online and view.belief is not None:
                 if view.belief.plan_id != plan_id:
                     self.cancel(rid, "plan changed", now)
@@ -170,33 +199,9 @@ class Decisions:
             if choice is None:
                 return None
             chosen = sh.scores[choice.robot_id]
-            seq = int(chosen.belief["seq"])
+            seq = chosen.belief.seq
             epoch = fleet.robot(choice.robot_id).last_change  # type: ignore[union-attr]
             did = decision_id(choice.robot_id, chosen.plan_id, choice.kind, choice.step, seq, epoch)
-            record: dict[str, Any] = {
-                "plan_id": chosen.plan_id,
-                "strategy": s.normalisation,
-                "threshold": s.threshold,
-                "map": s.map,
-                "map_version": sh.cmap.version,
-                "model": {
-                    "kinds": list(s.kinds),
-                    "localization_method": s.localization_method,
-                    "max_candidates": s.max_candidates,
-                    "helper": {
-                        "home": list(s.helper_home),
-                        "speed": s.helper_speed,
-                        "range": s.helper_range,
-                    },
-                },
-                "choice": {
-                    "robot_id": choice.robot_id,
-                    "kind": choice.kind,
-                    "step": choice.step,
-                    "voa": choice.voa,
-                    "score": choice.score,
-                },
-            }
             d = Decision(
                 id=did,
                 robot_id=choice.robot_id,
@@ -205,7 +210,7 @@ class Decisions:
                 status="proposed",
                 created_at=now,
                 updated_at=now,
-                record=record,
+                record=decision_record(s, sh.cmap.version, chosen.plan_id, choice),
                 history=[StatusChange(status="proposed", at=now, reason="")],
             )
             sh.active[d.robot_id] = d

@@ -433,7 +433,7 @@ class DroneDispatcher:
         if fleet is None:
             raise JobEnded("failed", "dispatcher not bound to the fleet")
         plan = fleet.plan_of(d.robot_id)
-        if plan is None or plan.plan_id != d.record.get("plan_id"):
+        if plan is None or plan.plan_id != d.record.plan_id:
             raise JobEnded("cancelled", "plan changed")
         from robots.model.motion import Plan
 
@@ -555,12 +555,12 @@ class DroneDispatcher:
         wait for its belief to show the reset.  ``reason``: the ``assisting`` entry's (None:
         the assist is sent first, as on arrival)."""
         c, d = self.config, job.decision
-        plan_id = d.record.get("plan_id")
+        plan_id = d.record.plan_id
         msg = AssistMsg(
             schema="voa.assist/1",
             robot_id=d.robot_id,
             decision_id=d.id,
-            kind=d.kind,  # type: ignore[arg-type]
+            kind=d.kind,
             step=d.step,
             plan_id=plan_id,
         )
@@ -647,7 +647,7 @@ class DroneDispatcher:
         b = fleet.belief_of(d.robot_id)
         if b is None:
             return
-        if b.plan_id != d.record.get("plan_id"):
+        if b.plan_id != d.record.plan_id:
             raise JobEnded("cancelled", "plan changed")
         # Relocation must reach the robot before it counts step l; localization by step l.
         last_ok = d.step - 1 if d.kind == "relocation" else d.step

@@ -68,7 +68,7 @@ class Ingest:
                     plan_id = view.plan.msg.plan_id
                     held = sh.active.get(rid)
                     # A plan new to us may be the one a reloaded decision was made for.
-                    if held is not None and held.record.get("plan_id") != plan_id:
+                    if held is not None and held.record.plan_id != plan_id:
                         self.decisions.cancel(rid, "plan changed", now)
         if not verdict.accepted:
             if kind == "belief" and rid is not None and verdict.reason in EARLY_REASONS:

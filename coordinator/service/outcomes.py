@@ -1,8 +1,9 @@
 """Outcomes: what a completed assist really achieved, next to what was predicted.
 
 Truth (``robots/<id>/truth``) is read for evaluation records only and never enters a
-decision.  A completed decision's record gains ``outcome`` — the executed cost when the
-assist took effect and when the mission ended, next to the predicted VOA.
+decision.  A completed decision's record gains ``outcome`` (``protocol.Outcome``) — the
+executed cost when the assist took effect and when the mission ended, next to the predicted
+VOA.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from typing import Any
 
 from coordinator.service.shared import Shared
 from coordinator.service.store import Decision
-from robots.wire.protocol import ProtocolError, TruthMsg, decode
+from robots.wire.protocol import Outcome, ProtocolError, TruthMsg, decode
 
 
 @dataclass
@@ -22,23 +23,33 @@ class PendingOutcome:
     decision_id: str
     #: ``seq`` of the belief that showed the assist done.
     at_seq: int
-    have_assist: bool = False
-    done: bool = False
+    #: The outcome so far (null fields: not known yet).
+    outcome: Outcome
 
-    def update(self, truth: Any) -> dict[str, Any]:
-        """What ``truth`` adds: the cost at the assist (once, from the first truth at or after
-        ``at_seq``) and, when the mission has finished, the final cost."""
-        out: dict[str, Any] = {}
+    @property
+    def have_assist(self) -> bool:
+        return self.outcome.truth_step_at_assist is not None
+
+    @property
+    def done(self) -> bool:
+        return self.outcome.finished
+
+    def update(self, truth: TruthMsg) -> Outcome | None:
+        """The outcome with what ``truth`` adds — the cost at the assist (once, from the first
+        truth at or after ``at_seq``) and, when the mission has finished, the final cost —
+        or None when it adds nothing."""
+        changes: dict[str, Any] = {}
         if not self.have_assist and truth.seq >= self.at_seq:
-            self.have_assist = True
-            out |= {
+            changes |= {
                 "executed_cost_at_assist": truth.executed_cost,
                 "truth_step_at_assist": truth.step,
             }
-        if truth.finished and self.have_assist:
-            self.done = True
-            out |= {"executed_cost": truth.executed_cost, "finished": True}
-        return out
+        if truth.finished and (self.have_assist or changes):
+            changes |= {"executed_cost": truth.executed_cost, "finished": True}
+        if not changes:
+            return None
+        self.outcome = self.outcome.model_copy(update=changes)
+        return self.outcome
 
 
 class Outcomes:
@@ -46,7 +57,7 @@ class Outcomes:
 
     def __init__(self, shared: Shared) -> None:
         self.shared = shared
-        self._truths: dict[str, Any] = {}
+        self._truths: dict[str, TruthMsg] = {}
         #: Completed decisions per robot whose outcome still waits for a truth (the one of
         #: the assist's belief, or the final one).
         self._awaiting: dict[str, list[PendingOutcome]] = {}
@@ -63,7 +74,7 @@ class Outcomes:
             waiting = self._awaiting.get(truth.robot_id, [])
             for w in waiting:
                 outcome = w.update(truth)
-                if outcome:
+                if outcome is not None:
                     d = sh.store.set_outcome(w.decision_id, outcome)
                     if d is not None:
                         sh.publish(d)
@@ -84,20 +95,13 @@ class Outcomes:
         sh = self.shared
         view = sh.fleet.robot(d.robot_id)
         at_seq = view.belief.seq if view is not None and view.belief is not None else 0
-        pending = PendingOutcome(d.id, at_seq)
-        outcome: dict[str, Any] = {
-            "predicted_voa": d.record.get("choice", {}).get("voa"),
-            "executed_cost_at_assist": None,
-            "truth_step_at_assist": None,
-            "executed_cost": None,
-            "finished": False,
-        }
+        pending = PendingOutcome(d.id, at_seq, Outcome(predicted_voa=d.record.choice.voa))
         truth = self._truths.get(d.robot_id)
         if truth is not None:
-            outcome |= pending.update(truth)
+            pending.update(truth)
         if not pending.done:
             self._awaiting.setdefault(d.robot_id, []).append(pending)
-        updated = sh.store.set_outcome(d.id, outcome)
+        updated = sh.store.set_outcome(d.id, pending.outcome)
         if updated is not None:
             sh.publish(updated)
             return updated

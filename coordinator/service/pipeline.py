@@ -24,7 +24,6 @@ from typing import Any
 
 from coordinator.decide.normalise import Intercept, candidate_lattice
 from coordinator.decide.scoring import (
-    KindScores,
     RobotScores,
     TableJob,
     TableResult,
@@ -39,6 +38,7 @@ from coordinator.service.metrics import Histogram, LatencyWindow
 from coordinator.service.records import robot_fragment
 from coordinator.service.shared import Shared
 from coordinator.service.voa_pool import MAX_CHUNK, VoaPool
+from robots.wire.protocol import Kind, KindScores, RobotInputs, VoaTableRef
 
 log = logging.getLogger("voa.coordinator")
 
@@ -348,11 +348,10 @@ class VoaPipeline:
         assert view.plan is not None and view.belief is not None
         plan, b = view.plan, view.belief
         kinds = score_table(self.shared.settings, table, plan.plan, b.step, picks)
-        belief = b.model_dump(by_alias=True)
         described = table.describe()
-        fragment = self._fragment(view, belief, kinds, described)
+        fragment = self._fragment(view, kinds, described)
         return RobotScores(
-            view.robot_id, table.plan_id, belief, self.shared.clock(), kinds, fragment, described
+            view.robot_id, table.plan_id, b, self.shared.clock(), kinds, fragment, described
         )
 
     def _on_results(self, results: list[TableResult]) -> None:
@@ -458,7 +457,7 @@ class VoaPipeline:
                 return
             self.shared.scores[rid] = scores
             pending = self._pending.get(rid)
-            if pending is not None and pending[0] == scores.belief.get("seq"):
+            if pending is not None and pending[0] == scores.belief.seq:
                 del self._pending[rid]
                 self.belief_latency.observe(time.perf_counter() - pending[1])
                 if pending[1] < self._table_ready.get(rid, -float("inf")):
@@ -466,16 +465,19 @@ class VoaPipeline:
                 self._to_decide.append((pending[1], path))
 
     def _fragment(
-        self,
-        view: RobotView,
-        belief: dict[str, Any],
-        kinds: dict[str, KindScores],
-        table: dict[str, Any],
+        self, view: RobotView, kinds: dict[Kind, KindScores], table: VoaTableRef
     ) -> bytes:
         """This robot's part of a decision record, serialised now rather than at decision time
         (``coordinator/service/records.py``)."""
-        assert view.plan is not None
-        return robot_fragment(view.plan.doc, belief, view.last_change, kinds, table)
+        assert view.plan is not None and view.belief is not None
+        inputs = RobotInputs(
+            plan=view.plan.msg,
+            belief=view.belief,
+            online_since=view.last_change,
+            table=table,
+            kinds=kinds,
+        )
+        return robot_fragment(inputs)
 
     def _observe(self, seconds: float) -> None:
         with self.shared.lock:

@@ -70,8 +70,8 @@ class Recorder:
             d.robot_id,
             d.kind,
             d.step,
-            d.record["choice"]["score"] or 0.0,
-            d.record["choice"]["voa"],
+            d.record.choice.score or 0.0,
+            d.record.choice.voa,
         )
         sh.publish(d, full)
         with sh.lock:

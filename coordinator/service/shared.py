@@ -24,8 +24,6 @@ from drone.feasibility import DroneState
 from robots.model.costmap import CostMap
 from robots.wire.protocol import AssistMsg, BeliefMsg, PlanMsg
 
-DECISION_SCHEMA = "voa.decision/1"
-
 #: ``report(decision_id, status, reason)``: a dispatcher's progress, from any thread.
 StatusReport = Callable[[str, DecisionStatus, str], None]
 
@@ -126,10 +124,14 @@ class Shared:
         return self.dispatcher is not None and self.dispatcher.has_drone
 
     def publish(self, d: Decision, record_json: bytes | None = None) -> None:
-        """``d`` on the decisions key (its record as stored when ``record_json`` is given)."""
+        """``d`` on the decisions key with its whole record: ``record_json`` as stored, or
+        read back from the store (``Decision``s here carry the record's header only)."""
         if self.publisher is None:
             return
-        self.publisher.put(decision_json(d, DECISION_SCHEMA, record_json))
+        record = self.store.record_text(d.id) if record_json is None else record_json
+        if record is None:  # cannot happen: a decision is published once stored
+            return
+        self.publisher.put(decision_json(d, record))
         self.published[d.status] += 1
 
 

@@ -1,6 +1,8 @@
 """The coordinator's memory: decisions and robot events in one SQLite file.
 
-A repository: callers see pydantic models, never SQL rows.  Writes are idempotent (a
+A repository: callers see pydantic models, never SQL rows — a decision is the wire contract's
+:class:`~robots.wire.protocol.Decision`, its record a typed
+:class:`~robots.wire.protocol.DecisionRecord`.  Writes are idempotent (a
 decision or event id is written once; a replay is ignored), so a restarted coordinator can
 re-publish or re-record without duplicating anything.
 
@@ -24,20 +26,18 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, Generic, Literal, TypeVar
 
-import orjson
 from pydantic import BaseModel, Field
 
-#: A decision's lifecycle: ``proposed → dispatched → en_route → assisting → completed``, or
-#: ``failed`` / ``cancelled`` from any status before the end.
-DecisionStatus = Literal[
-    "proposed",
-    "dispatched",
-    "en_route",
-    "assisting",
-    "completed",
-    "failed",
-    "cancelled",
-]
+from coordinator.service.records import header_json, whole_json
+from robots.wire.protocol import (
+    Choice,
+    Decision,
+    DecisionRecord,
+    DecisionStatus,
+    Kind,
+    Outcome,
+    StatusChange,
+)
 
 
 def _to(*statuses: DecisionStatus) -> frozenset[DecisionStatus]:
@@ -126,33 +126,20 @@ MIGRATIONS: list[str] = [
     CREATE INDEX decisions_status ON decisions (status, created_at);
     CREATE INDEX decisions_created ON decisions (created_at)
     """,
+    # 3: the record's header (all but the robots considered) in a column, so the service reads
+    # a decision — its plan, choice, model — without parsing the megabyte beside it.
+    """
+    ALTER TABLE decisions ADD COLUMN header TEXT;
+    UPDATE decisions SET header =
+        (SELECT json_remove(r.record, '$.robots') FROM decision_records r WHERE r.id = decisions.id)
+    """,
 ]
 
 _SUMMARY_COLUMNS = (
     "id, robot_id, kind, step, status, created_at, updated_at, history, choice, outcome"
 )
+_DECISION_COLUMNS = _SUMMARY_COLUMNS + ", header"
 _FULL_FROM = "decisions JOIN decision_records USING (id)"
-
-
-class StatusChange(BaseModel):
-    status: DecisionStatus
-    at: float
-    reason: str = ""
-
-
-class Decision(BaseModel):
-    """One decision.  ``record`` holds everything needed to recompute and explain it
-    (see ``coordinator/service/core.py``); ``history`` every status it went through."""
-
-    id: str
-    robot_id: str
-    kind: str
-    step: int
-    status: DecisionStatus
-    created_at: float
-    updated_at: float
-    record: dict[str, Any] = Field(default_factory=dict)
-    history: list[StatusChange] = Field(default_factory=list)
 
 
 class DecisionSummary(BaseModel):
@@ -161,13 +148,13 @@ class DecisionSummary(BaseModel):
 
     id: str
     robot_id: str
-    kind: str
+    kind: Kind
     step: int
     status: DecisionStatus
     created_at: float
     updated_at: float
-    choice: dict[str, Any] = Field(default_factory=dict)
-    outcome: dict[str, Any] | None = None
+    choice: Choice
+    outcome: Outcome | None = None
     history: list[StatusChange] = Field(default_factory=list)
 
 
@@ -313,14 +300,17 @@ class Store:
 
     def add_decision(self, d: Decision, record_json: bytes | None = None) -> bool:
         """Insert ``d``; False (and nothing written) if its id is already stored.
-        ``record_json``, when given, is the record as JSON (without ``outcome``) and is stored
-        instead of ``d.record``'s serialisation (which it may extend)."""
-        record = {k: v for k, v in d.record.items() if k != "outcome"}
-        outcome = d.record.get("outcome")
+        ``record_json``, when given, is the record as JSON (without ``outcome``:
+        ``records.record_json``) and is stored instead of ``d.record``'s serialisation (which
+        it extends with the robots, so it begins with the header's JSON: checked)."""
+        outcome = d.record.outcome
+        header = header_json(d.record)
+        if record_json is not None and not record_json.startswith(header[:-1]):
+            raise ValueError(f"decision {d.id}: the record JSON is not this decision's record")
         with self._transaction() as db:
             cur = db.execute(
-                f"INSERT OR IGNORE INTO decisions ({_SUMMARY_COLUMNS}) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                f"INSERT OR IGNORE INTO decisions ({_DECISION_COLUMNS}) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     d.id,
                     d.robot_id,
@@ -330,13 +320,18 @@ class Store:
                     d.created_at,
                     d.updated_at,
                     json.dumps([h.model_dump() for h in d.history]),
-                    json.dumps(d.record.get("choice", {})),
-                    None if outcome is None else json.dumps(outcome),
+                    d.record.choice.model_dump_json(),
+                    None if outcome is None else outcome.model_dump_json(),
+                    header.decode(),
                 ),
             )
             added = cur.rowcount == 1
             if added:
-                text = _record_text(record) if record_json is None else record_json.decode()
+                text = (
+                    d.record.model_dump_json(exclude={"outcome"})
+                    if record_json is None
+                    else record_json.decode()
+                )
                 db.execute("INSERT INTO decision_records VALUES (?, ?)", (d.id, text))
         return added
 
@@ -383,35 +378,52 @@ class Store:
             )
             return self._get(decision_id), True
 
-    def set_outcome(self, decision_id: str, outcome: dict[str, Any]) -> Decision | None:
-        """Merge ``outcome`` into the decision's ``outcome`` (the realised result, for
-        evaluation only); the status and history are left alone."""
+    def set_outcome(self, decision_id: str, outcome: Outcome) -> Decision | None:
+        """Set the decision's ``outcome`` (the realised result, for evaluation only); the
+        status and history are left alone."""
         with self._transaction() as db:
-            row = db.execute(
-                "SELECT outcome FROM decisions WHERE id = ?", (decision_id,)
-            ).fetchone()
-            if row is None:
-                return None
-            merged = {**(json.loads(row[0]) if row[0] else {}), **outcome}
-            db.execute(
-                "UPDATE decisions SET outcome = ? WHERE id = ?", (json.dumps(merged), decision_id)
+            cur = db.execute(
+                "UPDATE decisions SET outcome = ? WHERE id = ?",
+                (outcome.model_dump_json(), decision_id),
             )
+            if cur.rowcount == 0:
+                return None
             return self._get(decision_id)
 
     def get_decision(self, decision_id: str) -> Decision | None:
+        """The decision with its record's header: ``record.robots`` is left empty, as in every
+        decision the service holds (a thousand robots' part is megabytes, only ever handled as
+        JSON: :meth:`record_text`, :meth:`decision_json`)."""
         with self._reading() as db:
             return self._get(decision_id, db)
 
     def _get(self, decision_id: str, db: sqlite3.Connection | None = None) -> Decision | None:
         row = (
             (db or self._conn())
-            .execute(
-                f"SELECT {_SUMMARY_COLUMNS}, record FROM {_FULL_FROM} WHERE id = ?",
-                (decision_id,),
-            )
+            .execute(f"SELECT {_DECISION_COLUMNS} FROM decisions WHERE id = ?", (decision_id,))
             .fetchone()
         )
         return _decision(row) if row else None
+
+    def record_text(self, decision_id: str) -> bytes | None:
+        """The decision's whole record as stored: JSON, without its outcome (which the
+        decision itself carries); it never changes once written."""
+        with self._reading() as db:
+            row = db.execute(
+                "SELECT record FROM decision_records WHERE id = ?", (decision_id,)
+            ).fetchone()
+        return None if row is None else row[0].encode()
+
+    def decision_json(self, decision_id: str) -> bytes | None:
+        """The whole decision — its record with every robot considered — as JSON, assembled
+        from the stored text: parsing a megabyte record into objects only to serialise it
+        again would take ~0.1 s of the interpreter per thousand robots."""
+        with self._reading() as db:
+            row = db.execute(
+                f"SELECT {_DECISION_COLUMNS}, record FROM {_FULL_FROM} WHERE id = ?",
+                (decision_id,),
+            ).fetchone()
+        return None if row is None else whole_json(_decision(row), row[-1].encode())
 
     def list_decisions(
         self,
@@ -423,11 +435,64 @@ class Store:
         until: float | None = None,
         limit: int = 50,
         offset: int = 0,
+    ) -> Page[DecisionSummary]:
+        """Summaries, newest first; ``since`` inclusive, ``until`` exclusive (on
+        ``created_at``)."""
+        where, args = self._where(robot_id, status, kind, since, until)
+        with self._reading() as db:
+            total = db.execute(f"SELECT COUNT(*) FROM decisions{where}", args).fetchone()[0]
+            rows = db.execute(
+                f"SELECT {_SUMMARY_COLUMNS} FROM decisions{where} "
+                "ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
+                [*args, limit, offset],
+            ).fetchall()
+        return Page[DecisionSummary](items=[_summary(r) for r in rows], total=int(total))
+
+    def decisions_json(
+        self,
+        *,
+        robot_id: str | None = None,
+        status: str | None = None,
+        kind: str | None = None,
+        since: float | None = None,
+        until: float | None = None,
+        limit: int = 50,
+        offset: int = 0,
         full: bool = False,
-    ) -> Page[Decision] | Page[DecisionSummary]:
-        """Newest first; ``since`` inclusive, ``until`` exclusive (on ``created_at``).
-        Summaries unless ``full`` (whole records: heavy with a large fleet)."""
-        where, args = _filters(
+    ) -> bytes:
+        """The page :meth:`list_decisions` lists as ``{"items", "total"}`` JSON: summaries, or
+        with ``full`` whole decisions (:meth:`decision_json`: heavy with a large fleet)."""
+        if not full:
+            page = self.list_decisions(
+                robot_id=robot_id,
+                status=status,
+                kind=kind,
+                since=since,
+                until=until,
+                limit=limit,
+                offset=offset,
+            )
+            return page.model_dump_json().encode()
+        where, args = self._where(robot_id, status, kind, since, until)
+        with self._reading() as db:
+            total = db.execute(f"SELECT COUNT(*) FROM decisions{where}", args).fetchone()[0]
+            rows = db.execute(
+                f"SELECT {_DECISION_COLUMNS}, record FROM {_FULL_FROM}{where} "
+                "ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
+                [*args, limit, offset],
+            ).fetchall()
+        items = b",".join(whole_json(_decision(r), r[-1].encode()) for r in rows)
+        return b'{"items":[' + items + b'],"total":%d}' % total
+
+    @staticmethod
+    def _where(
+        robot_id: str | None,
+        status: str | None,
+        kind: str | None,
+        since: float | None,
+        until: float | None,
+    ) -> tuple[str, list[object]]:
+        return _filters(
             [
                 ("robot_id = ?", robot_id),
                 ("status = ?", status),
@@ -436,20 +501,6 @@ class Store:
                 ("created_at < ?", until),
             ]
         )
-        with self._reading() as db:
-            total = db.execute(f"SELECT COUNT(*) FROM decisions{where}", args).fetchone()[0]
-            source = (
-                f"{_SUMMARY_COLUMNS}, record FROM {_FULL_FROM}"
-                if full
-                else (f"{_SUMMARY_COLUMNS} FROM decisions")
-            )
-            rows = db.execute(
-                f"SELECT {source}{where} ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
-                [*args, limit, offset],
-            ).fetchall()
-        if full:
-            return Page[Decision](items=[_decision(r) for r in rows], total=int(total))
-        return Page[DecisionSummary](items=[_summary(r) for r in rows], total=int(total))
 
     def active_decisions(self) -> list[Decision]:
         marks = ",".join("?" * len(ACTIVE))
@@ -457,7 +508,7 @@ class Store:
             rows = (
                 self._conn()
                 .execute(
-                    f"SELECT {_SUMMARY_COLUMNS}, record FROM {_FULL_FROM} "
+                    f"SELECT {_DECISION_COLUMNS} FROM decisions "
                     f"WHERE status IN ({marks}) "
                     "ORDER BY created_at",
                     ACTIVE,
@@ -506,13 +557,6 @@ def _filters(pairs: list[tuple[str, object]]) -> tuple[str, list[object]]:
     return " WHERE " + " AND ".join(sql for sql, _ in used), [v for _, v in used]
 
 
-def _record_text(record: dict[str, Any]) -> str:
-    """A record as JSON text.  orjson, because a record of a thousand robots is a megabyte and
-    the standard library takes ~25 ms over it, all of it holding the interpreter lock that
-    ingest and REST are waiting for (orjson: ~2.5 ms)."""
-    return orjson.dumps(record).decode()
-
-
 def _summary(row: tuple[Any, ...]) -> DecisionSummary:
     did, robot_id, kind, step, status, created, updated, history, choice, outcome = row[:10]
     return DecisionSummary(
@@ -523,15 +567,26 @@ def _summary(row: tuple[Any, ...]) -> DecisionSummary:
         status=status,
         created_at=created,
         updated_at=updated,
-        choice=json.loads(choice),
-        outcome=json.loads(outcome) if outcome else None,
+        choice=Choice.model_validate_json(choice),
+        outcome=Outcome.model_validate_json(outcome) if outcome else None,
         history=json.loads(history),
     )
 
 
 def _decision(row: tuple[Any, ...]) -> Decision:
+    """A decision from its row (``_DECISION_COLUMNS``): its record's header, the outcome."""
     s = _summary(row)
-    record = orjson.loads(row[10])
+    record = DecisionRecord.model_validate_json(row[10])
     if s.outcome is not None:
-        record["outcome"] = s.outcome
-    return Decision(**s.model_dump(exclude={"choice", "outcome"}), record=record)
+        record = record.model_copy(update={"outcome": s.outcome})
+    return Decision(
+        id=s.id,
+        robot_id=s.robot_id,
+        kind=s.kind,
+        step=s.step,
+        status=s.status,
+        created_at=s.created_at,
+        updated_at=s.updated_at,
+        record=record,
+        history=s.history,
+    )
