@@ -12,9 +12,8 @@ from contextlib import contextmanager
 from typing import Any
 
 import pytest
+from factories import a_decision
 
-from coordinator.decide.normalise import Scored
-from coordinator.service.decisions import decision_record
 from coordinator.service.dispatcher import (
     RESTART,
     DroneConfig,
@@ -23,8 +22,7 @@ from coordinator.service.dispatcher import (
     link_loss,
     take_back,
 )
-from coordinator.service.store import Decision, DecisionStatus, StatusChange
-from coordinator.settings import CoordinatorSettings
+from coordinator.service.store import Decision, DecisionStatus
 from drone.client.mapframe import MapFrame
 from drone.client.pilot import LinkLost, PilotConfig, PilotError
 from drone.frames import Geodetic
@@ -275,19 +273,7 @@ class Reports:
 
 
 def decision(status: DecisionStatus) -> Decision:
-    return Decision(
-        id="d-1",
-        robot_id="r1",
-        kind="relocation",
-        step=STEP,
-        status=status,
-        created_at=0.0,
-        updated_at=0.0,
-        record=decision_record(
-            CoordinatorSettings(), "v", "p1", Scored("r1", "relocation", STEP, 0.5, 0.1)
-        ),
-        history=[StatusChange(status="proposed", at=0.0, reason="")],
-    )
+    return a_decision(step=STEP, status=status)
 
 
 @contextmanager

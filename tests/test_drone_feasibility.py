@@ -10,13 +10,12 @@ import math
 from typing import Any
 
 import pytest
+from factories import a_decision
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from coordinator.decide.normalise import Scored, candidate_lattice, drone_intercepts
-from coordinator.service.decisions import decision_record
+from coordinator.decide.normalise import candidate_lattice, drone_intercepts
 from coordinator.service.dispatcher import CLIMB_MPS, DroneConfig, DroneDispatcher
-from coordinator.service.store import Decision, StatusChange
-from coordinator.settings import CoordinatorSettings
+from coordinator.service.store import Decision
 from drone.client.mapframe import MapFrame
 from drone.client.pilot import PilotConfig, PilotError
 from drone.feasibility import DroneState
@@ -135,19 +134,7 @@ def connected() -> tuple[DroneDispatcher, FakePilot]:
 
 
 def decision() -> Decision:
-    return Decision(
-        id="d-1",
-        robot_id="r1",
-        kind="relocation",
-        step=20,
-        status="proposed",
-        created_at=0.0,
-        updated_at=0.0,
-        record=decision_record(
-            CoordinatorSettings(), "v", "p1", Scored("r1", "relocation", 20, 0.5, 0.1)
-        ),
-        history=[StatusChange(status="proposed", at=0.0, reason="")],
-    )
+    return a_decision(step=20)
 
 
 def test_helper_state_from_the_drone_on_the_ground_and_in_the_air() -> None:

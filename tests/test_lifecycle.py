@@ -8,17 +8,15 @@ from typing import get_args
 
 import numpy as np
 import pytest
+from factories import a_decision
 
-from coordinator.decide.normalise import Scored
 from coordinator.service.core import Service
-from coordinator.service.decisions import decision_record
 from coordinator.service.dispatcher import FLYING
 from coordinator.service.store import (
     ACTIVE,
     TRANSITIONS,
     Decision,
     DecisionStatus,
-    StatusChange,
     Store,
     TransitionError,
 )
@@ -30,19 +28,7 @@ ENDED = ("completed", "failed", "cancelled")
 
 
 def decision(did: str = "d-1") -> Decision:
-    return Decision(
-        id=did,
-        robot_id="r1",
-        kind="relocation",
-        step=5,
-        status="proposed",
-        created_at=0.0,
-        updated_at=0.0,
-        record=decision_record(
-            CoordinatorSettings(), "v", "p1", Scored("r1", "relocation", 5, 0.5, 0.1)
-        ),
-        history=[StatusChange(status="proposed", at=0.0, reason="")],
-    )
+    return a_decision(did, step=5)
 
 
 def test_the_table_covers_every_status_and_only_ended_ones_have_no_way_out() -> None:

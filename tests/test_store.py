@@ -12,7 +12,14 @@ import pytest
 
 from coordinator.decide.normalise import Scored
 from coordinator.service.decisions import decision_record
-from coordinator.service.store import MIGRATIONS, Decision, RobotEvent, StatusChange, Store
+from coordinator.service.store import (
+    MIGRATIONS,
+    Decision,
+    DecisionQuery,
+    RobotEvent,
+    StatusChange,
+    Store,
+)
 from coordinator.settings import CoordinatorSettings
 from robots.wire.protocol import DecisionRecord, Kind, Outcome
 
@@ -275,8 +282,8 @@ def test_a_whole_decision_is_its_stored_record_spliced_into_its_header(tmp_path:
         assert whole == d.model_copy(
             update={"record": d.record.model_copy(update={"robots": robots})}
         )
-        page = json.loads(s.decisions_json(full=True))
+        page = json.loads(s.decisions_json(DecisionQuery(), full=True))
         assert page["total"] == 1 and Decision.model_validate(page["items"][0]) == whole
-        summaries = json.loads(s.decisions_json())
+        summaries = json.loads(s.decisions_json(DecisionQuery()))
         assert summaries == json.loads(s.list_decisions().model_dump_json())
         assert s.decision_json("nope") is None and s.record_text("nope") is None

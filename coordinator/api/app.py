@@ -33,6 +33,7 @@ from coordinator.service.metrics import QUANTILES, LatencyWindow
 from coordinator.service.shared import Dispatcher
 from coordinator.service.store import (
     Decision,
+    DecisionQuery,
     DecisionStatus,
     DecisionSummary,
     Page,
@@ -280,17 +281,10 @@ def _routes(app: FastAPI) -> None:
         if since is not None and until is not None and until < since:
             raise HTTPException(422, "until must not be before since")
 
+        query = DecisionQuery(robot, status, kind, since, until, limit, offset)
+
         def page() -> bytes:
-            return _store(request).decisions_json(
-                robot_id=robot,
-                status=status,
-                kind=kind,
-                since=since,
-                until=until,
-                limit=limit,
-                offset=offset,
-                full=full,
-            )
+            return _store(request).decisions_json(query, full)
 
         # Whole records (a megabyte each with a large fleet) are read in the thread pool.  A
         # page of summaries is a sub-millisecond query on this thread's WAL reader, and is

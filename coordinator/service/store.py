@@ -22,6 +22,7 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Generic, Literal, TypeVar
@@ -172,6 +173,31 @@ T = TypeVar("T")
 class Page(BaseModel, Generic[T]):
     items: list[T]
     total: int
+
+
+@dataclass(frozen=True)
+class DecisionQuery:
+    """Which decisions a page lists: filters (``since`` inclusive, ``until`` exclusive, on
+    ``created_at``; None: any) and the page."""
+
+    robot_id: str | None = None
+    status: str | None = None
+    kind: str | None = None
+    since: float | None = None
+    until: float | None = None
+    limit: int = 50
+    offset: int = 0
+
+    def where(self) -> tuple[str, list[object]]:
+        return _filters(
+            [
+                ("robot_id = ?", self.robot_id),
+                ("status = ?", self.status),
+                ("kind = ?", self.kind),
+                ("created_at >= ?", self.since),
+                ("created_at < ?", self.until),
+            ]
+        )
 
 
 class Store:
@@ -426,81 +452,35 @@ class Store:
         return None if row is None else whole_json(_decision(row), row[-1].encode())
 
     def list_decisions(
-        self,
-        *,
-        robot_id: str | None = None,
-        status: str | None = None,
-        kind: str | None = None,
-        since: float | None = None,
-        until: float | None = None,
-        limit: int = 50,
-        offset: int = 0,
+        self, query: DecisionQuery | None = None, /, **fields: Any
     ) -> Page[DecisionSummary]:
-        """Summaries, newest first; ``since`` inclusive, ``until`` exclusive (on
-        ``created_at``)."""
-        where, args = self._where(robot_id, status, kind, since, until)
+        """Summaries, newest first (``query``, or its fields given by name)."""
+        q = query if query is not None else DecisionQuery(**fields)
+        where, args = q.where()
         with self._reading() as db:
             total = db.execute(f"SELECT COUNT(*) FROM decisions{where}", args).fetchone()[0]
             rows = db.execute(
                 f"SELECT {_SUMMARY_COLUMNS} FROM decisions{where} "
                 "ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
-                [*args, limit, offset],
+                [*args, q.limit, q.offset],
             ).fetchall()
         return Page[DecisionSummary](items=[_summary(r) for r in rows], total=int(total))
 
-    def decisions_json(
-        self,
-        *,
-        robot_id: str | None = None,
-        status: str | None = None,
-        kind: str | None = None,
-        since: float | None = None,
-        until: float | None = None,
-        limit: int = 50,
-        offset: int = 0,
-        full: bool = False,
-    ) -> bytes:
+    def decisions_json(self, query: DecisionQuery, full: bool = False) -> bytes:
         """The page :meth:`list_decisions` lists as ``{"items", "total"}`` JSON: summaries, or
         with ``full`` whole decisions (:meth:`decision_json`: heavy with a large fleet)."""
         if not full:
-            page = self.list_decisions(
-                robot_id=robot_id,
-                status=status,
-                kind=kind,
-                since=since,
-                until=until,
-                limit=limit,
-                offset=offset,
-            )
-            return page.model_dump_json().encode()
-        where, args = self._where(robot_id, status, kind, since, until)
+            return self.list_decisions(query).model_dump_json().encode()
+        where, args = query.where()
         with self._reading() as db:
             total = db.execute(f"SELECT COUNT(*) FROM decisions{where}", args).fetchone()[0]
             rows = db.execute(
                 f"SELECT {_DECISION_COLUMNS}, record FROM {_FULL_FROM}{where} "
                 "ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
-                [*args, limit, offset],
+                [*args, query.limit, query.offset],
             ).fetchall()
         items = b",".join(whole_json(_decision(r), r[-1].encode()) for r in rows)
         return b'{"items":[' + items + b'],"total":%d}' % total
-
-    @staticmethod
-    def _where(
-        robot_id: str | None,
-        status: str | None,
-        kind: str | None,
-        since: float | None,
-        until: float | None,
-    ) -> tuple[str, list[object]]:
-        return _filters(
-            [
-                ("robot_id = ?", robot_id),
-                ("status = ?", status),
-                ("kind = ?", kind),
-                ("created_at >= ?", since),
-                ("created_at < ?", until),
-            ]
-        )
 
     def active_decisions(self) -> list[Decision]:
         marks = ",".join("?" * len(ACTIVE))
