@@ -223,3 +223,19 @@ def metrics(url: str) -> dict[str, float]:
             name, value = line.rsplit(" ", 1)
             out[name] = float(value)
     return out
+
+
+@contextmanager
+def two_robots_decided(tmp: Path, fleet_name: str) -> Iterator[str]:
+    """A router, a coordinator (4 candidates, its store in ``tmp``) and two fake robots on
+    ``fleet_name``, once the coordinator has decided something: its API's URL."""
+    fleet = Fleet(tmp, fleet_name)
+    with (
+        fleet.router(),
+        fleet.coordinator(tmp / "voa.db", VOA_MAX_CANDIDATES="4") as (_proc, url),
+        fleet.session() as bus,
+    ):
+        fake_robot(bus, "a1", steps=3, known=online(url, "a1"))
+        fake_robot(bus, "b2", steps=2, known=online(url, "b2"))
+        wait_for(lambda: httpx.get(f"{url}/decisions").json()["total"], 30, "a decision")
+        yield url

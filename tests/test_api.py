@@ -8,21 +8,12 @@ from typing import Any
 
 import httpx
 import pytest
-from processes import Fleet, fake_robot, online, wait_for
+from processes import two_robots_decided, wait_for
 
 
 @pytest.fixture(scope="module")
 def api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    tmp = tmp_path_factory.mktemp("api")
-    fleet = Fleet(tmp, "test/api")
-    with (
-        fleet.router(),
-        fleet.coordinator(tmp / "voa.db", VOA_MAX_CANDIDATES="4") as (_proc, url),
-        fleet.session() as bus,
-    ):
-        fake_robot(bus, "a1", steps=3, known=online(url, "a1"))
-        fake_robot(bus, "b2", steps=2, known=online(url, "b2"))
-        wait_for(lambda: httpx.get(f"{url}/decisions").json()["total"], 30, "a decision")
+    with two_robots_decided(tmp_path_factory.mktemp("api"), "test/api") as url:
         yield url
 
 

@@ -47,30 +47,9 @@ def alive(pid: int) -> bool:
 
 @pytest.mark.timeout(90)
 def test_demo_runs_compares_and_leaves_no_process(tmp_path: Path) -> None:
-    port = free_port()
-    env = clean_env()
-    args = ["--api-port", str(port), "--robots", "2", "--seed", "1", "--duration", "40"]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "coordinator.cli.main", "demo", *args, "--compare"],
-        cwd=ROOT,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=(tmp_path / "demo.log").open("wb"),
-        text=True,
-    )
-    seen: set[int] = set()
-    try:
-        deadline = time.monotonic() + 80
-        while proc.poll() is None and time.monotonic() < deadline:
-            seen |= children_of(proc.pid)
-            time.sleep(0.2)
-        out, _ = proc.communicate(timeout=max(1.0, deadline - time.monotonic()))
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(10)
-    assert proc.returncode == 0, (tmp_path / "demo.log").read_text()[-3000:]
-    assert f"API http://127.0.0.1:{port}" in out
+    args = ["--robots", "2", "--seed", "1", "--duration", "40", "--compare"]
+    out, seen, code = run_demo(tmp_path, *args, timeout=80)
+    assert code == 0, (tmp_path / "demo.log").read_text()[-3000:]
     assert re.search(r"robots: 2 \(online \d\), decisions: \d+ \(.*completed \d+", out), out
     assert "predicted VOA sum" in out and "realised cost reduction" in out, out
     assert len(seen) >= 4, seen  # router, drone, coordinator, robots

@@ -13,7 +13,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from processes import Fleet, fake_robot, online, wait_for
+from processes import two_robots_decided
 from prometheus_client import generate_latest
 from prometheus_client.exposition import choose_encoder
 from prometheus_client.metrics_core import Metric
@@ -200,15 +200,7 @@ def test_openmetrics_when_the_scraper_asks_for_it(service: Service) -> None:
 def test_a_running_coordinator_exposes_every_metric(tmp_path: Path) -> None:
     """Every line of a real coordinator's /metrics through the parser, after two robots'
     plans and beliefs have been scored into decisions."""
-    fleet = Fleet(tmp_path, "test/metrics")
-    with (
-        fleet.router(),
-        fleet.coordinator(tmp_path / "voa.db", VOA_MAX_CANDIDATES="4") as (_proc, url),
-        fleet.session() as bus,
-    ):
-        fake_robot(bus, "a1", steps=3, known=online(url, "a1"))
-        fake_robot(bus, "b2", steps=2, known=online(url, "b2"))
-        wait_for(lambda: httpx.get(f"{url}/decisions").json()["total"], 30, "a decision")
+    with two_robots_decided(tmp_path, "test/metrics") as url:
         r = httpx.get(f"{url}/metrics", timeout=5)
     assert r.status_code == 200 and "version=0.0.4" in r.headers["content-type"]
     fams = families(r.text)

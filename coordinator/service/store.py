@@ -456,31 +456,30 @@ class Store:
     ) -> Page[DecisionSummary]:
         """Summaries, newest first (``query``, or its fields given by name)."""
         q = query if query is not None else DecisionQuery(**fields)
-        where, args = q.where()
-        with self._reading() as db:
-            total = db.execute(f"SELECT COUNT(*) FROM decisions{where}", args).fetchone()[0]
-            rows = db.execute(
-                f"SELECT {_SUMMARY_COLUMNS} FROM decisions{where} "
-                "ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
-                [*args, q.limit, q.offset],
-            ).fetchall()
-        return Page[DecisionSummary](items=[_summary(r) for r in rows], total=int(total))
+        total, rows = self._page(q, _SUMMARY_COLUMNS, "decisions")
+        return Page[DecisionSummary](items=[_summary(r) for r in rows], total=total)
 
     def decisions_json(self, query: DecisionQuery, full: bool = False) -> bytes:
         """The page :meth:`list_decisions` lists as ``{"items", "total"}`` JSON: summaries, or
         with ``full`` whole decisions (:meth:`decision_json`: heavy with a large fleet)."""
         if not full:
             return self.list_decisions(query).model_dump_json().encode()
-        where, args = query.where()
+        total, rows = self._page(query, f"{_DECISION_COLUMNS}, record", _FULL_FROM)
+        items = b",".join(whole_json(_decision(r), r[-1].encode()) for r in rows)
+        return b'{"items":[' + items + b'],"total":%d}' % total
+
+    def _page(self, q: DecisionQuery, columns: str, source: str) -> tuple[int, list[Any]]:
+        """The total ``q`` matches and its page of rows (``columns`` of ``source``), newest
+        first, read together on this thread's reader."""
+        where, args = q.where()
         with self._reading() as db:
             total = db.execute(f"SELECT COUNT(*) FROM decisions{where}", args).fetchone()[0]
             rows = db.execute(
-                f"SELECT {_DECISION_COLUMNS}, record FROM {_FULL_FROM}{where} "
+                f"SELECT {columns} FROM {source}{where} "
                 "ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
-                [*args, query.limit, query.offset],
+                [*args, q.limit, q.offset],
             ).fetchall()
-        items = b",".join(whole_json(_decision(r), r[-1].encode()) for r in rows)
-        return b'{"items":[' + items + b'],"total":%d}' % total
+        return int(total), rows
 
     def active_decisions(self) -> list[Decision]:
         marks = ",".join("?" * len(ACTIVE))
