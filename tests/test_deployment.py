@@ -32,8 +32,8 @@ def voa_services() -> dict[str, dict[str, Any]]:
 def known_variables() -> set[str]:
     """Every VOA_* variable some process reads: its settings class's fields (each process
     loads its settings through robots/wire/config.py), and any name a module spells out."""
-    for _name, _help, loader in COMMANDS:
-        loader()  # imports the command's module, and with it its settings class
+    for command in COMMANDS:
+        command.load()  # imports the command's module, and with it its settings class
     names: set[str] = set()
     classes: list[type[FleetSettings]] = [FleetSettings]
     while classes:
