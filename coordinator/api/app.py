@@ -260,7 +260,7 @@ def _routes(app: FastAPI) -> None:
             raise HTTPException(404, f"unknown robot {robot_id!r}")
         return page
 
-    decision_pages: dict[tuple[Any, ...], tuple[int, bytes]] = {}
+    decision_pages: dict[DecisionQuery, tuple[int, bytes]] = {}
 
     @app.get("/decisions", response_model=Page[DecisionSummary] | Page[Decision])
     async def decisions(
@@ -281,7 +281,15 @@ def _routes(app: FastAPI) -> None:
         if since is not None and until is not None and until < since:
             raise HTTPException(422, "until must not be before since")
 
-        query = DecisionQuery(robot, status, kind, since, until, limit, offset)
+        query = DecisionQuery(
+            robot_id=robot,
+            status=status,
+            kind=kind,
+            since=since,
+            until=until,
+            limit=limit,
+            offset=offset,
+        )
 
         def page() -> bytes:
             return _store(request).decisions_json(query, full)
@@ -293,16 +301,15 @@ def _routes(app: FastAPI) -> None:
         if full:
             body = await run_in_threadpool(page)
         else:
-            key = (robot, status, kind, since, until, limit, offset)
             writes = _store(request).decision_writes
-            hit = decision_pages.get(key)
+            hit = decision_pages.get(query)
             if hit is not None and hit[0] == writes:
                 body = hit[1]
             else:
                 body = page()
                 if len(decision_pages) >= 256:
                     decision_pages.clear()
-                decision_pages[key] = (writes, body)
+                decision_pages[query] = (writes, body)
         return Response(body, media_type="application/json")
 
     @app.get(

@@ -269,13 +269,15 @@ class VoaPipeline:
             rid, b, plan = view.robot_id, view.belief, view.plan
             assert plan is not None
             table = self._tables.get(rid)
-            if table is None and len(jobs) >= room:  # no room for its job: due again later
+            follows = table is not None and table.follows(
+                b.plan_id, b.step, as_cov(b.cov), self.shared.settings.table_rtol
+            )
+            if not follows and len(jobs) >= room:  # no room for its job: due again later
                 self._block(rid, since_of[rid])
                 continue
             picks = intercepts_of(self.shared.settings, plan.plan, b.step, plan.msg.speed, drone)
-            if table is not None and table.follows(
-                b.plan_id, b.step, as_cov(b.cov), self.shared.settings.table_rtol
-            ):
+            if follows:
+                assert table is not None
                 missing = table.missing(i.step for i in picks)
                 if not missing:
                     self._store_scores(self._scored(view, table, picks), "table")
@@ -284,9 +286,6 @@ class VoaPipeline:
                     continue
                 job: TableJob | None = fill_job(table, plan.plan, plan.noise, missing)  # rare
             else:
-                if len(jobs) >= room:
-                    self._block(rid, since_of[rid])
-                    continue
                 if table is not None:
                     self._why_new[rid] = "departed"
                 lattice = candidate_lattice(plan.plan.m, self.shared.settings.max_candidates)
