@@ -22,7 +22,7 @@ from prometheus_client.openmetrics.parser import (
 )
 from prometheus_client.parser import text_string_to_metric_families
 
-from coordinator.api.app import metrics_registry
+from coordinator.api.metrics import metrics_registry
 from coordinator.service.core import Service
 from coordinator.service.metrics import QUANTILES, Histogram, LatencyWindow, nearest_rank
 from coordinator.service.store import Store

@@ -134,6 +134,37 @@ MIGRATIONS: list[str] = [
     UPDATE decisions SET header =
         (SELECT json_remove(r.record, '$.robots') FROM decision_records r WHERE r.id = decisions.id)
     """,
+    # 4: operating the fleet — API tokens (SHA-256 of the secret, never the secret), the audit
+    # trail of every change made through the API, the control state that survives a restart
+    # (dispatch paused or not) and every version of the decision policy.
+    """
+    CREATE TABLE api_tokens (
+        id TEXT PRIMARY KEY,
+        role TEXT NOT NULL,
+        sha256 TEXT NOT NULL UNIQUE,
+        created_at REAL NOT NULL,
+        last_used REAL,
+        revoked_at REAL,
+        label TEXT NOT NULL DEFAULT ''
+    );
+    CREATE TABLE audit (
+        seq INTEGER PRIMARY KEY AUTOINCREMENT,
+        at REAL NOT NULL,
+        actor TEXT NOT NULL,
+        action TEXT NOT NULL,
+        target TEXT NOT NULL,
+        detail TEXT NOT NULL
+    );
+    CREATE INDEX audit_at ON audit (at);
+    CREATE INDEX audit_action ON audit (action, at);
+    CREATE TABLE control (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+    CREATE TABLE policies (
+        version INTEGER PRIMARY KEY,
+        at REAL NOT NULL,
+        actor TEXT NOT NULL,
+        policy TEXT NOT NULL
+    )
+    """,
 ]
 
 _SUMMARY_COLUMNS = (
@@ -201,7 +232,12 @@ class DecisionQuery:
 
 
 class Store:
-    """Open with ``with Store(path) as store:``; safe to share between threads."""
+    """Open with ``with Store(path) as store:``; safe to share between threads.
+
+    The schema of every table is here (``MIGRATIONS``); the decisions and robot events are
+    read and written here too.  The operating records (tokens, audit, control state, policy)
+    have repositories of their own beside this module, on :meth:`transaction` and
+    :meth:`reading`."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = str(path)
@@ -256,7 +292,7 @@ class Store:
         return self._db
 
     @contextmanager
-    def _reading(self) -> Iterator[sqlite3.Connection]:
+    def reading(self) -> Iterator[sqlite3.Connection]:
         """A connection for queries: this thread's own, or the writer's (under its lock) for
         an in-memory store, which other connections cannot see."""
         if self.path == ":memory:":
@@ -275,7 +311,7 @@ class Store:
         yield db
 
     @contextmanager
-    def _transaction(self) -> Iterator[sqlite3.Connection]:
+    def transaction(self) -> Iterator[sqlite3.Connection]:
         """One write transaction on the writer connection, under the writer lock: committed
         when the block ends (also by ``return``), rolled back if it raises.  A transaction
         that changed a row counts in ``decision_writes`` once committed (readers' caches key
@@ -333,7 +369,7 @@ class Store:
         header = header_json(d.record)
         if record_json is not None and not record_json.startswith(header[:-1]):
             raise ValueError(f"decision {d.id}: the record JSON is not this decision's record")
-        with self._transaction() as db:
+        with self.transaction() as db:
             cur = db.execute(
                 f"INSERT OR IGNORE INTO decisions ({_DECISION_COLUMNS}) "
                 "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
@@ -368,7 +404,7 @@ class Store:
         Setting the status it already has changes nothing, so replays are harmless; a change
         ``TRANSITIONS`` does not allow (e.g. out of an ended status) raises TransitionError
         and changes nothing."""
-        with self._transaction() as db:
+        with self.transaction() as db:
             row = db.execute(
                 "SELECT status, history FROM decisions WHERE id = ?", (decision_id,)
             ).fetchone()
@@ -388,7 +424,7 @@ class Store:
         """Append a history entry with the decision's current status and ``reason`` (what
         happened without a change of status, e.g. a flight resumed after a restart);
         ``(decision, changed)``.  An entry equal to the last one is not repeated."""
-        with self._transaction() as db:
+        with self.transaction() as db:
             row = db.execute(
                 "SELECT status, history FROM decisions WHERE id = ?", (decision_id,)
             ).fetchone()
@@ -407,7 +443,7 @@ class Store:
     def set_outcome(self, decision_id: str, outcome: Outcome) -> Decision | None:
         """Set the decision's ``outcome`` (the realised result, for evaluation only); the
         status and history are left alone."""
-        with self._transaction() as db:
+        with self.transaction() as db:
             cur = db.execute(
                 "UPDATE decisions SET outcome = ? WHERE id = ?",
                 (outcome.model_dump_json(), decision_id),
@@ -420,7 +456,7 @@ class Store:
         """The decision with its record's header: ``record.robots`` is left empty, as in every
         decision the service holds (a thousand robots' part is megabytes, only ever handled as
         JSON: :meth:`record_text`, :meth:`decision_json`)."""
-        with self._reading() as db:
+        with self.reading() as db:
             return self._get(decision_id, db)
 
     def _get(self, decision_id: str, db: sqlite3.Connection | None = None) -> Decision | None:
@@ -434,7 +470,7 @@ class Store:
     def record_text(self, decision_id: str) -> bytes | None:
         """The decision's whole record as stored: JSON, without its outcome (which the
         decision itself carries); it never changes once written."""
-        with self._reading() as db:
+        with self.reading() as db:
             row = db.execute(
                 "SELECT record FROM decision_records WHERE id = ?", (decision_id,)
             ).fetchone()
@@ -444,7 +480,7 @@ class Store:
         """The whole decision — its record with every robot considered — as JSON, assembled
         from the stored text: parsing a megabyte record into objects only to serialise it
         again would take ~0.1 s of the interpreter per thousand robots."""
-        with self._reading() as db:
+        with self.reading() as db:
             row = db.execute(
                 f"SELECT {_DECISION_COLUMNS}, record FROM {_FULL_FROM} WHERE id = ?",
                 (decision_id,),
@@ -472,7 +508,7 @@ class Store:
         """The total ``q`` matches and its page of rows (``columns`` of ``source``), newest
         first, read together on this thread's reader."""
         where, args = q.where()
-        with self._reading() as db:
+        with self.reading() as db:
             total = db.execute(f"SELECT COUNT(*) FROM decisions{where}", args).fetchone()[0]
             rows = db.execute(
                 f"SELECT {columns} FROM {source}{where} "
@@ -497,7 +533,7 @@ class Store:
         return [_decision(r) for r in rows]
 
     def count_by_status(self) -> dict[str, int]:
-        with self._reading() as db:
+        with self.reading() as db:
             rows = db.execute("SELECT status, COUNT(*) FROM decisions GROUP BY status").fetchall()
         return {str(s): int(n) for s, n in rows}
 
@@ -515,7 +551,7 @@ class Store:
         self, *, robot_id: str | None = None, limit: int = 50, offset: int = 0
     ) -> Page[RobotEvent]:
         where, args = _filters([("robot_id = ?", robot_id)])
-        with self._reading() as db:
+        with self.reading() as db:
             total = db.execute(f"SELECT COUNT(*) FROM robot_events{where}", args).fetchone()[0]
             rows = db.execute(
                 f"SELECT id, robot_id, event, at, detail FROM robot_events{where} "
