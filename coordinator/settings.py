@@ -102,6 +102,21 @@ class CoordinatorSettings(BusOptions):
             "arming, take-off and links",
         )
     )
+    #: About 30 s of a 300-robot fleet at 1 Hz: a client reconnecting within that resumes.
+    events_ring: Annotated[int, Field(ge=1, le=10_000_000), Metavar("N")] = Field(
+        10_000, description="events kept for /events clients resuming with Last-Event-ID"
+    )
+    events_robot_hz: Annotated[float, Field(gt=0, le=1000, allow_inf_nan=False), Metavar("HZ")] = (
+        Field(1.0, description="most belief and VOA events per robot per second on /events")
+    )
+    #: Reads (robots, decisions, drone, metrics) without a token, for a trusted network or a
+    #: wall display; writes always need an operator token.
+    public_read: bool = Field(False, description="let requests without a token read the API")
+    tokens_file: Annotated[str | None, Metavar("FILE")] = Field(
+        None,
+        description="API tokens to accept, one role:token a line (# comments), "
+        "added to the store at start-up, e.g. a docker secret",
+    )
     shutdown_timeout_s: Annotated[float, Field(gt=0), Metavar("SECONDS")] = Field(
         2.0, description="how long the REST server waits for open requests at SIGTERM"
     )

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from coordinator.decide.scoring import RobotScores
+from coordinator.service.events import EventHub
 from coordinator.service.fleet import FleetState
 from coordinator.service.records import decision_json
 from coordinator.service.store import Decision, DecisionStatus, Store
@@ -114,6 +115,15 @@ class Shared:
     publisher: Any = None
     #: Decision messages published, by status.
     published: Counter[str] = field(default_factory=Counter)
+    #: No new decision while paused (``POST /dispatch/pause``; kept in the store).
+    paused: bool = False
+    #: The version of the decision policy in force (``coordinator/service/policy.py``).
+    policy_version: int = 0
+    #: The live event stream (``GET /events``): every part publishes to it, from any thread.
+    events: EventHub = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.events = EventHub(self.settings.events_ring)
 
     def drone_state(self) -> DroneState | None:
         """The drone's real state (None without a drone or while it cannot fly)."""
@@ -135,9 +145,15 @@ class Shared:
         self.published[d.status] += 1
 
 
-def decision_id(robot_id: str, plan_id: str, kind: str, step: int, seq: int, epoch: float) -> str:
+def decision_id(
+    robot_id: str, plan_id: str, kind: str, step: int, seq: int, epoch: float, request: str = ""
+) -> str:
     """Deterministic: the same inputs name the same decision, so replays are no-ops.
     ``epoch`` (when the robot last came online or changed plan) separates a restarted robot
-    process, whose seeded simulation repeats the very same (plan, seq, step) sequence."""
+    process, whose seeded simulation repeats the very same (plan, seq, step) sequence.
+    ``request`` names an operator's request (who and when), which is never the service's
+    own choice for the same inputs."""
     text = f"{robot_id}|{plan_id}|{kind}|{step}|{seq}|{epoch:.6f}"
+    if request:
+        text += f"|{request}"
     return "d-" + hashlib.sha256(text.encode()).hexdigest()[:16]
