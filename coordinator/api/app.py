@@ -3,7 +3,10 @@
 :func:`create_app` builds the FastAPI app; its lifespan enters the store and the service (which
 opens the bus session and starts the worker) as context managers, so a test — or uvicorn —
 starts and stops the whole coordinator cleanly.  The routes live in one module per concern
-(``reads``: robots, decisions, drone, metrics), each an ``APIRouter`` included here.
+(``reads``: robots, decisions, drone, metrics), each an ``APIRouter`` included here with the
+role it needs (``auth.py``): ``/health`` is open, reads need a viewer token (or
+``--public-read``), writes an operator token.  The lifespan also adds the tokens file's tokens
+(``--tokens-file``) to the store.
 """
 
 from __future__ import annotations
@@ -11,13 +14,16 @@ from __future__ import annotations
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI
+from fastapi import Depends, FastAPI
 
+from coordinator.api.auth import AUTH_RESPONSES, Authenticator, require_viewer
+from coordinator.api.health import router as health
 from coordinator.api.metrics import metrics_registry
 from coordinator.api.reads import router as reads
 from coordinator.service.core import Service
 from coordinator.service.shared import Dispatcher
 from coordinator.service.store import Store
+from coordinator.service.tokens import TokenRepository, TokenUsage, read_tokens_file
 from coordinator.settings import CoordinatorSettings
 from robots.model.costmap import CostMap
 
@@ -27,11 +33,20 @@ def create_app(
 ) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        with Store(settings.db) as store, Service(settings, store, cmap, dispatcher) as service:
-            app.state.store = store
-            app.state.service = service
-            app.state.metrics = metrics_registry(service, store)
-            yield
+        with Store(settings.db) as store:
+            tokens = TokenRepository(store)
+            if settings.tokens_file:  # before the service starts: a bad file stops it here
+                tokens.load_file(read_tokens_file(settings.tokens_file))
+            with Service(settings, store, cmap, dispatcher) as service:
+                app.state.store = store
+                app.state.service = service
+                app.state.metrics = metrics_registry(service, store)
+                usage = TokenUsage(tokens)
+                app.state.auth = Authenticator(tokens, usage, public_read=settings.public_read)
+                try:
+                    yield
+                finally:
+                    usage.close()  # before the store closes: its last writes need it
 
     app = FastAPI(
         title="VOA fleet coordinator",
@@ -39,5 +54,6 @@ def create_app(
         version="1",
         lifespan=lifespan,
     )
-    app.include_router(reads)
+    app.include_router(health)
+    app.include_router(reads, dependencies=[Depends(require_viewer)], responses=AUTH_RESPONSES)
     return app

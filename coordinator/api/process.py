@@ -51,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
     import uvicorn
 
     from coordinator.api.app import create_app
+    from coordinator.service.tokens import read_tokens_file
     from robots.model.costmap import MapError
     from robots.model.mapfiles import load_map
 
@@ -59,8 +60,10 @@ def run(args: argparse.Namespace) -> int:
     )
     try:
         settings = load(CoordinatorSettings, args)
+        if settings.tokens_file:  # read again at start-up; a malformed line stops us here
+            read_tokens_file(settings.tokens_file)
         cmap = load_map(settings.map)
-    except (MapError, ValueError, OSError) as exc:  # ConfigError is a ValueError
+    except (MapError, ValueError, OSError) as exc:  # ConfigError, TokenError are ValueErrors
         print(f"voa: error: {exc}", file=sys.stderr)
         return 2
     config = uvicorn.Config(

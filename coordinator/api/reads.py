@@ -1,4 +1,5 @@
-"""The read side of the REST API: robots, their VOA, decisions, the drone, metrics.
+"""The read side of the REST API: robots, their VOA, decisions, the drone, metrics (viewer
+role; ``/health`` is in ``health.py``, open to all).
 
 Handlers are thin: they read the service's snapshots or the store's repository and shape the
 answer.  Lists are ``{"items", "total"}``; an unknown id is 404, a bad parameter 422.
@@ -29,13 +30,6 @@ from coordinator.settings import KindName
 from robots.wire.protocol import BeliefMsg, Kind, KindScores, VoaTableRef
 
 RobotIdPath = Annotated[str, Path(pattern=r"^[A-Za-z0-9_-]{1,64}$")]
-
-
-class Health(BaseModel):
-    ok: bool
-    bus_connected: bool
-    store_open: bool
-    robots_online: int
 
 
 class RobotSummary(BaseModel):
@@ -167,21 +161,6 @@ router = APIRouter()
 # ``async``: they run on the event loop, skipping the thread-pool hop that is most of a
 # request's cost at hundreds of requests per second.  Those that query SQLite stay plain
 # functions, run in the thread pool.
-@router.get("/health", responses={503: {"model": Health, "description": "not healthy"}})
-async def health(request: Request, response: Response) -> Health:
-    """200 when the bus reaches a router and the store is open, else 503 (same body)."""
-    service, store = _service(request), _store(request)
-    ok = service.connected and store.is_open
-    if not ok:
-        response.status_code = 503
-    return Health(
-        ok=ok,
-        bus_connected=service.connected,
-        store_open=store.is_open,
-        robots_online=service.online_count(),
-    )
-
-
 @router.get("/robots", response_model=Page[RobotSummary])
 async def robots(
     request: Request,

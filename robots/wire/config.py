@@ -17,6 +17,8 @@ the settings from the parsed command line over the environment over the defaults
 - the command line and the environment both hand pydantic strings, so one set of validation
   rules holds for both, and a refusal names where the value came from:
   ``VOA_API_PORT='many': Input should be a valid integer, ...`` or ``--api-port 'many': ...``;
+- a ``bool`` is a switch, ``--public-read`` / ``--no-public-read``, its variable ``true`` /
+  ``false`` (or ``1`` / ``0``, ``yes`` / ``no``);
 - ``--help`` shows each field's description, variable and default.
 
 This module sits in ``robots.wire``, the lowest layer every process (robots, drone,
@@ -38,8 +40,9 @@ from pydantic_settings import BaseSettings, SettingsConfigDict, SettingsError
 
 S = TypeVar("S", bound=BaseSettings)
 
-#: What a field's annotation makes of its option: one value, a list, or a fixed-length point.
-Shape = Literal["scalar", "list", "point"]
+#: What a field's annotation makes of its option: one value, a list, a fixed-length point, or
+#: a switch (a ``bool``: ``--public-read`` / ``--no-public-read``).
+Shape = Literal["scalar", "list", "point", "switch"]
 
 
 class ConfigError(ValueError):
@@ -121,6 +124,9 @@ def add_options(
             kwargs.update(action="extend", type=split_commas)
         elif shape == "point":
             kwargs["type"] = split_commas
+        elif shape == "switch":
+            kwargs.pop("metavar", None)
+            kwargs["action"] = argparse.BooleanOptionalAction
         parser.add_argument(flag(name), **kwargs)
 
 
@@ -191,6 +197,8 @@ def _shape(field: FieldInfo) -> tuple[Shape, tuple[str, ...]]:
         return "list", _choices(_without_none(params[0]))
     if origin is tuple:
         return "point", ()
+    if annotation is bool:
+        return "switch", ()
     if annotation in (str, int, float) or origin is Literal:
         return "scalar", _choices(annotation)
     raise TypeError(f"no command-line form for a setting of type {annotation!r}")

@@ -1,0 +1,35 @@
+"""``GET /health``: the one route open to everyone (container probes call it without a token)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request, Response
+from pydantic import BaseModel
+
+from coordinator.service.core import Service
+from coordinator.service.store import Store
+
+
+class Health(BaseModel):
+    ok: bool
+    bus_connected: bool
+    store_open: bool
+    robots_online: int
+
+
+router = APIRouter()
+
+
+@router.get("/health", responses={503: {"model": Health, "description": "not healthy"}})
+async def health(request: Request, response: Response) -> Health:
+    """200 when the bus reaches a router and the store is open, else 503 (same body)."""
+    service: Service = request.app.state.service
+    store: Store = request.app.state.store
+    ok = service.connected and store.is_open
+    if not ok:
+        response.status_code = 503
+    return Health(
+        ok=ok,
+        bus_connected=service.connected,
+        store_open=store.is_open,
+        robots_online=service.online_count(),
+    )
