@@ -1,7 +1,9 @@
 """Helpers for the tests that start real processes on 127.0.0.1: free ports, bounded waits,
 ``voa`` sub-commands run as processes (killed on the way out whatever happened), a
 ``voa drone-sim`` vehicle, a test fleet (router, coordinator, the test's own Zenoh session)
-and robots played by that session.  The one copy of each: test modules import them from here.
+and robots played by that session.  The coordinator's REST API is called as an operator
+would: with an operator token made in its database (:func:`operator_token`), through
+:class:`Api`.  The one copy of each: test modules import them from here.
 """
 
 from __future__ import annotations
@@ -15,11 +17,14 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import httpx
 
+from coordinator.service.store import Store
+from coordinator.service.tokens import TokenRepository
 from robots.wire.bus import Bus, BusSettings, open_session
 from robots.wire.protocol import Keys
 
@@ -127,6 +132,48 @@ def coordinator_args(endpoint: str, fleet: str, api_port: int, db: Path) -> tupl
     )
 
 
+#: The operator token made in each coordinator database (the store keeps only its hash, so
+#: a coordinator restarted on the same database is called with the token made first).
+_TOKENS: dict[Path, str] = {}
+
+
+def operator_token(db: Path) -> str:
+    """An operator token in the coordinator database ``db`` (made as ``voa token create``
+    makes it, the first time ``db`` is asked for)."""
+    key = db.resolve()
+    if key not in _TOKENS:
+        with Store(db) as store:
+            _TOKENS[key] = TokenRepository(store).create("operator", "tests")[1]
+    return _TOKENS[key]
+
+
+@dataclass(frozen=True)
+class Api:
+    """A running coordinator's REST API, called with ``token`` (None: without one)."""
+
+    url: str
+    token: str | None = None
+
+    def __str__(self) -> str:
+        return self.url
+
+    @property
+    def headers(self) -> dict[str, str]:
+        return {"Authorization": f"Bearer {self.token}"} if self.token else {}
+
+    def get(
+        self, path: str, params: dict[str, Any] | None = None, timeout: float = 5.0
+    ) -> httpx.Response:
+        return httpx.get(f"{self.url}{path}", params=params, headers=self.headers, timeout=timeout)
+
+    def post(self, path: str, json: Any = None, timeout: float = 5.0) -> httpx.Response:
+        return httpx.post(f"{self.url}{path}", json=json, headers=self.headers, timeout=timeout)
+
+    def as_(self, token: str | None) -> Api:
+        """The same API called with another token."""
+        return Api(self.url, token)
+
+
 class Fleet:
     """A router and the endpoints of one test's fleet."""
 
@@ -141,16 +188,19 @@ class Fleet:
         return voa("router", "--listen", self.endpoint, log=self.tmp / "router.log")
 
     @contextmanager
-    def coordinator(self, db: Path, **env: str) -> Iterator[tuple[subprocess.Popen[bytes], str]]:
+    def coordinator(self, db: Path, **env: str) -> Iterator[tuple[subprocess.Popen[bytes], Api]]:
+        """``voa coordinator`` on ``db`` once its ``/health`` is ok, and its API called with an
+        operator token made in ``db`` before it started."""
         port = free_port()
+        token = operator_token(db)
         with voa(
             *coordinator_args(self.endpoint, self.fleet, port, db),
             log=self.tmp / "coordinator.log",
             env={"VOA_DEBOUNCE_S": "0.05"} | env,
         ) as proc:
-            url = f"http://127.0.0.1:{port}"
-            wait_for(lambda: httpx.get(f"{url}/health", timeout=1).json()["ok"], 20, "health")
-            yield proc, url
+            api = Api(f"http://127.0.0.1:{port}", token)
+            wait_for(lambda: api.get("/health", timeout=1).json()["ok"], 20, "health")
+            yield proc, api
 
     @contextmanager
     def session(self) -> Iterator[Bus]:
@@ -208,17 +258,19 @@ def fake_robot(bus: Bus, rid: str, steps: int = 3, known: Callable[[], bool] | N
 _QUERYABLES: dict[int, set[str]] = {}
 
 
-def online(url: str, rid: str) -> Callable[[], bool]:
+def online(api: Api, rid: str) -> Callable[[], bool]:
     def check() -> bool:
-        r = httpx.get(f"{url}/robots/{rid}", timeout=2).json()
+        r = api.get(f"/robots/{rid}", timeout=2).json()
         return bool(r.get("online") and r.get("plan"))
 
     return check
 
 
-def metrics(url: str) -> dict[str, float]:
+def metrics(api: Api) -> dict[str, float]:
     out = {}
-    for line in httpx.get(f"{url}/metrics", timeout=2).text.splitlines():
+    response = api.get("/metrics", timeout=2)
+    response.raise_for_status()
+    for line in response.text.splitlines():
         if line and not line.startswith("#"):
             name, value = line.rsplit(" ", 1)
             out[name] = float(value)
@@ -226,16 +278,16 @@ def metrics(url: str) -> dict[str, float]:
 
 
 @contextmanager
-def two_robots_decided(tmp: Path, fleet_name: str) -> Iterator[str]:
+def two_robots_decided(tmp: Path, fleet_name: str) -> Iterator[Api]:
     """A router, a coordinator (4 candidates, its store in ``tmp``) and two fake robots on
-    ``fleet_name``, once the coordinator has decided something: its API's URL."""
+    ``fleet_name``, once the coordinator has decided something: its API (operator token)."""
     fleet = Fleet(tmp, fleet_name)
     with (
         fleet.router(),
-        fleet.coordinator(tmp / "voa.db", VOA_MAX_CANDIDATES="4") as (_proc, url),
+        fleet.coordinator(tmp / "voa.db", VOA_MAX_CANDIDATES="4") as (_proc, api),
         fleet.session() as bus,
     ):
-        fake_robot(bus, "a1", steps=3, known=online(url, "a1"))
-        fake_robot(bus, "b2", steps=2, known=online(url, "b2"))
-        wait_for(lambda: httpx.get(f"{url}/decisions").json()["total"], 30, "a decision")
-        yield url
+        fake_robot(bus, "a1", steps=3, known=online(api, "a1"))
+        fake_robot(bus, "b2", steps=2, known=online(api, "b2"))
+        wait_for(lambda: api.get("/decisions").json()["total"], 30, "a decision")
+        yield api

@@ -8,25 +8,26 @@ from typing import Any
 
 import httpx
 import pytest
-from processes import two_robots_decided, wait_for
+from processes import Api, two_robots_decided, wait_for
 
 
 @pytest.fixture(scope="module")
-def api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    with two_robots_decided(tmp_path_factory.mktemp("api"), "test/api") as url:
-        yield url
+def api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Api]:
+    with two_robots_decided(tmp_path_factory.mktemp("api"), "test/api") as api:
+        yield api
 
 
-def get(url: str, path: str, **params: Any) -> httpx.Response:
-    return httpx.get(f"{url}{path}", params=params, timeout=5)
+def get(api: Api, path: str, **params: Any) -> httpx.Response:
+    """``path`` as an operator calls it (the fixture's token)."""
+    return api.get(path, params)
 
 
-def test_health(api: str) -> None:
+def test_health(api: Api) -> None:
     body = get(api, "/health").json()
     assert body == {"ok": True, "bus_connected": True, "store_open": True, "robots_online": 2}
 
 
-def test_robots(api: str) -> None:
+def test_robots(api: Api) -> None:
     page = get(api, "/robots").json()
     assert page["total"] == 2 and [r["robot_id"] for r in page["items"]] == ["a1", "b2"]
     a1 = get(api, "/robots/a1").json()
@@ -37,7 +38,7 @@ def test_robots(api: str) -> None:
     assert "plan" not in listed and listed == {k: v for k, v in a1.items() if k != "plan"}
 
 
-def test_robots_pages_and_filters(api: str) -> None:
+def test_robots_pages_and_filters(api: Api) -> None:
     assert [r["robot_id"] for r in get(api, "/robots", limit=1, offset=1).json()["items"]] == ["b2"]
     assert get(api, "/robots", offset=5).json() == {"items": [], "total": 2}
     assert get(api, "/robots", online="true").json()["total"] == 2
@@ -47,14 +48,14 @@ def test_robots_pages_and_filters(api: str) -> None:
         assert r.status_code == 422 and r.json()["detail"], bad
 
 
-def test_robot_events(api: str) -> None:
+def test_robot_events(api: Api) -> None:
     page = get(api, "/robots/a1/events").json()
     assert {e["event"] for e in page["items"]} == {"online", "plan"} and page["total"] == 2
     assert get(api, "/robots/a1/events", limit=1).json()["items"][0]["robot_id"] == "a1"
     assert get(api, "/robots/zz/events").status_code == 404
 
 
-def test_robot_voa_has_raw_and_normalised_scores_per_kind(api: str) -> None:
+def test_robot_voa_has_raw_and_normalised_scores_per_kind(api: Api) -> None:
     body = wait_for(lambda: (b := get(api, "/robots/a1/voa").json())["kinds"] and b, 20, "voa")
     assert body["strategy"] == "path_length" and set(body["kinds"]) == {
         "relocation",
@@ -67,7 +68,7 @@ def test_robot_voa_has_raw_and_normalised_scores_per_kind(api: str) -> None:
             assert c["score"] == pytest.approx(c["voa"] / kind["path_length"])
 
 
-def test_decisions_list_and_item(api: str) -> None:
+def test_decisions_list_and_item(api: Api) -> None:
     page = get(api, "/decisions").json()
     assert set(page) == {"items", "total"} and page["total"] == len(page["items"]) >= 1
     d = page["items"][0]
@@ -98,7 +99,7 @@ def test_decisions_list_and_item(api: str) -> None:
     "path",
     ["/robots/zz", "/robots/zz/voa", "/robots/zz/events", "/decisions/d-unknown", "/robots/a1/x"],
 )
-def test_unknown_is_404(api: str, path: str) -> None:
+def test_unknown_is_404(api: Api, path: str) -> None:
     r = get(api, path)
     assert r.status_code == 404 and r.json()["detail"]
 
@@ -120,7 +121,7 @@ def test_unknown_is_404(api: str, path: str) -> None:
         {"robot": "../etc"},
     ],
 )
-def test_bad_parameters_are_422_with_a_message(api: str, params: dict[str, Any]) -> None:
+def test_bad_parameters_are_422_with_a_message(api: Api, params: dict[str, Any]) -> None:
     r = get(api, "/decisions", **params)
     assert r.status_code == 422, r.text
     assert r.json()["detail"]
@@ -129,11 +130,11 @@ def test_bad_parameters_are_422_with_a_message(api: str, params: dict[str, Any])
 @pytest.mark.parametrize(
     "path", ["/robots/" + "x" * 100, "/robots/a%20b", "/decisions/" + "d" * 99]
 )
-def test_bad_ids_are_4xx_never_500(api: str, path: str) -> None:
+def test_bad_ids_are_4xx_never_500(api: Api, path: str) -> None:
     assert 400 <= get(api, path).status_code < 500
 
 
-def test_metrics_text(api: str) -> None:
+def test_metrics_text(api: Api) -> None:
     r = get(api, "/metrics")
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
     text = r.text
@@ -152,7 +153,7 @@ def test_metrics_text(api: str) -> None:
     assert float(count[0].split()[1]) >= 1
 
 
-def test_drone_without_a_drone_is_200_with_no_link(api: str) -> None:
+def test_drone_without_a_drone_is_200_with_no_link(api: Api) -> None:
     r = get(api, "/drone")
     assert r.status_code == 200
     assert r.json() == {
@@ -167,7 +168,7 @@ def test_drone_without_a_drone_is_200_with_no_link(api: str) -> None:
     }
 
 
-def test_openapi_and_docs(api: str) -> None:
+def test_openapi_and_docs(api: Api) -> None:
     spec = get(api, "/openapi.json").json()
     assert {
         "/health",

@@ -21,9 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import httpx
 import pytest
-from processes import Fleet, free_port, metrics, voa, wait_for
+from processes import Api, Fleet, free_port, metrics, voa, wait_for
 
 from robots.model.motion import Plan
 from robots.wire.protocol import BeliefMsg, decode
@@ -42,7 +41,7 @@ def scenario(tmp: Path, rid: str, y: float = 30.0) -> Path:
 class Loop:
     tmp: Path
     fleet: Fleet
-    url: str
+    api: Api
     mavlink_port: int
     time_scale: str
     stack: ExitStack
@@ -82,7 +81,7 @@ class Loop:
         )
 
     def decisions(self, **params: Any) -> list[dict[str, Any]]:
-        page = httpx.get(f"{self.url}/decisions", params={"limit": 100, **params}).json()
+        page = self.api.get("/decisions", params={"limit": 100, **params}).json()
         return list(page["items"])
 
     def wait_status(self, status: str, timeout: float, robot: str | None = None) -> dict[str, Any]:
@@ -104,7 +103,7 @@ def closed_loop(
     mport = free_port()
     with ExitStack() as stack:
         stack.enter_context(fleet.router())
-        loop = Loop(tmp, fleet, "", mport, time_scale, stack)
+        loop = Loop(tmp, fleet, Api(""), mport, time_scale, stack)
         loop.drone(*drone_args)
         bus = stack.enter_context(fleet.session())
 
@@ -114,7 +113,7 @@ def closed_loop(
                 loop.beliefs.setdefault(b.robot_id, []).append(b)
 
         bus.subscribe(fleet.keys.all_beliefs(), on_belief)
-        _, loop.url = stack.enter_context(
+        _, loop.api = stack.enter_context(
             fleet.coordinator(
                 tmp / "voa.db",
                 VOA_MAVLINK=f"tcp:127.0.0.1:{mport}",
@@ -122,19 +121,16 @@ def closed_loop(
                 **coordinator_env,
             )
         )
-        wait_for(lambda: httpx.get(f"{loop.url}/drone").json()["link"], 15, "drone link")
+        wait_for(lambda: loop.api.get("/drone").json()["link"], 15, "drone link")
         yield loop
 
 
 @pytest.mark.timeout(60)
-def assert_outcome(url: str, done: dict[str, Any], l: int) -> None:
+def assert_outcome(api: Api, done: dict[str, Any], l: int) -> None:
     """The realised outcome sits beside the prediction once the robot's mission has ended."""
     full = wait_for(
         lambda: (
-            (d := httpx.get(f"{url}/decisions/{done['id']}").json()["record"])["outcome"][
-                "finished"
-            ]
-            and d
+            (d := api.get(f"/decisions/{done['id']}").json()["record"])["outcome"]["finished"] and d
         ),
         20,
         "the final executed cost",
@@ -147,13 +143,11 @@ def assert_outcome(url: str, done: dict[str, Any], l: int) -> None:
 
 def test_a_decision_is_flown_and_the_robot_belief_resets(tmp_path: Path) -> None:
     with closed_loop(tmp_path, "loop") as loop:
-        drone = httpx.get(f"{loop.url}/drone").json()
+        drone = loop.api.get("/drone").json()
         assert drone["link"] and drone["armed"] is False and drone["job"] is None
         assert drone["position"]["x"] == pytest.approx(0.0, abs=0.5)
         loop.robot("r1")
-        seen_job = wait_for(
-            lambda: (j := httpx.get(f"{loop.url}/drone").json()["job"]) and j, 15, "a job"
-        )
+        seen_job = wait_for(lambda: (j := loop.api.get("/drone").json()["job"]) and j, 15, "a job")
         assert seen_job["robot_id"] == "r1"
         done = loop.wait_status("completed", 20)
         # The robot's own beliefs: on p_l with zero covariance at step l.
@@ -170,12 +164,12 @@ def test_a_decision_is_flown_and_the_robot_belief_resets(tmp_path: Path) -> None
         assert [h["status"] for h in done["history"]] == LIFECYCLE
         assert all(h["reason"] for h in done["history"][1:])
         # The realised outcome beside the prediction (the final cost once the mission ends).
-        assert_outcome(loop.url, done, l)
+        assert_outcome(loop.api, done, l)
         # No job left; the drone goes home by itself.
-        wait_for(lambda: httpx.get(f"{loop.url}/drone").json()["job"] is None, 5, "idle")
+        wait_for(lambda: loop.api.get("/drone").json()["job"] is None, 5, "idle")
         assert {d["status"] for d in loop.decisions()} <= {"completed"}
         # The decision-to-first-COMMAND_ACK figure is kept (its size is a benchmark matter).
-        figures = metrics(loop.url)
+        figures = metrics(loop.api)
         assert figures["voa_decision_to_first_ack_seconds_count"] >= 1
         assert figures['voa_decision_to_first_ack_seconds{quantile="0.99"}'] > 0
 
@@ -191,10 +185,10 @@ def test_drone_killed_mid_flight_fails_the_decision_and_a_restart_serves_the_nex
         loop.drones[-1].wait(5)
         failed = loop.wait_status("failed", 10)
         assert "link" in failed["history"][-1]["reason"]
-        assert httpx.get(f"{loop.url}/health").json()["ok"]
-        assert httpx.get(f"{loop.url}/drone").json()["link"] is False
+        assert loop.api.get("/health").json()["ok"]
+        assert loop.api.get("/drone").json()["link"] is False
         loop.drone()
-        wait_for(lambda: httpx.get(f"{loop.url}/drone").json()["link"], 15, "link back")
+        wait_for(lambda: loop.api.get("/drone").json()["link"], 15, "link back")
         loop.robot("r2", y=40.0)
         done = loop.wait_status("completed", 30, robot="r2")
         assert [h["status"] for h in done["history"]] == LIFECYCLE
@@ -208,8 +202,8 @@ def test_the_drone_refusing_to_arm_fails_with_its_reason(tmp_path: Path) -> None
         reason = failed["history"][-1]["reason"]
         assert "Compass not calibrated" in reason and "arm" in reason.lower()
         assert [h["status"] for h in failed["history"]] == ["proposed", "dispatched", "failed"]
-        assert httpx.get(f"{loop.url}/health").json()["ok"]
-        assert httpx.get(f"{loop.url}/drone").json()["armed"] is False
+        assert loop.api.get("/health").json()["ok"]
+        assert loop.api.get("/drone").json()["armed"] is False
 
 
 @pytest.mark.timeout(60)
@@ -222,13 +216,13 @@ def test_the_robot_going_offline_en_route_cancels_the_decision(tmp_path: Path) -
         assert cancelled["history"][-1]["reason"] == "robot offline"
         assert [h["status"] for h in cancelled["history"]][-2:] == ["en_route", "cancelled"]
         # The dispatcher lets go of the job and the drone heads home; the service carries on.
-        wait_for(lambda: httpx.get(f"{loop.url}/drone").json()["job"] is None, 5, "job dropped")
+        wait_for(lambda: loop.api.get("/drone").json()["job"] is None, 5, "job dropped")
         wait_for(
-            lambda: httpx.get(f"{loop.url}/drone").json()["mode"] in ("RTL", "LAND"),
+            lambda: loop.api.get("/drone").json()["mode"] in ("RTL", "LAND"),
             10,
             "return home",
         )
-        assert httpx.get(f"{loop.url}/health").json()["ok"]
+        assert loop.api.get("/health").json()["ok"]
         loop.robot("r2", y=40.0)
         done = loop.wait_status("completed", 30, robot="r2")
         assert [h["status"] for h in done["history"]] == LIFECYCLE
@@ -244,7 +238,7 @@ def test_a_battery_running_low_in_flight_fails_the_decision_and_the_drone_goes_h
     # The coordinator is told 1200 s of flight (VOA_HELPER_BATTERY_S), so the decision looks
     # feasible; the vehicle's battery lasts 8 s: it runs low on the way to the robot.
     with closed_loop(tmp_path, "battery", "--battery-capacity-s", "8") as loop:
-        drone = httpx.get(f"{loop.url}/drone").json()
+        drone = loop.api.get("/drone").json()
         assert set(drone) == DRONE_KEYS and drone["battery_pct"] == pytest.approx(100.0, abs=1)
         loop.robot("r1")
         failed = loop.wait_status("failed", 25)
@@ -253,19 +247,19 @@ def test_a_battery_running_low_in_flight_fails_the_decision_and_the_drone_goes_h
         statuses = [h["status"] for h in failed["history"]]
         assert statuses[:3] == ["proposed", "dispatched", "en_route"]
         # The service carries on; the dispatcher drops the job and sends the drone home.
-        assert httpx.get(f"{loop.url}/health").json()["ok"]
-        wait_for(lambda: httpx.get(f"{loop.url}/drone").json()["job"] is None, 5, "job dropped")
+        assert loop.api.get("/health").json()["ok"]
+        wait_for(lambda: loop.api.get("/drone").json()["job"] is None, 5, "job dropped")
         wait_for(
-            lambda: httpx.get(f"{loop.url}/drone").json()["mode"] in ("RTL", "LAND"),
+            lambda: loop.api.get("/drone").json()["mode"] in ("RTL", "LAND"),
             10,
             "return home",
         )
-        drone = httpx.get(f"{loop.url}/drone").json()
+        drone = loop.api.get("/drone").json()
         assert drone["link"] and drone["battery_pct"] < 20
         # With what is left no candidate is feasible: a new robot gets no decision.
         loop.robot("r2", y=40.0)
         voa_r2 = wait_for(
-            lambda: (v := httpx.get(f"{loop.url}/robots/r2/voa").json())["computed_at"] and v,
+            lambda: (v := loop.api.get("/robots/r2/voa").json())["computed_at"] and v,
             15,
             "r2 scored from the drone's state",
         )
@@ -291,4 +285,4 @@ def test_a_localization_decision_completes_after_the_corrective_path(tmp_path: P
         first = flags.index(True)
         assert all(b.step == l for b in after if b.correcting)
         assert False in flags[first:], "the plan was not resumed"
-        assert_outcome(loop.url, done, l)
+        assert_outcome(loop.api, done, l)

@@ -17,12 +17,12 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-import httpx
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from processes import (
     ROOT,
+    Api,
     Fleet,
     belief_bytes,
     fake_robot,
@@ -39,18 +39,18 @@ from robots.wire.bus import Bus
 
 
 @pytest.fixture(scope="module")
-def hostile(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Fleet, Bus, str, Any]]:
+def hostile(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Fleet, Bus, Api, Any]]:
     tmp = tmp_path_factory.mktemp("hostile")
     fleet = Fleet(tmp, "test/hostile")
-    with fleet.router(), fleet.coordinator(tmp / "voa.db", VOA_KINDS="relocation") as (proc, url):
+    with fleet.router(), fleet.coordinator(tmp / "voa.db", VOA_KINDS="relocation") as (proc, api):
         with fleet.session() as bus:
-            fake_robot(bus, "good", steps=4, known=online(url, "good"))
+            fake_robot(bus, "good", steps=4, known=online(api, "good"))
             wait_for(
-                lambda: httpx.get(f"{url}/robots/good").json()["belief"]["seq"] == 3,
+                lambda: api.get("/robots/good").json()["belief"]["seq"] == 3,
                 10,
                 "the good robot's belief",
             )
-            yield fleet, bus, url, proc
+            yield fleet, bus, api, proc
 
 
 junk = st.one_of(
@@ -86,13 +86,13 @@ junk = st.one_of(
 )
 @given(payload=junk, plan=st.booleans())
 def test_hostile_payloads_are_refused(hostile: Any, payload: bytes, plan: bool) -> None:
-    fleet, bus, _url, _proc = hostile
+    fleet, bus, _api, _proc = hostile
     key = fleet.keys.plan("good") if plan else fleet.keys.belief("good")
     bus.session.put(key, payload)
 
 
 def test_after_the_storm_state_is_intact_and_rejections_counted(hostile: Any) -> None:
-    fleet, bus, url, proc = hostile
+    fleet, bus, api, proc = hostile
     keys = fleet.keys
     named = {
         "out_of_order": belief_bytes("good", 1, 1),
@@ -109,22 +109,22 @@ def test_after_the_storm_state_is_intact_and_rejections_counted(hostile: Any) ->
         time.sleep(0.02)
 
     def counted() -> dict[str, float] | None:
-        m = metrics(url)
+        m = metrics(api)
         want = [f'voa_messages_rejected_total{{kind="belief",reason="{r}"}}' for r in named]
         want.append('voa_messages_rejected_total{kind="plan",reason="bad_plan"}')
         return m if all(m.get(w, 0) >= 1 for w in want) else None
 
     m = wait_for(counted, 10, "every rejection reason counted")
     assert proc.poll() is None
-    robot = httpx.get(f"{url}/robots/good").json()
+    robot = api.get("/robots/good").json()
     assert robot["plan"]["plan_id"] == "p1" and robot["belief"]["seq"] == 3 and robot["online"]
-    assert httpx.get(f"{url}/robots/ghost").status_code == 404
+    assert api.get("/robots/ghost").status_code == 404
     rejected = sum(v for k, v in m.items() if k.startswith("voa_messages_rejected_total"))
     received = sum(v for k, v in m.items() if k.startswith("voa_messages_total"))
     assert rejected >= 60 and received >= rejected + 5
     # Good input still flows.
     bus.session.put(keys.belief("good"), belief_bytes("good", 4, 4))
-    wait_for(lambda: httpx.get(f"{url}/robots/good").json()["belief"]["seq"] == 4, 5, "seq 4")
+    wait_for(lambda: api.get("/robots/good").json()["belief"]["seq"] == 4, 5, "seq 4")
 
 
 # --- lifecycle ------------------------------------------------------------------------------
@@ -135,38 +135,36 @@ def test_sigterm_is_clean_and_sigkill_restart_keeps_history(tmp_path: Path) -> N
     db = tmp_path / "voa.db"
     with fleet.router(), fleet.session() as bus:
         token = fake_robot(bus, "r1", steps=2)
-        with fleet.coordinator(db, VOA_KINDS="relocation") as (proc, url):
+        with fleet.coordinator(db, VOA_KINDS="relocation") as (proc, api):
             # A late joiner: the plan comes from the queryable, the belief is the next one.
-            wait_for(lambda: httpx.get(f"{url}/robots/r1").json()["online"], 10, "r1 online")
+            wait_for(lambda: api.get("/robots/r1").json()["online"], 10, "r1 online")
             bus.session.put(fleet.keys.belief("r1"), belief_bytes("r1", 2, 1))
-            first = wait_for(
-                lambda: httpx.get(f"{url}/decisions").json()["items"], 15, "a decision"
-            )
+            first = wait_for(lambda: api.get("/decisions").json()["items"], 15, "a decision")
             d = first[0]
             assert d["robot_id"] == "r1" and d["status"] == "proposed"
             proc.send_signal(signal.SIGKILL)
             proc.wait(timeout=5)
-        with fleet.coordinator(db, VOA_KINDS="relocation") as (proc, url):
-            page = httpx.get(f"{url}/decisions").json()
+        with fleet.coordinator(db, VOA_KINDS="relocation") as (proc, api):
+            page = api.get("/decisions").json()
             assert page["total"] == 1 and page["items"][0]["id"] == d["id"]
             # Fleet picked up again (the plan by query, presence by liveliness history) and the
             # reloaded decision still holds r1: the same belief does not decide twice.
-            wait_for(lambda: httpx.get(f"{url}/robots/r1").json()["online"], 10, "r1 online")
+            wait_for(lambda: api.get("/robots/r1").json()["online"], 10, "r1 online")
             bus.session.put(fleet.keys.belief("r1"), belief_bytes("r1", 5, 1))
-            wait_for(lambda: httpx.get(f"{url}/robots/r1").json()["belief"]["seq"] == 5, 5, "seq")
+            wait_for(lambda: api.get("/robots/r1").json()["belief"]["seq"] == 5, 5, "seq")
             time.sleep(0.5)
-            assert httpx.get(f"{url}/decisions").json()["total"] == 1
-            assert httpx.get(f"{url}/robots/r1").json()["active_decision"] == d["id"]
+            assert api.get("/decisions").json()["total"] == 1
+            assert api.get("/robots/r1").json()["active_decision"] == d["id"]
             # The robot goes: offline at once and its decision is cancelled with a reason.
             token.undeclare()
             wait_for(
-                lambda: httpx.get(f"{url}/decisions/{d['id']}").json()["status"] == "cancelled",
+                lambda: api.get(f"/decisions/{d['id']}").json()["status"] == "cancelled",
                 3,
                 "cancellation",
             )
-            gone = httpx.get(f"{url}/decisions/{d['id']}").json()
+            gone = api.get(f"/decisions/{d['id']}").json()
             assert gone["history"][-1]["reason"] == "robot offline"
-            assert not httpx.get(f"{url}/robots/r1").json()["online"]
+            assert not api.get("/robots/r1").json()["online"]
             t0 = time.monotonic()
             proc.send_signal(signal.SIGTERM)
             assert proc.wait(timeout=8) == 0
@@ -177,19 +175,19 @@ def test_sigterm_is_clean_and_sigkill_restart_keeps_history(tmp_path: Path) -> N
 
 def test_router_restart_is_survived(tmp_path: Path) -> None:
     fleet = Fleet(tmp_path, "test/router")
-    with fleet.router() as router, fleet.coordinator(tmp_path / "voa.db") as (proc, url):
+    with fleet.router() as router, fleet.coordinator(tmp_path / "voa.db") as (proc, api):
         router.kill()
         router.wait(timeout=5)
         r = wait_for(
-            lambda: (h := httpx.get(f"{url}/health")).status_code == 503 and h,
+            lambda: (h := api.get("/health")).status_code == 503 and h,
             10,
             "unhealthy without a router",
         )
         assert r.json()["bus_connected"] is False and r.json()["store_open"] is True
         with fleet.router():
-            wait_for(lambda: httpx.get(f"{url}/health").status_code == 200, 10, "reconnected")
+            wait_for(lambda: api.get("/health").status_code == 200, 10, "reconnected")
             with fleet.session() as bus:
-                fake_robot(bus, "r1", steps=2, known=online(url, "r1"))
+                fake_robot(bus, "r1", steps=2, known=online(api, "r1"))
         assert proc.poll() is None
 
 
@@ -315,22 +313,20 @@ def test_a_restarted_robot_process_gets_decisions_again(tmp_path: Path) -> None:
     fleet = Fleet(tmp_path, "test/rerun")
     with (
         fleet.router(),
-        fleet.coordinator(tmp_path / "voa.db", VOA_KINDS="relocation") as (_proc, url),
+        fleet.coordinator(tmp_path / "voa.db", VOA_KINDS="relocation") as (_proc, api),
         fleet.session() as bus,
     ):
-        token = fake_robot(bus, "r1", steps=2, known=online(url, "r1"))
-        wait_for(lambda: httpx.get(f"{url}/decisions").json()["total"] == 1, 10, "decision 1")
+        token = fake_robot(bus, "r1", steps=2, known=online(api, "r1"))
+        wait_for(lambda: api.get("/decisions").json()["total"] == 1, 10, "decision 1")
         token.undeclare()
         wait_for(
-            lambda: (
-                httpx.get(f"{url}/decisions", params={"status": "cancelled"}).json()["total"] == 1
-            ),
+            lambda: api.get("/decisions", params={"status": "cancelled"}).json()["total"] == 1,
             5,
             "cancelled",
         )
-        fake_robot(bus, "r1", steps=2, known=online(url, "r1"))
+        fake_robot(bus, "r1", steps=2, known=online(api, "r1"))
         page = wait_for(
-            lambda: (p := httpx.get(f"{url}/decisions").json())["total"] == 2 and p,
+            lambda: (p := api.get("/decisions").json())["total"] == 2 and p,
             10,
             "decision 2",
         )

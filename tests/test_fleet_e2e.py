@@ -12,10 +12,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-import httpx
 import numpy as np
 import pytest
-from processes import Fleet, metrics, voa, wait_for
+from processes import Api, Fleet, metrics, voa, wait_for
 
 from coordinator.decide.normalise import (
     HelperConfig,
@@ -75,10 +74,10 @@ def recompute(record: dict[str, Any], cmap: Any) -> Scored | None:
     return choose(scored, record["threshold"])
 
 
-def reused_now(url: str) -> bool:
+def reused_now(api: Api) -> bool:
     """Some robot's current scores come from a table computed from an earlier belief."""
     for rid in ("r1", "r2", "r3"):
-        body = httpx.get(f"{url}/robots/{rid}/voa", timeout=2).json()
+        body = api.get(f"/robots/{rid}/voa", timeout=2).json()
         if body.get("table") and body["table"]["seq"] < body["belief"]["seq"]:
             return True
     return False
@@ -108,7 +107,7 @@ def test_fleet_end_to_end(tmp_path: Path, env: dict[str, str], time_scale: str) 
 
     with fleet.router(), fleet.session() as bus:
         bus.subscribe(fleet.keys.decisions, on_decision)
-        with fleet.coordinator(tmp_path / "voa.db", **env) as (_coord, url):
+        with fleet.coordinator(tmp_path / "voa.db", **env) as (_coord, api):
             robots = voa(
                 "robot",
                 "--robots",
@@ -123,34 +122,34 @@ def test_fleet_end_to_end(tmp_path: Path, env: dict[str, str], time_scale: str) 
             )
             with robots as proc:
                 wait_for(
-                    lambda: httpx.get(f"{url}/health").json()["robots_online"] == 3,
+                    lambda: api.get("/health").json()["robots_online"] == 3,
                     15,
                     "three robots online",
                 )
                 page = wait_for(
-                    lambda: (p := httpx.get(f"{url}/decisions").json())["total"] and p,
+                    lambda: (p := api.get("/decisions").json())["total"] and p,
                     15,
                     "a decision over REST",
                 )
                 wait_for(lambda: len(heard) >= 1, 5, "a decision over Zenoh")
                 # The simulated robots' beliefs follow the model: after each robot's first
                 # table its later beliefs are scored from it, and decisions rest on them.
-                wait_for(lambda: metrics(url).get("voa_table_hits_total", 0) >= 3, 15, "hits")
-                wait_for(lambda: reused_now(url), 10, "scores from a table of an earlier belief")
+                wait_for(lambda: metrics(api).get("voa_table_hits_total", 0) >= 3, 15, "hits")
+                wait_for(lambda: reused_now(api), 10, "scores from a table of an earlier belief")
                 proc.send_signal(signal.SIGKILL)
                 t_kill = time.monotonic()
                 proc.wait(timeout=5)
                 wait_for(
-                    lambda: httpx.get(f"{url}/health").json()["robots_online"] == 0,
+                    lambda: api.get("/health").json()["robots_online"] == 0,
                     3,
                     "robots offline within 3 s",
                 )
                 assert time.monotonic() - t_kill < 3
-            robots_now = httpx.get(f"{url}/robots").json()
+            robots_now = api.get("/robots").json()
             assert robots_now["total"] == 3 and not any(r["online"] for r in robots_now["items"])
-            settled = httpx.get(f"{url}/decisions", params={"limit": 1000}).json()
+            settled = api.get("/decisions", params={"limit": 1000}).json()
             time.sleep(1.0)
-            after = httpx.get(f"{url}/decisions", params={"limit": 1000, "full": True}).json()
+            after = api.get("/decisions", params={"limit": 1000, "full": True}).json()
             assert after["total"] == settled["total"] >= page["total"]
             assert not any(
                 d["status"] in ("proposed", "dispatched") and d["created_at"] > time.time() - 1.0
@@ -187,22 +186,22 @@ def test_a_frozen_robot_process_is_offline_within_3_s(tmp_path: Path) -> None:
         fleet.router(),
         fleet.coordinator(tmp_path / "voa.db", VOA_KINDS="relocation") as (
             _coord,
-            url,
+            api,
         ),
     ):
         args = ["--robots", "2", "--time-scale", "1", "--connect", fleet.endpoint]
         with voa("robot", *args, "--fleet", fleet.fleet, log=tmp_path / "robot.log") as proc:
-            wait_for(lambda: httpx.get(f"{url}/health").json()["robots_online"] == 2, 15, "online")
+            wait_for(lambda: api.get("/health").json()["robots_online"] == 2, 15, "online")
             proc.send_signal(signal.SIGSTOP)
             frozen = time.monotonic()
             try:
                 wait_for(
-                    lambda: httpx.get(f"{url}/health").json()["robots_online"] == 0,
+                    lambda: api.get("/health").json()["robots_online"] == 0,
                     3,
                     "frozen robots offline within 3 s",
                 )
                 assert time.monotonic() - frozen < 3
-                robots = httpx.get(f"{url}/robots").json()["items"]
+                robots = api.get("/robots").json()["items"]
                 assert [r["online"] for r in robots] == [False, False]
             finally:
                 proc.send_signal(signal.SIGCONT)

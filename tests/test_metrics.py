@@ -10,7 +10,6 @@ from collections import deque
 from collections.abc import Iterator
 from pathlib import Path
 
-import httpx
 import numpy as np
 import pytest
 from processes import two_robots_decided
@@ -200,8 +199,8 @@ def test_openmetrics_when_the_scraper_asks_for_it(service: Service) -> None:
 def test_a_running_coordinator_exposes_every_metric(tmp_path: Path) -> None:
     """Every line of a real coordinator's /metrics through the parser, after two robots'
     plans and beliefs have been scored into decisions."""
-    with two_robots_decided(tmp_path, "test/metrics") as url:
-        r = httpx.get(f"{url}/metrics", timeout=5)
+    with two_robots_decided(tmp_path, "test/metrics") as api:
+        r = api.get("/metrics", timeout=5)
     assert r.status_code == 200 and "version=0.0.4" in r.headers["content-type"]
     fams = families(r.text)
     assert {n: fams[n].type for n in FAMILIES if n in fams} == FAMILIES

@@ -28,13 +28,12 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import httpx
 import pytest
-from processes import coordinator_args, free_port, voa, wait_for
+from processes import Api, coordinator_args, free_port, operator_token, voa, wait_for
 
 #: Statuses in which a decision holds the helper (coordinator/service/store.py's ACTIVE).
 ACTIVE = {"proposed", "dispatched", "en_route", "assisting"}
@@ -68,7 +67,7 @@ class Loop:
     mavlink_port: int
     gcs_port: int
     time_scale: str
-    url: str = ""
+    api: Api = field(default_factory=lambda: Api(""))
     coordinator_proc: subprocess.Popen | None = None
     coordinator_log: Path | None = None
     #: Where the coordinator reaches the drone (its own port, or a relay in front of it).
@@ -88,9 +87,9 @@ class Loop:
             env={"VOA_DEBOUNCE_S": "0.05", "VOA_KINDS": "relocation"},
         )
         self.coordinator_proc = self.stack.enter_context(cm)
-        self.url = f"http://127.0.0.1:{port}"
-        wait_for(lambda: httpx.get(f"{self.url}/health", timeout=1).json()["ok"], 30, "health")
-        wait_for(lambda: httpx.get(f"{self.url}/drone", timeout=1).json()["link"], 15, "link")
+        self.api = Api(f"http://127.0.0.1:{port}", operator_token(self.tmp / "voa.db"))
+        wait_for(lambda: self.api.get("/health", timeout=1).json()["ok"], 30, "health")
+        wait_for(lambda: self.api.get("/drone", timeout=1).json()["link"], 15, "link")
 
     def kill_coordinator(self) -> None:
         assert self.coordinator_proc is not None
@@ -98,11 +97,11 @@ class Loop:
         self.coordinator_proc.wait(timeout=5)
 
     def decisions(self) -> list[dict[str, Any]]:
-        page = httpx.get(f"{self.url}/decisions", params={"limit": 1000}, timeout=2).json()
+        page = self.api.get("/decisions", params={"limit": 1000}, timeout=2).json()
         return list(page["items"])
 
     def decision(self, did: str) -> dict[str, Any]:
-        return dict(httpx.get(f"{self.url}/decisions/{did}", timeout=2).json())
+        return dict(self.api.get(f"/decisions/{did}", timeout=2).json())
 
     def link_up_at(self) -> float:
         """When the current coordinator's dispatcher first reached the drone (epoch s)."""

@@ -72,6 +72,7 @@ COMMANDS: list[Command] = [
         "the whole fleet on loopback: router, robots, drone, coordinator",
         "coordinator.cli.demo",
     ),
+    Command("token", "API tokens: create, list, revoke", "coordinator.cli.tokens"),
     Command(
         "healthcheck",
         "container health probes (HTTP, bus, MAVLink)",
