@@ -81,6 +81,19 @@ class CoordinatorSettings(BusOptions):
         description="the helper drone's pymavlink connection, e.g. tcp:127.0.0.1:5760; "
         "without it no drone is attached and decisions stay proposed",
     )
+    #: The 32-byte key is SHA-256 of the passphrase, as MAVProxy's ``signing key`` derives it.
+    mavlink_signing_key: Annotated[str | None, Metavar("FILE")] = Field(
+        None,
+        description="sign the drone link (MAVLink 2) with the passphrase in FILE, one line; "
+        "the drone must use the same one",
+    )
+    #: Shared by every secured part of the coordinator; each takes the file it knows from it
+    #: and leaves the others alone.
+    security: Annotated[str | None, Metavar("DIR")] = Field(
+        None,
+        description="security directory: its mavlink-signing.key, when present, is the drone "
+        "link's signing key (--mavlink-signing-key wins)",
+    )
     #: Where map point (0, 0) lies on the earth (SITL's default home, where drone-sim boots).
     map_origin: Annotated[tuple[float, float, float], Metavar("LAT,LON,ALT")] = Field(
         (-35.363261, 149.165230, 584.0),

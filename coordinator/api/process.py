@@ -3,7 +3,9 @@
 Every option also comes from the environment, options winning over variables: the fields of
 :class:`~coordinator.settings.CoordinatorSettings` (``voa coordinator --help`` lists each with
 its ``VOA_*`` variable and default).  ``--mavlink`` (``VOA_MAVLINK``) attaches the helper drone,
-e.g. ``tcp:127.0.0.1:5760``; without it decisions stay ``proposed``.
+e.g. ``tcp:127.0.0.1:5760``; without it decisions stay ``proposed``.  ``--mavlink-signing-key
+FILE`` (or ``--security DIR`` holding ``mavlink-signing.key``) signs that link with MAVLink 2
+(``drone/signing.py``); a key file that cannot be used is a bad setting (exit 2).
 
 SIGTERM or SIGINT: uvicorn stops accepting requests, waits at most ``shutdown_timeout_s`` for
 open ones, then the lifespan closes the service (worker, bus) and the store; exit 0.
@@ -25,7 +27,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_options(parser, CoordinatorSettings)
 
 
-def drone_dispatcher(settings: CoordinatorSettings) -> Any:
+def mavlink_signing_key(settings: CoordinatorSettings) -> bytes | None:
+    """The drone link's signing key: ``mavlink_signing_key``'s file, else ``mavlink-signing.key``
+    in the ``security`` directory when it is there (the directory also serves other parts, so
+    its absence means an unsigned link); None: unsigned.  SigningKeyError (a ValueError) for a
+    file that is there but cannot be used."""
+    from drone.signing import key_file_in, read_key_file
+
+    if settings.mavlink_signing_key:
+        return read_key_file(settings.mavlink_signing_key)
+    if settings.security and key_file_in(settings.security).exists():
+        return read_key_file(key_file_in(settings.security))
+    return None
+
+
+def drone_dispatcher(settings: CoordinatorSettings, signing_key: bytes | None = None) -> Any:
     """The DroneDispatcher ``settings`` describe, or None without ``mavlink``."""
     if not settings.mavlink:
         return None
@@ -43,6 +59,7 @@ def drone_dispatcher(settings: CoordinatorSettings) -> Any:
             battery_s=settings.helper_battery_s,
             reserve_s=settings.helper_reserve_s,
             overhead_s=settings.helper_overhead_s,
+            signing_key=signing_key,
         )
     )
 
@@ -63,11 +80,12 @@ def run(args: argparse.Namespace) -> int:
         if settings.tokens_file:  # read again at start-up; a malformed line stops us here
             read_tokens_file(settings.tokens_file)
         cmap = load_map(settings.map)
-    except (MapError, ValueError, OSError) as exc:  # ConfigError, TokenError are ValueErrors
+        signing_key = mavlink_signing_key(settings)
+    except (MapError, ValueError, OSError) as exc:  # ConfigError, TokenError, SigningKeyError
         print(f"voa: error: {exc}", file=sys.stderr)
         return 2
     config = uvicorn.Config(
-        create_app(settings, cmap, drone_dispatcher(settings)),
+        create_app(settings, cmap, drone_dispatcher(settings, signing_key)),
         host=settings.api_host,
         port=settings.api_port,
         log_level="warning",
@@ -79,9 +97,10 @@ def run(args: argparse.Namespace) -> int:
     # hand-over, a 1 ms one bounds the wait at little cost.
     sys.setswitchinterval(0.001)
     server = uvicorn.Server(config)
-    logging.getLogger("voa.coordinator").info(
-        "REST on http://%s:%d (db %s)", settings.api_host, settings.api_port, settings.db
-    )
+    logger = logging.getLogger("voa.coordinator")
+    logger.info("REST on http://%s:%d (db %s)", settings.api_host, settings.api_port, settings.db)
+    if settings.mavlink:
+        logger.info("drone link %s", "MAVLink 2 signed" if signing_key else "unsigned")
     # uvicorn restores the handlers it found and re-raises the signal after its graceful
     # shutdown; with these no-op handlers in place a SIGTERM ends the process with status 0.
     for signum in (signal.SIGTERM, signal.SIGINT):

@@ -41,7 +41,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from coordinator.service.metrics import LatencyWindow
@@ -89,6 +89,8 @@ class DroneConfig:
     robot_wait_s: float = 3.0
     #: Wall seconds to wait for the vehicle's first position on a fresh link.
     state_wait_s: float = 2.0
+    #: MAVLink 2 signing key of the link (drone/signing.py); None: unsigned.
+    signing_key: bytes | None = field(default=None, repr=False)
 
 
 class JobEnded(Exception):
@@ -308,7 +310,12 @@ class DroneDispatcher:
         c = self.config
         try:
             pilot = self._pilot_factory(
-                PilotConfig(url=c.url, frame=c.frame, connect_timeout_s=c.connect_timeout_s)
+                PilotConfig(
+                    url=c.url,
+                    frame=c.frame,
+                    connect_timeout_s=c.connect_timeout_s,
+                    signing_key=c.signing_key,
+                )
             )
         except PilotError as exc:
             with self._lock:

@@ -11,6 +11,9 @@ rates, reads the mode from HEARTBEAT rather than trusting an ACK, confirms posit
 arrives (a bounded number of times) and treats a silent vehicle as a lost link. Positions go
 in and out in map metres through :class:`~drone.client.mapframe.MapFrame`.
 
+With :attr:`PilotConfig.signing_key` the link is MAVLink 2 signed (:mod:`drone.signing`): the
+pilot signs what it sends and ignores vehicle messages that are not signed with the same key.
+
 Every COMMAND_LONG leaves a :class:`CommandTiming` (hand-over, first send, first ACK) in
 :attr:`Pilot.timings` and goes to :attr:`Pilot.on_command`, for the decision-to-ACK budget.
 """
@@ -26,7 +29,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import partial
 from typing import Any, TypeVar
 
@@ -34,6 +37,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from drone.client.mapframe import MapFrame, MapPoint
 from drone.frames import Geodetic
+from drone.signing import SigningState, advance_clock, enable_signing
 
 log = logging.getLogger("voa.pilot")
 
@@ -106,6 +110,8 @@ class PilotConfig:
     command_attempts: int = 4
     position_hz: float = 10.0
     status_hz: float = 2.0
+    #: MAVLink 2 signing key (32 bytes, :func:`drone.signing.read_key_file`); None: unsigned.
+    signing_key: bytes | None = field(default=None, repr=False)
 
 
 @dataclass(frozen=True)
@@ -193,6 +199,12 @@ class Pilot:
             )
         except OSError as exc:
             raise LinkLost(f"cannot open {config.url}: {exc}") from exc
+        self._signing: SigningState | None = None
+        if config.signing_key is not None:
+            self._signing = SigningState(config.signing_key)
+            # Link id 0 on every connection: a new one continues the stream at a later
+            # timestamp (the wall clock), so the vehicle takes it for the same sender.
+            enable_signing(self._conn, self._signing, 0, time.time(), lock=self._send_lock)
         self._reader = threading.Thread(target=self._read_loop, name="pilot-reader", daemon=True)
         self._reader.start()
         try:
@@ -201,6 +213,7 @@ class Pilot:
             self.close()
             raise LinkLost(
                 f"no vehicle HEARTBEAT on {config.url} within {config.connect_timeout_s:g} s"
+                + self._signing_hint()
             ) from None
         try:
             self._request_streams()
@@ -689,6 +702,9 @@ class Pilot:
                 return
 
     def _send_heartbeat(self) -> None:
+        if self._signing is not None:
+            with self._send_lock:
+                advance_clock(self._conn, time.time())
         try:
             self._send(
                 "heartbeat_send",
@@ -700,6 +716,15 @@ class Pilot:
             )
         except OSError as exc:
             log.debug("heartbeat not sent: %s", exc)
+
+    def _signing_hint(self) -> str:
+        """Why a vehicle that talks may still go unheard: messages dropped for their signing."""
+        if self._signing is None:
+            return ""
+        refused = self._signing.rejections
+        if not refused.refused:
+            return ""
+        return f" (MAVLink signing: dropped {refused.describe()}; same key on the vehicle?)"
 
     def _peer_closed(self) -> bool:
         """A TCP peer that closed reads as end-of-file (pymavlink would only print it)."""

@@ -13,7 +13,11 @@ Options, each overriding its environment variable ``VOA_DRONE_*``, which overrid
 SITL's SERIAL0 and the default, or ``udpout:127.0.0.1:14550``), ``--time-scale F``, ``--home
 LAT,LON,ALT``, ``--battery-capacity-s S``, ``--sysid N``, ``--prearm-fail TEXT`` (a pre-arm check
 that always fails with this text: arming is refused with STATUSTEXT "Arm: TEXT" unless
-``ARMING_CHECK`` is 0; for testing a ground station's refusal handling).
+``ARMING_CHECK`` is 0; for testing a ground station's refusal handling), ``--signing-key FILE``
+or ``--security DIR`` (``DIR/mavlink-signing.key``): MAVLink 2 signing with the key of the
+passphrase in FILE (:mod:`drone.signing`) — everything sent is signed, and unsigned, badly
+signed or replayed messages are dropped without an answer, as ArduPilot drops them, and
+counted in the log (at the first, then every 10 s while the counts grow, and at exit).
 
 The vehicle's parameters (``drone/vehicle/params.py``) are ArduCopter's: a ground station sets, for
 example, ``SYSID_MYGCS`` (whose heartbeats count for the GCS failsafe, default 255) and
@@ -38,6 +42,15 @@ from typing import TYPE_CHECKING, Annotated
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
+from drone.signing import (
+    KEY_FILE_NAME,
+    SigningKeyError,
+    SigningState,
+    advance_clock,
+    enable_signing,
+    key_file_in,
+    read_key_file,
+)
 from robots.wire.config import ConfigError, FleetSettings, Metavar, add_options, load
 
 if TYPE_CHECKING:
@@ -52,6 +65,7 @@ DEFAULT_BATTERY_CAPACITY_S = 1200.0
 TICK_S = 0.01  # the loop wakes at least this often, so ACKs go out within ~10 ms
 MAX_WALL_DT_S = 0.5  # a stalled process resumes instead of jumping the simulation ahead
 HEARTBEAT_PERIOD_S = 1.0
+REJECTIONS_LOG_S = 10.0  # how often growing counts of dropped (unsigned, …) messages are logged
 
 Latitude = Annotated[float, Field(ge=-90, le=90)]
 Longitude = Annotated[float, Field(ge=-180, le=180)]
@@ -83,6 +97,20 @@ class Settings(FleetSettings):
     prearm_fail: Annotated[str | None, Metavar("TEXT")] = Field(
         None, description="a pre-arm check that always fails with TEXT, for tests"
     )
+    signing_key: Annotated[str | None, Metavar("FILE")] = Field(
+        None,
+        description="MAVLink 2 signing with the passphrase in FILE (one line): sign all, "
+        "drop unsigned messages",
+    )
+    security: Annotated[str | None, Metavar("DIR")] = Field(
+        None, description=f"signing with DIR/{KEY_FILE_NAME} (--signing-key wins)"
+    )
+
+    def signing_key_file(self) -> str | None:
+        """The passphrase file, if signing is asked for."""
+        if self.signing_key:
+            return self.signing_key
+        return str(key_file_in(self.security)) if self.security else None
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -92,7 +120,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     try:
         settings = load(Settings, args)
-    except ConfigError as exc:
+        key_file = settings.signing_key_file()
+        signing = SigningState(read_key_file(key_file)) if key_file else None
+    except (ConfigError, SigningKeyError) as exc:
         print(f"voa: error: {exc}", file=sys.stderr)
         return 2
     logging.basicConfig(stream=sys.stderr, format="%(asctime)s %(name)s: %(message)s")
@@ -118,6 +148,10 @@ def run(args: argparse.Namespace) -> int:
             conn = mavutil.mavlink_connection(
                 url, source_system=settings.sysid, source_component=COMPONENT_ID
             )
+            if signing is not None:
+                # The links share one replay record (ArduPilot's rule): a message recorded
+                # on one cannot be played back on another.
+                enable_signing(conn, signing, link_id=len(links), unix_time=time.time())
             links.append(Link(url, conn))
             log.info("link %s open", url)
     except Exception as exc:  # pymavlink raises whatever its transport raises
@@ -133,12 +167,16 @@ def run(args: argparse.Namespace) -> int:
         *settings.home,
         settings.time_scale,
     )
+    if signing is not None:
+        log.info("MAVLink signing on (key from %s): unsigned messages are dropped", key_file)
     try:
-        _serve(vehicle, Gcs(vehicle, links, time.time), links, stop)
+        _serve(vehicle, Gcs(vehicle, links, time.time), links, stop, signing)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         _close(links)
+    if signing is not None:
+        log.info("signing: dropped %s", signing.rejections.describe())
     log.info("stopped")
     return 0
 
@@ -151,12 +189,19 @@ def _close(links: Sequence[Link]) -> None:
             pass
 
 
-def _serve(vehicle: Vehicle, gcs: Gcs, links: Sequence[Link], stop: threading.Event) -> None:
+def _serve(
+    vehicle: Vehicle,
+    gcs: Gcs,
+    links: Sequence[Link],
+    stop: threading.Event,
+    signing: SigningState | None = None,
+) -> None:
     """The loop: read every link, step the vehicle, send what is due; until ``stop``."""
     import select
 
     last = time.monotonic()
     next_heartbeat = last
+    next_report, reported = last, 0
     while not stop.is_set():
         try:
             select.select([link.fileno() for link in links], [], [], TICK_S)
@@ -173,9 +218,19 @@ def _serve(vehicle: Vehicle, gcs: Gcs, links: Sequence[Link], stop: threading.Ev
         gcs.publish(vehicle.step(wall_dt * scale, link_dt=wall_dt))
         gcs.after_change()
         if now >= next_heartbeat:
+            if signing is not None:
+                for link in links:
+                    advance_clock(link.conn, time.time())
             gcs.send_heartbeats()
             next_heartbeat += HEARTBEAT_PERIOD_S
             if next_heartbeat <= now:  # fell behind: restart the cadence, do not burst
                 next_heartbeat = now + HEARTBEAT_PERIOD_S
         gcs.send_streams(now)
         gcs.send_param_batches()
+        # The first drop at once (a ground station with the wrong key shows up straight
+        # away), then at most every REJECTIONS_LOG_S while the counts grow.
+        if signing is not None and now >= next_report:
+            refused = signing.rejections
+            if refused.refused != reported:
+                reported, next_report = refused.refused, now + REJECTIONS_LOG_S
+                log.warning("signing: dropped %s so far", refused.describe())
