@@ -15,6 +15,7 @@ from fastapi.responses import PlainTextResponse
 from prometheus_client.exposition import choose_encoder
 from pydantic import BaseModel
 
+from coordinator.api.errors import invalid
 from coordinator.service.core import Service
 from coordinator.service.fleet import RobotView
 from coordinator.service.store import (
@@ -242,7 +243,7 @@ async def decisions(
     """Newest first.  Summaries (choice, history, outcome) unless ``full``; one decision's
     whole record is ``/decisions/{id}``."""
     if since is not None and until is not None and until < since:
-        raise HTTPException(422, "until must not be before since")
+        raise invalid(("query", "until"), "until must not be before since", until)
 
     query = DecisionQuery(
         robot_id=robot,
