@@ -1,6 +1,8 @@
 # The fleet as services: a zenohd router and one service per process, each running the same
 # `voa` sub-command as on a laptop, configured by environment variables.
-# Ports are published on the host's loopback only.
+# Ports are published on the host's loopback only.  The coordinator's API tokens come from the
+# secret file ./secrets/tokens.txt (one role:token a line; see secrets/tokens.example and the
+# README's "Authentication"): compose refuses to start without it.
 x-voa: &voa
   build: .
   image: voa-fleet
@@ -47,6 +49,9 @@ services:
       VOA_MAP: example:paper_map_seed0
       VOA_MAVLINK: tcp:drone:5760
       VOA_KINDS: relocation
+      VOA_TOKENS_FILE: /run/secrets/voa_tokens
+    secrets:
+      - voa_tokens
     volumes:
       - voa-data:/data
     ports:
@@ -57,6 +62,7 @@ services:
       drone:
         condition: service_started
     healthcheck:
+      # /health is open: the probe needs no token.
       test: ["CMD", "voa", "healthcheck", "--http", "http://127.0.0.1:8080/health"]
       interval: 10s
       timeout: 5s
@@ -79,3 +85,7 @@ services:
 
 volumes:
   voa-data:
+
+secrets:
+  voa_tokens:
+    file: ./secrets/tokens.txt

@@ -15,6 +15,7 @@ import yaml
 
 from coordinator.cli.launcher import Launcher, free_port, wait_for_port, wait_until
 from coordinator.cli.main import COMMANDS, build_parser
+from coordinator.service.tokens import parse_tokens_file
 from robots.wire.config import FleetSettings, env_names
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -77,6 +78,31 @@ def test_every_variable_is_read_by_the_code() -> None:
     for name, service in voa_services().items():
         for var in service["environment"]:
             assert var in known, f"{name} sets {var}, which no module reads"
+
+
+def test_the_coordinator_takes_its_tokens_from_a_secret_file() -> None:
+    """The API tokens come from a compose secret the coordinator reads as its tokens file;
+    the file is kept out of git and the image, and the example beside it is a valid tokens
+    file (comments only: no token anyone could copy)."""
+    doc = compose()
+    coordinator = doc["services"]["coordinator"]
+    assert coordinator["secrets"] == ["voa_tokens"]
+    assert coordinator["environment"]["VOA_TOKENS_FILE"] == "/run/secrets/voa_tokens"
+    assert "VOA_PUBLIC_READ" not in coordinator["environment"]  # reads need a token too
+    source = doc["secrets"]["voa_tokens"]["file"]
+    assert source == "./secrets/tokens.txt"
+    ignored = (ROOT / ".gitignore").read_text().splitlines()
+    assert "/secrets/*" in ignored and "!/secrets/tokens.example" in ignored
+    assert "secrets" in (ROOT / ".dockerignore").read_text().splitlines()
+    example = (ROOT / "secrets" / "tokens.example").read_text()
+    assert parse_tokens_file(example) == []
+    # Every service's probe is open to it without a token: the coordinator's is /health.
+    assert coordinator["healthcheck"]["test"][-1].endswith("/health")
+    # Its placeholder lines, filled in as it says, make a file the coordinator takes.
+    placeholder = "# operator:<64 hex digits from openssl rand -hex 32>"
+    filled = example.replace(placeholder, "operator:" + "a1" * 32)
+    line = example.splitlines().index(placeholder) + 1
+    assert [(t.role, t.line) for t in parse_tokens_file(filled)] == [("operator", line)]
 
 
 def test_dockerfile_installs_the_project() -> None:

@@ -101,13 +101,17 @@ def _unauthorized(detail: str) -> HTTPException:
     return HTTPException(401, detail, headers={"WWW-Authenticate": "Bearer"})
 
 
-def _principal(request: Request, credentials: HTTPAuthorizationCredentials | None) -> Principal:
+def _principal(
+    request: Request, credentials: HTTPAuthorizationCredentials | None, *, anonymous: bool
+) -> Principal:
+    """The caller, or 401.  ``anonymous``: a request without a token may pass as the public
+    viewer when public read is on (a write without one is asked for a token, 401, not 403)."""
     auth: Authenticator | None = getattr(request.app.state, "auth", None)
     if credentials is None:
         # A header that is there but is not "Bearer <token>" is refused, not read as absent.
         if request.headers.get("authorization"):
             raise _unauthorized("the Authorization header must be 'Bearer <token>'")
-        if auth is not None and auth.public_read:
+        if anonymous and auth is not None and auth.public_read:
             return Principal(token_id=None, role="viewer")
         raise _unauthorized("a bearer token is required (voa token create)")
     principal = auth.identify(credentials.credentials) if auth is not None else None
@@ -120,12 +124,12 @@ def _principal(request: Request, credentials: HTTPAuthorizationCredentials | Non
 # than the thread-pool hop a plain function would cost every request.
 async def require_viewer(request: Request, credentials: Credentials) -> Principal:
     """Any valid token (or nobody, with public read)."""
-    return _principal(request, credentials)
+    return _principal(request, credentials, anonymous=True)
 
 
 async def require_operator(request: Request, credentials: Credentials) -> Principal:
     """A valid operator token."""
-    principal = _principal(request, credentials)
+    principal = _principal(request, credentials, anonymous=False)
     if not principal.may("operator"):
         raise HTTPException(403, f"role {principal.role!r} may not do this; operator needed")
     return principal

@@ -328,11 +328,23 @@ def _pct(values: list[float], q: float) -> float:
     return 1000 * data[min(len(data) - 1, max(0, int(q * len(data) + 0.5) - 1))]
 
 
-def _metrics(url: str, timeout: float = 5.0) -> dict[str, float]:
+def viewer_token(db: Path) -> str:
+    """A viewer token in the benchmark coordinator's database, made before it starts (as
+    ``voa token create --role viewer`` would): the REST probes and load present it."""
+    from coordinator.service.store import Store
+    from coordinator.service.tokens import TokenRepository
+
+    with Store(db) as store:
+        return TokenRepository(store).create("viewer", "voa load-bench")[1]
+
+
+def _metrics(url: str, headers: dict[str, str], timeout: float = 5.0) -> dict[str, float]:
     import httpx
 
     out: dict[str, float] = {}
-    for line in httpx.get(f"{url}/metrics", timeout=timeout).text.splitlines():
+    response = httpx.get(f"{url}/metrics", headers=headers, timeout=timeout)
+    response.raise_for_status()
+    for line in response.text.splitlines():
         if line and not line.startswith("#"):
             name, value = line.rsplit(" ", 1)
             out[name] = float(value)
@@ -479,6 +491,8 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
         "debounce_s": args.debounce,
         "workers": args.workers,
     }
+    token = viewer_token(tmp / "voa.db")
+    headers = {"Authorization": f"Bearer {token}"}
     with Launcher(echo=sys.stderr if args.verbose else None, env=env) as fleet_procs:
         log(f"router on {endpoint}, coordinator on {url}")
         router = fleet_procs.start("router", "router", "--listen", endpoint)
@@ -532,12 +546,12 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
 
             def fleet_known() -> bool:
                 try:
-                    mm = _metrics(url)
+                    mm = _metrics(url, headers)
                 except httpx.HTTPError:
                     return False
                 return bool(
                     mm.get("voa_robots_online", 0) >= n
-                    and httpx.get(f"{url}/robots", timeout=10).json()["total"] >= n
+                    and httpx.get(f"{url}/robots", headers=headers, timeout=10).json()["total"] >= n
                 )
 
             if not wait_until(fleet_known, 60, interval=0.5):
@@ -549,7 +563,7 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
             total = n * beliefs_each
             interval = 1.0 / (n * rate)
             stats = {"sent": 0, "plans": n, "max_lag": 0.0}
-            with RestLoad(url) as rest:
+            with RestLoad(url, token) as rest:
                 # (time from the start in s, robot, seq); a new plan goes half a period
                 # before its first belief: the coordinator's subscribers run on several
                 # threads, so a belief sent right after its plan can overtake it.
@@ -595,7 +609,7 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
                         "rest_client": _cpu_s(rest.pid),
                     }
 
-                mm0 = _metrics(url)
+                mm0 = _metrics(url, headers)
                 cpu0 = cpu()
                 wall0 = time.perf_counter()
                 log(f"publishing {total} beliefs over {args.duration:g} s")
@@ -622,7 +636,7 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
                 def settled() -> bool:
                     """Every belief counted, and each accepted one scored or superseded."""
                     try:
-                        mm = _metrics(url)
+                        mm = _metrics(url, headers)
                     except httpx.HTTPError:
                         return False
                     return _accounting(mm)["unaccounted"] <= 0 and (
@@ -634,7 +648,7 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
                 wait_until(settled, DRAIN_S, interval=0.25)
                 doc["drain_s"] = time.perf_counter() - t_drain
                 time.sleep(1.0)  # the last decision cycle (at most IDLE_DECIDE_S) runs
-                mm = _metrics(url, timeout=30)
+                mm = _metrics(url, headers, timeout=30)
         if coord.proc.poll() is not None:
             log("the coordinator died during the run")
             return 1

@@ -33,10 +33,12 @@ PROBE_TIMEOUT_S = 5.0
 
 
 class RestLoad:
-    """``with RestLoad(url) as rest:`` starts the client process; all methods are thread-safe."""
+    """``with RestLoad(url, token) as rest:`` starts the client process, which sends ``token``
+    as its bearer token on every request; all methods are thread-safe."""
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, token: str | None = None) -> None:
         self.url = url
+        self.token = token
         self._conn: Connection | None = None
         self._proc: Any = None
         self._lock = threading.Lock()
@@ -44,7 +46,7 @@ class RestLoad:
     def __enter__(self) -> RestLoad:
         ctx = multiprocessing.get_context("spawn")
         here, there = ctx.Pipe()
-        self._proc = ctx.Process(target=_serve, args=(there, self.url), daemon=True)
+        self._proc = ctx.Process(target=_serve, args=(there, self.url, self.token), daemon=True)
         self._proc.start()
         there.close()
         self._conn = here
@@ -90,11 +92,11 @@ class RestLoad:
         return list(lat), int(missed), int(skipped)
 
 
-def _serve(conn: Connection, url: str) -> None:
-    asyncio.run(_main(conn, url))
+def _serve(conn: Connection, url: str, token: str | None) -> None:
+    asyncio.run(_main(conn, url, token))
 
 
-async def _main(conn: Connection, url: str) -> None:
+async def _main(conn: Connection, url: str, token: str | None) -> None:
     import aiohttp
 
     loop = asyncio.get_running_loop()
@@ -108,7 +110,10 @@ async def _main(conn: Connection, url: str) -> None:
     loads: set[asyncio.Task[None]] = set()
     connector = aiohttp.TCPConnector(limit=64)
     timeout = aiohttp.ClientTimeout(total=10)
-    async with aiohttp.ClientSession(url, connector=connector, timeout=timeout) as http:
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    async with aiohttp.ClientSession(
+        url, connector=connector, timeout=timeout, headers=headers
+    ) as http:
 
         async def one(path: str, t_sched: float, out: list[float], bad: list[int]) -> None:
             try:

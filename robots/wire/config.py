@@ -79,7 +79,9 @@ class FleetSettings(BaseSettings):
         fields = cls.model_fields
         return {
             name: split_commas(value)
-            if isinstance(value, str) and name in fields and _shape(fields[name])[0] != "scalar"
+            if isinstance(value, str)
+            and name in fields
+            and _shape(fields[name])[0] in ("list", "point")
             else value
             for name, value in data.items()
         }
