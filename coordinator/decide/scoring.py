@@ -20,6 +20,7 @@ import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 from functools import cached_property
+from typing import Literal, cast
 
 import numpy as np
 
@@ -33,7 +34,7 @@ from coordinator.decide.normalise import (
     normalise,
 )
 from coordinator.settings import CoordinatorSettings
-from drone.feasibility import DroneState
+from drone.feasibility import DroneState, feasibility
 from robots.model.costmap import CostMap
 from robots.model.motion import MotionNoise, Plan, belief_covariances
 from robots.wire.protocol import BeliefMsg, Kind, KindScores, VoaTableRef
@@ -97,6 +98,10 @@ class TableJob:
     fill_of: str | None = None
     #: A piece of a table's fill-in, asked for by no belief (see ``Service._submit_fills``).
     piece: bool = False
+    #: The kinds and localization method to tabulate (empty: the settings'); the policy in
+    #: force when the job was made, which may have changed since the workers started.
+    kinds: tuple[Kind, ...] = ()
+    method: Literal["exact", "paper"] | None = None
 
 
 @dataclass(frozen=True)
@@ -200,6 +205,8 @@ def fill_job(
         tuple(steps),
         table.id,
         piece,
+        cast("tuple[Kind, ...]", tuple(table.voa)),
+        cast('Literal["exact", "paper"]', table.method),
     )
 
 
@@ -212,13 +219,15 @@ def compute_table(settings: CoordinatorSettings, cmap: CostMap, job: TableJob) -
     from coordinator.voa.engine import Belief, compute_voa
 
     plan, m = job.plan, job.plan.m
+    kinds = job.kinds or tuple(settings.kinds)
+    method = job.method or settings.localization_method
     steps = sorted(set(job.steps))
     belief = Belief(job.step, np.asarray(job.cov, dtype=np.float64))
     voa: dict[str, np.ndarray] = {}
     seconds: list[float] = []
     unassisted: np.ndarray | None = None
     try:
-        for kind in settings.kinds:
+        for kind in kinds:
             values = np.full(m + 1, np.nan)
             voa[kind] = values
             if not steps:
@@ -231,7 +240,7 @@ def compute_table(settings: CoordinatorSettings, cmap: CostMap, job: TableJob) -
                 kind,
                 steps,
                 belief=belief,
-                method=settings.localization_method,
+                method=method,
             )
             seconds.append(time.perf_counter() - t0)
             values[steps] = result.voa
@@ -259,7 +268,7 @@ def compute_table(settings: CoordinatorSettings, cmap: CostMap, job: TableJob) -
         job.seq,
         job.cov,
         now,
-        settings.localization_method,
+        method,
         predicted,
         unassisted,
         voa,
@@ -273,13 +282,42 @@ def intercepts_of(
     step: int,
     speed: float,
     drone: DroneState | None = None,
+    max_candidates: int | None = None,
 ) -> list[Intercept]:
     """The candidates open to a robot at ``step`` now: with ``drone`` feasibility is
-    drone/feasibility.py's, else the configured helper's (spec §10)."""
+    drone/feasibility.py's, else the configured helper's (spec §10); among the plan's
+    lattice of ``max_candidates`` steps (the settings' by default; ``plan.m``: every step)."""
+    n = settings.max_candidates if max_candidates is None else max_candidates
     if drone is not None:
-        return drone_intercepts(plan, step, speed, drone, settings.max_candidates)
+        return drone_intercepts(plan, step, speed, drone, n)
     helper = HelperConfig(settings.helper_home, settings.helper_speed, settings.helper_range)
-    return feasible_intercepts(plan, step, speed, helper, settings.max_candidates)
+    return feasible_intercepts(plan, step, speed, helper, n)
+
+
+def intercept_at(
+    settings: CoordinatorSettings,
+    plan: Plan,
+    step: int,
+    speed: float,
+    drone: DroneState | None,
+    l: int,
+) -> Intercept | str:
+    """Step ``l``'s intercept for a robot at ``step`` now, or why the helper cannot assist
+    there (an operator's request: any step, on the lattice or not)."""
+    if not step < l < plan.m:
+        return f"step {l} is not ahead of the robot (it is at step {step} of {plan.m})"
+    for i in intercepts_of(settings, plan, step, speed, drone, plan.m):
+        if i.step == l:
+            return i
+    if drone is not None:
+        f = feasibility(drone, step, plan.step_length / speed, [l], plan.points[[l]])
+        if not f.in_time[0]:
+            return (
+                f"the drone cannot reach step {l} before the robot does "
+                f"({f.flight_s[0]:.0f} s of flight, the robot {f.robot_s[0]:.0f} s)"
+            )
+        return f"not enough battery to assist at step {l} and return home with the reserve"
+    return f"the helper cannot reach step {l} in time or within its range"
 
 
 def score_table(
@@ -296,7 +334,9 @@ def score_table(
     flights = [i.flight_s for i in intercepts]
     remaining = table.expected_cost(step)
     kinds: dict[Kind, KindScores] = {}
-    for kind in settings.kinds:
+    # Only the kinds the table has: a policy that adds one makes the table stale, but a
+    # belief may be scored before the pipeline has seen that.
+    for kind in (k for k in settings.kinds if k in table.voa):
         voa = [float(table.voa[kind][l]) for l in steps]
         score = normalise(
             settings.normalisation,

@@ -38,10 +38,16 @@ Inputs = list[tuple[str, bytes, int]]
 
 
 def decision_record(
-    settings: CoordinatorSettings, map_version: str, plan_id: str, choice: Scored
+    settings: CoordinatorSettings,
+    map_version: str,
+    plan_id: str,
+    choice: Scored,
+    policy_version: int | None = None,
+    requested_by: str | None = None,
 ) -> DecisionRecord:
-    """The record of ``choice`` (on the robot's plan ``plan_id``) under ``settings`` on the
-    map of ``map_version``, without the robots considered (the recorder splices them in)."""
+    """The record of ``choice`` (on the robot's plan ``plan_id``) under ``settings`` (policy
+    ``policy_version``) on the map of ``map_version``, without the robots considered (the
+    recorder splices them in)."""
     s = settings
     return DecisionRecord(
         plan_id=plan_id,
@@ -62,6 +68,8 @@ def decision_record(
             voa=choice.voa,
             score=choice.score,
         ),
+        policy_version=policy_version,
+        requested_by=requested_by,
     )
 
 
@@ -73,9 +81,9 @@ class Decisions:
         self.outcomes = outcomes
         #: Chosen decisions for the recorder thread, in order (None: stop).
         self.to_record: queue.Queue[tuple[Decision, Inputs] | None] = queue.Queue()
-        #: Decisions chosen but not stored yet → the reason of a cancellation that reached
+        #: Decisions chosen but not stored yet → (reason, by) of a cancellation that reached
         #: them meanwhile (None: none did); under the lock.
-        self.unrecorded: dict[str, str | None] = {}
+        self.unrecorded: dict[str, tuple[str, str] | None] = {}
         #: Decisions reloaded active at start-up, and when that was.
         self.reloaded: set[str] = set()
         self.started = 0.0
@@ -94,16 +102,16 @@ class Decisions:
             log.info("reloaded %d active decision(s) from the store", len(reloaded))
         return reloaded
 
-    def cancel(self, rid: str, reason: str, now: float) -> None:
-        """Cancel ``rid``'s active decision (caller holds the lock)."""
+    def cancel(self, rid: str, reason: str, now: float, by: str = "") -> None:
+        """Cancel ``rid``'s active decision (caller holds the lock); ``by``: who asked."""
         sh = self.shared
         d = sh.active.pop(rid, None)
         if d is None:
             return
         if d.id in self.unrecorded:  # not stored yet: the recorder cancels it once it is
-            self.unrecorded[d.id] = reason
+            self.unrecorded[d.id] = (reason, by)
             return
-        self.set_status(d.id, "cancelled", reason, now)
+        self.set_status(d.id, "cancelled", reason, now, by)
         if sh.dispatcher is not None:
             sh.dispatcher.cancel(d.id, reason)
 
@@ -131,13 +139,13 @@ class Decisions:
                     del sh.active[d.robot_id]
 
     def set_status(
-        self, did: str, status: DecisionStatus, reason: str, now: float
+        self, did: str, status: DecisionStatus, reason: str, now: float, by: str = ""
     ) -> Decision | None:
         """Store and publish a status change; a change the lifecycle refuses is logged and
         counted (a confused report must not end the reporting thread)."""
         sh = self.shared
         try:
-            d, changed = sh.store.set_status(did, status, now, reason)
+            d, changed = sh.store.set_status(did, status, now, reason, by)
         except TransitionError as exc:
             self.refused_transitions += 1
             log.warning("%s (%s): refused", exc, reason or "-")
@@ -180,7 +188,7 @@ class Decisions:
         s = sh.settings
         with sh.lock:
             self._refresh_active(now)
-            if len(sh.active) >= 1:  # the one helper is taken: nothing to choose
+            if len(sh.active) >= 1 or sh.paused:  # the one helper is taken, or on hold
                 return None
             inputs: Inputs = []
             candidates: list[Scored] = []
@@ -195,25 +203,47 @@ class Decisions:
                 if best is not None:
                     candidates.append(best)
                 inputs.append((rid, scores.fragment, belief.step))
-            choice = choose(candidates, s.threshold, sh.active, 1 - len(sh.active))
-            if choice is None:
-                return None
-            chosen = sh.scores[choice.robot_id]
-            seq = chosen.belief.seq
-            epoch = fleet.robot(choice.robot_id).last_change  # type: ignore[union-attr]
-            did = decision_id(choice.robot_id, chosen.plan_id, choice.kind, choice.step, seq, epoch)
-            d = Decision(
-                id=did,
-                robot_id=choice.robot_id,
-                kind=choice.kind,
-                step=choice.step,
-                status="proposed",
-                created_at=now,
-                updated_at=now,
-                record=decision_record(s, sh.cmap.version, chosen.plan_id, choice),
-                history=[StatusChange(status="proposed", at=now, reason="")],
+            # A robot decided before from these very inputs (its decision since cancelled or
+            # failed: its belief has not moved on) would be decided the same way again, and
+            # the replay dropped — over and over, while the next best robot waits.  It is left
+            # out until it sends a new belief.
+            spent: set[str] = set()
+            while True:
+                choice = choose(candidates, s.threshold, set(sh.active) | spent, 1)
+                if choice is None:
+                    return None
+                chosen = sh.scores[choice.robot_id]
+                seq = chosen.belief.seq
+                epoch = fleet.robot(choice.robot_id).last_change  # type: ignore[union-attr]
+                did = decision_id(
+                    choice.robot_id, chosen.plan_id, choice.kind, choice.step, seq, epoch
+                )
+                if not sh.store.has_decision(did):
+                    break
+                spent.add(choice.robot_id)
+            record = decision_record(
+                s, sh.cmap.version, chosen.plan_id, choice, sh.policy_version or None
             )
-            sh.active[d.robot_id] = d
-            self.unrecorded[d.id] = None
+            d = self.hold(did, choice, record, now, "")
         self.to_record.put((d, inputs))
+        return d
+
+    def hold(
+        self, did: str, choice: Scored, record: DecisionRecord, now: float, by: str
+    ) -> Decision:
+        """A new ``proposed`` decision holding its robot and the helper from now on, until the
+        recorder stores it (caller holds the lock and queues it for the recorder)."""
+        d = Decision(
+            id=did,
+            robot_id=choice.robot_id,
+            kind=choice.kind,
+            step=choice.step,
+            status="proposed",
+            created_at=now,
+            updated_at=now,
+            record=record,
+            history=[StatusChange(status="proposed", at=now, reason="", by=by)],
+        )
+        self.shared.active[d.robot_id] = d
+        self.unrecorded[d.id] = None
         return d

@@ -163,6 +163,8 @@ class DroneDispatcher:
         self._thread: threading.Thread | None = None
         self._idle_since = time.monotonic()
         self._homing = False
+        #: An operator asked for RTL: sent at once, without the idle wait (then cleared).
+        self._rtl_now = threading.Event()
         #: perf_counter time each decision was handed over (for the decision-to-ACK figure).
         self.handed_over: dict[str, float] = {}
         #: Decision handed over → the vehicle's first COMMAND_ACK for it (``/metrics``).
@@ -210,6 +212,15 @@ class DroneDispatcher:
             for job in (self._job, self._queued.get(decision_id)):
                 if job is not None and job.decision.id == decision_id:
                     job.cancelled = reason
+
+    def return_home(self, reason: str) -> bool:
+        """Cancel the current and queued jobs; the thread sends RTL as soon as they end."""
+        with self._lock:
+            for job in (self._job, *self._queued.values()):
+                if job is not None and job.cancelled is None:
+                    job.cancelled = reason
+        self._rtl_now.set()
+        return True
 
     # --- read side ---------------------------------------------------------------------------
 
@@ -334,14 +345,20 @@ class DroneDispatcher:
         pilot.close()
 
     def _maybe_return_home(self) -> None:
-        """No job for ``linger_s`` and still in the air: RTL (once)."""
+        """No job for ``linger_s`` and still in the air: RTL (once); at once when an
+        operator asked for it."""
         pilot = self._pilot
-        if pilot is None or self._homing or not pilot.link_ok:
+        asked = self._rtl_now.is_set()
+        if pilot is None or (self._homing and not asked) or not pilot.link_ok:
             return
-        if not pilot.armed or time.monotonic() - self._idle_since < self.config.linger_s:
+        if not pilot.armed:
+            self._rtl_now.clear()  # on the ground already: nothing to bring home
+            return
+        if not asked and time.monotonic() - self._idle_since < self.config.linger_s:
             return
         try:
-            log.info("no job: returning home")
+            log.info("returning home%s", " (operator)" if asked else ": no job")
+            self._rtl_now.clear()
             pilot.rtl()
             self._homing = True
         except LinkLost as exc:

@@ -75,9 +75,10 @@ class Recorder:
         )
         sh.publish(d, full)
         with sh.lock:
-            reason = book.unrecorded.pop(d.id, None)
-            if reason is not None:
-                book.set_status(d.id, "cancelled", reason, sh.clock())
+            cancelled = book.unrecorded.pop(d.id, None)
+            if cancelled is not None:
+                reason, by = cancelled
+                book.set_status(d.id, "cancelled", reason, sh.clock(), by)
                 return
             if sh.active.get(d.robot_id) is not d:
                 return  # no longer holds its robot (it passed the step): nothing to fly

@@ -220,7 +220,7 @@ class DecisionQuery:
     offset: int = 0
 
     def where(self) -> tuple[str, list[object]]:
-        return _filters(
+        return sql_filters(
             [
                 ("robot_id = ?", self.robot_id),
                 ("status = ?", self.status),
@@ -398,9 +398,10 @@ class Store:
         return added
 
     def set_status(
-        self, decision_id: str, status: DecisionStatus, at: float, reason: str = ""
+        self, decision_id: str, status: DecisionStatus, at: float, reason: str = "", by: str = ""
     ) -> tuple[Decision | None, bool]:
-        """Move a decision to ``status`` (appending to its history); ``(decision, changed)``.
+        """Move a decision to ``status`` (appending to its history, with who did it: ``by``,
+        when a person did); ``(decision, changed)``.
         Setting the status it already has changes nothing, so replays are harmless; a change
         ``TRANSITIONS`` does not allow (e.g. out of an ended status) raises TransitionError
         and changes nothing."""
@@ -413,7 +414,7 @@ class Store:
             if status not in TRANSITIONS.get(row[0], frozenset()):
                 raise TransitionError(f"decision {decision_id}: {row[0]} → {status} not allowed")
             history = json.loads(row[1])
-            history.append(StatusChange(status=status, at=at, reason=reason).model_dump())
+            history.append(StatusChange(status=status, at=at, reason=reason, by=by).model_dump())
             db.execute(
                 "UPDATE decisions SET status = ?, updated_at = ?, history = ? WHERE id = ?",
                 (status, at, json.dumps(history), decision_id),
@@ -451,6 +452,11 @@ class Store:
             if cur.rowcount == 0:
                 return None
             return self._get(decision_id)
+
+    def has_decision(self, decision_id: str) -> bool:
+        with self.reading() as db:
+            row = db.execute("SELECT 1 FROM decisions WHERE id = ?", (decision_id,)).fetchone()
+        return row is not None
 
     def get_decision(self, decision_id: str) -> Decision | None:
         """The decision with its record's header: ``record.robots`` is left empty, as in every
@@ -550,7 +556,7 @@ class Store:
     def list_events(
         self, *, robot_id: str | None = None, limit: int = 50, offset: int = 0
     ) -> Page[RobotEvent]:
-        where, args = _filters([("robot_id = ?", robot_id)])
+        where, args = sql_filters([("robot_id = ?", robot_id)])
         with self.reading() as db:
             total = db.execute(f"SELECT COUNT(*) FROM robot_events{where}", args).fetchone()[0]
             rows = db.execute(
@@ -565,7 +571,7 @@ class Store:
         return Page[RobotEvent](items=items, total=int(total))
 
 
-def _filters(pairs: list[tuple[str, object]]) -> tuple[str, list[object]]:
+def sql_filters(pairs: list[tuple[str, object]]) -> tuple[str, list[object]]:
     used = [(sql, v) for sql, v in pairs if v is not None]
     if not used:
         return "", []

@@ -168,6 +168,9 @@ class StatusChange(_Msg):
     #: Unix seconds.
     at: float
     reason: str = ""
+    #: Who made the change when it was a person's, through the API (``token:<id>``); empty
+    #: for the service's own changes.
+    by: str = ""
 
 
 class CandidateScore(_Msg):
@@ -265,8 +268,9 @@ def _absent(value: object) -> bool:
 class DecisionRecord(_Msg):
     """A decision's inputs and choice: the plan it is for, the normalisation (spec §10
     ``strategy``) and ``threshold``, the map and its version, the model's parameters, the
-    choice, every robot considered (``robots``, by id) and, once a completed assist has
-    one, its ``outcome`` (left out until then)."""
+    choice, the policy version, who requested it (if anyone), every robot considered
+    (``robots``, by id; it stays last: ``records`` splices it in) and, once a completed
+    assist has one, its ``outcome`` (left out until then)."""
 
     plan_id: Label
     strategy: str
@@ -275,6 +279,11 @@ class DecisionRecord(_Msg):
     map_version: str
     model: ModelParams
     choice: Choice
+    #: The decision policy's version it was made under (``GET /policy``).
+    policy_version: int | None = None
+    #: Who asked for it, when an operator did (``POST /robots/{id}/assist``); None when the
+    #: service chose it.
+    requested_by: str | None = None
     robots: dict[RobotId, RobotRecord] = Field(default_factory=dict)
     outcome: Outcome | None = Field(default=None, exclude_if=_absent)
 

@@ -1,0 +1,280 @@
+"""Operating the running fleet: cancel a decision, pause and resume dispatch, ask for help for
+a robot, bring the drone home, change the decision policy — each one audited.
+
+These are the service's own rules, whoever calls them (the REST API is one caller): what is
+allowed when, what it changes, what the audit trail says.  A request that cannot be done
+raises :class:`NotFound` (unknown id) or :class:`Conflict` (not now: ended, paused, busy,
+offline, infeasible), with a message for the operator; nothing is changed then.  The paused
+flag and the policy are kept in the store, so a restart resumes them.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from coordinator.decide.normalise import Scored
+from coordinator.decide.scoring import compute_table, intercept_at, intercepts_of, score_table
+from coordinator.service.audit import AuditLog
+from coordinator.service.decisions import Decisions, decision_record
+from coordinator.service.pipeline import VoaPipeline, fragment_of, job_of
+from coordinator.service.policy import (
+    Policy,
+    PolicyVersions,
+    VersionedPolicy,
+    applied,
+    policy_of,
+)
+from coordinator.service.shared import Shared, decision_id
+from coordinator.service.store import ACTIVE, Decision
+from robots.wire.protocol import Kind
+
+log = logging.getLogger("voa.coordinator")
+
+_PAUSED_KEY = "dispatch"
+
+
+class NotFound(LookupError):
+    """No such decision or robot."""
+
+
+class Conflict(RuntimeError):
+    """Not possible now (the message says why); nothing was changed."""
+
+
+@dataclass(frozen=True)
+class DispatchState:
+    paused: bool
+    #: When it was last paused or resumed, by whom and why (None: never).
+    since: float | None = None
+    by: str | None = None
+    reason: str = ""
+
+
+class Control:
+    """The operator's levers; ``load()`` once at start-up, before decisions are taken."""
+
+    def __init__(
+        self, shared: Shared, decisions: Decisions, pipeline: VoaPipeline, audit: AuditLog
+    ) -> None:
+        self.shared, self.decisions, self.pipeline, self.audit = shared, decisions, pipeline, audit
+        self.policies = PolicyVersions(shared.store)
+        self._dispatch = DispatchState(paused=False)
+        self._policy: VersionedPolicy | None = None
+
+    def load(self) -> None:
+        """Resume the stored paused flag and policy; store the start-up policy as version 1
+        when there is none yet."""
+        sh = self.shared
+        with sh.store.reading() as db:
+            row = db.execute("SELECT value FROM control WHERE key = ?", (_PAUSED_KEY,)).fetchone()
+        if row is not None:
+            self._dispatch = DispatchState(**json.loads(row[0]))
+        stored = self.policies.latest()
+        if stored is None:
+            stored = self.policies.add(policy_of(sh.settings), "settings", sh.clock())
+        elif Policy(**stored.model_dump(exclude={"version", "at", "actor"})) != policy_of(
+            sh.settings
+        ):
+            log.info(
+                "policy version %d (set by %s) replaces the start-up settings' policy",
+                stored.version,
+                stored.actor,
+            )
+        with sh.lock:
+            sh.paused = self._dispatch.paused
+            sh.settings = applied(sh.settings, stored)
+            sh.policy_version = stored.version
+            self._policy = stored
+        if self._dispatch.paused:
+            log.info("dispatch is paused (since %s by %s)", self._dispatch.since, self._dispatch.by)
+
+    # --- dispatch ------------------------------------------------------------------------------
+
+    def dispatch_state(self) -> DispatchState:
+        return self._dispatch
+
+    def set_paused(self, paused: bool, actor: str, reason: str = "") -> DispatchState:
+        """Pause (no new decision; the active one goes on) or resume; idempotent, but each
+        call is audited."""
+        sh = self.shared
+        now = sh.clock()
+        state = DispatchState(paused=paused, since=now, by=actor, reason=reason)
+        with sh.store.transaction() as db:
+            db.execute(
+                "INSERT OR REPLACE INTO control (key, value) VALUES (?, ?)",
+                (_PAUSED_KEY, json.dumps(state.__dict__)),
+            )
+        with sh.lock:
+            sh.paused = paused
+            self._dispatch = state
+        sh.wake.set()
+        self.audit.record(
+            actor, "dispatch.pause" if paused else "dispatch.resume", "dispatch", reason=reason
+        )
+        return state
+
+    # --- decisions -----------------------------------------------------------------------------
+
+    def cancel(self, decision_id: str, reason: str, actor: str) -> Decision:
+        """End an active decision ``cancelled``: the drone drops the job (and returns home
+        unless another follows); who and why go into its history."""
+        sh = self.shared
+        with sh.lock:
+            d = sh.store.get_decision(decision_id)
+            if d is None:
+                raise NotFound(f"unknown decision {decision_id!r}")
+            if d.status not in ACTIVE:
+                raise Conflict(f"decision {decision_id} has already ended ({d.status})")
+            held = sh.active.get(d.robot_id)
+            if held is not None and held.id == d.id:
+                self.decisions.cancel(d.robot_id, reason, sh.clock(), actor)
+            else:  # active in the store but holding nothing (e.g. let go after a restart)
+                self.decisions.set_status(d.id, "cancelled", reason, sh.clock(), actor)
+                if sh.dispatcher is not None:
+                    sh.dispatcher.cancel(d.id, reason)
+        self.audit.record(actor, "decision.cancel", decision_id, reason=reason, robot=d.robot_id)
+        return sh.store.get_decision(decision_id) or d
+
+    def request_assist(self, robot_id: str, kind: Kind, step: int | None, actor: str) -> Decision:
+        """An operator's request for ``kind`` at ``step`` (None: the best-scoring feasible step
+        of that kind) for ``robot_id``: scored like any candidate — the VOA of the robot's
+        belief now, normalised by the policy — then decided, recorded (``requested_by``) and
+        flown like any other decision.  The threshold does not apply: the operator chose."""
+        sh = self.shared
+        view = self._requestable(robot_id, kind)
+        settings = sh.settings
+        assert view.plan is not None and view.belief is not None
+        plan, b = view.plan, view.belief
+        drone = sh.drone_state()
+        if sh.flies_a_drone() and drone is None:
+            raise Conflict("the drone cannot take a job now (no link, no position, or busy)")
+        if step is not None:
+            found = intercept_at(settings, plan.plan, b.step, plan.msg.speed, drone, step)
+            if isinstance(found, str):
+                raise Conflict(found)
+            picks = [found]
+        else:
+            picks = intercepts_of(settings, plan.plan, b.step, plan.msg.speed, drone)
+            if not picks:
+                raise Conflict(f"no step of robot {robot_id}'s plan ahead is feasible now")
+        job = job_of(view, [i.step for i in picks], settings)
+        assert job is not None
+        t0 = time.perf_counter()
+        result = compute_table(settings, sh.cmap, job)
+        if result.table is None:
+            raise Conflict(f"VOA of robot {robot_id} failed: {result.error}")
+        kinds = score_table(settings, result.table, plan.plan, b.step, picks)
+        candidates = kinds[kind].candidates
+        best = max(
+            candidates,
+            key=lambda c: (c.score if c.score is not None else c.voa, -c.step),
+        )
+        choice = Scored(robot_id, kind, best.step, best.voa, best.score)
+        described = result.table.describe()
+        fragment = fragment_of(view, kinds, described)
+        now = sh.clock()
+        with sh.lock:
+            self._check_free(robot_id)
+            current = sh.fleet.belief_of(robot_id)
+            if current is None or current.plan_id != b.plan_id or current.step >= best.step:
+                raise Conflict(f"robot {robot_id} moved past step {best.step} meanwhile")
+            did = decision_id(
+                robot_id, b.plan_id, kind, best.step, b.seq, view.last_change, f"{actor}|{now}"
+            )
+            record = decision_record(
+                settings, sh.cmap.version, b.plan_id, choice, sh.policy_version or None, actor
+            )
+            d = self.decisions.hold(did, choice, record, now, actor)
+        self.decisions.to_record.put((d, [(robot_id, fragment, b.step)]))
+        self.audit.record(
+            actor,
+            "robot.assist",
+            robot_id,
+            kind=kind,
+            step=best.step,
+            asked_step=step,
+            voa=best.voa,
+            score=best.score,
+            decision=did,
+            seconds=round(time.perf_counter() - t0, 4),
+        )
+        return d
+
+    def _requestable(self, robot_id: str, kind: Kind) -> Any:
+        sh = self.shared
+        with sh.lock:
+            view = sh.fleet.robot(robot_id)
+            if view is None:
+                raise NotFound(f"unknown robot {robot_id!r}")
+            if kind not in sh.settings.kinds:
+                raise Conflict(
+                    f"{kind} is not among the policy's kinds ({', '.join(sh.settings.kinds)})"
+                )
+            if not view.online:
+                raise Conflict(f"robot {robot_id} is offline")
+            if view.plan is None or view.belief is None:
+                raise Conflict(f"robot {robot_id} has no plan or belief yet")
+            if view.belief.plan_id != view.plan.msg.plan_id:
+                raise Conflict(f"robot {robot_id}'s belief is not on its current plan yet")
+            if view.belief.correcting:
+                raise Conflict(f"robot {robot_id} is still correcting after an assist")
+            self._check_free(robot_id)
+            return view
+
+    def _check_free(self, robot_id: str) -> None:
+        """Caller holds the lock."""
+        sh = self.shared
+        if sh.paused:
+            raise Conflict("dispatch is paused (POST /dispatch/resume)")
+        for rid, d in sh.active.items():
+            who = "this robot" if rid == robot_id else f"robot {rid}"
+            raise Conflict(f"the helper is busy: decision {d.id} ({d.status}) for {who}")
+
+    # --- the drone -----------------------------------------------------------------------------
+
+    def return_home(self, actor: str, reason: str = "") -> Decision | None:
+        """Abort what the drone does and bring it home; the active decision ends cancelled.
+        The decision it ended, if any."""
+        sh = self.shared
+        why = f"drone sent home{': ' + reason if reason else ''}"
+        if sh.dispatcher is None or not sh.dispatcher.return_home(why):
+            raise Conflict("no drone attached (start the coordinator with --mavlink)")
+        with sh.lock:
+            ended = next(iter(sh.active.values()), None)
+            if ended is not None:
+                self.decisions.cancel(ended.robot_id, why, sh.clock(), actor)
+        self.audit.record(
+            actor, "drone.rtl", "drone", reason=reason, decision=ended.id if ended else None
+        )
+        return None if ended is None else sh.store.get_decision(ended.id)
+
+    # --- policy --------------------------------------------------------------------------------
+
+    def policy(self) -> VersionedPolicy:
+        assert self._policy is not None, "Control.load() was not called"
+        return self._policy
+
+    def set_policy(self, policy: Policy, actor: str) -> VersionedPolicy:
+        """Store ``policy`` as the next version and apply it to the next decision: scores of
+        the old one are dropped, VOA tables too when its kinds or method changed."""
+        sh = self.shared
+        old = self.policy()
+        stored = self.policies.add(policy, actor, sh.clock())
+        with sh.lock:
+            sh.settings = applied(sh.settings, policy)
+            sh.policy_version = stored.version
+            self._policy = stored
+            self.pipeline.policy_changed(tables=policy.engine_part() != old.engine_part())
+        self.audit.record(
+            actor,
+            "policy.set",
+            "policy",
+            version=stored.version,
+            previous=old.version,
+            policy=policy.model_dump(),
+        )
+        return stored
