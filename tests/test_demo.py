@@ -82,6 +82,9 @@ def run_demo(tmp_path: Path, *args: str, timeout: float) -> tuple[str, set[int],
             proc.kill()
             proc.wait(10)
     assert f"API http://127.0.0.1:{port}" in out, (tmp_path / "demo.log").read_text()[-3000:]
+    # What a user needs for the console and for curl: its URL and the operator token.
+    assert f"\nconsole: http://127.0.0.1:{port}/\n" in out, out
+    assert re.search(r"^operator token: [A-Za-z0-9_-]{43}$", out, re.MULTILINE), out
     return out, seen, proc.returncode
 
 

@@ -1,7 +1,9 @@
 """``voa demo``: the whole fleet on this machine with embedded defaults — a Zenoh router, a
 robot process with a few robots, the SITL-style drone, and the coordinator with its REST
-API — all on loopback, with the bundled paper map.  Prints the API URL, runs until Ctrl-C or
-``--duration`` seconds, then stops every process and prints what the coordinator decided.
+API — all on loopback, with the bundled paper map.  Prints the API URL, the web console's and
+an operator token (made in the demo's database before the coordinator starts; the demo reads
+the API with it too), runs until Ctrl-C or ``--duration`` seconds, then stops every process and
+prints what the coordinator decided.
 The coordinator flies the drone (``--mavlink``), so decisions go on to ``completed``.
 
 ``--map FILE|example:NAME|floorplan:SEED[:WxH]|paper:SEED`` runs the fleet on that map instead: the
@@ -141,8 +143,10 @@ def _run_fleet(
     router_port, mavlink_port = free_port(), free_port()
     endpoint = f"tcp/127.0.0.1:{router_port}"
     api = f"http://127.0.0.1:{args.api_port}"
-    with Launcher() as fleet:
-        db = args.db or str(tmp / "voa.db")
+    db = args.db or str(tmp / "voa.db")
+    token = operator_token(db)
+    rest = httpx.Client(headers={"Authorization": f"Bearer {token}"})
+    with rest, Launcher() as fleet:
         fleet.start("router", "router", "--listen", endpoint)
         if not wait_for_port(router_port, 10):
             print("voa: error: the router did not start", file=sys.stderr)
@@ -171,10 +175,10 @@ def _run_fleet(
             "--kinds",
             kinds,
         )
-        if not wait_until(lambda: _healthy(httpx, api), 30):
+        if not wait_until(lambda: _healthy(rest, api), 30):
             print("voa: error: the coordinator's API did not come up", file=sys.stderr)
             return 1
-        if not wait_until(lambda: _drone_linked(httpx, api), 15):
+        if not wait_until(lambda: _drone_linked(rest, api), 15):
             print("voa: warning: no drone link yet; decisions wait for it", file=sys.stderr)
         fleet.start(
             "robots",
@@ -189,23 +193,23 @@ def _run_fleet(
         )
         print(
             f"VOA demo running on {fleet_map.spec} ({kinds}): API {api} (docs {api}/docs); "
-            "Ctrl-C to stop",
+            f"Ctrl-C to stop\nconsole: {api}/\noperator token: {token}",
             flush=True,
         )
         started = time.monotonic()
         while not stop.is_set():
             if args.duration is not None and time.monotonic() - started >= args.duration:
                 break
-            if args.compare and _all_finished(httpx, api, args.robots):
+            if args.compare and _all_finished(rest, api, args.robots):
                 break
             if not all(fleet.alive(name) for name in fleet.children):
                 dead = [n for n in fleet.children if not fleet.alive(n)]
                 print(f"voa: error: {', '.join(dead)} stopped unexpectedly", file=sys.stderr)
                 break
             stop.wait(0.2)
-        summary = _summary(httpx, api)
+        summary = _summary(rest, api)
         if args.compare:
-            summary += "\n" + _comparison(httpx, api, fleet_map, args.seed)
+            summary += "\n" + _comparison(rest, api, fleet_map, args.seed)
         codes = fleet.stop_all()
     print(summary)
     unclean = {n: c for n, c in codes.items() if c not in (0, -signal.SIGTERM)}
@@ -214,27 +218,44 @@ def _run_fleet(
     return 0
 
 
-def _healthy(httpx: Any, api: str) -> bool:
+def operator_token(db: str) -> str:
+    """A new operator token in the demo's database, made before the coordinator starts on it
+    (as ``voa token create --role operator`` would): the demo reads the API with it, and
+    prints it for the console and for curl."""
+    from coordinator.service.store import Store
+    from coordinator.service.tokens import TokenRepository
+
+    with Store(db) as store:
+        return TokenRepository(store).create("operator", "voa demo")[1]
+
+
+def _healthy(rest: Any, api: str) -> bool:
+    import httpx
+
     try:
-        return bool(httpx.get(f"{api}/health", timeout=1.0).status_code == 200)
+        return bool(rest.get(f"{api}/health", timeout=1.0).status_code == 200)
     except httpx.HTTPError:
         return False
 
 
-def _drone_linked(httpx: Any, api: str) -> bool:
+def _drone_linked(rest: Any, api: str) -> bool:
+    import httpx
+
     try:
-        return bool(httpx.get(f"{api}/drone", timeout=1.0).json().get("link"))
+        return bool(rest.get(f"{api}/drone", timeout=1.0).json().get("link"))
     except (httpx.HTTPError, ValueError):
         return False
 
 
-def _all_finished(httpx: Any, api: str, count: int) -> bool:
+def _all_finished(rest: Any, api: str, count: int) -> bool:
     """Every robot's belief is at the last step of its plan, no drone job is open and every
     completed decision has its final executed cost."""
+    import httpx
+
     try:
-        robots = httpx.get(f"{api}/robots", timeout=1.0).json()["items"]
-        busy = httpx.get(f"{api}/drone", timeout=1.0).json().get("job") is not None
-        done = httpx.get(
+        robots = rest.get(f"{api}/robots", timeout=1.0).json()["items"]
+        busy = rest.get(f"{api}/drone", timeout=1.0).json().get("job") is not None
+        done = rest.get(
             f"{api}/decisions", params={"status": "completed", "limit": 1000}, timeout=1.0
         ).json()["items"]
     except (httpx.HTTPError, ValueError, KeyError):
@@ -260,11 +281,13 @@ def unassisted_costs(scenario: Scenario, map_spec: str, seed: int) -> dict[str, 
     return costs
 
 
-def _comparison(httpx: Any, api: str, fleet_map: _FleetMap, seed: int) -> str:
+def _comparison(rest: Any, api: str, fleet_map: _FleetMap, seed: int) -> str:
     """Realised cost reduction (unassisted − assisted) of the robots the drone assisted, beside
     the predicted VOA sum of their completed decisions."""
+    import httpx
+
     try:
-        page = httpx.get(
+        page = rest.get(
             f"{api}/decisions", params={"status": "completed", "limit": 1000}, timeout=2.0
         ).json()
     except (httpx.HTTPError, ValueError) as exc:
@@ -291,10 +314,12 @@ def _comparison(httpx: Any, api: str, fleet_map: _FleetMap, seed: int) -> str:
     return "\n".join(lines)
 
 
-def _summary(httpx: Any, api: str) -> str:
+def _summary(rest: Any, api: str) -> str:
+    import httpx
+
     try:
-        robots = httpx.get(f"{api}/robots", timeout=2.0).json()
-        decisions = httpx.get(f"{api}/decisions", params={"limit": 1000}, timeout=2.0).json()
+        robots = rest.get(f"{api}/robots", timeout=2.0).json()
+        decisions = rest.get(f"{api}/decisions", params={"limit": 1000}, timeout=2.0).json()
     except (httpx.HTTPError, ValueError) as exc:
         return f"could not read the coordinator's results: {exc}"
     by_status: dict[str, int] = {}
@@ -309,16 +334,18 @@ def _summary(httpx: Any, api: str) -> str:
         lines.append(
             f"  {d['id']}: {d['robot_id']} {d['kind']} at step {d['step']} → {d['status']}"
         )
-    ack = _first_ack(httpx, api)
+    ack = _first_ack(rest, api)
     if ack:
         lines.append(ack)
     return "\n".join(lines)
 
 
-def _first_ack(httpx: Any, api: str) -> str:
+def _first_ack(rest: Any, api: str) -> str:
     """The coordinator's decision → first COMMAND_ACK summary, from ``/metrics``."""
+    import httpx
+
     try:
-        text = httpx.get(f"{api}/metrics", timeout=2.0).text
+        text = rest.get(f"{api}/metrics", timeout=2.0).text
     except httpx.HTTPError:
         return ""
     name = "voa_decision_to_first_ack_seconds"
