@@ -17,6 +17,7 @@ from contextlib import asynccontextmanager
 from fastapi import Depends, FastAPI
 
 from coordinator.api.auth import AUTH_RESPONSES, Authenticator, require_viewer
+from coordinator.api.events import router as events
 from coordinator.api.health import router as health
 from coordinator.api.metrics import metrics_registry
 from coordinator.api.reads import router as reads
@@ -56,4 +57,5 @@ def create_app(
     )
     app.include_router(health)
     app.include_router(reads, dependencies=[Depends(require_viewer)], responses=AUTH_RESPONSES)
+    app.include_router(events, dependencies=[Depends(require_viewer)], responses=AUTH_RESPONSES)
     return app

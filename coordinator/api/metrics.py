@@ -201,6 +201,21 @@ class _VoaCollector:
             "Pieces of VOA tables filled in after their first answer.",
             value=service.pipeline.table_fills,
         )
+        clients, dropped, published = service.shared.events.figures()
+        yield GaugeMetricFamily(
+            "voa_event_clients", "Clients reading the live event stream (/events).", value=clients
+        )
+        yield CounterMetricFamily(
+            "voa_event_clients_dropped_total",
+            "Event stream clients dropped for not keeping up (they may reconnect).",
+            value=dropped,
+        )
+        yield _counter(
+            "voa_events_published_total",
+            "Events put on the live stream, by event.",
+            published.items(),
+            "event",
+        )
 
 
 def _counter(name: str, help_text: str, counts: Iterable[tuple[str, int]], label: str) -> Metric:

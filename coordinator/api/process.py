@@ -84,8 +84,11 @@ def run(args: argparse.Namespace) -> int:
     except (MapError, ValueError, OSError) as exc:  # ConfigError, TokenError, SigningKeyError
         print(f"voa: error: {exc}", file=sys.stderr)
         return 2
+    from coordinator.api.events import stop_streams
+
+    app = create_app(settings, cmap, drone_dispatcher(settings, signing_key))
     config = uvicorn.Config(
-        create_app(settings, cmap, drone_dispatcher(settings, signing_key)),
+        app,
         host=settings.api_host,
         port=settings.api_port,
         log_level="warning",
@@ -96,7 +99,13 @@ def run(args: argparse.Namespace) -> int:
     # default 5 ms switch interval lets one of them keep a request waiting that long at every
     # hand-over, a 1 ms one bounds the wait at little cost.
     sys.setswitchinterval(0.001)
-    server = uvicorn.Server(config)
+
+    class Server(uvicorn.Server):
+        async def shutdown(self, sockets: Any = None) -> None:
+            stop_streams(app)  # open /events streams end now, not at the graceful timeout
+            await super().shutdown(sockets)
+
+    server = Server(config)
     logger = logging.getLogger("voa.coordinator")
     logger.info("REST on http://%s:%d (db %s)", settings.api_host, settings.api_port, settings.db)
     if settings.mavlink:

@@ -68,6 +68,7 @@ its target vacuously only if no belief needed it.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -123,6 +124,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--workers", type=int, default=1, help="VOA_WORKERS (1, the service default)")
     p.add_argument("--probes", type=int, default=5, help="robots probed end to end (5)")
+    p.add_argument(
+        "--sse-clients",
+        type=int,
+        default=0,
+        help="clients reading GET /events during the run (0)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the robots' paths (0)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--verbose", action="store_true", help="echo the children's logs")
@@ -412,6 +419,9 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
+    if args.sse_clients < 0:
+        print("voa: error: --sse-clients must not be negative", file=sys.stderr)
+        return 2
     try:
         setting = build_setting(args, log)
     except BenchError as exc:
@@ -426,6 +436,7 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
     import numpy as np
 
     from coordinator.bench.rest_client import PROBE_TIMEOUT_S, RestLoad
+    from coordinator.bench.sse_client import SseClients
     from coordinator.cli.launcher import Launcher, free_port, wait_for_port, wait_until
     from robots.wire.bus import BusSettings, open_session
     from robots.wire.protocol import Keys, encoding_of
@@ -456,7 +467,7 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
         f"{n} robots at {rate:g} Hz for {args.duration:g} s; {setting.description}, "
         f"{_noise_text(setting.noise)}, VOA_KINDS={kinds}, VOA_MAX_CANDIDATES={args.candidates}"
         f", VOA_DEBOUNCE_S={args.debounce:g}, VOA_WORKERS={args.workers}; REST {args.rest_rps:g}"
-        " rps"
+        " rps" + (f"; {args.sse_clients} /events clients" if args.sse_clients else "")
     )
     beliefs_each = max(1, round(rate * args.duration))
     firsts = start_steps(n, m)
@@ -490,6 +501,7 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
         "max_candidates": args.candidates,
         "debounce_s": args.debounce,
         "workers": args.workers,
+        "sse_clients": args.sse_clients,
     }
     token = viewer_token(tmp / "voa.db")
     headers = {"Authorization": f"Bearer {token}"}
@@ -563,7 +575,10 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
             total = n * beliefs_each
             interval = 1.0 / (n * rate)
             stats = {"sent": 0, "plans": n, "max_lag": 0.0}
-            with RestLoad(url, token) as rest:
+            if args.sse_clients:
+                log(f"attaching {args.sse_clients} /events clients")
+            sse_cm = SseClients(url, token, args.sse_clients) if args.sse_clients else None
+            with RestLoad(url, token) as rest, sse_cm or contextlib.nullcontext() as sse:
                 # (time from the start in s, robot, seq); a new plan goes half a period
                 # before its first belief: the coordinator's subscribers run on several
                 # threads, so a belief sent right after its plan can overtake it.
@@ -577,6 +592,8 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
 
                 def publish() -> None:
                     t0 = time.perf_counter()
+                    if sse is not None:
+                        sse.schedule(t0, n, interval)
                     for at, i, seq in events:
                         delay = t0 + at - time.perf_counter()
                         if delay > 0:
@@ -607,7 +624,7 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
                         "router": _cpu_s(router.proc.pid),
                         "load_bench": _cpu_s(os.getpid()),
                         "rest_client": _cpu_s(rest.pid),
-                    }
+                    } | ({"sse_clients": _cpu_s(sse.pid)} if sse is not None else {})
 
                 mm0 = _metrics(url, headers)
                 cpu0 = cpu()
@@ -649,6 +666,7 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
                 doc["drain_s"] = time.perf_counter() - t_drain
                 time.sleep(1.0)  # the last decision cycle (at most IDLE_DECIDE_S) runs
                 mm = _metrics(url, headers, timeout=30)
+                sse_res = sse.results() if sse is not None else None
         if coord.proc.poll() is not None:
             log("the coordinator died during the run")
             return 1
@@ -720,12 +738,40 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
         "rest_robots_p99_vs_health_p99": doc["rest_robots_p99_ms"] / health99,
         "rest_decisions_p99_vs_health_p99": doc["rest_decisions_p99_ms"] / health99,
     }
+    if sse_res is not None:
+        doc.update(_sse_figures(sse_res, mm))
     doc["targets"] = targets(doc)
     if args.json:
         print(json.dumps(doc, allow_nan=True))
     else:
         _table(doc)
     return 0
+
+
+def _sse_figures(res: dict[str, Any], mm: dict[str, float]) -> dict[str, Any]:
+    """The /events clients' figures (``coordinator/bench/sse_client.py``) and the stream's
+    own counters from /metrics."""
+    clients, lags = res["clients"], res["lags"]
+    published = {
+        k.split('event="')[1].rstrip('"}'): int(v)
+        for k, v in mm.items()
+        if k.startswith("voa_events_published_total{")
+    }
+    return {
+        "sse_events_per_client": [c["events"] for c in clients],
+        "sse_bytes_per_client": [c["bytes"] for c in clients],
+        "sse_by_event": [c["by_event"] for c in clients],
+        "sse_drops": sum(c["drops"] for c in clients),
+        "sse_gaps": sum(c["gaps"] for c in clients),
+        "sse_resyncs": sum(c["resyncs"] for c in clients),
+        "sse_errors": sum(c["errors"] for c in clients),
+        "sse_clients_dropped": int(mm.get("voa_event_clients_dropped_total", 0)),
+        "sse_events_published": published,
+        "sse_lag_n": len(lags),
+        "sse_lag_p50_ms": _pct(lags, 0.5),
+        "sse_lag_p99_ms": _pct(lags, 0.99),
+        "sse_lag_max_ms": 1000 * max(lags) if lags else float("nan"),
+    }
 
 
 def _accounting(mm: dict[str, float]) -> dict[str, Any]:
@@ -869,6 +915,17 @@ def _table(d: dict[str, Any]) -> None:
         f"{d['e2e_probe_skipped']} while their robot's last was out), "
         f"p50 {p50:.1f} ms, p99 {p99:.1f} ms"
     )
+    if d["sse_clients"]:
+        per = d["sse_events_per_client"]
+        print(
+            f"/events: {d['sse_clients']} clients, events each min {min(per)} max {max(per)} "
+            f"(published {sum(d['sse_events_published'].values())}: "
+            + ", ".join(f"{k} {v}" for k, v in sorted(d["sse_events_published"].items()))
+            + f"); drops {d['sse_drops']} (server {d['sse_clients_dropped']}), gaps "
+            f"{d['sse_gaps']}, resyncs {d['sse_resyncs']}, errors {d['sse_errors']}; belief → "
+            f"stream lag p50 {d['sse_lag_p50_ms']:.1f} ms, p99 {d['sse_lag_p99_ms']:.1f} ms, "
+            f"max {d['sse_lag_max_ms']:.1f} ms ({d['sse_lag_n']} belief events)"
+        )
     print(
         "targets: "
         + ", ".join(f"{k} {'met' if ok else 'NOT met'}" for k, ok in d["targets"].items())

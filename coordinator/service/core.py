@@ -29,6 +29,7 @@ from typing import Any
 
 from coordinator.decide.scoring import RobotScores
 from coordinator.service.decisions import Decisions
+from coordinator.service.event_feed import EventTicker
 from coordinator.service.fleet import FleetState, MsgKind, RobotView
 from coordinator.service.ingest import Ingest
 from coordinator.service.outcomes import Outcomes
@@ -63,6 +64,7 @@ class Service:
         self.pipeline = VoaPipeline(self.shared, self.decisions.decide)
         self.recorder = Recorder(self.shared, self.decisions)
         self.ingest = Ingest(self.shared, self.keys, self.pipeline, self.decisions)
+        self.ticker = EventTicker(self.shared)
         self._bus: Any = None
         self._bus_cm: Any = None
         self._stopping = False
@@ -85,6 +87,7 @@ class Service:
             raise
         self.pipeline.start()
         self.recorder.start()
+        self.ticker.start()
         if self.dispatcher is not None:
             # A drone dispatcher flies through this service's view of the fleet; reloaded
             # decisions go back to it before any new one: it resumes or ends each from the
@@ -122,6 +125,7 @@ class Service:
         self._stopping = True
         self.pipeline.stop()
         self.recorder.stop()  # what was chosen is stored before the bus closes
+        self.ticker.stop()
         if self.dispatcher is not None:
             self.dispatcher.close()
         if self._bus_cm is not None:

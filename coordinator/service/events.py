@@ -57,6 +57,15 @@ def sse_frame(event: str, data: bytes, event_id: str | None = None) -> bytes:
     return head + b"event: " + event.encode() + b"\ndata: " + data + b"\n\n"
 
 
+class Behind(Exception):
+    """A client's unsent events are no longer all in the ring (``too_old``), or are more
+    bytes than its bound (``too_big``)."""
+
+    def __init__(self, reason: Literal["too_old", "too_big"]) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
 @dataclass(frozen=True)
 class Start:
     """Where a new client starts: after event ``cursor``; ``resync`` when it cannot resume."""
@@ -99,7 +108,7 @@ class EventHub:
         self.published: Counter[str] = Counter()
         # Rate-bounded publishing: when each key last went out, and its latest held back.
         self._limited_at: dict[Hashable, float] = {}
-        self._held: dict[Hashable, tuple[float, str, dict[str, Any] | BaseModel]] = {}
+        self._held: dict[Hashable, tuple[float, str, Callable[[], dict[str, Any] | BaseModel]]] = {}
         # Readers: the loop they run on, how many, and the wake-up they wait for.
         self._loop: asyncio.AbstractEventLoop | None = None
         self._changed: asyncio.Event | None = None
@@ -107,6 +116,7 @@ class EventHub:
         self._last_wake = -1e9
         self.clients = 0
         self.dropped = 0
+        self.closed = False
 
     # --- publishing (any thread) -------------------------------------------------------------
 
@@ -117,6 +127,10 @@ class EventHub:
         except (TypeError, ValueError, orjson.JSONEncodeError):  # a bug in the caller
             log.exception("event %s not published: its payload is not JSON", event)
             return
+        self.publish_json(event, body)
+
+    def publish_json(self, event: str, body: bytes) -> None:
+        """:meth:`publish` with the payload already serialised (one line of JSON)."""
         wake: asyncio.AbstractEventLoop | None = None
         with self._lock:
             n = self._last + 1
@@ -139,38 +153,54 @@ class EventHub:
                     if self._loop is wake:
                         self._loop = None
 
-    def publish_limited(
-        self, key: Hashable, event: str, data: dict[str, Any] | BaseModel, interval_s: float
+    def publish_keyed(
+        self,
+        key: Hashable,
+        event: str,
+        make: Callable[[], dict[str, Any] | BaseModel],
+        interval_s: float,
+        now: bool = False,
     ) -> None:
-        """Publish at most once per ``interval_s`` for ``key``: within the interval the latest
-        ``data`` is held (not serialised) and :meth:`flush_due` sends it when it is due, so
-        the stream always ends on a key's latest value."""
-        now = self._clock()
+        """Publish ``make()`` at most once per ``interval_s`` for ``key``.  Within the
+        interval the latest ``make`` is held, not called, and :meth:`flush_due` publishes it
+        when it is due: a key's last value always goes out, at most ``interval_s`` (plus a
+        tick) late.  With ``now`` (a rare change, e.g. a robot going offline) it goes out at
+        once and replaces the held one, without moving the bound's phase: the next bounded
+        value is not held for it."""
+        t = self._clock()
         with self._lock:
-            last = self._limited_at.get(key)
-            if last is not None and now - last < interval_s:
-                self._held[key] = (last + interval_s, event, data)
-                return
-            self._limited_at[key] = now
-            self._held.pop(key, None)
-        self.publish(event, data)
+            if now:
+                self._held.pop(key, None)
+            else:
+                last = self._limited_at.get(key)
+                if last is not None and t - last < interval_s:
+                    self._held[key] = (last + interval_s, event, make)
+                    return
+                self._limited_at[key] = t
+                self._held.pop(key, None)
+        self._publish_made(event, make)
 
     def flush_due(self) -> int:
         """Publish the held values whose interval has passed; returns how many."""
-        now = self._clock()
+        t = self._clock()
         with self._lock:
-            due = [(k, v) for k, v in self._held.items() if v[0] <= now]
-            for key, _ in due:
+            due = [(k, v) for k, v in self._held.items() if v[0] <= t]
+            for key, (at, _, _) in due:
                 del self._held[key]
-                self._limited_at[key] = now
-        for _, (_, event, data) in due:
-            self.publish(event, data)
+                # Counted from when it was due, not from this tick: a key updated at about
+                # the bound's rate is not pushed one tick later at every update.
+                self._limited_at[key] = at
+        for _, (_, event, make) in due:
+            self._publish_made(event, make)
         return len(due)
 
-    def drop_held(self, key: Hashable) -> None:
-        """Forget ``key``'s held value (e.g. superseded by an event published at once)."""
-        with self._lock:
-            self._held.pop(key, None)
+    def _publish_made(self, event: str, make: Callable[[], dict[str, Any] | BaseModel]) -> None:
+        try:
+            data = make()
+        except Exception:  # a bug in the caller: its thread (zenoh's, the VOA one) goes on
+            log.exception("event %s not published: its payload could not be built", event)
+            return
+        self.publish(event, data)
 
     # --- reading (the event loop) ------------------------------------------------------------
 
@@ -205,15 +235,20 @@ class EventHub:
                 return Start(last, live.last_id, "too_old")
             return Start(n, live.last_id, None)
 
-    def read(self, after: int) -> tuple[int, bytes] | None:
-        """Every event after number ``after`` as one chunk, and the number of the last one;
-        None when the ring no longer holds them all (the client fell behind)."""
+    def read(self, after: int, max_bytes: int | None = None) -> tuple[int, bytes]:
+        """Every event after number ``after`` as one chunk, and the number of the last one.
+        :class:`Behind` when the ring no longer holds them all, or they are more than
+        ``max_bytes``: the client cannot catch up."""
         with self._lock:
             last = self._last
             if after < self._oldest() - 1:
-                return None
+                raise Behind("too_old")
             if after >= last:
                 return last, b""
+            if max_bytes is not None:
+                base = 0 if after <= 0 else self._bytes[after % (self.ring_size + 1)]
+                if self._total_bytes - base > max_bytes:
+                    raise Behind("too_big")
             c_after, c_upto, chunk = self._chunk
             if c_after == after and c_upto == last:
                 return last, chunk
@@ -224,13 +259,10 @@ class EventHub:
             self._chunk = (after, last, chunk)
         return last, chunk
 
-    def backlog_bytes(self, after: int) -> int:
-        """Bytes published after event ``after`` (which the ring must still hold)."""
+    def figures(self) -> tuple[int, int, dict[str, int]]:
+        """Clients reading now, clients dropped so far, events published by name."""
         with self._lock:
-            if after >= self._last:
-                return 0
-            base = 0 if after <= 0 else self._bytes[after % (self.ring_size + 1)]
-            return self._total_bytes - base
+            return self.clients, self.dropped, dict(self.published)
 
     def attach(self) -> None:
         """A reader starts (on the running event loop): wake-ups now go to that loop."""
@@ -248,21 +280,31 @@ class EventHub:
             if dropped:
                 self.dropped += 1
 
-    async def wait(self, timeout: float) -> None:
-        """Until the next coalesced wake-up after an event is published, or ``timeout``
-        seconds.  Call between :meth:`attach` and :meth:`detach`, right after :meth:`read`."""
-        # No early return when events are already there: the caller has just read the ring
-        # (without awaiting since), and an event published meanwhile arms a wake-up that
-        # sets this very ``changed`` — so a client never writes more often than the wake-ups.
+    async def wait(self, after: int, timeout: float) -> None:
+        """Until the next coalesced wake-up with events after number ``after``, or
+        ``timeout`` seconds.  Call between :meth:`attach` and :meth:`detach`."""
         with self._lock:
+            # Events after ``after`` whose wake-up already fired (the caller was writing
+            # then): nothing more will wake it for them, so it reads now.  With a wake-up
+            # armed, that one will set the ``changed`` taken here: the caller waits for it,
+            # so it never writes more often than the wake-ups come.
+            if self._last > after and not self._wake_armed:
+                return
             changed = self._changed
         if changed is None:
             await asyncio.sleep(timeout)
             return
         try:
-            await asyncio.wait_for(changed.wait(), timeout)
+            async with asyncio.timeout(timeout):
+                await changed.wait()
         except TimeoutError:
             pass
+
+    def close(self) -> None:
+        """On the readers' loop, as the server stops: every reader wakes up, sees ``closed``
+        and ends its response (rather than hold the server's shutdown until it times out)."""
+        self.closed = True
+        self._fire()
 
     def _arm(self) -> None:
         """On the loop: schedule the wake-up, no sooner than ``wake_interval_s`` after the last."""
@@ -273,7 +315,8 @@ class EventHub:
     def _fire(self) -> None:
         with self._lock:
             self._wake_armed = False
-            changed, self._changed = self._changed, asyncio.Event()
+            changed = self._changed
+            self._changed = None if changed is None else asyncio.Event()
         self._last_wake = asyncio.get_running_loop().time()
         if changed is not None:
             changed.set()

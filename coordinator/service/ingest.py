@@ -15,7 +15,8 @@ import time
 from typing import Any
 
 from coordinator.service.decisions import Decisions
-from coordinator.service.fleet import EARLY_BELIEFS_MAX, MsgKind
+from coordinator.service.event_feed import RobotChange, publish_robot
+from coordinator.service.fleet import EARLY_BELIEFS_MAX, MsgKind, RobotView
 from coordinator.service.pipeline import VoaPipeline
 from coordinator.service.shared import Shared
 from coordinator.service.store import RobotEvent
@@ -47,12 +48,16 @@ class Ingest:
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
         sh = self.shared
         now = sh.clock()
+        change: RobotChange | None = None
+        update: tuple[RobotView, RobotChange, str | None] | None = None
         with sh.lock:
             verdict = sh.fleet.ingest(kind, key, payload, now)
             rid = verdict.robot_id
             if verdict.accepted and rid is not None:
                 view = sh.fleet.robot(rid)
                 assert view is not None
+                if verdict.new_plan or kind == "belief":
+                    change = "plan" if verdict.new_plan else "belief"
                 self.pipeline.changed(rid)
                 if kind == "belief":
                     assert view.belief is not None
@@ -70,6 +75,9 @@ class Ingest:
                     # A plan new to us may be the one a reloaded decision was made for.
                     if held is not None and held.record.plan_id != plan_id:
                         self.decisions.cancel(rid, "plan changed", now)
+                if change is not None:  # after a cancel: what holds the robot now
+                    holder = sh.active.get(rid)
+                    update = (view, change, holder.id if holder is not None else None)
         if not verdict.accepted:
             if kind == "belief" and rid is not None and verdict.reason in EARLY_REASONS:
                 with sh.lock:  # its plan may be just behind it (FleetState keeps it)
@@ -81,6 +89,8 @@ class Ingest:
             if verdict.reason == "unknown_robot" and rid is not None:
                 self.ask_plan_of(rid, now)
             return
+        if update is not None:
+            publish_robot(sh.events, *update, 1.0 / sh.settings.events_robot_hz)
         if verdict.new_plan and rid is not None:
             log.info("robot %s: plan %s", rid, plan_id)
             self._event(rid, "plan", now, {"plan_id": plan_id})
@@ -103,6 +113,11 @@ class Ingest:
                 self.pipeline.offline(rid)
             else:
                 self.pipeline.changed(rid)
+            held = sh.active.get(rid)
+        if changed and known is not None:
+            interval = 1.0 / sh.settings.events_robot_hz
+            change: RobotChange = "online" if online else "offline"
+            publish_robot(sh.events, known, change, held.id if held else None, interval)
         if changed:
             log.info("robot %s %s", rid, "online" if online else "offline")
             self._event(rid, "online" if online else "offline", now, {})

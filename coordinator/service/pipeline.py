@@ -33,6 +33,7 @@ from coordinator.decide.scoring import (
     intercepts_of,
     score_table,
 )
+from coordinator.service.event_feed import voa_payload
 from coordinator.service.fleet import RobotView
 from coordinator.service.metrics import Histogram, LatencyWindow
 from coordinator.service.records import robot_fragment
@@ -455,6 +456,13 @@ class VoaPipeline:
             if current is None or not current.online:
                 return
             self.shared.scores[rid] = scores
+            strategy = self.shared.settings.normalisation
+            self.shared.events.publish_keyed(
+                ("voa", rid),
+                "voa",
+                lambda: voa_payload(scores, strategy),
+                1.0 / self.shared.settings.events_robot_hz,
+            )
             pending = self._pending.get(rid)
             if pending is not None and pending[0] == scores.belief.seq:
                 del self._pending[rid]

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from coordinator.decide.scoring import RobotScores
+from coordinator.service.event_feed import decision_payload
 from coordinator.service.events import EventHub
 from coordinator.service.fleet import FleetState
 from coordinator.service.records import decision_json
@@ -135,7 +136,9 @@ class Shared:
 
     def publish(self, d: Decision, record_json: bytes | None = None) -> None:
         """``d`` on the decisions key with its whole record: ``record_json`` as stored, or
-        read back from the store (``Decision``s here carry the record's header only)."""
+        read back from the store (``Decision``s here carry the record's header only); and
+        its summary on the live stream (``GET /events``), bus or not."""
+        self.events.publish("decision", decision_payload(d))
         if self.publisher is None:
             return
         record = self.store.record_text(d.id) if record_json is None else record_json
