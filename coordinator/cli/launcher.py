@@ -2,7 +2,10 @@
 
 Each child is a ``voa`` sub-command run with this interpreter; its stderr lines are echoed
 with the child's name in front, so one terminal shows the whole fleet.  Stopping is SIGTERM,
-a bounded wait, then SIGKILL: nothing outlives the launcher.
+a bounded wait, then SIGKILL: nothing outlives the launcher.  Nor when the launcher itself is
+killed: each child holds a lifeline to it (a pipe, and on Linux a parent-death signal when it
+is started from the main thread) and stops itself when the launcher is gone
+(:mod:`coordinator.cli.lifeline`).
 """
 
 from __future__ import annotations
@@ -18,6 +21,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from types import TracebackType
 from typing import IO
+
+from coordinator.cli import lifeline
 
 VOA = [sys.executable, "-m", "coordinator.cli.main"]
 
@@ -47,6 +52,8 @@ class Child:
     proc: subprocess.Popen[str]
     echo: threading.Thread
     lines: list[str] = field(default_factory=list)
+    #: The write end of the child's lifeline pipe, kept open while the child should live.
+    lifeline_fd: int | None = None
 
 
 class Launcher:
@@ -58,18 +65,38 @@ class Launcher:
         self.children: dict[str, Child] = {}
 
     def start(self, name: str, *args: str) -> Child:
-        proc = subprocess.Popen(
-            [*VOA, *args],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            stdin=subprocess.DEVNULL,
-            text=True,
-            env=self._env,
-            # Own process group: a Ctrl-C in the terminal reaches the launcher only, which
-            # then stops the children in order.
-            start_new_session=True,
-        )
-        child = Child(name, list(args), proc, threading.Thread(daemon=True))
+        env, write_fd = self._env, None
+        pass_fds: tuple[int, ...] = ()
+        if os.name == "posix":
+            # Both ends are close-on-exec (PEP 446): only this child gets the read end, and
+            # no child ever holds another's write end, which would keep its pipe open.
+            read_fd, write_fd = os.pipe()
+            pass_fds = (read_fd,)
+            # The parent-death signal follows the forking thread: ask for it only from the
+            # main thread, whose end is the process's (see coordinator/cli/lifeline.py).
+            main = threading.current_thread() is threading.main_thread()
+            env = {**env, **lifeline.child_environment(read_fd, os.getpid(), pdeathsig=main)}
+        try:
+            proc = subprocess.Popen(
+                [*VOA, *args],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+                stdin=subprocess.DEVNULL,
+                text=True,
+                env=env,
+                pass_fds=pass_fds,
+                # Own process group: a Ctrl-C in the terminal reaches the launcher only, which
+                # then stops the children in order.
+                start_new_session=True,
+            )
+        except BaseException:
+            if write_fd is not None:
+                os.close(write_fd)
+            raise
+        finally:
+            for fd in pass_fds:
+                os.close(fd)  # the child has its copy
+        child = Child(name, list(args), proc, threading.Thread(daemon=True), lifeline_fd=write_fd)
         child.echo = threading.Thread(target=self._pump, args=(child,), daemon=True)
         child.echo.start()
         self.children[name] = child
@@ -95,6 +122,9 @@ class Launcher:
                 child.proc.kill()
                 child.proc.wait(timeout)
         child.echo.join(1.0)
+        if child.lifeline_fd is not None:
+            os.close(child.lifeline_fd)
+            child.lifeline_fd = None
         return child.proc.returncode
 
     def stop_all(self, timeout: float = 5.0) -> dict[str, int | None]:

@@ -132,6 +132,10 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # First thing: a child of `voa demo` (or of the tests' launcher) stops with it.
+    from coordinator.cli.lifeline import watch_parent
+
+    watch_parent()
     args = build_parser(argv).parse_args(argv)
     return int(args._run(args) or 0)
 
