@@ -84,11 +84,14 @@ def voa(
 
 class DroneSim:
     """A ``voa drone-sim`` process serving MAVLink on ``urls``, its stderr in ``log_path``;
-    started on construction and awaited (≤ 20 s) until it logs its last link open."""
+    started on construction and awaited (≤ 20 s) until it logs its last link open.  ``args``
+    are more options (e.g. ``--signing-key FILE``)."""
 
-    def __init__(self, log_path: Path, *urls: str, time_scale: float) -> None:
+    def __init__(
+        self, log_path: Path, *urls: str, time_scale: float, args: tuple[str, ...] = ()
+    ) -> None:
         self.log_path = log_path
-        cmd = [sys.executable, "-m", "coordinator.cli.main", "drone-sim"]
+        cmd = [sys.executable, "-m", "coordinator.cli.main", "drone-sim", *args]
         cmd += ["--time-scale", str(time_scale)]
         for url in urls:
             cmd += ["--mavlink", url]

@@ -215,6 +215,12 @@ class Pilot:
                 f"no vehicle HEARTBEAT on {config.url} within {config.connect_timeout_s:g} s"
                 + self._signing_hint()
             ) from None
+        if self._signing is None and self._conn.mav.signing.sig_count:
+            log.warning(
+                "the vehicle on %s signs its messages (MAVLink 2 signing) and this pilot has "
+                "no key: a vehicle that checks signatures will ignore every command",
+                config.url,
+            )
         try:
             self._request_streams()
         except BaseException:
