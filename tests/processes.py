@@ -202,7 +202,8 @@ class Fleet:
             env={"VOA_DEBOUNCE_S": "0.05"} | env,
         ) as proc:
             api = Api(f"http://127.0.0.1:{port}", token)
-            wait_for(lambda: api.get("/health", timeout=1).json()["ok"], 20, "health")
+            # Generous: on a loaded 2-core machine the start-up alone has taken 30 s.
+            wait_for(lambda: api.get("/health", timeout=1).json()["ok"], 60, "health")
             yield proc, api
 
     @contextmanager

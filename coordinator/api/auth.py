@@ -2,8 +2,8 @@
 
 A route (or a whole router, ``app.include_router(r, dependencies=[Depends(require_viewer)])``)
 depends on :func:`require_viewer` or :func:`require_operator`; a handler that needs to know who
-called takes the :class:`Principal` they return (``principal: Principal =
-Depends(require_operator)``; ``principal.actor`` is what the audit trail records).
+called takes the :class:`Principal` they return (``who: Annotated[Principal,
+Depends(require_operator)]``; ``who.actor`` is what the audit trail records).
 
 - no token, or one the store does not know or has revoked → 401 with ``WWW-Authenticate:
   Bearer`` and ``{"detail": "..."}`` (:class:`AuthError`);
@@ -63,11 +63,19 @@ class AuthError(BaseModel):
     detail: str
 
 
+def _json_error(description: str) -> dict[str, Any]:
+    # The schema is written out rather than given as ``model``: FastAPI files a model's
+    # response under the route's own media type, so /metrics (text/plain) and /events
+    # (text/event-stream) would document their JSON 401 as plain text or an event stream.
+    schema = AuthError.model_json_schema()
+    return {"description": description, "content": {"application/json": {"schema": schema}}}
+
+
 #: The responses a protected route may give, for its OpenAPI entry
 #: (``app.include_router(r, dependencies=[...], responses=AUTH_RESPONSES)``).
 AUTH_RESPONSES: dict[int | str, dict[str, Any]] = {
-    401: {"model": AuthError, "description": "no bearer token, or an unknown or revoked one"},
-    403: {"model": AuthError, "description": "the token's role may not do this"},
+    401: _json_error("no bearer token, or an unknown or revoked one"),
+    403: _json_error("the token's role may not do this"),
 }
 
 _bearer = HTTPBearer(
