@@ -69,7 +69,7 @@ SOURCES = sorted(
 
 
 #: The outermost layers: they may use every other one, and nothing uses them.
-TOP = ("coordinator.api", "coordinator.cli", "coordinator.bench")
+TOP = ("coordinator.api", "coordinator.cli", "coordinator.bench", "coordinator.chaos")
 
 
 def test_every_package_has_its_place_in_the_layers() -> None:

@@ -74,6 +74,21 @@ COMMANDS: list[Command] = [
     ),
     Command("token", "API tokens: create, list, revoke", "coordinator.cli.tokens"),
     Command(
+        "security",
+        "the bus's certificates and access control (and the drone link's key): init",
+        "coordinator.cli.security",
+    ),
+    Command(
+        "chaos",
+        "the whole fleet under random process faults, its invariants checked",
+        "coordinator.chaos.run",
+    ),
+    Command(
+        "soak",
+        "the demo fleet for an hour: memory and store growth measured",
+        "coordinator.chaos.soak",
+    ),
+    Command(
         "healthcheck",
         "container health probes (HTTP, bus, MAVLink)",
         "coordinator.cli.healthcheck",

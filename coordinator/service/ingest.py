@@ -141,7 +141,27 @@ class Ingest:
             self.bus.session.get(selector, on_reply, timeout=2.0)
 
     def _event(self, rid: str, event: str, now: float, detail: dict[str, Any]) -> None:
-        eid = f"{rid}:{event}:{int(now * 1e9)}"
-        self.shared.store.add_event(
+        """Record a robot event once, across restarts too: a plan by its id (a restarted
+        coordinator sees the robot's plan again), a presence only when it changes what the
+        store last said (a restarted coordinator sees every robot come online again)."""
+        store = self.shared.store
+        if event == "plan":
+            eid = f"{rid}:plan:{detail['plan_id']}"
+        else:
+            if store.last_presence(rid) == event:
+                return
+            eid = f"{rid}:{event}:{int(now * 1e9)}"
+        store.add_event(
             RobotEvent(id=eid, robot_id=rid, event=event, at=now, detail=detail)  # type: ignore[arg-type]
         )
+
+    def settle_presence(self) -> None:
+        """After a restart, once the liveliness history has come in: a robot the store last
+        saw online that is not online now left while the coordinator was down."""
+        sh = self.shared
+        now = sh.clock()
+        for rid in sh.store.robots_last_online():
+            with sh.lock:
+                online = sh.fleet.is_online(rid)
+            if not online:
+                self._event(rid, "offline", now, {"seen": "after a coordinator restart"})

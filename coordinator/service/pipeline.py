@@ -39,6 +39,7 @@ from coordinator.service.metrics import Histogram, LatencyWindow
 from coordinator.service.records import robot_fragment
 from coordinator.service.shared import Shared
 from coordinator.service.voa_pool import MAX_CHUNK, VoaPool
+from coordinator.settings import CoordinatorSettings
 from robots.wire.protocol import Kind, KindScores, RobotInputs, VoaTableRef
 
 log = logging.getLogger("voa.coordinator")
@@ -157,6 +158,20 @@ class VoaPipeline:
         self._tables_stale[rid] = "offline"
         self._pending.pop(rid, None)
         self._dirty.pop(rid, None)
+
+    def policy_changed(self, tables: bool) -> None:
+        """A new policy is in force: every online robot is scored again under it, and with
+        ``tables`` (its kinds or localization method changed) from new VOA tables.  Scores
+        of the old policy are dropped at once, so no decision uses them."""
+        sh = self.shared
+        for rid in sh.fleet.robot_ids():
+            sh.scores.pop(rid, None)
+            if not sh.fleet.is_online(rid):
+                continue
+            if tables:
+                self._tables_stale[rid] = "policy"
+            self.changed(rid)
+        sh.wake.set()
 
     def assist_sent(self, rid: str) -> None:
         """What the robot believes after an assist is no prediction's: its table goes."""
@@ -291,7 +306,7 @@ class VoaPipeline:
                     self._why_new[rid] = "departed"
                 lattice = candidate_lattice(plan.plan.m, self.shared.settings.max_candidates)
                 ahead = [l for l in lattice if l > b.step]
-                job = job_of(view, ahead)
+                job = job_of(view, ahead, self.shared.settings)
             if job is not None:
                 jobs.append(job)
                 self._in_flight[rid] = view
@@ -349,7 +364,7 @@ class VoaPipeline:
         plan, b = view.plan, view.belief
         kinds = score_table(self.shared.settings, table, plan.plan, b.step, picks)
         described = table.describe()
-        fragment = self._fragment(view, kinds, described)
+        fragment = fragment_of(view, kinds, described)
         return RobotScores(
             view.robot_id, table.plan_id, b, self.shared.clock(), kinds, fragment, described
         )
@@ -471,29 +486,14 @@ class VoaPipeline:
                     path = "recompute"
                 self._to_decide.append((pending[1], path))
 
-    def _fragment(
-        self, view: RobotView, kinds: dict[Kind, KindScores], table: VoaTableRef
-    ) -> bytes:
-        """This robot's part of a decision record, serialised now rather than at decision time
-        (``coordinator/service/records.py``)."""
-        assert view.plan is not None and view.belief is not None
-        inputs = RobotInputs(
-            plan=view.plan.msg,
-            belief=view.belief,
-            online_since=view.last_change,
-            table=table,
-            kinds=kinds,
-        )
-        return robot_fragment(inputs)
-
     def _observe(self, seconds: float) -> None:
         with self.shared.lock:
             self.voa_seconds.observe(seconds)
 
 
-def job_of(view: RobotView, steps: Iterable[int]) -> TableJob | None:
-    """The job of a new table from a robot's latest belief, starting with ``steps`` (None
-    without a plan or a belief)."""
+def job_of(view: RobotView, steps: Iterable[int], settings: CoordinatorSettings) -> TableJob | None:
+    """The job of a new table from a robot's latest belief, starting with ``steps``, under
+    the policy of ``settings`` (None without a plan or a belief)."""
     if view.plan is None or view.belief is None:
         return None
     b, cov = view.belief, view.belief.cov
@@ -506,4 +506,20 @@ def job_of(view: RobotView, steps: Iterable[int]) -> TableJob | None:
         as_cov(cov),
         b.seq,
         tuple(steps),
+        kinds=tuple(settings.kinds),
+        method=settings.localization_method,
     )
+
+
+def fragment_of(view: RobotView, kinds: dict[Kind, KindScores], table: VoaTableRef) -> bytes:
+    """``view``'s part of a decision record, serialised when it is scored rather than at
+    decision time (``coordinator/service/records.py``)."""
+    assert view.plan is not None and view.belief is not None
+    inputs = RobotInputs(
+        plan=view.plan.msg,
+        belief=view.belief,
+        online_since=view.last_change,
+        table=table,
+        kinds=kinds,
+    )
+    return robot_fragment(inputs)

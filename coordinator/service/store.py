@@ -553,6 +553,26 @@ class Store:
             )
         return cur.rowcount == 1
 
+    def last_presence(self, robot_id: str) -> str | None:
+        """The robot's latest ``online`` or ``offline`` event (None: neither yet)."""
+        with self.reading() as db:
+            row = db.execute(
+                "SELECT event FROM robot_events WHERE robot_id = ? AND event != 'plan' "
+                "ORDER BY at DESC, id DESC LIMIT 1",
+                (robot_id,),
+            ).fetchone()
+        return None if row is None else str(row[0])
+
+    def robots_last_online(self) -> list[str]:
+        """Robots whose latest presence event is ``online``."""
+        with self.reading() as db:
+            rows = db.execute(
+                "SELECT robot_id, event FROM robot_events e WHERE event != 'plan' AND at = "
+                "(SELECT MAX(at) FROM robot_events f WHERE f.robot_id = e.robot_id "
+                "AND f.event != 'plan')"
+            ).fetchall()
+        return sorted({str(r) for r, ev in rows if ev == "online"})
+
     def list_events(
         self, *, robot_id: str | None = None, limit: int = 50, offset: int = 0
     ) -> Page[RobotEvent]:

@@ -1,0 +1,1 @@
+"""``voa chaos``: the whole fleet under random process faults, its invariants checked."""
