@@ -26,6 +26,7 @@ from processes import Fleet, fake_robot, free_port, metrics, wait_for
 from pydantic import BaseModel, Field
 
 from coordinator.api.events import EventStream, StreamLimits, router
+from coordinator.service.event_feed import EventTicker
 from coordinator.service.events import Behind, EventHub, Start
 
 # --- SSE parsing -----------------------------------------------------------------------------
@@ -241,6 +242,38 @@ def test_readers_are_woken_coalesced_not_per_event() -> None:
     assert got == list(range(1, 2001))
     assert wakeups < 100, wakeups  # ~1 s / 50 ms ≈ 20, never one per event
     assert latency < 1.0, latency
+
+
+def test_the_ticker_sends_the_drone_on_change_and_held_values_when_due() -> None:
+    hub = EventHub(100)
+    state = {"link": True, "mode": "GUIDED", "position": {"x": 1.0, "y": 2.0, "alt": 10.0}}
+    flies = [True]
+    shared: Any = types.SimpleNamespace(
+        events=hub,
+        dispatcher=types.SimpleNamespace(has_drone=True, status=lambda: dict(state)),
+        flies_a_drone=lambda: flies[0],
+    )
+    ticker = EventTicker(shared, tick_s=0.02)
+    ticker.drone()
+    ticker.drone()  # unchanged: not sent again
+    state["mode"] = "RTL"
+    ticker.drone()
+    flies[0] = False  # no drone attached: nothing
+    state["mode"] = "LAND"
+    ticker.drone()
+    assert [(e.event, e.data["mode"]) for e in parse(hub.read(0)[1].decode())[0]] == [
+        ("drone", "GUIDED"),
+        ("drone", "RTL"),
+    ]
+    cursor = hub.last_n
+    hub.publish_keyed("r1", "robot", lambda: {"seq": 1}, 0.2)
+    hub.publish_keyed("r1", "robot", lambda: {"seq": 2}, 0.2)  # held 0.2 s
+    ticker.start()
+    try:
+        wait_for(lambda: hub.last_n == cursor + 2, 5, "the held value")
+    finally:
+        ticker.stop()
+    assert [e.data for e in parse(hub.read(cursor)[1].decode())[0]] == [{"seq": 1}, {"seq": 2}]
 
 
 # --- GET /events in this process -------------------------------------------------------------
@@ -516,7 +549,7 @@ def test_a_running_coordinator_streams_robots_and_decisions_and_resumes_without_
         fleet.router(),
         fleet.coordinator(
             tmp_path / "voa.db", VOA_MAX_CANDIDATES="4", VOA_EVENTS_ROBOT_HZ="20", VOA_WORKERS="0"
-        ) as (_proc, api),
+        ) as (proc, api),
         fleet.session() as bus,
     ):
         url, auth = api.url, api.headers
@@ -581,3 +614,11 @@ def test_a_running_coordinator_streams_robots_and_decisions_and_resumes_without_
         listed = api.get("/decisions").json()["items"]
         assert set(decision) == set(listed[0])
         assert decision["id"] in {d["id"] for d in listed} and decision["status"] == "proposed"
+
+        # SIGTERM: an open stream is ended by the server (not cut at its graceful timeout).
+        last_one = Reader(url, headers=auth)
+        wait_for(lambda: last_one.events(), 10, "hello")
+        proc.terminate()
+        assert proc.wait(20) == 0
+        wait_for(lambda: last_one.ended, 5, "the stream to end")
+        assert last_one.comments()[-1] == "closed: server stopping"

@@ -54,6 +54,7 @@ def test_load_bench_small_scale_loses_nothing_and_reports_every_field() -> None:
     assert doc["e2e_probe_n"] > 0
     assert all(math.isfinite(v) for v in doc["ratios"].values())
     assert doc["targets"]["no_lost_beliefs"]
+    assert doc["sse_clients"] == 0 and "sse_lag_p99_ms" not in doc
 
 
 def test_load_bench_real_setting_tiny_both_kinds_tables_and_targets() -> None:
@@ -65,6 +66,7 @@ def test_load_bench_real_setting_tiny_both_kinds_tables_and_targets() -> None:
         *("--map", "floorplan:1:6x6", "--path-length", "2", "--step-length", "0.25"),
         *("--kinds", "relocation,localization", "--delta-sigma", "0.05", "--candidates", "15"),
         *("--robots", "3", "--duration", "5", "--rest-rps", "50", "--probes", "2", "--json"),
+        *("--sse-clients", "2"),
     ]
     done = subprocess.run(
         [sys.executable, "-m", "coordinator.cli.main", *argv],
@@ -97,8 +99,14 @@ def test_load_bench_real_setting_tiny_both_kinds_tables_and_targets() -> None:
     assert abs(doc["decision_table_share"] - n_table / (n_table + n_recompute)) < 1e-12
     assert 0 < doc["decision_table_p50_ms"] <= doc["decision_table_p99_ms"] < 5000
     assert 0 < doc["decision_recompute_p50_ms"] <= doc["decision_recompute_p99_ms"] < 60000
-    assert set(doc["cpu_cores"]) >= {"coordinator", "voa_workers", "router"}
+    assert set(doc["cpu_cores"]) >= {"coordinator", "voa_workers", "router", "sse_clients"}
     assert doc["cpu_cores"]["voa_workers"] > 0
+    # Two /events readers got the same whole stream: no gap, drop or resync; beliefs seen.
+    per = doc["sse_events_per_client"]
+    assert doc["sse_clients"] == 2 and len(per) == 2 and per[0] == per[1] > 0
+    assert doc["sse_gaps"] == doc["sse_drops"] == doc["sse_resyncs"] == doc["sse_errors"] == 0
+    assert doc["sse_clients_dropped"] == 0 and doc["sse_events_published"]["robot"] > 0
+    assert doc["sse_lag_n"] > 0 and 0 < doc["sse_lag_p50_ms"] <= doc["sse_lag_p99_ms"] < 5000
 
 
 @pytest.mark.parametrize(
@@ -110,6 +118,7 @@ def test_load_bench_real_setting_tiny_both_kinds_tables_and_targets() -> None:
         (["--map", "nowhere.npy"], "not found"),
         (["--delta-sigma", "-1"], "ΔΣ"),
         (["--q", "1,2"], "--q needs 3 numbers"),
+        (["--sse-clients", "-1"], "--sse-clients"),
     ],
 )
 def test_load_bench_refuses_bad_settings_in_one_line(extra: list[str], message: str) -> None:

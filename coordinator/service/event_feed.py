@@ -40,7 +40,8 @@ DRONE_EVERY = 5  # ticks: 2 Hz
 
 
 def robot_payload(view: RobotView, change: RobotChange, active_id: str | None) -> dict[str, Any]:
-    """A ``GET /robots`` entry (``coordinator/api/reads.py``'s ``RobotSummary``) and ``change``."""
+    """A ``GET /robots`` entry (``coordinator/api/reads.py``'s ``RobotSummary``) and ``change``.
+    A dict for orjson: half the cost of a model serialised by pydantic."""
     b, plan = view.belief, view.plan
     return {
         "robot_id": view.robot_id,
