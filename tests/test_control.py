@@ -327,6 +327,7 @@ def test_cancel_and_rtl_in_flight(tmp_path: Path) -> None:
             assert ended["id"] == job["decision_id"] and ended["status"] == "cancelled"
             assert "weather" in ended["history"][-1]["reason"]
             wait_for(lambda: api.get("/drone").json()["mode"] == "RTL", 10, "RTL mode")
+            assert api.post("/robots/r1/assist", {"kind": "relocation"}).status_code == 409
             assert api.get("/audit", {"action": "drone.rtl"}).json()["total"] == 1
     finally:
         drone.stop()

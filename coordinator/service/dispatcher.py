@@ -165,6 +165,8 @@ class DroneDispatcher:
         self._homing = False
         #: An operator asked for RTL: sent at once, without the idle wait (then cleared).
         self._rtl_now = threading.Event()
+        #: Sent home by an operator: no new job until the vehicle has landed (disarmed).
+        self._sent_home = threading.Event()
         #: perf_counter time each decision was handed over (for the decision-to-ACK figure).
         self.handed_over: dict[str, float] = {}
         #: Decision handed over → the vehicle's first COMMAND_ACK for it (``/metrics``).
@@ -214,7 +216,9 @@ class DroneDispatcher:
                     job.cancelled = reason
 
     def return_home(self, reason: str) -> bool:
-        """Cancel the current and queued jobs; the thread sends RTL as soon as they end."""
+        """Cancel the current and queued jobs; the thread sends RTL as soon as they end, and
+        the drone takes no new job (``helper_state`` is None) until it has landed."""
+        self._sent_home.set()
         with self._lock:
             for job in (self._job, *self._queued.values()):
                 if job is not None and job.cancelled is None:
@@ -231,6 +235,10 @@ class DroneDispatcher:
             pilot, busy = self._pilot, self._job is not None or bool(self._queued)
         if pilot is None or busy or not pilot.link_ok:
             return None
+        if self._sent_home.is_set():
+            if pilot.armed or self._rtl_now.is_set():
+                return None  # on its way home: free once it has landed
+            self._sent_home.clear()
         try:
             x, y, alt = pilot.position_map()
         except PilotError:
@@ -580,6 +588,7 @@ class DroneDispatcher:
         the assist is sent first, as on arrival)."""
         c, d = self.config, job.decision
         plan_id = d.record.plan_id
+        held = fleet.belief_of(d.robot_id)  # its run: an assist replayed into another is refused
         msg = AssistMsg(
             schema="voa.assist/1",
             robot_id=d.robot_id,
@@ -587,6 +596,7 @@ class DroneDispatcher:
             kind=d.kind,
             step=d.step,
             plan_id=plan_id,
+            run_id=held.run_id if held is not None else None,
         )
         if reason is None:
             fleet.send_assist(msg)
