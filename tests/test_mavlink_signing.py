@@ -443,7 +443,7 @@ def _scenario(tmp: Path) -> Path:
 
 
 @pytest.mark.process
-@pytest.mark.timeout(150)
+@pytest.mark.timeout(240)  # ~50 s on a quiet machine, 110 s measured with a load of 11
 def test_the_dispatcher_flies_a_decision_to_completed_over_a_signed_link(
     tmp_path: Path, security: Path
 ) -> None:
@@ -460,7 +460,9 @@ def test_the_dispatcher_flies_a_decision_to_completed_over_a_signed_link(
         env = {
             "VOA_KINDS": "relocation",
             "VOA_MAVLINK": f"tcp:127.0.0.1:{port}",
-            "VOA_SECURITY": str(security),
+            # Not VOA_SECURITY: for the coordinator that directory also secures the bus
+            # (mTLS certificates), which this test does not set up.
+            "VOA_MAVLINK_SIGNING_KEY": str(security / KEY_FILE_NAME),
         }
         db, api_port = tmp_path / "voa.db", free_port()
         api = Api(f"http://127.0.0.1:{api_port}", operator_token(db))
@@ -485,7 +487,7 @@ def test_the_dispatcher_flies_a_decision_to_completed_over_a_signed_link(
                     items = api.get("/decisions", params={"limit": 100}).json()["items"]
                     return [d for d in items if d["status"] == "completed"]
 
-                done = wait_for(completed, 90, "a decision flown to completed")
+                done = wait_for(completed, 150, "a decision flown to completed")
         statuses = [h["status"] for h in done[0]["history"]]
         assert statuses[:3] == ["proposed", "dispatched", "en_route"], statuses
         assert statuses[-2:] == ["assisting", "completed"], statuses
