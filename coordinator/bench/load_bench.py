@@ -57,6 +57,12 @@ Figures (the coordinator's from ``/metrics`` after the load has drained):
   two sessions of this process, before the load.
 - **CPU**: cores used by each process over the load (coordinator, its VOA workers, router,
   this publisher, the REST client), and the machine's load average before and after.
+- **/events** (``--sse-clients N``): N clients reading the live event stream for the run, in
+  a process of their own (``sse_client.py``): events and bytes each received, streams the
+  server ended (drops; they resume with ``Last-Event-ID``), id gaps and resyncs, the
+  coordinator's own count of dropped clients, and the belief → stream lag (a belief sent →
+  the ``robot`` event carrying it received; the per-robot bound ``VOA_EVENTS_ROBOT_HZ``
+  included) at p50, p99 and max.
 
 The coordinator's summaries cover its whole run, the first table of every robot included.
 Targets (``targets`` in ``--json``): ``no_lost_beliefs`` (none lost, rejected, unaccounted or
