@@ -32,6 +32,7 @@ from coordinator.api.auth import (
     require_viewer,
 )
 from coordinator.api.metrics import metrics_registry
+from coordinator.service.audit import AuditLog, AuditQuery
 from coordinator.service.core import Service
 from coordinator.service.store import Store
 from coordinator.service.tokens import (
@@ -509,6 +510,12 @@ def test_token_cli(tmp_path: Path) -> None:
     assert bad_role.returncode == 2 and bad_role.stderr.startswith("voa: error: ")
     missing = voa_token("list", "--db", str(tmp_path / "none.db"))
     assert missing.returncode == 2 and "no such database" in missing.stderr
+    with Store(db) as store:  # both changes are in the audit trail, by the CLI
+        trail = AuditLog(store, time.time).page(AuditQuery())
+    assert [(e.actor, e.action, e.target) for e in trail.items] == [
+        ("cli", "token.revoke", token_id),
+        ("cli", "token.create", token_id),
+    ]
 
 
 def listing(db: Path) -> dict[str, dict[str, Any]]:

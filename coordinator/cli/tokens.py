@@ -37,8 +37,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import sqlite3
+    import time
     from pathlib import Path
 
+    from coordinator.service.audit import AuditLog
     from coordinator.service.store import Store
     from coordinator.service.tokens import TokenRepository
 
@@ -50,14 +52,18 @@ def run(args: argparse.Namespace) -> int:
     try:
         with Store(args.db) as store:
             tokens = TokenRepository(store)
+            # Token changes are in the audit trail beside the API's own (actor: this command).
+            audit = AuditLog(store, time.time)
             if args.action == "create":
                 record, secret = tokens.create(args.role, args.label)
+                audit.record("cli", "token.create", record.id, role=record.role, label=args.label)
                 print(f"created {record.role} token {record.id}; it is shown once:")
                 print(secret)
             elif args.action == "list":
                 _print_list(tokens.list(), args.json)
             else:
                 record = tokens.revoke(args.id)
+                audit.record("cli", "token.revoke", record.id, role=record.role)
                 print(f"revoked token {record.id} ({record.role})")
     except (TokenError, OSError) as exc:
         print(f"voa: error: {exc}", file=sys.stderr)
