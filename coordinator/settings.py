@@ -91,7 +91,8 @@ class CoordinatorSettings(BusOptions):
     #: and leaves the others alone.
     security: Annotated[str | None, Metavar("DIR")] = Field(
         None,
-        description="security directory: its mavlink-signing.key, when present, is the drone "
+        description="security directory of voa security init: the bus over mTLS with its "
+        "coordinator certificate, and its mavlink-signing.key, when present, as the drone "
         "link's signing key (--mavlink-signing-key wins)",
     )
     #: Where map point (0, 0) lies on the earth (SITL's default home, where drone-sim boots).

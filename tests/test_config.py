@@ -120,11 +120,15 @@ def test_ignored_variables_take_their_defaults(monkeypatch: pytest.MonkeyPatch) 
 
 def test_every_process_keeps_its_variable_names() -> None:
     """The names docs/protocol.md, docker-compose.yml and the modules' docstrings use."""
-    assert env_names(BusOptions) == {"connect": "VOA_CONNECT", "fleet": "VOA_FLEET"}
+    assert env_names(BusOptions) == {
+        "connect": "VOA_CONNECT", "fleet": "VOA_FLEET", "security": "VOA_SECURITY",
+        "zenoh_config": "VOA_ZENOH_CONFIG",
+    }  # fmt: skip
     assert env_names(RouterOptions)["listen"] == "VOA_LISTEN"
     assert set(env_names(RobotSettings).values()) == {
-        "VOA_CONNECT", "VOA_FLEET", "VOA_ROBOTS", "VOA_SCENARIO", "VOA_MAP", "VOA_SEED",
-        "VOA_TIME_SCALE", "VOA_BELIEF_RATE",
+        "VOA_CONNECT", "VOA_FLEET", "VOA_SECURITY", "VOA_ZENOH_CONFIG", "VOA_ROBOTS",
+        "VOA_SCENARIO", "VOA_MAP", "VOA_SEED", "VOA_TIME_SCALE", "VOA_BELIEF_RATE",
+        "VOA_IDENTITY",
     }  # fmt: skip
     assert set(env_names(DroneSettings).values()) == {
         "VOA_DRONE_MAVLINK", "VOA_DRONE_TIME_SCALE", "VOA_DRONE_HOME",

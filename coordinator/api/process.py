@@ -71,12 +71,14 @@ def run(args: argparse.Namespace) -> int:
     from coordinator.service.tokens import read_tokens_file
     from robots.model.costmap import MapError
     from robots.model.mapfiles import load_map
+    from robots.wire.security import COORDINATOR
 
     logging.basicConfig(
         level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s %(message)s"
     )
     try:
         settings = load(CoordinatorSettings, args)
+        settings.bus(identity=COORDINATOR)  # a bad --security or --zenoh-config stops us here
         if settings.tokens_file:  # read again at start-up; a malformed line stops us here
             read_tokens_file(settings.tokens_file)
         cmap = load_map(settings.map)

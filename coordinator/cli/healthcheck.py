@@ -4,7 +4,8 @@ Exit 0 when every requested check passes, 1 otherwise (with the failing check on
 
 - ``--http URL``: the URL answers 200 (the coordinator's ``/health``);
 - ``--alive KEY``: at least one liveliness token matches ``<fleet>/alive/KEY`` on the bus
-  (``VOA_CONNECT`` / ``VOA_FLEET`` as for every fleet process), e.g. ``robots/*``;
+  (``VOA_CONNECT`` / ``VOA_FLEET`` as for every fleet process), e.g. ``robots/*``; with
+  ``--security DIR`` it connects as the read-only ``observer`` identity;
 - ``--mavlink URL``: a MAVLink HEARTBEAT arrives on that pymavlink connection string.
 """
 
@@ -15,6 +16,7 @@ import sys
 
 from robots.wire.bus import BusOptions, BusSettings
 from robots.wire.config import ConfigError, add_options, load
+from robots.wire.security import OBSERVER
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -30,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
         print("voa: error: give at least one of --http, --alive, --mavlink", file=sys.stderr)
         return 2
     try:
-        bus = load(BusOptions, args).bus()
+        bus = load(BusOptions, args).bus(identity=OBSERVER)
     except ConfigError as exc:
         print(f"voa: error: {exc}", file=sys.stderr)
         return 2

@@ -72,13 +72,11 @@ class Service:
     # --- lifecycle ---------------------------------------------------------------------------
 
     def __enter__(self) -> Service:
-        from robots.wire.bus import BusSettings, open_session
+        from robots.wire.bus import open_session
+        from robots.wire.security import COORDINATOR
 
         reloaded = self.decisions.reload()
-        bus_settings = BusSettings(
-            mode="client", connect=tuple(self.settings.connect), fleet=self.settings.fleet
-        )
-        self._bus_cm = open_session(bus_settings)
+        self._bus_cm = open_session(self.settings.bus(identity=COORDINATOR))
         self._bus = self._bus_cm.__enter__()
         try:
             self._declare()

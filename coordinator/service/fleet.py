@@ -10,7 +10,11 @@ payloads and liveliness changes under its own lock.  Beyond the wire schema
                      and step cannot be checked (the service asks the robot's plan
                      queryable; the belief is taken if that plan follows, see below)
 ``plan_mismatch``    a belief for another plan id than the robot's current plan
-``out_of_order``     a belief whose ``seq`` is not above the last accepted one
+``out_of_order``     a belief whose ``seq`` is not above the last accepted one of its run and
+                     plan (a replay within the run, or a late duplicate)
+``stale_run``        a belief whose ``run_id`` is one this robot has since replaced: a replay
+                     from before the robot process restarted (its plan id, a content hash,
+                     and its sequence numbers repeat across runs, so only the run tells)
 ``step_out_of_range`` a belief step beyond the plan's ``m`` steps
 ``bad_plan``         a plan the motion model refuses (e.g. all waypoints equal)
 ``plan_id_reused``   a different plan under the plan id already held
@@ -18,6 +22,13 @@ payloads and liveliness changes under its own lock.  Beyond the wire schema
 
 A refused message never changes what is held.  A plan equal to the one held (the robot's
 reply to our start-up query racing its own publication) is accepted as a no-op.
+
+Runs: a belief carrying a ``run_id`` new for its robot starts that run (its sequence counts
+afresh) and retires the run before it; beliefs of a retired run are refused from then on.  A
+robot whose beliefs carry a run keeps its last ``seq`` while offline (a restart brings a new
+run); one without (an older sender) is forgotten when it goes offline, as it counts from 0
+again when it comes back.  After the coordinator itself restarts it knows no run: a replay
+that arrives before the robot's own next belief is taken, and retired by that belief.
 
 A robot publishes a new plan and then its first belief, but the two may reach the coordinator
 in either order (they come on different subscriber threads).  So the latest belief refused as
@@ -42,6 +53,8 @@ MsgKind = Literal["plan", "belief"]
 EARLY_BELIEF_S = 2.0
 #: At most this many robots' early beliefs are remembered (the oldest go first).
 EARLY_BELIEFS_MAX = 4096
+#: Retired runs remembered per robot (a robot restarts seldom; the oldest go first).
+RETIRED_RUNS_MAX = 64
 
 
 @dataclass(frozen=True)
@@ -88,6 +101,9 @@ class FleetState:
         self._plans: dict[str, TrackedPlan] = {}
         self._beliefs: dict[str, BeliefMsg] = {}
         self._last_seq: dict[str, int] = {}
+        #: The run of each robot's latest accepted belief, and the runs it replaced (in order).
+        self._run: dict[str, str] = {}
+        self._retired: dict[str, dict[str, None]] = {}
         self._online: dict[str, bool] = {}
         self._changed: dict[str, float] = {}
         self._seen: dict[str, float] = {}
@@ -177,9 +193,21 @@ class FleetState:
             return Verdict(
                 False, robot_id, "step_out_of_range", f"step {msg.step} > m = {held.plan.m}"
             )
-        last = self._last_seq.get(robot_id)
+        run, current = msg.run_id, self._run.get(robot_id)
+        if run is not None and run in self._retired.get(robot_id, {}):
+            return Verdict(False, robot_id, "stale_run", f"run {run} was replaced by {current}")
+        new_run = run is not None and run != current
+        last = None if new_run else self._last_seq.get(robot_id)
         if last is not None and msg.seq <= last:
             return Verdict(False, robot_id, "out_of_order", f"seq {msg.seq} ≤ {last}")
+        if new_run:
+            assert run is not None
+            if current is not None:
+                retired = self._retired.setdefault(robot_id, {})
+                retired[current] = None
+                while len(retired) > RETIRED_RUNS_MAX:
+                    del retired[next(iter(retired))]
+            self._run[robot_id] = run
         self._beliefs[robot_id] = msg
         self._last_seq[robot_id] = msg.seq
         return Verdict(True, robot_id)
@@ -187,14 +215,15 @@ class FleetState:
     # --- presence ----------------------------------------------------------------------------
 
     def set_online(self, robot_id: str, online: bool, now: float) -> bool:
-        """Record presence; True if it changed.  Going offline forgets the last ``seq``: a
-        restarted robot process counts from 0 again under the same (content-hash) plan id."""
+        """Record presence; True if it changed.  Going offline forgets the last ``seq`` of a
+        robot without runs: restarted, it counts from 0 again under the same (content-hash)
+        plan id.  A robot with runs keeps it: its restart comes with a new run."""
         was = self._online.get(robot_id)
         if was is None and robot_id not in self._plans:
             self._ids = None
         self._online[robot_id] = online
         self._version[robot_id] += 1
-        if not online:
+        if not online and robot_id not in self._run:
             self._last_seq.pop(robot_id, None)
         if was != online:
             self._changed[robot_id] = now

@@ -6,7 +6,11 @@ Per robot ``<id>`` (keys under the fleet prefix, see docs/protocol.md):
   with the current plan;
 - ``robots/<id>/belief`` and ``robots/<id>/truth``: at every step and at least
   ``--belief-rate`` times per wall-clock second;
-- ``robots/<id>/assist``: subscribed; a valid assist waits for the robot to reach its step;
+- ``robots/<id>/assist``: subscribed; a valid assist waits for the robot to reach its step.
+  Every assist is logged, accepted or refused with its reason and the count of that reason so
+  far (the totals again at exit): besides the simulator's reasons, an assist for another run
+  of the robot (``wrong_run``: its ``run_id`` is not this process's) is refused, so one
+  replayed from before a restart does nothing;
 - ``alive/robots/<id>``: a liveliness token for as long as the process runs. The session's
   link lease is 2000 ms, so a frozen process is seen gone in ~1.5 s.
 
@@ -19,6 +23,10 @@ Every option also comes from the environment when not given (:class:`RobotSettin
 
 Simulated time runs ``--time-scale`` times faster than the wall clock; every stamp and the
 plan's speed are in simulated seconds. SIGTERM or SIGINT: undeclare everything, close, exit 0.
+
+Each start of the process is a new *run* (a random ``run_id`` in every belief): a receiver
+tells a restarted robot's beliefs from a replay of its earlier run's, whose plan id and
+sequence numbers repeat.
 """
 
 from __future__ import annotations
@@ -26,10 +34,12 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
+import secrets
 import signal
 import sys
 import threading
 import time
+from collections import Counter
 from dataclasses import dataclass
 from typing import Annotated, Any
 
@@ -61,6 +71,11 @@ class RobotSettings(BusOptions):
     )
     belief_rate: Annotated[float, Field(gt=0, allow_inf_nan=False), Metavar("HZ")] = Field(
         5.0, description="publish each belief at least this often, Hz of wall time"
+    )
+    identity: Annotated[str | None, Metavar("NAME")] = Field(
+        None,
+        description="with --security: the robot process NAME of voa security init "
+        "(its certificate robots-NAME; the router lets it speak only for its robots)",
     )
 
     @model_validator(mode="after")
@@ -110,10 +125,15 @@ class RobotFleet:
         time_scale: float,
         belief_rate: float,
         wake: threading.Event,
+        run_id: str | None = None,
     ) -> None:
         from robots.sim.scenario import plan_message
         from robots.wire.protocol import BeliefMsg, TruthMsg, encode, encoding_of
 
+        #: This run of the process, in every belief (new at each start).
+        self.run_id = run_id or f"run-{secrets.token_hex(6)}"
+        #: Assists by outcome: ``accepted``, ``pending`` or the refusal's reason.
+        self.assists: Counter[str] = Counter()
         self._bus = bus
         self._time_scale = time_scale
         self._period = 1.0 / belief_rate
@@ -185,6 +205,7 @@ class RobotFleet:
         return min(max(due - wall, 0.0), self._period)
 
     def _handle_assists(self, now: float, wall: float) -> None:
+        from robots.sim.simulator import AssistOutcome
         from robots.wire.protocol import AssistMsg, ProtocolError, decode
 
         while True:
@@ -196,18 +217,37 @@ class RobotFleet:
             try:
                 msg = decode(payload, AssistMsg)
             except ProtocolError as exc:
-                log.warning("robot %s: assist rejected: %s (%s)", robot_id, exc.reason, exc.detail)
+                self.assists[exc.reason] += 1
+                log.warning(
+                    "robot %s: assist rejected: %s (%s; %d so far)",
+                    robot_id,
+                    exc.reason,
+                    exc.detail,
+                    self.assists[exc.reason],
+                )
                 continue
-            outcome = link.robot.request_assist(msg.kind, msg.step, msg.robot_id, msg.plan_id)
+            if msg.run_id is not None and msg.run_id != self.run_id:
+                outcome = AssistOutcome(
+                    False, "wrong_run", f"for {msg.run_id}, this is {self.run_id}"
+                )
+            else:
+                outcome = link.robot.request_assist(
+                    msg.kind, msg.step, msg.robot_id, msg.plan_id, msg.decision_id
+                )
+            reason = outcome.reason  # accepted, pending (sent again) or why it was refused
+            self.assists[reason] += 1
             verdict = "accepted" if outcome.accepted else f"refused: {outcome.reason}"
-            log.info(
-                "robot %s: assist %s %s at step %d %s (%s)",
+            log.log(
+                logging.INFO if outcome.accepted else logging.WARNING,
+                "robot %s: assist %s %s at step %d %s (%s; %d %s so far)",
                 robot_id,
                 msg.decision_id,
                 msg.kind,
                 msg.step,
                 verdict,
                 outcome.detail,
+                self.assists[reason],
+                reason,
             )
             if outcome.accepted and link.robot.pending is None:
                 self._publish(link, now, wall)  # localized on the spot: show the new belief now
@@ -225,6 +265,7 @@ class RobotFleet:
             mean=(float(belief.mean[0]), float(belief.mean[1])),
             cov=((c[0, 0], c[0, 1]), (c[1, 0], c[1, 1])),
             correcting=belief.correcting,
+            run_id=self.run_id,
         )
         t = self._truth_msg(
             **common,
@@ -264,6 +305,7 @@ def run(args: argparse.Namespace) -> int:
     from robots.model.motion import ModelError
     from robots.sim.scenario import ScenarioError
     from robots.wire.bus import ROBOT_LEASE_MS, open_session
+    from robots.wire.security import robots_identity
 
     logging.basicConfig(
         level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s %(message)s"
@@ -271,7 +313,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         config = settings_from(args)
         robots = _robots_from(config)
-        settings = config.bus(lease_ms=ROBOT_LEASE_MS)
+        if config.security and not config.identity:
+            raise ValueError("--security needs --identity NAME (the robot process it certifies)")
+        identity = robots_identity(config.identity) if config.identity else None
+        settings = config.bus(identity=identity, lease_ms=ROBOT_LEASE_MS)
     except (ScenarioError, ModelError, ValueError) as exc:
         print(f"voa: error: {exc}", file=sys.stderr)
         return 2
@@ -286,10 +331,21 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    log.info("connecting to %s (fleet %s)", ",".join(settings.connect_endpoints()), settings.fleet)
+    log.info(
+        "connecting to %s (fleet %s%s)",
+        ",".join(settings.connect_endpoints()),
+        settings.fleet,
+        f", mTLS as {settings.identity}" if settings.identity else "",
+    )
     try:
         with open_session(settings) as bus:
-            RobotFleet(bus, robots, config.time_scale, config.belief_rate, wake).run(stop)
+            fleet = RobotFleet(bus, robots, config.time_scale, config.belief_rate, wake)
+            log.info("run %s", fleet.run_id)
+            try:
+                fleet.run(stop)
+            finally:
+                counts = ", ".join(f"{k} {v}" for k, v in sorted(fleet.assists.items()))
+                log.info("assists: %s", counts or "none")
     except zenoh.ZError as exc:  # e.g. no router within connect/timeout_ms
         log.error("bus failure: %s", exc)
         return 1

@@ -36,7 +36,17 @@ from robots.model.motion import FloatArray, MotionNoise, Plan, step_covariances
 AssistKind = Literal["relocation", "localization"]
 
 #: Refusal reasons of :meth:`SimRobot.request_assist` (the robot logs and counts them).
-REFUSALS = ("wrong_robot", "wrong_plan", "finished", "correcting", "passed", "beyond_plan")
+REFUSALS = (
+    "wrong_robot",
+    "wrong_plan",
+    "replayed",
+    "finished",
+    "correcting",
+    "passed",
+    "beyond_plan",
+)
+#: Decisions remembered as acted on, per robot (the oldest forgotten first).
+ACTED_MAX = 1024
 
 
 @dataclass(frozen=True)
@@ -108,6 +118,10 @@ class SimRobot:
         self._cov = np.zeros((2, 2))
         self._cost = 0.0
         self._pending: tuple[AssistKind, int] | None = None
+        #: The decision the pending assist came from, and decisions acted on or replaced
+        #: (their assists, sent again or replayed, are refused).
+        self._pending_decision: str | None = None
+        self._acted: dict[str, None] = {}
         # Corrective path state: unit direction u, Q_u, steps left, steps done (each step
         # moves step_length along u).
         self._u = np.zeros(2)
@@ -149,14 +163,33 @@ class SimRobot:
 
     # -- assistance -------------------------------------------------------------------------
     def request_assist(
-        self, kind: AssistKind, step: int, robot_id: str | None = None, plan_id: str | None = None
+        self,
+        kind: AssistKind,
+        step: int,
+        robot_id: str | None = None,
+        plan_id: str | None = None,
+        decision_id: str | None = None,
     ) -> AssistOutcome:
         """Accept an assist for a future step (it then waits for the robot to arrive there),
-        or refuse it with a reason. A newer accepted assist replaces a pending one."""
+        or refuse it with a reason. A newer accepted assist replaces a pending one.
+
+        An assist of a decision already acted on (applied, or replaced by a newer one) is
+        refused as ``replayed``; the pending decision's own assist sent again (the dispatcher
+        repeats it until the robot reaches the step) changes nothing and is accepted as
+        ``pending``."""
         if robot_id is not None and robot_id != self.robot_id:
             return AssistOutcome(False, "wrong_robot", f"for {robot_id}, I am {self.robot_id}")
         if plan_id is not None and plan_id != self.plan_id:
             return AssistOutcome(False, "wrong_plan", f"for plan {plan_id}, mine is {self.plan_id}")
+        if decision_id is not None:
+            if decision_id in self._acted:
+                return AssistOutcome(False, "replayed", f"decision {decision_id} already acted on")
+            if decision_id == self._pending_decision:
+                if self._pending == (kind, step):
+                    return AssistOutcome(True, "pending", f"{kind} at step {step} already pending")
+                return AssistOutcome(
+                    False, "replayed", f"decision {decision_id} is pending as {self._pending}"
+                )
         if self.finished:
             return AssistOutcome(False, "finished", "the mission is over")
         if self.correcting:
@@ -169,11 +202,22 @@ class SimRobot:
         if step < max(first_ok, 1):
             return AssistOutcome(False, "passed", f"step {step}, robot at step {self._step}")
         replaced = f" (replaces {self._pending[0]} at {self._pending[1]})" if self._pending else ""
+        self._retire_pending()
         self._pending = (kind, step)
+        self._pending_decision = decision_id
         if kind == "localization" and step == self._step:
             self._localize()
             return AssistOutcome(True, "accepted", f"localization at step {step} now{replaced}")
         return AssistOutcome(True, "accepted", f"{kind} at step {step}{replaced}")
+
+    def _retire_pending(self) -> None:
+        """The pending assist is done with (applied or replaced): its decision is acted on."""
+        if self._pending_decision is not None:
+            self._acted[self._pending_decision] = None
+            while len(self._acted) > ACTED_MAX:
+                del self._acted[next(iter(self._acted))]
+        self._pending = None
+        self._pending_decision = None
 
     # -- motion -----------------------------------------------------------------------------
     def advance(self) -> list[str]:
@@ -198,7 +242,7 @@ class SimRobot:
         self._mean = p[k].copy()
         if self._pending == ("relocation", k):
             # §5: placed on p_l before the cost of step l is counted.
-            self._pending = None
+            self._retire_pending()
             self._x = p[k].copy()
             self._cov = np.zeros((2, 2))
             events.append(f"relocated at step {k} to ({p[k][0]:.3f}, {p[k][1]:.3f})")
@@ -212,7 +256,7 @@ class SimRobot:
     def _localize(self) -> str:
         """§6: told ``x_l``; set up the corrective path towards ``p_l``: ``m' = round(d / s)``
         steps of the plan's step length ``s``."""
-        self._pending = None
+        self._retire_pending()
         p_l = self.plan.points[self._step]
         to_plan = p_l - self._x
         d = float(np.linalg.norm(to_plan))

@@ -11,9 +11,18 @@ Every process of the fleet (robots, router, coordinator, drone bridge) builds it
   how fast others see it gone when it freezes; robots use 2000 ms (gone in ~1.5 s).
 
 A process's bus options are :class:`BusOptions` (``--connect`` / ``VOA_CONNECT``, ``--fleet`` /
-``VOA_FLEET``) or, for the router, :class:`RouterOptions` (also ``--listen`` / ``VOA_LISTEN``),
-read like every setting of the fleet (``robots/wire/config.py``: options over variables over
-defaults, lists comma-separated); :meth:`BusOptions.bus` turns them into :class:`BusSettings`.
+``VOA_FLEET``, ``--security`` / ``VOA_SECURITY``, ``--zenoh-config`` / ``VOA_ZENOH_CONFIG``) or,
+for the router, :class:`RouterOptions` (also ``--listen`` / ``VOA_LISTEN``), read like every
+setting of the fleet (``robots/wire/config.py``: options over variables over defaults, lists
+comma-separated); :meth:`BusOptions.bus` turns them into :class:`BusSettings`:
+
+- ``--security DIR`` (``voa security init``'s directory): the session speaks TLS only, shows
+  the certificate of the process's identity (``robots/wire/security.py``) and checks the
+  router's against the fleet's CA; a router requires client certificates and applies the
+  access control of ``DIR/router.json5``;
+- ``--zenoh-config FILE``: a Zenoh configuration (JSON5, parsed by the ``json5`` package) merged
+  over everything above — objects key by key, any other value replaced — so any Zenoh setting
+  can be used without code (:func:`config_document`).
 
 :func:`open_session` yields a :class:`Bus` that remembers what it declared and undeclares
 it all (subscribers first) before closing the session, on every exit path.
@@ -24,12 +33,13 @@ from __future__ import annotations
 import json
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Annotated, Any, Literal
 
 from pydantic import Field, field_validator
 
-from robots.wire.config import FleetSettings, Metavar
+from robots.wire.config import ConfigError, FleetSettings, Metavar
 from robots.wire.protocol import DEFAULT_FLEET, Keys
 
 Mode = Literal["client", "peer", "router"]
@@ -54,7 +64,12 @@ class BusSettings:
     connect_timeout_ms: int = DEFAULT_CONNECT_TIMEOUT_MS
     #: ``transport/link/tx/lease`` in milliseconds; ``None`` keeps Zenoh's 10 000 ms.
     lease_ms: int | None = None
+    #: More configuration keys (``path/to/key`` → value), over the ones above.
     extra: Mapping[str, Any] = field(default_factory=dict)
+    #: A nested Zenoh configuration merged over everything else (``--zenoh-config``).
+    overlay: Mapping[str, Any] = field(default_factory=dict)
+    #: The certificate's identity on a secured bus (None: plain tcp).
+    identity: str | None = None
 
     @property
     def keys(self) -> Keys:
@@ -79,16 +94,28 @@ class BusOptions(FleetSettings):
         default_factory=lambda: [DEFAULT_ENDPOINT], description="Zenoh endpoint to connect to"
     )
     fleet: str = Field(DEFAULT_FLEET, description="key prefix of the fleet")
+    security: Annotated[str | None, Metavar("DIR")] = Field(
+        None,
+        description="security directory of voa security init: join the bus over mTLS with "
+        "this process's certificate from it",
+    )
+    zenoh_config: Annotated[str | None, Metavar("FILE")] = Field(
+        None, description="Zenoh JSON5 configuration merged over the fleet's own (its values win)"
+    )
 
     @field_validator("fleet")
     @classmethod
     def _fleet(cls, value: str) -> str:
         return Keys(value).fleet  # refuse a bad prefix at start-up, not at the first put
 
-    def bus(self, mode: Mode = "client", **session: Any) -> BusSettings:
-        """The session these options describe; ``session``: the other :class:`BusSettings`
-        fields (``lease_ms``, ...)."""
-        return BusSettings(mode=mode, connect=tuple(self.connect), fleet=self.fleet, **session)
+    def bus(
+        self, mode: Mode = "client", identity: str | None = None, **session: Any
+    ) -> BusSettings:
+        """The session these options describe; ``identity``: the process's certificate under
+        ``--security`` (``robots/wire/security.py``); ``session``: the other
+        :class:`BusSettings` fields (``lease_ms``, ...).  Raises :class:`ConfigError`."""
+        settings = BusSettings(mode=mode, connect=tuple(self.connect), fleet=self.fleet, **session)
+        return with_options(settings, self.security, self.zenoh_config, identity)
 
 
 class RouterOptions(BusOptions):
@@ -102,8 +129,59 @@ class RouterOptions(BusOptions):
         default_factory=lambda: [DEFAULT_ENDPOINT], description="endpoint to listen on"
     )
 
-    def bus(self, mode: Mode = "router", **session: Any) -> BusSettings:
-        return super().bus(mode, listen=tuple(self.listen), **session)
+    def bus(
+        self, mode: Mode = "router", identity: str | None = None, **session: Any
+    ) -> BusSettings:
+        from robots.wire.security import ROUTER
+
+        return super().bus(mode, identity or ROUTER, listen=tuple(self.listen), **session)
+
+
+def with_options(
+    settings: BusSettings, security: str | None, zenoh_config: str | None, identity: str | None
+) -> BusSettings:
+    """``settings`` secured by the directory ``security`` for ``identity`` and with the Zenoh
+    configuration file ``zenoh_config`` over it; :class:`ConfigError` naming what is wrong."""
+    from robots.wire import security as sec
+
+    extra = dict(settings.extra)
+    if security:
+        if identity is None:
+            raise ConfigError(f"--security {security}: this command has no identity to use")
+        folder = Path(security).resolve()
+        try:
+            sec.check_directory(folder, identity)
+            sec.check_endpoints(settings.connect_endpoints(), "--connect")
+            if settings.mode == "router":
+                sec.check_endpoints(settings.listen_endpoints(), "--listen")
+                extra["transport/link/tls"] = sec.router_tls(folder)
+                extra["access_control"] = sec.read_access_control(folder)
+            else:
+                extra["transport/link/tls"] = sec.client_tls(folder, identity)
+        except sec.SecurityError as exc:
+            raise ConfigError(str(exc)) from None
+        extra["transport/link/protocols"] = [sec.PROTOCOL]
+    overlay = read_zenoh_config(zenoh_config) if zenoh_config else {}
+    out = replace(settings, extra=extra, overlay=overlay, identity=identity if security else None)
+    if zenoh_config:
+        try:
+            build_config(out)
+        except Exception as exc:  # zenoh.ZError: Zenoh's own words on a key or value it refuses
+            raise ConfigError(f"--zenoh-config {zenoh_config}: Zenoh refuses it: {exc}") from None
+    return out
+
+
+def read_zenoh_config(path: str) -> dict[str, Any]:
+    """The JSON5 object in ``path``; :class:`ConfigError` when it is unreadable or not one."""
+    import json5
+
+    try:
+        doc = json5.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"--zenoh-config {path}: {exc}") from None
+    if not isinstance(doc, dict):
+        raise ConfigError(f"--zenoh-config {path}: not a JSON5 object")
+    return doc
 
 
 def config_dict(settings: BusSettings) -> dict[str, Any]:
@@ -129,14 +207,40 @@ def config_dict(settings: BusSettings) -> dict[str, Any]:
     return conf
 
 
+def nest(flat: Mapping[str, Any]) -> dict[str, Any]:
+    """``{"a/b": 1, "a/c": 2}`` → ``{"a": {"b": 1, "c": 2}}`` (Zenoh's paths as one document)."""
+    doc: dict[str, Any] = {}
+    for key, value in flat.items():
+        *parents, last = key.split("/")
+        node = doc
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[last] = merge(node[last], value) if last in node else value
+    return doc
+
+
+def merge(base: Any, over: Any) -> Any:
+    """``over`` merged into ``base``: objects key by key (recursively), anything else — a
+    list, a number, a string — replaced whole by ``over``'s."""
+    if isinstance(base, Mapping) and isinstance(over, Mapping):
+        out = dict(base)
+        for key, value in over.items():
+            out[key] = merge(out[key], value) if key in out else value
+        return out
+    return over
+
+
+def config_document(settings: BusSettings) -> dict[str, Any]:
+    """The whole Zenoh configuration of ``settings``: :func:`config_dict` nested, with the
+    ``--zenoh-config`` overlay merged over it."""
+    return merge(nest(config_dict(settings)), settings.overlay)
+
+
 def build_config(settings: BusSettings) -> Any:
     """A ``zenoh.Config`` for ``settings``."""
     import zenoh
 
-    config = zenoh.Config()
-    for key, value in config_dict(settings).items():
-        config.insert_json5(key, json.dumps(value))
-    return config
+    return zenoh.Config.from_json5(json.dumps(config_document(settings)))
 
 
 class Bus:

@@ -50,6 +50,12 @@ Matrix = tuple[tuple[Finite, Finite], tuple[Finite, Finite]]
 Kind = Literal["relocation", "localization"]
 
 
+def _absent(value: object) -> bool:
+    """An optional field added later is left out when unset: such a message is written as
+    before the field existed."""
+    return value is None
+
+
 class ProtocolError(ValueError):
     """A message that is refused; ``reason`` is the counter label."""
 
@@ -113,6 +119,10 @@ class BeliefMsg(_Msg):
     cov: Matrix
     #: True while driving a corrective path after localization (the step does not advance).
     correcting: bool = False
+    #: The publishing process's run: new at every start of it.  A receiver refuses beliefs of
+    #: a run it has seen replaced (a replay of an earlier run, whose plan id and sequence
+    #: numbers may well repeat).  Optional so that senders written before it still validate.
+    run_id: Label | None = Field(None, exclude_if=_absent)
 
     @field_validator("cov")
     @classmethod
@@ -129,6 +139,9 @@ class AssistMsg(_Msg):
     #: The plan the step refers to; a robot refuses an assist for another plan. Optional so
     #: that senders written before it still validate.
     plan_id: Label | None = None
+    #: The robot's run (its beliefs' ``run_id``) the decision was made for; a robot refuses
+    #: an assist for another run (one replayed from before it restarted).  Optional as above.
+    run_id: Label | None = Field(None, exclude_if=_absent)
 
 
 class TruthMsg(_Msg):
@@ -259,10 +272,6 @@ class Outcome(_Msg):
     truth_step_at_assist: int | None = None
     executed_cost: float | None = None
     finished: bool = False
-
-
-def _absent(value: object) -> bool:
-    return value is None
 
 
 class DecisionRecord(_Msg):

@@ -55,10 +55,11 @@ def run(args: argparse.Namespace) -> int:
         with open_session(settings) as bus:
             bus.subscribe_liveliness(f"{settings.fleet}/alive/**", on_token)
             log.info(
-                "router %s listening on %s (fleet %s)",
+                "router %s listening on %s (fleet %s%s)",
                 bus.session.info.zid(),
                 ",".join(settings.listen_endpoints()),
                 settings.fleet,
+                ", mTLS and access control" if settings.identity else "",
             )
             while not stop.wait(0.5):
                 pass
