@@ -17,6 +17,7 @@ import time
 import zipfile
 from pathlib import Path
 
+import httpx
 import pytest
 from processes import ROOT, free_port
 
@@ -25,12 +26,18 @@ pytestmark = pytest.mark.process
 #: What the wheel is built from: the files ``pip install .`` reads (as the Dockerfile copies).
 SOURCES = ("pyproject.toml", "README.md", "coordinator", "robots", "drone")
 PIP = (sys.executable, "-m", "pip")
-#: Where the venv's interpreter finds the code and the bundled map, and its sys.path.
+#: Where the venv's interpreter finds the code, the bundled map and the console's page, and
+#: its sys.path.
 WHERE = (
     "import coordinator, robots.model.mapfiles as m, sys; print(coordinator.__file__); "
-    "print(m.example_path('paper_map_seed0')); print(*sys.path, sep='\\n')"
+    "print(m.example_path('paper_map_seed0')); "
+    "from importlib import resources; "
+    "print(resources.files('coordinator.api').joinpath('console', 'index.html')); "
+    "print(*sys.path, sep='\\n')"
 )
 MAPS = sorted(p.name for p in (ROOT / "robots" / "model" / "maps").iterdir())
+#: The web console's files (package data, served at / and /console/...).
+CONSOLE = ("index.html", "console.js", "console.css")
 
 
 def build_wheel(tmp: Path) -> Path:
@@ -117,11 +124,29 @@ def processes_under(folder: Path) -> list[int]:
     return found
 
 
+def served_console(api: str, proc: subprocess.Popen[str], timeout: float) -> dict[str, bytes]:
+    """The console's files as a running demo serves them (``/`` is the page), once its API
+    answers; {} if it never does within ``timeout`` s or the demo ends first."""
+    deadline = time.monotonic() + timeout
+    while proc.poll() is None and time.monotonic() < deadline:
+        try:
+            page = httpx.get(f"{api}/", timeout=2)
+        except httpx.HTTPError:
+            time.sleep(0.2)
+            continue
+        if page.status_code == 200:
+            files = {f: httpx.get(f"{api}/console/{f}", timeout=5).content for f in CONSOLE[1:]}
+            return {"index.html": page.content} | files
+        time.sleep(0.2)
+    return {}
+
+
 @pytest.mark.timeout(300)
 def test_installed_wheel_runs_the_demo_from_any_directory(tmp_path: Path) -> None:
     wheel = build_wheel(tmp_path)
     names = zipfile.ZipFile(wheel).namelist()
     assert {f"robots/model/maps/{m}" for m in MAPS} <= set(names), names
+    assert {f"coordinator/api/console/{f}" for f in CONSOLE} <= set(names), names
     tops = {n.split("/", 1)[0] for n in names}
     assert {t for t in tops if not t.endswith(".dist-info")} == {"coordinator", "robots", "drone"}
 
@@ -139,9 +164,10 @@ def test_installed_wheel_runs_the_demo_from_any_directory(tmp_path: Path) -> Non
         timeout=60,
     )
     assert where.returncode == 0, where.stderr
-    code_file, map_file, *path = where.stdout.splitlines()
+    code_file, map_file, page_file, *path = where.stdout.splitlines()
     assert Path(code_file).is_relative_to(site_dir), code_file
     assert Path(map_file).is_relative_to(site_dir), map_file
+    assert Path(page_file).is_relative_to(site_dir), page_file
     # Nor could it have come from the source tree: no folder of it is on the path.
     assert not [p for p in path if p and Path(p).resolve() in (ROOT, ROOT / "tests")], path
 
@@ -157,6 +183,7 @@ def test_installed_wheel_runs_the_demo_from_any_directory(tmp_path: Path) -> Non
             text=True,
         )
         try:
+            served = served_console(f"http://127.0.0.1:{port}", proc, timeout=60)
             out, _ = proc.communicate(timeout=120)
         finally:
             if proc.poll() is None:
@@ -174,6 +201,10 @@ def test_installed_wheel_runs_the_demo_from_any_directory(tmp_path: Path) -> Non
                 os.kill(pid, signal.SIGKILL)
     text = log.read_text(errors="replace")
     assert proc.returncode == 0, text[-3000:]
+    # The installed coordinator served the console's files as the wheel holds them.
+    with zipfile.ZipFile(wheel) as zf:
+        shipped = {f: zf.read(f"coordinator/api/console/{f}") for f in CONSOLE}
+    assert served == shipped, text[-3000:]
     running = "VOA demo running on example:paper_map_seed0 (relocation)"
     assert f"{running}: API http://127.0.0.1:{port}" in out, out
     assert re.search(r"robots: 3 \(online \d\), decisions: [1-9]\d* ", out), out + text[-3000:]

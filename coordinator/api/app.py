@@ -17,8 +17,11 @@ from contextlib import asynccontextmanager
 from fastapi import Depends, FastAPI
 
 from coordinator.api.auth import AUTH_RESPONSES, Authenticator, require_viewer
+from coordinator.api.console import router as console
+from coordinator.api.console import viewer as console_viewer
 from coordinator.api.events import router as events
 from coordinator.api.health import router as health
+from coordinator.api.maps import router as maps
 from coordinator.api.metrics import metrics_registry
 from coordinator.api.reads import router as reads
 from coordinator.service.core import Service
@@ -56,6 +59,9 @@ def create_app(
         lifespan=lifespan,
     )
     app.include_router(health)
+    app.include_router(console)  # the page loads without a token, then asks for one
+    app.include_router(console_viewer)  # each route takes its viewer
+    app.include_router(maps, dependencies=[Depends(require_viewer)], responses=AUTH_RESPONSES)
     app.include_router(reads, dependencies=[Depends(require_viewer)], responses=AUTH_RESPONSES)
     app.include_router(events, dependencies=[Depends(require_viewer)], responses=AUTH_RESPONSES)
     return app
