@@ -139,6 +139,9 @@ router = APIRouter()
 
 @router.get(
     "/events",
+    # Said here: FastAPI otherwise reads the default status from the response class's
+    # constructor, which EventStream's has not, and /openapi.json fails.
+    status_code=200,
     response_class=EventStream,
     responses={200: {"content": {"text/event-stream": {}}, "description": "the event stream"}},
 )
