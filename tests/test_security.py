@@ -177,6 +177,25 @@ def test_the_access_control_gives_each_identity_its_part_only() -> None:
         sec.access_control(keys, [sec.RobotProcess.parse(t) for t in ("A=r1", "B=r2,r1")])
 
 
+def test_docs_security_md_tables_every_rule() -> None:
+    """docs/security.md's table names each rule with its flow, messages and key expressions
+    as robots/wire/security.py writes them (for a process NAME with robots r…, fleet F)."""
+    text = (ROOT / "docs" / "security.md").read_text()
+    acl = sec.access_control(Keys("F"), [sec.RobotProcess.parse("NAME=r1")])
+    for rule in acl["rules"]:
+        row = next((line for line in text.splitlines() if f"| `{rule['id']}` |" in line), None)
+        assert row is not None, f"docs/security.md has no row for {rule['id']}"
+        cells = [c.strip() for c in row.split("|")]
+        assert cells[3] == rule["flows"][0], rule["id"]
+        assert cells[4] == ", ".join(f"`{m}`" for m in rule["messages"]), rule["id"]
+        for key in rule["key_exprs"]:
+            short = key.replace("F/robots/r1/", "F/robots/r…/").replace("/r1", "/r…")
+            assert f"`{short}`" in cells[5] or f"`…/{short.rsplit('/', 1)[-1]}`" in cells[5], (
+                rule["id"],
+                key,
+            )
+
+
 # --- --zenoh-config -------------------------------------------------------------------------
 
 
@@ -632,3 +651,104 @@ def test_sim_robot_acts_on_a_decision_once() -> None:
     assert robot.request_assist("relocation", 9, "r1", "p1", "d-4").accepted
     assert robot.request_assist("relocation", 8, "r1", "p1", "d-3").reason == "replayed"
     assert robot.pending == ("relocation", 9)
+
+
+# --- docker-compose.secure.yml (static: no container engine runs here) ------------------------
+
+
+def compose_merge(base: Any, over: Any, key: str = "") -> Any:
+    """What ``docker compose -f base -f over`` makes of two files, for what they use: mappings
+    merged key by key, ``secrets`` and ``ports`` lists joined, other lists and values replaced."""
+    if isinstance(base, dict) and isinstance(over, dict):
+        out = dict(base)
+        for k, v in over.items():
+            out[k] = compose_merge(out[k], v, k) if k in out else v
+        return out
+    if key in ("secrets", "ports") and isinstance(base, list) and isinstance(over, list):
+        return base + [v for v in over if v not in base]
+    return over
+
+
+def secure_compose() -> dict[str, Any]:
+    import yaml
+
+    base = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+    over = yaml.safe_load((ROOT / "docker-compose.secure.yml").read_text())
+    return dict(compose_merge(base, over))
+
+
+def mounted(service: dict[str, Any]) -> set[str]:
+    """The file names a service finds in /run/secrets."""
+    return {m if isinstance(m, str) else m.get("target", m["source"]) for m in service["secrets"]}
+
+
+def test_the_secure_compose_variant_gives_each_service_its_own_files_only(
+    tmp_path: Path,
+) -> None:
+    from test_deployment import known_variables
+
+    from coordinator.cli.main import build_parser
+
+    doc = secure_compose()
+    services = doc["services"]
+    known = known_variables()
+    # The README's command, as the compose file's header gives it.
+    folder = tmp_path / "zenoh"
+    init_directory(
+        folder,
+        [sec.RobotProcess.parse("sim=r1,r2,r3")],
+        hosts=["zenoh", "localhost"],
+        keys=Keys("voa/default"),
+        days=30,
+        router_dir="/run/secrets",
+        force=False,
+    )
+    header = (ROOT / "docker-compose.secure.yml").read_text()
+    assert "voa security init secrets/zenoh --robot-process sim=r1,r2,r3" in header
+    assert "--router-host zenoh --router-host localhost --router-dir /run/secrets" in header
+    need = {
+        "zenoh": {p.name for p in sec.required_files(folder, sec.ROUTER)},
+        "coordinator": {p.name for p in sec.required_files(folder, sec.COORDINATOR)}
+        | {sec.MAVLINK_KEY, "voa_tokens"},
+        "robots": {p.name for p in sec.required_files(folder, "robots-sim")}
+        | {"observer.crt", "observer.key"},  # its health probe is the observer
+        "drone": {sec.MAVLINK_KEY},
+    }
+    for name, files in need.items():
+        assert mounted(services[name]) == files, name
+    for secret in doc["secrets"].values():
+        source = secret["file"]
+        if source != "./secrets/tokens.txt":
+            assert source.startswith("./secrets/zenoh/"), source
+            assert (folder / source.rsplit("/", 1)[1]).is_file(), f"init writes no {source}"
+    assert not any("ca.key" in s["file"] for s in doc["secrets"].values())
+    # The router's configuration points at the files where they are mounted, listens on TLS
+    # and holds the robots the robots service runs; clients dial a name in its certificate.
+    router = json5.loads((folder / "router.json5").read_text())
+    tls = router["transport"]["link"]["tls"]
+    for key in ("root_ca_certificate", "listen_certificate", "listen_private_key"):
+        assert tls[key].startswith("/run/secrets/")
+        assert tls[key].rsplit("/", 1)[1] in mounted(services["zenoh"])
+    assert router["listen"]["endpoints"] == ["tls/0.0.0.0:7447"]
+    assert services["zenoh"]["command"][:2] == ["-c", "/run/secrets/router.json5"]
+    assert "127.0.0.1:" in services["zenoh"]["command"][-1]  # REST on the loopback only
+    acl = json5.dumps(router["access_control"])
+    for rid in ("r1", "r2", "r3"):
+        assert f"voa/default/robots/{rid}/belief" in acl
+    assert "--robots" in services["robots"]["command"] and "3" in services["robots"]["command"]
+    names = alternative_names((folder / "router.crt").read_bytes())
+    for name, service in services.items():
+        if service.get("image") != "voa-fleet":
+            continue
+        env = service["environment"]
+        for var in env:
+            assert var in known, f"{name} sets {var}, which no module reads"
+        for argv in (service["command"], service["healthcheck"]["test"][2:]):
+            build_parser(argv).parse_args(argv)
+        if name == "drone":
+            assert env["VOA_DRONE_SECURITY"] == "/run/secrets"
+            continue
+        assert env["VOA_SECURITY"] == "/run/secrets"
+        assert env["VOA_CONNECT"].startswith("tls/")
+        assert env["VOA_CONNECT"].split("/")[1].rsplit(":", 1)[0] in names
+    assert services["robots"]["environment"]["VOA_IDENTITY"] == "sim"
