@@ -15,10 +15,13 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 from fastapi import Depends, FastAPI
+from fastapi.exceptions import RequestValidationError
 
+from coordinator.api import control
 from coordinator.api.auth import AUTH_RESPONSES, Authenticator, require_viewer
 from coordinator.api.console import router as console
 from coordinator.api.console import viewer as console_viewer
+from coordinator.api.errors import validation_failed
 from coordinator.api.events import router as events
 from coordinator.api.health import router as health
 from coordinator.api.maps import router as maps
@@ -58,10 +61,15 @@ def create_app(
         version="1",
         lifespan=lifespan,
     )
+    app.add_exception_handler(RequestValidationError, validation_failed)
     app.include_router(health)
     app.include_router(console)  # the page loads without a token, then asks for one
     app.include_router(console_viewer)  # each route takes its viewer
     app.include_router(maps, dependencies=[Depends(require_viewer)], responses=AUTH_RESPONSES)
     app.include_router(reads, dependencies=[Depends(require_viewer)], responses=AUTH_RESPONSES)
     app.include_router(events, dependencies=[Depends(require_viewer)], responses=AUTH_RESPONSES)
+    app.include_router(
+        control.readers, dependencies=[Depends(require_viewer)], responses=AUTH_RESPONSES
+    )
+    app.include_router(control.writers, responses=AUTH_RESPONSES)  # each takes its operator
     return app
