@@ -122,6 +122,8 @@ def test_the_json_has_the_record_s_field_names_and_nesting() -> None:
         "map_version",
         "model",
         "choice",
+        "policy_version",
+        "requested_by",
         "robots",
     ]  # no outcome until there is one
     assert record["model"]["helper"] == {"home": [0.0, 0.0], "speed": 5.0, "range": 1000.0}

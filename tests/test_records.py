@@ -103,6 +103,8 @@ def test_a_record_is_its_header_plus_every_robot_with_its_current_step() -> None
             "helper": {"home": [0.0, 0.0], "speed": 5.0, "range": 1000.0},
         },
         "choice": {"robot_id": "r1", "kind": "relocation", "step": 4, "voa": 0.5, "score": None},
+        "policy_version": None,
+        "requested_by": None,
     }
     one = {
         "plan": PLAN_DOC,
