@@ -10,6 +10,11 @@ Its parts, each in its own module and each with one job:
 - :mod:`~coordinator.service.recorder` — the recorder thread: a decision's full record
   stored, then published, then dispatched;
 - :mod:`~coordinator.service.outcomes` — truths, for the evaluation records only;
+- :mod:`~coordinator.service.event_feed` — the live stream's payloads and the ticker that
+  sends what is due (``GET /events``, :mod:`~coordinator.service.events`);
+- :mod:`~coordinator.service.control` — the operator's levers (cancel, pause, requests,
+  RTL, policy: :mod:`~coordinator.service.policy`), each in the
+  :mod:`~coordinator.service.audit` trail;
 
 meeting in :class:`~coordinator.service.shared.Shared` under one lock.  The REST handlers
 read snapshots under that lock (memory and sub-millisecond SQLite reads) or in FastAPI's
@@ -21,6 +26,7 @@ decisions reloaded active go back to it before any new one.
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -28,7 +34,9 @@ from types import TracebackType
 from typing import Any
 
 from coordinator.decide.scoring import RobotScores
-from coordinator.service.decisions import Decisions
+from coordinator.service.audit import AuditLog
+from coordinator.service.control import Control
+from coordinator.service.decisions import RELOAD_GRACE_S, Decisions
 from coordinator.service.event_feed import EventTicker
 from coordinator.service.fleet import FleetState, MsgKind, RobotView
 from coordinator.service.ingest import Ingest
@@ -55,7 +63,7 @@ class Service:
         dispatcher: Dispatcher | None = None,
         clock: Callable[[], float] = time.time,
     ) -> None:
-        self.settings, self.store, self.cmap, self.dispatcher = settings, store, cmap, dispatcher
+        self.store, self.cmap, self.dispatcher = store, cmap, dispatcher
         self.keys = Keys(settings.fleet)
         self.fleet = FleetState(self.keys)
         self.shared = Shared(settings, store, cmap, self.fleet, clock, dispatcher)
@@ -65,7 +73,10 @@ class Service:
         self.recorder = Recorder(self.shared, self.decisions)
         self.ingest = Ingest(self.shared, self.keys, self.pipeline, self.decisions)
         self.ticker = EventTicker(self.shared)
+        self.audit = AuditLog(store, clock, lambda e: self.shared.events.publish("audit", e))
+        self.control = Control(self.shared, self.decisions, self.pipeline, self.audit)
         self._bus: Any = None
+        self._settle: threading.Timer | None = None
         self._bus_cm: Any = None
         self._stopping = False
 
@@ -76,6 +87,7 @@ class Service:
         from robots.wire.security import COORDINATOR
 
         reloaded = self.decisions.reload()
+        self.control.load()
         self._bus_cm = open_session(self.settings.bus(identity=COORDINATOR))
         self._bus = self._bus_cm.__enter__()
         try:
@@ -85,6 +97,11 @@ class Service:
             raise
         self.pipeline.start()
         self.recorder.start()
+        # The liveliness history has come in by then: robots gone while we were down are
+        # recorded offline (their offline event was nobody's to see).
+        self._settle = threading.Timer(RELOAD_GRACE_S, self.ingest.settle_presence)
+        self._settle.daemon = True
+        self._settle.start()
         self.ticker.start()
         if self.dispatcher is not None:
             # A drone dispatcher flies through this service's view of the fleet; reloaded
@@ -121,6 +138,8 @@ class Service:
         self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
     ) -> None:
         self._stopping = True
+        if self._settle is not None:
+            self._settle.cancel()
         self.pipeline.stop()
         self.recorder.stop()  # what was chosen is stored before the bus closes
         self.ticker.stop()
@@ -131,6 +150,12 @@ class Service:
             self._bus = None
             self.ingest.bus = None
         log.info("coordinator stopped")
+
+    @property
+    def settings(self) -> CoordinatorSettings:
+        """The settings in force: the start-up ones with the policy in force (``PUT /policy``
+        replaces that part)."""
+        return self.shared.settings
 
     @property
     def connected(self) -> bool:

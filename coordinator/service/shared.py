@@ -45,7 +45,8 @@ class FleetLink(Protocol):
 class Dispatcher(Protocol):
     """Takes decisions to a helper.  The service calls, in this order: ``bind`` (once, with
     its view of the fleet), ``resume`` for each decision reloaded active after a restart,
-    ``start``; then ``dispatch``/``cancel`` as it decides; ``close`` when it stops.
+    ``start``; then ``dispatch``/``cancel`` as it decides, ``return_home`` when an operator
+    says so; ``close`` when it stops.
     ``has_drone``: the dispatcher flies a real vehicle, whose state ``helper_state()`` gives
     (None while it cannot take a job) and which then decides what is feasible; otherwise
     the configured helper (``VOA_HELPER_*``) does."""
@@ -61,6 +62,11 @@ class Dispatcher(Protocol):
     def dispatch(self, decision: Decision, report: StatusReport) -> None: ...
 
     def cancel(self, decision_id: str, reason: str) -> None: ...
+
+    def return_home(self, reason: str) -> bool:
+        """End whatever the helper does (its jobs cancelled with ``reason``) and bring it home
+        now; False when there is no vehicle to send."""
+        ...
 
     def helper_state(self) -> DroneState | None: ...
 
@@ -87,6 +93,9 @@ class BaseDispatcher:
 
     def cancel(self, decision_id: str, reason: str) -> None:
         pass
+
+    def return_home(self, reason: str) -> bool:
+        return False
 
     def helper_state(self) -> DroneState | None:
         return None
