@@ -602,6 +602,27 @@ def test_a_robot_acts_on_an_assist_once_and_only_from_the_coordinator(
     assert "assists: accepted 1, passed 1, pending 1, replayed 2, wrong_run 1" in text, text
 
 
+@pytest.mark.process
+def test_load_bench_runs_its_fleet_over_mtls() -> None:
+    """``voa load-bench --secure``: router and coordinator secured, the bench's robots one robot
+    process, its baseline's subscriber the observer; nothing lost, nothing refused."""
+    argv = ["load-bench", "--robots", "10", "--duration", "3", "--rest-rps", "50"]
+    done = subprocess.run(
+        [*VOA, *argv, "--rest-seconds", "1", "--probes", "2", "--json", "--secure"],
+        cwd=ROOT,
+        env=clean_env(),
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    doc = json.loads(done.stdout)
+    assert "bus over mTLS with access control" in doc["setting"]
+    assert doc["sent"] == 30 and doc["lost"] == 0 and doc["accounted"] == 30
+    assert doc["rejected"] == {}
+    assert 0 < doc["baseline_bus_p99_ms"] < 5000  # the observer heard the bench's pings
+
+
 # --- replays, unit ----------------------------------------------------------------------------
 
 

@@ -137,6 +137,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="clients reading GET /events during the run (0)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the robots' paths (0)")
+    p.add_argument(
+        "--secure",
+        action="store_true",
+        help="run the fleet over mTLS with the router's access control (a temporary voa "
+        "security init; the bench's robots are one robot process, its baseline's "
+        "subscriber the observer)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--verbose", action="store_true", help="echo the children's logs")
 
@@ -386,11 +393,11 @@ def _cpu_s(pid: int) -> float:
         return float("nan")
 
 
-def _bus_baseline(bus: Any, endpoint: str, fleet: str, n: int = 300, hz: float = 200.0) -> Any:
-    """Bare put → subscriber callback latencies (s) between two sessions via the router."""
-    from robots.wire.bus import BusSettings, open_session
+def _bus_baseline(bus: Any, other_bus: Any, key: str, n: int = 300, hz: float = 200.0) -> Any:
+    """Bare put → subscriber callback latencies (s) between two sessions via the router:
+    ``bus`` puts on ``key``, a session of ``other_bus`` (BusSettings) subscribes."""
+    from robots.wire.bus import open_session
 
-    key = f"{fleet}/bench/ping"
     got: dict[int, float] = {}
     done = threading.Event()
 
@@ -402,7 +409,7 @@ def _bus_baseline(bus: Any, endpoint: str, fleet: str, n: int = 300, hz: float =
             done.set()
 
     sent: dict[int, float] = {}
-    with open_session(BusSettings(connect=(endpoint,), fleet=fleet)) as other:
+    with open_session(other_bus) as other:
         other.subscribe(key, on_ping)
         time.sleep(0.5)  # let the subscription reach the router
         pub = bus.publisher(key, "application/octet-stream")
@@ -413,6 +420,31 @@ def _bus_baseline(bus: Any, endpoint: str, fleet: str, n: int = 300, hz: float =
             time.sleep(1.0 / hz)
         done.wait(5.0)
     return [got[i] - sent[i] for i in sent if i in got], n - len(got)
+
+
+#: With ``--secure``: the robot process the bench's robots belong to, and its baseline's robot.
+BENCH_PROCESS = "bench"
+PING_ROBOT = "bench-ping"
+
+
+def _security_dir(tmp: Path, keys: Any, robots: int) -> Path:
+    """A security directory for the bench's fleet: robots r0… and the ping robot in one robot
+    process."""
+    from coordinator.cli.security import init_directory
+    from robots.wire.security import RobotProcess
+
+    ids = ",".join([*(f"r{i}" for i in range(robots)), PING_ROBOT])
+    folder = tmp / "security"
+    init_directory(
+        folder,
+        [RobotProcess.parse(f"{BENCH_PROCESS}={ids}")],
+        hosts=["127.0.0.1"],
+        keys=keys,
+        days=2,
+        router_dir=None,
+        force=False,
+    )
+    return folder
 
 
 def run(args: argparse.Namespace) -> int:
@@ -444,8 +476,9 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
     from coordinator.bench.rest_client import PROBE_TIMEOUT_S, RestLoad
     from coordinator.bench.sse_client import SseClients
     from coordinator.cli.launcher import Launcher, free_port, wait_for_port, wait_until
-    from robots.wire.bus import BusSettings, open_session
+    from robots.wire.bus import BusOptions, BusSettings, open_session
     from robots.wire.protocol import Keys, encoding_of
+    from robots.wire.security import OBSERVER, robots_identity
 
     n, rate = args.robots, args.rate
     map_spec = setting.map_spec
@@ -456,7 +489,17 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
     fleet = f"loadbench/p{os.getpid()}"
     keys = Keys(fleet)
     zport, aport = free_port(), free_port()
-    endpoint, url = f"tcp/127.0.0.1:{zport}", f"http://127.0.0.1:{aport}"
+    scheme = "tls" if args.secure else "tcp"
+    endpoint, url = f"{scheme}/127.0.0.1:{zport}", f"http://127.0.0.1:{aport}"
+    secured = _security_dir(tmp, keys, args.robots) if args.secure else None
+    security = ["--security", str(secured)] if secured else []
+
+    def session(identity: str) -> BusSettings:
+        if secured is None:
+            return BusSettings(connect=(endpoint,), fleet=fleet)
+        options = BusOptions(connect=[endpoint], fleet=fleet, security=str(secured))
+        return options.bus(identity=identity)
+
     kinds = ",".join(setting.kinds)
     env = {
         "VOA_MAX_CANDIDATES": str(args.candidates),
@@ -473,7 +516,9 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
         f"{n} robots at {rate:g} Hz for {args.duration:g} s; {setting.description}, "
         f"{_noise_text(setting.noise)}, VOA_KINDS={kinds}, VOA_MAX_CANDIDATES={args.candidates}"
         f", VOA_DEBOUNCE_S={args.debounce:g}, VOA_WORKERS={args.workers}; REST {args.rest_rps:g}"
-        " rps" + (f"; {args.sse_clients} /events clients" if args.sse_clients else "")
+        " rps"
+        + (f"; {args.sse_clients} /events clients" if args.sse_clients else "")
+        + ("; bus over mTLS with access control" if secured else "")
     )
     beliefs_each = max(1, round(rate * args.duration))
     firsts = start_steps(n, m)
@@ -513,7 +558,7 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
     headers = {"Authorization": f"Bearer {token}"}
     with Launcher(echo=sys.stderr if args.verbose else None, env=env) as fleet_procs:
         log(f"router on {endpoint}, coordinator on {url}")
-        router = fleet_procs.start("router", "router", "--listen", endpoint)
+        router = fleet_procs.start("router", "router", "--listen", endpoint, *security)
         if not wait_for_port(zport, 15):
             log("the router did not come up")
             return 1
@@ -530,6 +575,7 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
             str(tmp / "voa.db"),
             "--map",
             map_spec,
+            *security,
         )
 
         def healthy() -> bool:
@@ -543,9 +589,12 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
             print("\n".join(coord.lines[-20:]), file=sys.stderr)
             return 1
 
-        with open_session(BusSettings(connect=(endpoint,), fleet=fleet)) as bus:
+        with open_session(session(robots_identity(BENCH_PROCESS))) as bus:
             log("bus baseline: bare put → subscriber via the router")
-            bus_lat, bus_lost = _bus_baseline(bus, endpoint, fleet)
+            # Secured, the bench's robot process may put only its robots' keys: it pings on
+            # a robot of its own that the coordinator knows nothing of.
+            ping = keys.truth(PING_ROBOT) if secured else f"{fleet}/bench/ping"
+            bus_lat, bus_lost = _bus_baseline(bus, session(OBSERVER), ping)
 
             def on_plan_query(query: Any) -> None:
                 rid = keys.robot_of(str(query.key_expr))

@@ -95,12 +95,13 @@ class BusOptions(FleetSettings):
     )
     fleet: str = Field(DEFAULT_FLEET, description="key prefix of the fleet")
     security: Annotated[str | None, Metavar("DIR")] = Field(
-        None,
+        default=None,
         description="security directory of voa security init: join the bus over mTLS with "
         "this process's certificate from it",
     )
     zenoh_config: Annotated[str | None, Metavar("FILE")] = Field(
-        None, description="Zenoh JSON5 configuration merged over the fleet's own (its values win)"
+        default=None,
+        description="Zenoh JSON5 configuration merged over the fleet's own (its values win)",
     )
 
     @field_validator("fleet")
