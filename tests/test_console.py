@@ -122,14 +122,19 @@ def viewer_token(db: Path) -> str:
 
 @contextmanager
 def console_fleet(
-    tmp: Path, time_scale: str = "2", kinds: str = "relocation"
+    tmp: Path,
+    time_scale: str = "2",
+    kinds: str = "relocation",
+    scenario_doc: dict[str, Any] = SCENARIO,
+    **env: str,
 ) -> Iterator[ConsoleFleet]:
     """Router, drone-sim and coordinator (flying the drone, assistance of ``kinds``) on the
     bundled map, and — once ``start_robots`` is called — a robot process with
-    :data:`SCENARIO`'s robots; each stopped on the way out."""
+    ``scenario_doc``'s robots (:data:`SCENARIO`); each stopped on the way out.  ``env``: more
+    ``VOA_*`` settings of the coordinator."""
     scenario = tmp / "scenario.json"
-    scenario.write_text(json.dumps(SCENARIO), encoding="utf-8")
-    robots = len(SCENARIO["robots"])
+    scenario.write_text(json.dumps(scenario_doc), encoding="utf-8")
+    robots = len(scenario_doc["robots"])
     fleet = Fleet(tmp, "test/console")
     mavlink = free_port()
     db = tmp / "voa.db"
@@ -149,7 +154,7 @@ def console_fleet(
             "VOA_MAP": MAP,
             "VOA_KINDS": kinds,
             "VOA_DEBOUNCE_S": "0.05",
-        }
+        } | env
         stack.enter_context(
             voa(
                 *coordinator_args(fleet.endpoint, fleet.fleet, port, db),

@@ -15,6 +15,16 @@ const MAX_AUDIT = 50;
 const COLOURS = ["#d92d20", "#1570ef", "#079455", "#dc6803", "#7a5af8", "#0e9384", "#dd2590", "#4e5ba6"];
 const KIND_COLOUR = { relocation: "#1f6feb", localization: "#e36209" };
 const NOW_COLOUR = "#8250df";
+const STATUS_COLOUR = {
+  proposed: "#98a2b3",
+  dispatched: "#84caff",
+  en_route: "#1f6feb",
+  assisting: "#8250df",
+  completed: "#079455",
+  failed: "#d92d20",
+  cancelled: "#d92d20",
+};
+const TIMELINE_ROWS = 8;
 const DRONE_COLOUR = "#101828";
 // The map image's darkest grey (coordinator/api/maps.py DARKEST): the outside is drawn alike.
 const DARKEST = 70;
@@ -793,10 +803,14 @@ function drawVoa(canvas, entry, shown, active) {
   }
   const steps = all.map((c) => c.step);
   const m = entry.geom ? entry.geom.m : Math.max(...steps);
+  // From where the robot is (or the first candidate) to the plan's end: the steps behind it
+  // have no candidates.
+  const here = entry.summary && entry.summary.step != null ? entry.summary.step : Math.min(...steps);
+  const first = Math.max(0, Math.min(here, ...steps) - 1);
   const lo = Math.min(0, ...all.map((c) => c.voa));
   let hi = Math.max(...all.map((c) => c.voa));
   if (!(hi > lo)) hi = lo + 1;
-  const X = (step) => left + ((W - left - right) * step) / Math.max(m, 1);
+  const X = (step) => left + ((W - left - right) * (step - first)) / Math.max(m - first, 1);
   const Y = (v) => top + ((H - top - bottom) * (hi - v)) / (hi - lo);
   // axes, zero line and labels
   ctx.strokeStyle = "#d0d5dd";
@@ -820,9 +834,9 @@ function drawVoa(canvas, entry, shown, active) {
   ctx.fillText(num(lo), left - 4, Y(lo));
   ctx.textBaseline = "top";
   ctx.textAlign = "left";
-  ctx.fillText("0", left, H - bottom + 3);
+  ctx.fillText(`step ${first}`, left, H - bottom + 3);
   ctx.textAlign = "right";
-  ctx.fillText(`step ${m}`, W - right, H - bottom + 3);
+  ctx.fillText(`${m} (end)`, W - right, H - bottom + 3);
   // where the robot is now
   const now = entry.summary && entry.summary.step;
   if (now != null) {
@@ -875,6 +889,60 @@ function renderDecisions() {
     if (list.children[i] !== li) list.insertBefore(li, list.children[i] || null);
   });
   if (!$("#decisions-total").textContent) $("#decisions-total").textContent = `${state.decisions.size} shown`;
+  drawTimeline();
+}
+
+// The newest decisions on a time axis, one row each: a bar per status, as long as it lasted
+// (the last one of an active decision runs to now); an ended decision ends in a tick.
+function drawTimeline() {
+  const canvas = $("#timeline");
+  const items = [...state.decisions.values()].sort((a, b) => b.created_at - a.created_at).slice(0, TIMELINE_ROWS);
+  const rowH = 14, left = 46, right = 8, axis = 16;
+  const H = items.length ? items.length * rowH + axis + 4 : 0;
+  canvas.style.height = `${H}px`;
+  if (!items.length) return;
+  const W = canvas.clientWidth || 360;
+  const ctx = sizeCanvas(canvas, W, H);
+  const newest = Math.max(...items.flatMap((d) => d.history.map((h) => h.at)), d0(items));
+  const now = Math.max(Date.now() / 1000, newest);
+  const oldest = Math.min(...items.map((d) => d.created_at));
+  const span = Math.min(900, Math.max(60, (now - oldest) * 1.05));
+  const X = (t) => left + ((W - left - right) * (t - (now - span))) / span;
+  ctx.font = "10px system-ui, sans-serif";
+  ctx.textBaseline = "middle";
+  items.forEach((d, row) => {
+    const y = 2 + row * rowH;
+    ctx.fillStyle = "#344054";
+    ctx.textAlign = "right";
+    ctx.fillText(d.robot_id, left - 4, y + rowH / 2);
+    const h = d.history.length ? d.history : [{ status: d.status, at: d.created_at }];
+    h.forEach((step, i) => {
+      const end = i + 1 < h.length ? h[i + 1].at : TERMINAL.has(step.status) ? step.at : now;
+      const x0 = Math.max(left, X(step.at));
+      const x1 = Math.max(x0 + 1, X(end));
+      ctx.fillStyle = STATUS_COLOUR[step.status] || "#667085";
+      if (TERMINAL.has(step.status)) ctx.fillRect(x0 - 1, y + 1, 3, rowH - 3);
+      else ctx.fillRect(x0, y + 3, x1 - x0, rowH - 7);
+    });
+  });
+  // the axis: seconds before now
+  const yAxis = 2 + items.length * rowH;
+  ctx.strokeStyle = "#d0d5dd";
+  ctx.beginPath();
+  ctx.moveTo(left, yAxis);
+  ctx.lineTo(W - right, yAxis);
+  ctx.stroke();
+  ctx.fillStyle = "#667085";
+  ctx.textBaseline = "top";
+  const stepS = [10, 30, 60, 120, 300].find((s) => span / s <= 6) || 300;
+  for (let ago = 0; ago <= span; ago += stepS) {
+    ctx.textAlign = ago === 0 ? "right" : "center";
+    ctx.fillText(ago === 0 ? "now" : `-${ago} s`, X(now - ago), yAxis + 3);
+  }
+}
+
+function d0(items) {
+  return Math.max(...items.map((d) => d.updated_at || d.created_at));
 }
 
 function decisionItem(d) {
@@ -1234,10 +1302,21 @@ function wire() {
     }
   }).observe($("#map-box"));
   mapLegend();
+  $("#timeline-legend").replaceChildren(
+    ...Object.entries(STATUS_COLOUR).flatMap(([status, colour]) => {
+      const key = el("span", "key");
+      key.style.background = colour;
+      return [key, el("span", "", status)];
+    }),
+  );
 }
 
 function main() {
   wire();
+  // The timeline's "now" moves on without events: redrawn every 2 s (no request is made).
+  setInterval(() => {
+    if (state.session && state.decisions.size) drawTimeline();
+  }, 2000);
   const token = fragmentToken() || storedToken();
   if (token) {
     storeToken(token);
