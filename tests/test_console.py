@@ -454,3 +454,73 @@ def pump(page: Any, condition: Callable[[], Any], timeout: float, what: str) -> 
     while not condition():
         assert time.monotonic() < deadline, f"timed out after {timeout} s waiting for {what}"
         page.wait_for_timeout(50)
+
+
+@pytest.mark.process
+@pytest.mark.timeout(120)
+def test_tokens_roles_and_controls(fleet: ConsoleFleet, browser: Any) -> None:
+    """A refused token brings the token box back; a viewer sees no controls; an operator's
+    pause, refused request (409), resume and policy edit reach the API, each in the audit."""
+    api = fleet.api
+    fleet.start_robots()  # (started already when the whole module runs)
+    w = Watched(browser, f"{api.url}/#token=not-a-token-of-ours")
+    page = w.page
+    page.wait_for_selector("#errors .error", timeout=10_000)
+    assert "The token was refused (unknown or revoked token)" in page.inner_text("#errors")
+    assert page.is_visible("#token-input") and not page.is_visible("#console")
+    assert page.evaluate("localStorage.getItem('voa.console.token')") is None
+    assert w.errors and all("401" in e for e in w.errors), w.errors
+    w.errors.clear()
+
+    page.fill("#token-input", fleet.viewer)
+    page.click("#token-submit")
+    page.wait_for_selector("#console[data-loaded]", timeout=20_000)
+    assert page.inner_text("#who").startswith("viewer")
+    assert not page.is_visible("#controls") and not page.is_visible("#policy-panel")
+    assert not page.is_visible("#decisions button.cancel")
+
+    # The operator, in the same page (Forget token, then the operator's).
+    page.click("#token-forget")
+    assert page.is_visible("#token-input")
+    page.fill("#token-input", api.token)
+    page.click("#token-submit")
+    page.wait_for_selector("#console[data-loaded]", timeout=20_000)
+    assert page.is_visible("#controls")
+
+    page.click("#dispatch-pause")
+    page.wait_for_selector("#dispatch-state:has-text('paused')", timeout=5_000)
+    assert api.get("/dispatch").json()["paused"] is True
+    page.wait_for_selector("#assist-robot option[value=r1]", state="attached", timeout=5_000)
+    page.select_option("#assist-robot", "r1")
+    page.select_option("#assist-kind", "relocation")
+    page.click("#assist-submit")  # refused while paused: the 409's detail is shown
+    page.wait_for_selector("#errors .error:has-text('409')", timeout=15_000)
+    assert "paused" in page.inner_text("#errors .error")
+    w.errors = [e for e in w.errors if "409" not in e]
+    page.click("#dispatch-resume")
+    page.wait_for_selector("#dispatch-state:has-text('running')", timeout=5_000)
+    assert api.get("/dispatch").json()["paused"] is False
+
+    before = api.get("/policy").json()
+    edited = {k: before[k] for k in ("normalisation", "kinds", "localization_method")}
+    page.fill("#policy-text", json.dumps(edited | {"threshold": 0.25}))
+    page.click("#policy-save")
+    page.wait_for_selector(f"#policy-version:has-text('version {before['version'] + 1}')")
+    after = api.get("/policy").json()
+    assert after["threshold"] == 0.25 and after["version"] == before["version"] + 1
+    assert after["actor"] == fleet.operator_actor
+    page.fill("#policy-text", "{not json")
+    page.click("#policy-save")
+    page.wait_for_selector("#errors .error:has-text('the policy is not JSON')", timeout=5_000)
+    page.fill("#policy-text", json.dumps(edited | {"threshold": 0.25, "colour": "red"}))
+    page.click("#policy-save")
+    page.wait_for_selector("#errors .error:has-text('422')", timeout=5_000)
+    assert "colour" in page.inner_text("#errors .error")
+    w.errors = [e for e in w.errors if "422" not in e]
+
+    actions = [a["action"] for a in api.get("/audit", params={"limit": 20}).json()["items"]]
+    assert {"dispatch.pause", "dispatch.resume"} <= set(actions), actions
+    assert any("policy" in a for a in actions), actions
+    page.wait_for_selector("#audit li:has-text('dispatch.pause')", timeout=5_000)
+    assert not w.errors, w.errors
+    w.context.close()
