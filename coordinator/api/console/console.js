@@ -873,6 +873,8 @@ function renderDecisions() {
   const list = $("#decisions");
   const items = [...state.decisions.values()].sort((a, b) => b.created_at - a.created_at).slice(0, MAX_DECISIONS);
   const keep = new Set(items.map((d) => d.id));
+  // Only the newest are kept: a long-running page must not grow with every decision made.
+  for (const id of [...state.decisions.keys()]) if (!keep.has(id)) state.decisions.delete(id);
   for (const [id, li] of state.decisionItems) {
     if (!keep.has(id)) {
       li.remove();
