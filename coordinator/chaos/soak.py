@@ -2,11 +2,12 @@
 
 Starts what ``voa demo`` starts (router, drone, coordinator, one robot process with
 ``--robots`` robots on the bundled map; missions restarted with the next seed whenever every
-robot has finished, so the fleet keeps working), samples every ``--sample-every`` seconds the
-resident memory (RSS, from ``/proc``) of every process and the store's size on disk (database
-and WAL), and prints each sample and, at the end, the growth per hour of each after the
-warm-up (a least-squares slope over the samples, relative to the mean).  Exit 1 when a growth
-exceeds ``--max-growth`` percent per hour, or a process died.
+robot has finished, and a drone battery that lasts the run, so the fleet keeps working),
+samples every ``--sample-every`` seconds the resident memory (RSS, from ``/proc``) of every
+process and the store's size on disk (database and WAL), and prints each sample and, at the
+end, the growth per hour of each after the warm-up (a least-squares slope over the samples,
+relative to the mean).  Exit 1 when a growth exceeds ``--max-growth`` percent per hour, or a
+process died.
 """
 
 from __future__ import annotations
@@ -33,6 +34,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--warmup", type=float, default=600.0, help="seconds left out of the fit")
     p.add_argument("--time-scale", type=float, default=5.0, help="simulated s per wall s (5)")
     p.add_argument("--max-growth", type=float, default=5.0, help="allowed %% per hour (5)")
+    p.add_argument(
+        "--battery-s",
+        type=float,
+        default=40000.0,
+        help="the drone's flight time on a full battery, simulated s (40000: it flies the whole "
+        "run, which the default 1200 s of one battery would not; the mock does not recharge)",
+    )
     p.add_argument("--out", help="keep the store and a CSV of the samples here")
 
 
@@ -104,12 +112,17 @@ def _soak(args: argparse.Namespace, work: Path, stop: threading.Event) -> int:
     with rest, csv, Launcher(echo=None) as fleet:
         fleet.start("router", "router", "--listen", endpoint)
         wait_for_port(router, 15)
-        fleet.start("drone", "drone-sim", "--mavlink", f"tcpin:127.0.0.1:{mav}", "--time-scale", ts)
+        battery = str(args.battery_s)
+        fleet.start(
+            "drone",
+            *("drone-sim", "--mavlink", f"tcpin:127.0.0.1:{mav}", "--time-scale", ts),
+            *("--battery-capacity-s", battery),
+        )
         fleet.start(
             "coordinator",
             *("coordinator", "--connect", endpoint, "--api-port", str(api_port)),
             *("--db", str(db), "--map", MAP, "--mavlink", f"tcp:127.0.0.1:{mav}"),
-            *("--kinds", "relocation"),
+            *("--kinds", "relocation", "--helper-battery-s", battery),
         )
         wait_until(lambda: _ok(rest, f"{api}/health"), 60)
         fleet.start("robots", *robots_args())
