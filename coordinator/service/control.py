@@ -66,21 +66,22 @@ class Control:
         self._policy: VersionedPolicy | None = None
 
     def load(self) -> None:
-        """Resume the stored paused flag and policy; store the start-up policy as version 1
-        when there is none yet."""
+        """Resume the stored paused flag and policy.  The policy in force is the latest one an
+        operator set (``PUT /policy``) — it wins over the start-up options, with a log line
+        saying so; until an operator sets one, the start-up options are the policy (stored as
+        a new version, by ``settings``, whenever they differ from the latest)."""
         sh = self.shared
         with sh.store.reading() as db:
             row = db.execute("SELECT value FROM control WHERE key = ?", (_PAUSED_KEY,)).fetchone()
         if row is not None:
             self._dispatch = DispatchState(**json.loads(row[0]))
         stored = self.policies.latest()
-        if stored is None:
-            stored = self.policies.add(policy_of(sh.settings), "settings", sh.clock())
-        elif Policy(**stored.model_dump(exclude={"version", "at", "actor"})) != policy_of(
-            sh.settings
-        ):
+        started = policy_of(sh.settings)
+        if stored is None or (stored.actor == "settings" and stored.policy() != started):
+            stored = self.policies.add(started, "settings", sh.clock())
+        elif stored.policy() != started:
             log.info(
-                "policy version %d (set by %s) replaces the start-up settings' policy",
+                "policy version %d (set by %s) replaces the start-up options' policy",
                 stored.version,
                 stored.actor,
             )

@@ -48,6 +48,10 @@ class VersionedPolicy(Policy):
     at: float
     actor: str
 
+    def policy(self) -> Policy:
+        """The policy itself, without its version."""
+        return Policy(**self.model_dump(exclude={"version", "at", "actor"}))
+
 
 def policy_of(settings: CoordinatorSettings) -> Policy:
     return Policy(
