@@ -131,6 +131,14 @@ class CoordinatorSettings(BusOptions):
         description="API tokens to accept, one role:token a line (# comments), "
         "added to the store at start-up, e.g. a docker secret",
     )
+    #: A record holds every robot considered (about 10 kB per robot), so the store grows by
+    #: that much per decision; older decisions keep their summary, history, choice, outcome
+    #: and the record's header, which is what lists, the console and the evaluation read.
+    record_retention: Annotated[int, Field(ge=0), Metavar("N")] = Field(
+        500,
+        description="keep the whole record (every robot considered) of the newest N "
+        "decisions, 0 = of all",
+    )
     shutdown_timeout_s: Annotated[float, Field(gt=0), Metavar("SECONDS")] = Field(
         2.0, description="how long the REST server waits for open requests at SIGTERM"
     )

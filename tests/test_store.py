@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sqlite3
 import subprocess
 import sys
@@ -287,3 +288,41 @@ def test_a_whole_decision_is_its_stored_record_spliced_into_its_header(tmp_path:
         summaries = json.loads(s.decisions_json(DecisionQuery()))
         assert summaries == json.loads(s.list_decisions().model_dump_json())
         assert s.decision_json("nope") is None and s.record_text("nope") is None
+
+
+def test_old_records_keep_their_header_only(tmp_path: Path) -> None:
+    """``trim_records``: the newest N keep every robot considered, older ones their header
+    (summary, history, choice and outcome untouched), each trimmed once; the file stops
+    growing with the robots' part (SQLite reuses the freed pages)."""
+    from coordinator.service.records import record_json
+
+    robots = b'{"r1":{"bulk":"' + b"x" * 200_000 + b'"}}'
+    with Store(tmp_path / "voa.db") as s:
+        for i in range(6):
+            d = decision(i)
+            s.add_decision(d, record_json(d.record, robots))
+        assert s.trim_records(4) == 2 and s.trim_records(4) == 0
+        for i in range(6):
+            text = s.record_text(f"d-{i}")
+            assert text is not None
+            whole = len(text) > 200_000
+            assert whole == (i >= 2), i
+        trimmed = json.loads(s.decision_json("d-0") or b"")
+        assert trimmed["record"]["robots"] == {} and trimmed["record"]["choice"]["step"] == 10
+        assert s.get_decision("d-0") == decision(0)
+        assert s.list_decisions(limit=10).total == 6
+        size = _checkpointed_size(tmp_path / "voa.db")
+        for i in range(6, 30):
+            d = decision(i)
+            s.add_decision(d, record_json(d.record, robots))
+            s.trim_records(4)
+        s.trim_records(4)
+        # 24 more records of 200 kB, all but 4 trimmed: the file grows by far less than them.
+        assert _checkpointed_size(tmp_path / "voa.db") < size + 8 * 210_000 < size + 24 * 200_000
+
+
+def _checkpointed_size(path: Path) -> int:
+    db = sqlite3.connect(path)
+    db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    db.close()
+    return path.stat().st_size

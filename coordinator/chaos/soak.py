@@ -35,6 +35,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--time-scale", type=float, default=5.0, help="simulated s per wall s (5)")
     p.add_argument("--max-growth", type=float, default=5.0, help="allowed %% per hour (5)")
     p.add_argument(
+        "--record-retention",
+        type=int,
+        default=100,
+        help="the coordinator's --record-retention (100: reached within the hour, so the "
+        "store's steady growth is measured)",
+    )
+    p.add_argument(
         "--battery-s",
         type=float,
         default=40000.0,
@@ -123,6 +130,7 @@ def _soak(args: argparse.Namespace, work: Path, stop: threading.Event) -> int:
             *("coordinator", "--connect", endpoint, "--api-port", str(api_port)),
             *("--db", str(db), "--map", MAP, "--mavlink", f"tcp:127.0.0.1:{mav}"),
             *("--kinds", "relocation", "--helper-battery-s", battery),
+            *("--record-retention", str(args.record_retention)),
         )
         wait_until(lambda: _ok(rest, f"{api}/health"), 60)
         fleet.start("robots", *robots_args())

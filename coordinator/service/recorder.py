@@ -74,6 +74,8 @@ class Recorder:
             d.record.choice.voa,
         )
         sh.publish(d, full)
+        if sh.settings.record_retention:
+            sh.store.trim_records(sh.settings.record_retention)
         with sh.lock:
             cancelled = book.unrecorded.pop(d.id, None)
             if cancelled is not None:

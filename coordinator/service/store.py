@@ -397,6 +397,32 @@ class Store:
                 db.execute("INSERT INTO decision_records VALUES (?, ?)", (d.id, text))
         return added
 
+    def trim_records(self, keep: int) -> int:
+        """Keep the whole records of the ``keep`` newest decisions; older ones keep only
+        their header (``robots`` left empty), once.  The number of records trimmed now.
+        SQLite reuses the pages freed, so the file stops growing with the robots' part."""
+        with self.transaction() as db:
+            row = db.execute("SELECT value FROM control WHERE key = 'records_trimmed'").fetchone()
+            cutoff = db.execute(
+                "SELECT created_at FROM decisions ORDER BY created_at DESC LIMIT 1 OFFSET ?",
+                (keep,),
+            ).fetchone()
+            if cutoff is None:
+                return 0
+            since = -1e300 if row is None else float(row[0])
+            cur = db.execute(
+                "UPDATE decision_records SET record = (SELECT json_set(d.header, '$.robots', "
+                "json('{}')) FROM decisions d WHERE d.id = decision_records.id) WHERE id IN "
+                "(SELECT id FROM decisions WHERE created_at > ? AND created_at <= ? "
+                "AND header IS NOT NULL)",
+                (since, cutoff[0]),
+            )
+            db.execute(
+                "INSERT OR REPLACE INTO control (key, value) VALUES ('records_trimmed', ?)",
+                (repr(float(cutoff[0])),),
+            )
+            return cur.rowcount
+
     def set_status(
         self, decision_id: str, status: DecisionStatus, at: float, reason: str = "", by: str = ""
     ) -> tuple[Decision | None, bool]:
