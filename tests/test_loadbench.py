@@ -22,6 +22,7 @@ from coordinator.bench.load_bench import (
     start_steps,
     targets,
 )
+from coordinator.bench.sse_client import Reader, count_frames
 from coordinator.service.metrics import LatencyWindow
 from robots.model.motion import MotionNoise, Plan, belief_covariances
 
@@ -201,3 +202,33 @@ def test_summary_quantiles_are_nearest_rank() -> None:
         s.observe(v / 1000)
     assert s.quantiles((0.5, 0.99, 1.0)) == [0.05, 0.099, 0.1]
     assert s.total == 100 and abs(s.sum - 5.05) < 1e-9
+
+
+def test_event_readers_count_whole_chunks_and_see_gaps() -> None:
+    def frame(n: int, event: str, data: str, boot: str = "ab") -> bytes:
+        return f"id: {boot}-{n}\nevent: {event}\ndata: {data}\n\n".encode()
+
+    def belief(robot: str, seq: int) -> str:
+        doc = {"robot_id": robot, "change": "belief", "belief": {"seq": seq}}
+        return json.dumps(doc, separators=(",", ":"))  # compact, as the service sends it
+
+    r, lags = Reader(), []
+    hello = b'event: hello\ndata: {"boot":"ab"}\n\n'
+    sched = [100.0, 20, 0.05]  # t0, robots, interval: r3's seq 2 is sent at 102.15
+    count_frames(
+        r, hello + frame(1, "robot", belief("r3", 2)) + frame(2, "voa", "{}"), 102.5, sched, lags
+    )
+    assert r.hello.is_set() and r.gaps == 0 and r.last_id == "ab-2"
+    assert lags == [pytest.approx(0.35)]
+    # r12 is not sampled; 3 → 5 skips event 4 (one gap), 5 → 6 across chunks follows on.
+    count_frames(
+        r, frame(3, "robot", belief("r12", 2)) + frame(5, "resync", "{}"), 103.0, sched, lags
+    )
+    count_frames(r, frame(6, "decision", "{}"), 103.0, sched, lags)
+    assert r.gaps == 1 and r.resyncs == 1 and len(lags) == 1
+    count_frames(r, frame(9, "voa", "{}"), 103.0, sched, lags)  # a gap between chunks
+    assert r.gaps == 2
+    count_frames(r, frame(1, "robot", "{}", boot="cd"), 103.0, sched, lags)  # another boot
+    assert r.gaps == 2 and r.last_id == "cd-1"
+    figures = r.figures()
+    assert figures["events"] == 7 and figures["by_event"]["robot"] == 3

@@ -6,7 +6,6 @@ prometheus_client's own parsers."""
 from __future__ import annotations
 
 import math
-from collections import deque
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -95,12 +94,17 @@ def test_nearest_rank_rounds_half_up_and_clamps() -> None:
 
 
 def test_summary_quantiles_are_over_the_window_count_and_sum_over_all() -> None:
-    s = LatencyWindow(samples=deque(maxlen=10))
-    for v in range(1, 101):
+    s = LatencyWindow(size=10)
+    for v in range(1, 6):
+        s.observe(v / 1000)
+    assert s.snapshot((0.0, 1.0)).values == (0.001, 0.005)  # not yet full: the five seen
+    for v in range(6, 101):
         s.observe(v / 1000)
     snap = s.snapshot((0.5, 1.0))
     assert snap.values == (0.095, 0.1)  # the last ten: 0.091 … 0.100
     assert snap.total == 100 and snap.sum == pytest.approx(5.05)
+    with pytest.raises(ValueError):
+        LatencyWindow(size=0)
 
 
 def test_histogram_counts_are_cumulative_with_inclusive_bounds() -> None:

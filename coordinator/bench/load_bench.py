@@ -61,8 +61,8 @@ Figures (the coordinator's from ``/metrics`` after the load has drained):
   a process of their own (``sse_client.py``): events and bytes each received, streams the
   server ended (drops; they resume with ``Last-Event-ID``), id gaps and resyncs, the
   coordinator's own count of dropped clients, and the belief → stream lag (a belief sent →
-  the ``robot`` event carrying it received; the per-robot bound ``VOA_EVENTS_ROBOT_HZ``
-  included) at p50, p99 and max.
+  the ``robot`` event carrying it received, robots r0–r9 in every client; the per-robot
+  bound ``VOA_EVENTS_ROBOT_HZ`` included) at p50, p99 and max.
 
 The coordinator's summaries cover its whole run, the first table of every robot included.
 Targets (``targets`` in ``--json``): ``no_lost_beliefs`` (none lost, rejected, unaccounted or
@@ -979,7 +979,7 @@ def _table(d: dict[str, Any]) -> None:
             + f"); drops {d['sse_drops']} (server {d['sse_clients_dropped']}), gaps "
             f"{d['sse_gaps']}, resyncs {d['sse_resyncs']}, errors {d['sse_errors']}; belief → "
             f"stream lag p50 {d['sse_lag_p50_ms']:.1f} ms, p99 {d['sse_lag_p99_ms']:.1f} ms, "
-            f"max {d['sse_lag_max_ms']:.1f} ms ({d['sse_lag_n']} belief events)"
+            f"max {d['sse_lag_max_ms']:.1f} ms ({d['sse_lag_n']} belief events of r0–r9)"
         )
     print(
         "targets: "

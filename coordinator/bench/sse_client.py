@@ -11,16 +11,30 @@ Lag: the benchmark sends robot ``r{i}``'s belief ``seq`` at ``t0 + (seq·N + i)�
 carrying that seq is received ``lag`` seconds after it.  That is the staleness of what a
 console shows: bus, ingest, the per-robot bound (``VOA_EVENTS_ROBOT_HZ``: a belief may be
 held until its robot's interval has passed), the coalesced wake-up and the socket.
+Every reader measures it on the beliefs of robots ``r0`` … ``r9`` only, and counts the rest
+with regular-expression scans of whole chunks: parsing every frame of fifty streams in Python
+took a third of a core of the two being measured.
 """
 
 from __future__ import annotations
 
 import asyncio
 import multiprocessing
+import re
 import time
 from collections import Counter
 from multiprocessing.connection import Connection
 from typing import Any
+
+import numpy as np
+import orjson
+
+_EVENT = re.compile(rb"^event: (\w+)$", re.M)
+_ID = re.compile(rb"^id: ([0-9a-f]+)-([0-9]+)$", re.M)
+#: The robots whose belief events give the lag: r0 … r9 (every reader measures them, so the
+#: figure covers the fifty clients' wake-up order without parsing every event's JSON).
+#: It reads the compact JSON the service writes (no space after a colon).
+_SAMPLED_BELIEF = re.compile(rb'^event: robot\ndata: (.*"robot_id":"r[0-9]".*)$', re.M)
 
 
 class SseClients:
@@ -78,9 +92,11 @@ def _serve(conn: Connection, url: str, token: str | None, n: int) -> None:
     asyncio.run(_main(conn, url, token, n))
 
 
-class _Client:
+class Reader:
+    """What one client has received."""
+
     def __init__(self) -> None:
-        self.events: Counter[str] = Counter()
+        self.events: Counter[bytes] = Counter()
         self.bytes = 0
         self.gaps = 0
         self.resyncs = 0
@@ -91,8 +107,8 @@ class _Client:
 
     def figures(self) -> dict[str, Any]:
         return {
-            "events": sum(n for e, n in self.events.items() if e != "hello"),
-            "by_event": dict(self.events),
+            "events": sum(n for e, n in self.events.items() if e != b"hello"),
+            "by_event": {e.decode(): n for e, n in self.events.items()},
             "bytes": self.bytes,
             "gaps": self.gaps,
             "resyncs": self.resyncs,
@@ -101,51 +117,50 @@ class _Client:
         }
 
 
+def count_frames(
+    c: Reader, block: bytes, t_recv: float, sched: list[float], lags: list[float]
+) -> None:
+    """Count the whole frames in ``block`` into ``c`` (C regex scans: fifty readers of a
+    busy fleet must not take a core of the machine being measured); once the schedule
+    ``sched`` is known, append the sampled robots' belief lags (s) to ``lags``."""
+    c.events.update(_EVENT.findall(block))
+    if c.events[b"hello"] and not c.hello.is_set():
+        c.hello.set()
+    c.resyncs = c.events[b"resync"]
+    ids = _ID.findall(block)
+    if ids:
+        boots = {b for b, _ in ids}
+        nums = np.array([int(n) for _, n in ids], dtype=np.int64)
+        if c.last_id is not None:
+            boot, _, num = c.last_id.rpartition("-")
+            if boots == {boot.encode()} and nums[0] != int(num) + 1:
+                c.gaps += 1
+        if len(boots) == 1:
+            c.gaps += int(np.count_nonzero(np.diff(nums) != 1))
+        c.last_id = f"{ids[-1][0].decode()}-{ids[-1][1].decode()}"
+    if sched:
+        t0, robots, interval = sched
+        for data in _SAMPLED_BELIEF.findall(block):
+            doc = orjson.loads(data)
+            belief = doc.get("belief")
+            if doc.get("change") == "belief" and belief:
+                i = int(str(doc["robot_id"]).lstrip("r"))
+                lags.append(t_recv - (t0 + (belief["seq"] * robots + i) * interval))
+
+
 async def _main(conn: Connection, url: str, token: str | None, n: int) -> None:
     import aiohttp
-    import orjson
 
     loop = asyncio.get_running_loop()
     inbox: asyncio.Queue[tuple[Any, ...]] = asyncio.Queue()
     loop.add_reader(conn.fileno(), lambda: inbox.put_nowait(conn.recv()))
     headers = {"Authorization": f"Bearer {token}"} if token else {}
-    clients = [_Client() for _ in range(n)]
+    clients = [Reader() for _ in range(n)]
     lags: list[float] = []
     sched: list[float] = []  # t0, robots, interval once known
     stopping = asyncio.Event()
 
-    def frame(c: _Client, raw: bytes, t_recv: float) -> None:
-        fields: dict[bytes, bytes] = {}
-        for line in raw.split(b"\n"):
-            if line and not line.startswith(b":"):
-                name, _, value = line.partition(b": ")
-                fields[name] = value
-        event = fields.get(b"event", b"").decode()
-        if not event:
-            return
-        c.events[event] += 1
-        if event == "hello":
-            c.hello.set()
-        elif event == "resync":
-            c.resyncs += 1
-        eid = fields.get(b"id")
-        if eid is not None:
-            text = eid.decode()
-            if c.last_id is not None:
-                boot, _, num = c.last_id.rpartition("-")
-                new_boot, _, new_num = text.rpartition("-")
-                if boot == new_boot and int(new_num) != int(num) + 1:
-                    c.gaps += 1
-            c.last_id = text
-        if event == "robot" and sched:
-            doc = orjson.loads(fields[b"data"])
-            belief = doc.get("belief")
-            if doc.get("change") == "belief" and belief:
-                t0, robots, interval = sched
-                i = int(str(doc["robot_id"]).lstrip("r"))
-                lags.append(t_recv - (t0 + (belief["seq"] * robots + i) * interval))
-
-    async def run(http: aiohttp.ClientSession, c: _Client) -> None:
+    async def run(http: aiohttp.ClientSession, c: Reader) -> None:
         timeout = aiohttp.ClientTimeout(total=None, sock_connect=10, sock_read=60)
         while not stopping.is_set():
             h = dict(headers)
@@ -162,9 +177,9 @@ async def _main(conn: Connection, url: str, token: str | None, n: int) -> None:
                         t_recv = time.perf_counter()
                         c.bytes += len(data)
                         buf += data
-                        *frames, buf = buf.split(b"\n\n")
-                        for raw in frames:
-                            frame(c, raw, t_recv)
+                        whole, sep, buf = buf.rpartition(b"\n\n")
+                        if sep:
+                            count_frames(c, whole + sep, t_recv, sched, lags)
                 if not stopping.is_set():
                     c.drops += 1  # the server ended the stream: reconnect and resume
             except (TimeoutError, aiohttp.ClientError):

@@ -9,8 +9,10 @@ Prometheus: the API (``coordinator/api/app.py``) turns snapshots into its sample
 from __future__ import annotations
 
 import threading
-from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+
+import numpy as np
 
 #: Histogram buckets of one robot's VOA computation, in seconds.
 BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
@@ -65,21 +67,30 @@ class Histogram:
             return HistogramSnapshot(self.buckets, tuple(self.counts), self.total, self.sum)
 
 
-@dataclass
 class LatencyWindow:
-    """Quantiles over the most recent ``LATENCY_SAMPLES`` observations; count and sum over
-    all of them (a Prometheus summary)."""
+    """Quantiles over the most recent ``size`` observations (``LATENCY_SAMPLES``); count and
+    sum over all of them (a Prometheus summary)."""
 
-    samples: deque[float] = field(default_factory=lambda: deque(maxlen=LATENCY_SAMPLES))
-    total: int = 0
-    sum: float = 0.0
-    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    def __init__(self, size: int = LATENCY_SAMPLES) -> None:
+        if size < 1:
+            raise ValueError("a latency window keeps at least one sample")
+        # A ring of float64 written in full now: a deque of Python floats grew by ~32 bytes a
+        # sample until it was full (~3 MB a window, half an hour of a 50-robot fleet's
+        # beliefs), which a soak reads as a leak; this one is all resident from the start.
+        self._ring = np.full(size, np.nan)
+        self._next = 0
+        self._kept = 0
+        self.total = 0
+        self.sum = 0.0
+        self._lock = threading.Lock()
 
     def observe(self, seconds: float) -> None:
         with self._lock:
             self.total += 1
             self.sum += seconds
-            self.samples.append(seconds)
+            self._ring[self._next] = seconds
+            self._next = (self._next + 1) % self._ring.size
+            self._kept = min(self._kept + 1, self._ring.size)
 
     def quantiles(self, qs: tuple[float, ...]) -> list[float]:
         """Nearest-rank quantiles of the kept samples (NaN when there are none)."""
@@ -89,12 +100,13 @@ class LatencyWindow:
         # Sort outside the lock: observers (the VOA and decision threads) wait only for the
         # copy, not for sorting up to LATENCY_SAMPLES values.
         with self._lock:
-            data, total, total_sum = list(self.samples), self.total, self.sum
+            data, total, total_sum = self._ring[: self._kept].copy(), self.total, self.sum
         data.sort()
-        return WindowSnapshot(qs, nearest_rank(data, qs), total, total_sum)
+        values = tuple(float(v) for v in nearest_rank(data, qs))
+        return WindowSnapshot(qs, values, total, total_sum)
 
 
-def nearest_rank(data: list[float], qs: tuple[float, ...]) -> tuple[float, ...]:
+def nearest_rank(data: Sequence[float], qs: tuple[float, ...]) -> tuple[float, ...]:
     """The nearest-rank quantiles of sorted ``data``: for each q in ``qs`` the k-th smallest,
     k = q·n rounded half up and clamped to 1..n; NaN for every q when ``data`` is empty."""
     n = len(data)
