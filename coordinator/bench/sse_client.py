@@ -29,12 +29,14 @@ from typing import Any
 import numpy as np
 import orjson
 
-_EVENT = re.compile(rb"^event: (\w+)$", re.M)
-_ID = re.compile(rb"^id: ([0-9a-f]+)-([0-9]+)$", re.M)
+# Each a literal newline first (a block is scanned with one in front): re then finds the
+# literal by a fast scan, where a ``^`` under re.M tried every position (~10× slower).
+_EVENT = re.compile(rb"\nevent: (\w+)")
+_ID = re.compile(rb"\nid: ([0-9a-f]+)-([0-9]+)")
 #: The robots whose belief events give the lag: r0 … r9 (every reader measures them, so the
 #: figure covers the fifty clients' wake-up order without parsing every event's JSON).
-#: It reads the compact JSON the service writes (no space after a colon).
-_SAMPLED_BELIEF = re.compile(rb'^event: robot\ndata: (.*"robot_id":"r[0-9]".*)$', re.M)
+#: It reads the compact JSON the service writes, ``robot_id`` first (docs/events.md).
+_SAMPLED_BELIEF = re.compile(rb'\nevent: robot\ndata: (\{"robot_id":"r[0-9]",[^\n]*)')
 
 
 class SseClients:
@@ -123,6 +125,7 @@ def count_frames(
     """Count the whole frames in ``block`` into ``c`` (C regex scans: fifty readers of a
     busy fleet must not take a core of the machine being measured); once the schedule
     ``sched`` is known, append the sampled robots' belief lags (s) to ``lags``."""
+    block = b"\n" + block
     c.events.update(_EVENT.findall(block))
     if c.events[b"hello"] and not c.hello.is_set():
         c.hello.set()
