@@ -123,6 +123,11 @@ class CoordinatorSettings(BusOptions):
     events_robot_hz: Annotated[float, Field(gt=0, le=1000, allow_inf_nan=False), Metavar("HZ")] = (
         Field(1.0, description="most belief and VOA events per robot per second on /events")
     )
+    #: Each wake-up costs a write per client (and the client a read): ten a second keep a
+    #: console live while fifty clients cost the loop a few hundred writes a second.
+    events_wake_s: Annotated[
+        float, Field(ge=0.001, le=10, allow_inf_nan=False), Metavar("SECONDS")
+    ] = Field(0.05, description="shortest time between two writes to an /events client")
     #: Reads (robots, decisions, drone, metrics) without a token, for a trusted network or a
     #: wall display; writes always need an operator token.
     public_read: bool = Field(False, description="let requests without a token read the API")

@@ -26,8 +26,12 @@ from processes import Fleet, fake_robot, free_port, metrics, wait_for
 from pydantic import BaseModel, Field
 
 from coordinator.api.events import EventStream, StreamLimits, router
+from coordinator.service.core import Service
 from coordinator.service.event_feed import EventTicker
 from coordinator.service.events import Behind, EventHub, Start
+from coordinator.service.store import Store
+from coordinator.settings import CoordinatorSettings
+from robots.model.costmap import CostMap
 
 # --- SSE parsing -----------------------------------------------------------------------------
 
@@ -242,6 +246,15 @@ def test_readers_are_woken_coalesced_not_per_event() -> None:
     assert got == list(range(1, 2001))
     assert wakeups < 100, wakeups  # ~1 s / 50 ms ≈ 20, never one per event
     assert latency < 1.0, latency
+
+
+def test_the_services_hub_takes_its_ring_and_wake_interval_from_the_settings() -> None:
+    settings = CoordinatorSettings(events_ring=123, events_wake_s=0.2)
+    with Store(":memory:") as store:
+        hub = Service(settings, store, CostMap(np.zeros((4, 4)))).shared.events
+    assert hub.ring_size == 123 and hub.wake_interval_s == 0.2
+    with pytest.raises(ValueError):
+        CoordinatorSettings(events_wake_s=0)
 
 
 def test_the_ticker_sends_the_drone_on_change_and_held_values_when_due() -> None:

@@ -474,8 +474,9 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
     import numpy as np
 
     from coordinator.bench.rest_client import PROBE_TIMEOUT_S, RestLoad
-    from coordinator.bench.sse_client import SseClients
+    from coordinator.bench.sse_client import READERS_NICE, SseClients
     from coordinator.cli.launcher import Launcher, free_port, wait_for_port, wait_until
+    from coordinator.settings import CoordinatorSettings
     from robots.wire.bus import BusOptions, BusSettings, open_session
     from robots.wire.protocol import Keys, encoding_of
     from robots.wire.security import OBSERVER, robots_identity
@@ -517,7 +518,14 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
         f"{_noise_text(setting.noise)}, VOA_KINDS={kinds}, VOA_MAX_CANDIDATES={args.candidates}"
         f", VOA_DEBOUNCE_S={args.debounce:g}, VOA_WORKERS={args.workers}; REST {args.rest_rps:g}"
         " rps"
-        + (f"; {args.sse_clients} /events clients" if args.sse_clients else "")
+        + (
+            f"; {args.sse_clients} /events clients (nice {READERS_NICE}), VOA_EVENTS_WAKE_S="
+            + os.environ.get(
+                "VOA_EVENTS_WAKE_S", str(CoordinatorSettings.model_fields["events_wake_s"].default)
+            )
+            if args.sse_clients
+            else ""
+        )
         + ("; bus over mTLS with access control" if secured else "")
     )
     beliefs_each = max(1, round(rate * args.duration))

@@ -14,12 +14,14 @@ held until its robot's interval has passed), the coalesced wake-up and the socke
 Every reader measures it on the beliefs of robots ``r0`` … ``r9`` only, and counts the rest
 with regular-expression scans of whole chunks: parsing every frame of fifty streams in Python
 took a third of a core of the two being measured.
+They run at nice 10: they stand for consoles elsewhere, and take what CPU the fleet leaves.
 """
 
 from __future__ import annotations
 
 import asyncio
 import multiprocessing
+import os
 import re
 import time
 from collections import Counter
@@ -28,6 +30,9 @@ from typing import Any
 
 import numpy as np
 import orjson
+
+#: The readers' process runs at this nice value (its CPU is the leftover of the machine's).
+READERS_NICE = 10
 
 # Each a literal newline first (a block is scanned with one in front): re then finds the
 # literal by a fast scan, where a ``^`` under re.M tried every position (~10× slower).
@@ -91,6 +96,9 @@ class SseClients:
 
 
 def _serve(conn: Connection, url: str, token: str | None, n: int) -> None:
+    # The readers stand for consoles on other machines: on the machine being measured they
+    # take the CPU the fleet leaves, rather than preempt the coordinator at every wake-up.
+    os.nice(READERS_NICE)
     asyncio.run(_main(conn, url, token, n))
 
 

@@ -133,7 +133,9 @@ class Shared:
     events: EventHub = field(init=False)
 
     def __post_init__(self) -> None:
-        self.events = EventHub(self.settings.events_ring)
+        self.events = EventHub(
+            self.settings.events_ring, wake_interval_s=self.settings.events_wake_s
+        )
 
     def drone_state(self) -> DroneState | None:
         """The drone's real state (None without a drone or while it cannot fly)."""
