@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+import numpy.typing as npt
 
 #: Histogram buckets of one robot's VOA computation, in seconds.
 BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
@@ -106,7 +107,9 @@ class LatencyWindow:
         return WindowSnapshot(qs, values, total, total_sum)
 
 
-def nearest_rank(data: Sequence[float], qs: tuple[float, ...]) -> tuple[float, ...]:
+def nearest_rank(
+    data: Sequence[float] | npt.NDArray[np.float64], qs: tuple[float, ...]
+) -> tuple[float, ...]:
     """The nearest-rank quantiles of sorted ``data``: for each q in ``qs`` the k-th smallest,
     k = q·n rounded half up and clamped to 1..n; NaN for every q when ``data`` is empty."""
     n = len(data)
