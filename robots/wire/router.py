@@ -26,6 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from robots.wire.arenas import limit_arenas
+
+    limit_arenas()  # before Zenoh's threads exist: a router's memory stays flat over days
     import zenoh
 
     from robots.wire.bus import open_session
