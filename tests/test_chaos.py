@@ -4,6 +4,7 @@ figure."""
 
 from __future__ import annotations
 
+import argparse
 import itertools
 import subprocess
 import sys
@@ -23,7 +24,7 @@ from coordinator.chaos.invariants import (
     presence_events,
     two_jobs,
 )
-from coordinator.chaos.soak import growth_per_hour, missions_finished
+from coordinator.chaos.soak import growth_per_hour, missions_finished, report
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -101,6 +102,36 @@ def test_soak_growth_and_missions() -> None:
     assert missions_finished([done, done], 2)
     assert not missions_finished([done], 2)
     assert not missions_finished([done, {"online": True, "progress": 0.5}], 2)
+
+
+def test_soak_report_bounds_each_process_and_not_the_robots_restarts(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    def samples(coordinator_per_h: float) -> list[tuple[float, dict[str, float]]]:
+        out = []
+        for i in range(60):
+            t = 60.0 * i
+            robots = 2000.0 if i % 10 == 5 else 70000.0 + t / 36  # a restart every 10 min
+            row = {
+                "router": 60000.0,
+                "drone": 60000.0,
+                "coordinator": 180000.0 * (1 + coordinator_per_h * t / 3600),
+                "robots": robots,
+                "store": 1e6 + 100 * i,
+                "decisions": float(i),
+            }
+            out.append((t, row))
+        return out
+
+    args = argparse.Namespace(warmup=600.0, max_growth=5.0)
+    assert report(samples(0.02), args, died=False) == 0
+    out = capsys.readouterr().out
+    robots = next(line for line in out.splitlines() if line.strip().startswith("robots"))
+    assert "+0.14 %/h" in robots  # 100 KiB an hour on ~70 MiB, the restart dips left out
+    assert "100 bytes per decision" in out and "within bounds" in out
+    assert report(samples(0.08), args, died=False) == 1  # the coordinator grows 8 %/h
+    assert "FAILED" in capsys.readouterr().out
+    assert report(samples(0.0), args, died=True) == 1
 
 
 @pytest.mark.process

@@ -167,13 +167,13 @@ def _soak(args: argparse.Namespace, work: Path, stop: threading.Event) -> int:
                     flush=True,
                 )
             stop.wait(1.0)
-    return _report(samples, args, bool(dead))
+    return report(samples, args, bool(dead))
 
 
 Samples = list[tuple[float, dict[str, float]]]
 
 
-def _report(samples: Samples, args: argparse.Namespace, died: bool) -> int:
+def report(samples: Samples, args: argparse.Namespace, died: bool) -> int:
     kept = [(t, row) for t, row in samples if t >= args.warmup]
     if len(kept) < 2:
         print("soak: too few samples after the warm-up for a growth figure")
@@ -186,6 +186,10 @@ def _report(samples: Samples, args: argparse.Namespace, died: bool) -> int:
         g = growth_per_hour(times, values)
         note = ""
         if key == "robots":  # a new process per round of missions: its level, not a trend
+            # Fitted over the samples of a running process only: one taken while the next
+            # round's process was starting (a few MiB) is not memory given back.
+            up = [(t, v) for t, v in zip(times, values, strict=True) if v >= max(values) / 2]
+            g = growth_per_hour([t for t, _ in up], [v for _, v in up])
             note = f"; restarted per round of missions, {min(values):.0f}–{max(values):.0f} KiB"
         elif key != "store":
             worst = max(worst, g)
