@@ -109,11 +109,14 @@ class Reader:
         self.events: Counter[bytes] = Counter()
         self.bytes = 0
         self.gaps = 0
-        self.resyncs = 0
         self.drops = 0
         self.errors = 0
         self.last_id: str | None = None
         self.hello = asyncio.Event()
+
+    @property
+    def resyncs(self) -> int:
+        return self.events[b"resync"]
 
     def figures(self) -> dict[str, Any]:
         return {
@@ -137,7 +140,6 @@ def count_frames(
     c.events.update(_EVENT.findall(block))
     if c.events[b"hello"] and not c.hello.is_set():
         c.hello.set()
-    c.resyncs = c.events[b"resync"]
     ids = _ID.findall(block)
     if ids:
         boots = {b for b, _ in ids}

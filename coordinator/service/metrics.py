@@ -80,7 +80,6 @@ class LatencyWindow:
         # beliefs), which a soak reads as a leak; this one is all resident from the start.
         self._ring = np.full(size, np.nan)
         self._next = 0
-        self._kept = 0
         self.total = 0
         self.sum = 0.0
         self._lock = threading.Lock()
@@ -91,7 +90,6 @@ class LatencyWindow:
             self.sum += seconds
             self._ring[self._next] = seconds
             self._next = (self._next + 1) % self._ring.size
-            self._kept = min(self._kept + 1, self._ring.size)
 
     def quantiles(self, qs: tuple[float, ...]) -> list[float]:
         """Nearest-rank quantiles of the kept samples (NaN when there are none)."""
@@ -101,7 +99,8 @@ class LatencyWindow:
         # Sort outside the lock: observers (the VOA and decision threads) wait only for the
         # copy, not for sorting up to LATENCY_SAMPLES values.
         with self._lock:
-            data, total, total_sum = self._ring[: self._kept].copy(), self.total, self.sum
+            kept = min(self.total, self._ring.size)  # written from slot 0, wrapping when full
+            data, total, total_sum = self._ring[:kept].copy(), self.total, self.sum
         data.sort()
         values = tuple(float(v) for v in nearest_rank(data, qs))
         return WindowSnapshot(qs, values, total, total_sum)
