@@ -28,7 +28,14 @@ import math
 import re
 from typing import Annotated, Any, ClassVar, Final, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from robots.model.motion import PSD_TOLERANCE
 
@@ -46,8 +53,8 @@ Label = Annotated[str, Field(min_length=1, max_length=64)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Point = tuple[Finite, Finite]
 Matrix = tuple[tuple[Finite, Finite], tuple[Finite, Finite]]
-#: The two kinds of assistance (spec §5 relocation, §6 localization).
-Kind = Literal["relocation", "localization"]
+#: The kinds of assistance (§5 relocation, §6 localization, §12 approximate localization).
+Kind = Literal["relocation", "localization", "approx_localization"]
 
 
 def _absent(value: object) -> bool:
@@ -96,6 +103,23 @@ class NoiseMsg(_Msg):
         return _psd(v, "noise q")
 
 
+class SensingMsg(_Msg):
+    """A robot's landmark sensing (§11): a fix of covariance ``cov`` at every step whose
+    planned point is within ``range`` of a landmark; ``range`` 0 senses nothing."""
+
+    range: Annotated[float, Field(ge=0, allow_inf_nan=False)]
+    cov: Matrix
+
+    @field_validator("cov")
+    @classmethod
+    def _cov_psd(cls, v: Matrix) -> Matrix:
+        return _psd(v, "sensing cov")
+
+
+def _false(value: object) -> bool:
+    return value is False
+
+
 class PlanMsg(_Msg):
     schema_: Literal["voa.plan/1"] = Field("voa.plan/1", alias="schema")
     robot_id: RobotId
@@ -105,6 +129,9 @@ class PlanMsg(_Msg):
     noise: NoiseMsg
     #: Ground speed in m/s (one step takes step_length / speed seconds).
     speed: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 1.0
+    #: The robot's own landmark sensing; absent: the fleet's (the coordinator's landmarks
+    #: file).  Optional so that senders written before it still validate.
+    sensing: SensingMsg | None = Field(None, exclude_if=_absent)
 
 
 class BeliefMsg(_Msg):
@@ -119,6 +146,8 @@ class BeliefMsg(_Msg):
     cov: Matrix
     #: True while driving a corrective path after localization (the step does not advance).
     correcting: bool = False
+    #: True when this belief includes a landmark fix taken at this step (§11).
+    fixed: bool = Field(False, exclude_if=_false)
     #: The publishing process's run: new at every start of it.  A receiver refuses beliefs of
     #: a run it has seen replaced (a replay of an earlier run, whose plan id and sequence
     #: numbers may well repeat).  Optional so that senders written before it still validate.
@@ -142,6 +171,24 @@ class AssistMsg(_Msg):
     #: The robot's run (its beliefs' ``run_id``) the decision was made for; a robot refuses
     #: an assist for another run (one replayed from before it restarted).  Optional as above.
     run_id: Label | None = Field(None, exclude_if=_absent)
+    #: approx_localization (§12): the helper's fix covariance R, required for that kind and
+    #: refused for the others; ``fix`` the position it measured (absent in simulation, where
+    #: the robot draws ``z = x_l + v`` against its true position).
+    fix_cov: Matrix | None = Field(None, exclude_if=_absent)
+    fix: Point | None = Field(None, exclude_if=_absent)
+
+    @field_validator("fix_cov")
+    @classmethod
+    def _fix_cov_psd(cls, v: Matrix | None) -> Matrix | None:
+        return None if v is None else _psd(v, "fix_cov")
+
+    @model_validator(mode="after")
+    def _fix_for_kind(self) -> AssistMsg:
+        if self.kind == "approx_localization" and self.fix_cov is None:
+            raise ValueError("approx_localization needs fix_cov (the helper's fix covariance)")
+        if self.kind != "approx_localization" and (self.fix_cov, self.fix) != (None, None):
+            raise ValueError(f"fix_cov and fix are for approx_localization, not {self.kind}")
+        return self
 
 
 class TruthMsg(_Msg):
