@@ -10,9 +10,19 @@ A scenario file is JSON or YAML (by extension: ``.json``, ``.yaml``/``.yml``)::
         noise: {delta_sigma: 0.2}         # m² per step; or {q: [[a, b], [b, c]], frame: world|path}
         speed: 1.0                        # m/s of simulated time (default 1)
         start_delay: 0.0                  # simulated seconds before the first step (default 0)
+        sensing: {range: 2.0, cov: [0.01, 0.0, 0.01]}   # optional (§11): this robot's own
 
-With a rotated ROS map (origin yaw ≠ 0) the waypoints and a world-frame ``q`` are turned
-into the map's own frame (``CostMap.yaw``), the frame of every coordinate the robots publish.
+With a rotated ROS map (origin yaw ≠ 0) the waypoints, a world-frame ``q`` and a sensing
+``cov`` are turned into the map's own frame (``CostMap.yaw``), the frame of every coordinate
+the robots publish.
+
+Landmarks (§11) come from a separate file (``voa robot --landmarks``,
+:func:`robots.model.sensing.load_landmarks`: positions in the map file's frame and the fleet's
+``sensing``). A robot's ``sensing`` (range m, ``cov`` ``[xx, xy, yy]`` m²) overrides the
+fleet's; a step whose planned point is within ``range`` of a landmark gets a fix of
+covariance ``cov``. A robot given landmarks or its own sensing says so on its plan
+(``PlanMsg.sensing``; range 0 with a zero ``cov`` when it senses nothing) and its plan id
+covers it; any other robot's plan and plan id are what they were before landmarks existed.
 
 Without a file, :func:`generated_scenario` gives ``N`` robots ``r1…rN`` on the paper's
 straight paths (spec §9) with ΔΣ = 0.2 m²; :func:`free_space_scenario` gives them random
@@ -32,8 +42,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from robots.model.costmap import CostMap, MapError
 from robots.model.motion import MotionNoise, Plan
+from robots.model.sensing import Fixes, Landmarks, Sensing, SensingSpec, plan_fixes
 from robots.sim.simulator import SimRobot
-from robots.wire.protocol import Matrix, NoiseMsg, PlanMsg, Point, RobotId
+from robots.wire.protocol import Matrix, NoiseMsg, PlanMsg, Point, RobotId, SensingMsg
 
 #: The default map: the paper's random map for seed 0 (as example:paper_map_seed0).
 DEFAULT_MAP = "paper:0"
@@ -74,6 +85,8 @@ class RobotSpec(_Spec):
     noise: NoiseSpec = NoiseSpec(delta_sigma=PAPER_DELTA_SIGMA)
     speed: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 1.0
     start_delay: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
+    #: This robot's landmark sensing (§11), over the landmarks file's.
+    sensing: SensingSpec | None = None
 
 
 class Scenario(_Spec):
@@ -173,9 +186,15 @@ def load_cost_map(spec: str, base: Path | None = None) -> CostMap:
         raise ScenarioError(str(exc)) from None
 
 
-def build_robots(scenario: Scenario, cmap: CostMap, seed: int) -> list[SimRobot]:
+def build_robots(
+    scenario: Scenario, cmap: CostMap, seed: int, landmarks: Landmarks | None = None
+) -> list[SimRobot]:
     """One :class:`SimRobot` per robot spec; robot ``i`` draws from child ``i`` of ``seed``
-    (so adding robots at the end leaves earlier robots' noise unchanged)."""
+    (so adding robots at the end leaves earlier robots' noise unchanged).
+
+    ``landmarks`` are in ``cmap``'s own frame (``load_landmarks(path, cmap)`` turns a rotated
+    map's). Each robot takes its fixes from them with its own ``sensing`` if the spec has one,
+    else the landmarks file's (§11, :func:`~robots.model.sensing.plan_fixes`)."""
     children = np.random.SeedSequence([seed, 1]).spawn(len(scenario.robots))
     robots = []
     for spec, child in zip(scenario.robots, children, strict=True):
@@ -185,6 +204,7 @@ def build_robots(scenario: Scenario, cmap: CostMap, seed: int) -> list[SimRobot]
         noise = spec.noise.model()
         if noise.frame == "world" and cmap.yaw != 0.0:
             noise = MotionNoise(cmap.cov_to_map_frame(noise.q), frame="world")
+        sensing = sensing_of(spec, cmap, landmarks)
         robots.append(
             SimRobot(
                 spec.id,
@@ -192,33 +212,68 @@ def build_robots(scenario: Scenario, cmap: CostMap, seed: int) -> list[SimRobot]
                 noise,
                 cmap,
                 seed=child,
-                plan_id=plan_id_of(spec),
+                plan_id=plan_id_of(spec, sensing),
                 speed=spec.speed,
                 start_delay=spec.start_delay,
+                fixes=fixes_of(plan, landmarks, sensing),
+                sensing=sensing,
             )
         )
     return robots
 
 
-def plan_id_of(spec: RobotSpec) -> str:
-    """A plan id that changes whenever the plan does (a content hash)."""
+def fixes_of(plan: Plan, landmarks: Landmarks | None, sensing: Sensing | None) -> Fixes | None:
+    """The fixes a robot takes: ``plan_fixes``, except that range 0 senses nothing (not even
+    a landmark right on a planned point), as the coordinator reads ``PlanMsg.sensing``."""
+    if sensing is None or sensing.range == 0:
+        return None
+    return plan_fixes(plan, landmarks, sensing)
+
+
+#: What a robot given landmarks without any sensing senses: nothing.
+NO_SENSING = Sensing(0.0, np.zeros((2, 2)))
+
+
+def sensing_of(spec: RobotSpec, cmap: CostMap, landmarks: Landmarks | None) -> Sensing | None:
+    """A robot's sensing in ``cmap``'s frame: its own, else the landmarks file's, else
+    :data:`NO_SENSING` when there are landmarks; ``None`` (nothing said of it) when neither
+    the robot nor a landmarks file has any."""
+    if spec.sensing is not None:
+        own = spec.sensing.model()
+        if cmap.yaw == 0.0:
+            return own
+        return Sensing(own.range, cmap.cov_to_map_frame(own.cov))
+    if landmarks is None:
+        return None
+    return landmarks.sensing or NO_SENSING
+
+
+def plan_id_of(spec: RobotSpec, sensing: Sensing | None = None) -> str:
+    """A plan id that changes whenever the plan does (a content hash): the plan's fields and,
+    for a robot that reports one, its ``sensing`` (as :func:`sensing_of` gives it)."""
     doc = spec.model_dump(include={"waypoints", "step_length", "noise", "speed"})
+    if sensing is not None:
+        doc["sensing"] = {"range": sensing.range, "cov": _matrix(sensing.cov)}
     digest = hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:12]
     return f"{spec.id}-{digest}"
 
 
+def _matrix(a: np.ndarray) -> Matrix:
+    return ((float(a[0, 0]), float(a[0, 1])), (float(a[1, 0]), float(a[1, 1])))
+
+
 def plan_message(robot: SimRobot) -> PlanMsg:
-    """The wire form of a robot's plan."""
-    q = robot.noise.q
+    """The wire form of a robot's plan; ``sensing`` only when the robot reports one."""
+    sensing = robot.sensing
     return PlanMsg(
         schema="voa.plan/1",
         robot_id=robot.robot_id,
         plan_id=robot.plan_id,
         waypoints=[(float(x), float(y)) for x, y in robot.plan.waypoints],
         step_length=robot.plan.step_length,
-        noise=NoiseMsg(
-            frame=robot.noise.frame,
-            q=((float(q[0, 0]), float(q[0, 1])), (float(q[1, 0]), float(q[1, 1]))),
-        ),
+        noise=NoiseMsg(frame=robot.noise.frame, q=_matrix(robot.noise.q)),
         speed=robot.speed,
+        sensing=None
+        if sensing is None
+        else SensingMsg(range=sensing.range, cov=_matrix(sensing.cov)),
     )
