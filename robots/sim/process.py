@@ -6,7 +6,8 @@ Per robot ``<id>`` (keys under the fleet prefix, see docs/protocol.md):
   with the current plan;
 - ``robots/<id>/belief`` and ``robots/<id>/truth``: at every step and at least
   ``--belief-rate`` times per wall-clock second;
-- ``robots/<id>/assist``: subscribed; a valid assist waits for the robot to reach its step.
+- ``robots/<id>/assist``: subscribed; a valid assist waits for the robot to reach its step
+  (an ``approx_localization``'s ``fix_cov`` and ``fix`` go with it to the simulator).
   Every assist is logged, accepted or refused with its reason and the count of that reason so
   far (the totals again at exit): besides the simulator's reasons, an assist for another run
   of the robot (``wrong_run``: its ``run_id`` is not this process's) is refused, so one
@@ -17,6 +18,11 @@ Per robot ``<id>`` (keys under the fleet prefix, see docs/protocol.md):
 A robot whose mission is finished stops moving but keeps its token, its plan queryable and
 its belief/truth heartbeat: its belief then has ``step == m`` of its plan and its truth
 ``finished: true`` with the final executed cost.
+
+With ``--landmarks FILE`` (YAML or JSON, :func:`robots.model.sensing.load_landmarks`:
+positions in the map file's frame and the fleet's sensing) the robots take landmark fixes
+(docs/model.md §11): each plan then carries the robot's sensing (``PlanMsg.sensing``) and each
+belief that includes a fix says ``fixed``. Give the coordinator the same file.
 
 Every option also comes from the environment when not given (:class:`RobotSettings`;
 ``voa robot --help`` lists each with its ``VOA_*`` variable and default).
@@ -64,6 +70,11 @@ class RobotSettings(BusOptions):
         None,
         description="cost map: .npy, .csv, ROS .yaml, example:NAME, floorplan:SEED or "
         "paper:SEED; without one the scenario's, else paper:0",
+    )
+    landmarks: Annotated[str | None, Metavar("FILE")] = Field(
+        None,
+        description="landmarks file (YAML or JSON): positions in the map file's frame and the "
+        "fleet's sensing; the robots take position fixes near them (model §11)",
     )
     seed: int = Field(0, description="random seed")
     time_scale: Annotated[float, Field(gt=0, allow_inf_nan=False), Metavar("F")] = Field(
@@ -232,7 +243,13 @@ class RobotFleet:
                 )
             else:
                 outcome = link.robot.request_assist(
-                    msg.kind, msg.step, msg.robot_id, msg.plan_id, msg.decision_id
+                    msg.kind,
+                    msg.step,
+                    msg.robot_id,
+                    msg.plan_id,
+                    msg.decision_id,
+                    fix_cov=msg.fix_cov,
+                    fix=msg.fix,
                 )
             reason = outcome.reason  # accepted, pending (sent again) or why it was refused
             self.assists[reason] += 1
@@ -265,6 +282,7 @@ class RobotFleet:
             mean=(float(belief.mean[0]), float(belief.mean[1])),
             cov=((c[0, 0], c[0, 1]), (c[1, 0], c[1, 1])),
             correcting=belief.correcting,
+            fixed=belief.fixed,
             run_id=self.run_id,
         )
         t = self._truth_msg(
@@ -298,7 +316,25 @@ def _robots_from(settings: RobotSettings) -> list[Any]:
         cmap = load_cost_map(settings.map)
     else:
         cmap = load_cost_map(scenario.map or DEFAULT_MAP, base if scenario.map else None)
-    return build_robots(scenario, cmap, settings.seed)
+    landmarks = None
+    if settings.landmarks:
+        from robots.model.sensing import load_landmarks
+
+        landmarks = load_landmarks(settings.landmarks, cmap)  # LandmarkError names the file
+        log.info(
+            "landmarks %s: %d, sensing %s",
+            settings.landmarks,
+            len(landmarks.points),
+            "per robot" if landmarks.sensing is None else f"range {landmarks.sensing.range:g}",
+        )
+    else:
+        own = [spec.id for spec in scenario.robots if spec.sensing is not None]
+        if own:
+            log.warning(
+                "robots %s have sensing but no --landmarks were given: they take no fixes",
+                ",".join(own),
+            )
+    return build_robots(scenario, cmap, settings.seed, landmarks)
 
 
 def run(args: argparse.Namespace) -> int:
