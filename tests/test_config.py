@@ -128,7 +128,7 @@ def test_every_process_keeps_its_variable_names() -> None:
     assert set(env_names(RobotSettings).values()) == {
         "VOA_CONNECT", "VOA_FLEET", "VOA_SECURITY", "VOA_ZENOH_CONFIG", "VOA_ROBOTS",
         "VOA_SCENARIO", "VOA_MAP", "VOA_SEED", "VOA_TIME_SCALE", "VOA_BELIEF_RATE",
-        "VOA_IDENTITY",
+        "VOA_IDENTITY", "VOA_LANDMARKS",
     }  # fmt: skip
     assert set(env_names(DroneSettings).values()) == {
         "VOA_DRONE_MAVLINK", "VOA_DRONE_TIME_SCALE", "VOA_DRONE_HOME",

@@ -12,12 +12,20 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from scipy.stats import t as student_t
 
 from coordinator.voa.engine import Belief, Kind
 from robots.model.costmap import CostMap
-from robots.model.motion import MotionNoise, Plan, check_psd, check_step, resolve_candidates
+from robots.model.motion import (
+    MotionNoise,
+    Plan,
+    check_psd,
+    check_step,
+    resolve_candidates,
+    step_covariances,
+)
+from robots.model.sensing import Fixes, as_cov, kalman_gain, predict, updated
 
 FloatArray = NDArray[np.float64]
 
@@ -64,13 +72,32 @@ def run_aecd(
     seed: int = 0,
     belief: Belief | None = None,
     progress: Callable[[int, int], None] | None = None,
+    fixes: Fixes | None = None,
+    fix_cov: ArrayLike | None = None,
 ) -> AecdResult:
     """AECD per candidate over ``runs`` paired runs, drawn in fixed-size chunks so that any
-    number of runs fits in memory and the result depends only on (seed, runs)."""
+    number of runs fits in memory and the result depends only on (seed, runs).
+
+    ``fixes``: the plan's landmark fixes (§11); ``fix_cov``: approx_localization's ``R_h``
+    (§12).  Without them the draws and the arithmetic are the ones they always were."""
     belief = belief or Belief()
     check_step(plan, belief.step, "current step", lo=0, hi=plan.m)
-    if kind not in ("relocation", "localization"):
-        raise ValueError(f"unknown assistance kind {kind!r} (use relocation or localization)")
+    if kind not in ("relocation", "localization", "approx_localization"):
+        raise ValueError(
+            f"unknown assistance kind {kind!r} (use relocation, localization or "
+            "approx_localization)"
+        )
+    if kind == "approx_localization" and fix_cov is None:
+        raise ValueError("approx_localization needs the helper's fix covariance (fix_cov)")
+    if kind != "approx_localization" and fix_cov is not None:
+        raise ValueError(f"a fix covariance is for approx_localization, not {kind}")
+    r_h = None if fix_cov is None else as_cov(fix_cov, "fix covariance R")
+    if fixes is not None and (len(fixes.steps) != plan.m + 1 or not fixes.any_after(belief.step)):
+        if len(fixes.steps) != plan.m + 1:
+            raise ValueError(
+                f"fixes are for {len(fixes.steps) - 1} steps, the plan has m = {plan.m}"
+            )
+        fixes = None
     if isinstance(runs, bool) or int(runs) != runs or runs < 2:
         raise ValueError(f"runs must be an integer ≥ 2, got {runs!r}")
     runs = int(runs)
@@ -82,7 +109,10 @@ def run_aecd(
     done = 0
     while done < runs:
         n = min(CHUNK_RUNS, runs - done)
-        diffs, cost = _chunk(cmap, plan, noise, kind, steps, belief, rng, n)
+        if fixes is None and r_h is None:
+            diffs, cost = _chunk(cmap, plan, noise, kind, steps, belief, rng, n)
+        else:
+            diffs, cost = _chunk_sensing(cmap, plan, noise, kind, steps, belief, rng, n, fixes, r_h)
         total += diffs.sum(axis=0)
         total_sq += np.square(diffs).sum(axis=0)
         unassisted += float(cost.sum())
@@ -200,3 +230,153 @@ def _localized_cost(
     # Resuming from `end` with the unassisted run's own noise: its path shifted by end − x_l.
     resumed = x_after[:, 1:] + (end - x_l)[:, None]
     return total + cmap.lookup(resumed).sum(axis=1)
+
+
+# --- with landmark fixes (§11) and approximate localization (§12) ------------------------------
+
+
+def _chunk_sensing(
+    cmap: CostMap,
+    plan: Plan,
+    noise: MotionNoise,
+    kind: Kind,
+    steps: Sequence[int],
+    belief: Belief,
+    rng: np.random.Generator,
+    runs: int,
+    fixes: Fixes | None,
+    r_h: FloatArray | None,
+) -> tuple[FloatArray, FloatArray]:
+    """``_chunk`` for robots that take fixes: each step's fix ``z = x_k + v`` is drawn and
+    the robot steers from its Kalman estimate, so a run is driven step by step
+    (``_drive``).  Draws, in order: the plan's noise and the start offset as ``_chunk``'s,
+    the landmark fixes' ``v``, the helper's fix, the corrective steps."""
+    m, c = plan.m, belief.step
+    q = step_covariances(plan, noise)
+    z = rng.standard_normal((runs, m, 2))
+    z0 = rng.standard_normal((runs, 2))
+    start_cov = check_psd(belief.cov, "start covariance Σ_c")
+    eps = np.einsum("kij,nkj->nki", noise.factor(plan.step_directions()), z)
+    w, v = np.linalg.eigh(start_cov)
+    offset0 = z0 @ (v * np.sqrt(np.clip(w, 0.0, None))).T
+    vf = _draws(rng, runs, m, None if fixes is None else fixes.cov)
+    vh = rng.standard_normal((runs, 2)) @ _root(r_h).T if r_h is not None else None
+    x, err = _drive(plan, q, fixes, eps, vf, c, offset0, start_cov)
+    cost = cmap.lookup(x)
+    cost[:, : c + 1] = 0.0
+    diffs = np.empty((runs, len(steps)))
+    zero = np.zeros((runs, 2))
+    if kind == "relocation":
+        for i, l in enumerate(steps):
+            xr, _ = _drive(plan, q, fixes, eps, vf, l, zero, np.zeros((2, 2)))
+            assisted = float(cmap.lookup(plan.points[l])) + cmap.lookup(xr[:, l + 1 :]).sum(1)
+            diffs[:, i] = cost[:, l:].sum(axis=1) - assisted
+        return diffs, cost[:, c + 1 :].sum(axis=1)
+    post = predict(q, fixes, c, start_cov)[1]
+    starts = []
+    for l in steps:
+        # The estimate the corrective path starts from, and the posterior P_0 (§12).
+        if vh is None or r_h is None:
+            starts.append((x[:, l], np.zeros((2, 2))))
+            continue
+        prior = post[l]  # after a landmark fix at l, if any; else D_l
+        gain = kalman_gain(prior, r_h)
+        e_l = err[:, l]
+        starts.append(
+            (x[:, l] - (e_l - (gain @ (e_l + vh)[..., None])[..., 0]), updated(prior, r_h, gain))
+        )
+    # Enough corrective draws for the longest corrective path of any run (m' ≤ ⌈d/s⌉).
+    far = max(
+        float(np.linalg.norm(est - plan.points[l], axis=1).max())
+        for (est, _), l in zip(starts, steps, strict=True)
+    )
+    zc = rng.standard_normal((runs, int(np.ceil(far / plan.step_length)) + 1, 2))
+    for i, (l, (estimate, p0)) in enumerate(zip(steps, starts, strict=True)):
+        corrective, end, b0 = _corrective(cmap, noise, plan, l, x[:, l], estimate, p0, zc)
+        xa, _ = _drive(plan, q, fixes, eps, vf, l, end - plan.points[l], b0)
+        assisted = corrective + cmap.lookup(xa[:, l + 1 :]).sum(axis=1)
+        diffs[:, i] = cost[:, l + 1 :].sum(axis=1) - assisted
+    return diffs, cost[:, c + 1 :].sum(axis=1)
+
+
+def _root(cov: FloatArray) -> FloatArray:
+    w, v = np.linalg.eigh(cov)
+    return np.asarray(v * np.sqrt(np.clip(w, 0.0, None)), dtype=np.float64)
+
+
+def _draws(rng: np.random.Generator, runs: int, m: int, cov: FloatArray | None) -> FloatArray:
+    """Fix noise ``v_k ~ N(0, R)`` for steps 1…m (runs, m, 2); zeros without fixes."""
+    if cov is None:
+        return np.zeros((runs, m, 2))
+    return np.asarray(rng.standard_normal((runs, m, 2)) @ _root(cov).T, dtype=np.float64)
+
+
+def _drive(
+    plan: Plan,
+    q: FloatArray,
+    fixes: Fixes | None,
+    eps: FloatArray,
+    vf: FloatArray,
+    start: int,
+    err0: FloatArray,
+    b0: FloatArray,
+) -> tuple[FloatArray, FloatArray]:
+    """Positions ``x_k`` and estimation errors ``x_k − x̂_k`` (runs, m+1, 2) from step
+    ``start``, where the robot believes it is at ``p_start`` with covariance ``b0`` (2×2, or
+    per run) while it is at ``p_start + err0``.  Each step it drives the displacement from
+    its estimate to the next planned point with noise ``eps[:, k−1]``; at a fixed step it
+    takes ``z = x_k + vf[:, k−1]`` and updates by the Kalman rule (§11).  Zero before
+    ``start``."""
+    runs, m = len(err0), plan.m
+    x = np.zeros((runs, m + 1, 2))
+    errs = np.zeros((runs, m + 1, 2))
+    x[:, start] = plan.points[start] + err0
+    errs[:, start] = err0
+    err, b = err0, b0
+    for k in range(start + 1, m + 1):
+        dev = err + eps[:, k - 1]
+        x[:, k] = plan.points[k] + dev
+        b = b + q[k]
+        if fixes is not None and fixes.steps[k]:
+            gain = kalman_gain(b, fixes.cov)
+            err = dev - (gain @ (dev + vf[:, k - 1])[..., None])[..., 0]
+            b = updated(b, fixes.cov, gain)
+        else:
+            err = dev
+        errs[:, k] = err
+    return x, errs
+
+
+def _corrective(
+    cmap: CostMap,
+    noise: MotionNoise,
+    plan: Plan,
+    l: int,
+    x_l: FloatArray,
+    estimate: FloatArray,
+    p0: FloatArray,
+    zc: FloatArray,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The corrective path of §6/§12 steered from ``estimate`` while the robot truly starts
+    at ``x_l``: its cost per run, where it ends and the covariance it then believes,
+    ``P_0 + m'·Q_u`` (runs, 2, 2)."""
+    runs = len(x_l)
+    s = plan.step_length
+    to_plan = plan.points[l][None] - estimate
+    d = np.linalg.norm(to_plan, axis=1)
+    m_corr = np.rint(d / s).astype(np.int64)
+    u = np.divide(to_plan, d[:, None], out=np.zeros_like(to_plan), where=d[:, None] > 0)
+    u_safe = np.where(d[:, None] > 0, u, [1.0, 0.0])
+    k_max = int(m_corr.max(initial=0))
+    total = np.zeros(runs)
+    end = x_l
+    if k_max > 0:
+        corr_eps = np.einsum("nij,nkj->nki", noise.factor(u_safe), zc[:, :k_max])
+        j = np.arange(1, k_max + 1)
+        y = x_l[:, None] + (s * j)[None, :, None] * u[:, None] + np.cumsum(corr_eps, axis=1)
+        active = j[None, :] <= m_corr[:, None]
+        total += np.where(active, cmap.lookup(y), 0.0).sum(axis=1)
+        last = np.clip(m_corr - 1, 0, None)
+        end = np.where((m_corr > 0)[:, None], y[np.arange(runs), last], x_l)
+    b0 = p0 + m_corr[:, None, None] * noise.cov(u_safe)
+    return total, end, b0

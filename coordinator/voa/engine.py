@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from coordinator.voa import gaussian_fourier, localization_fourier
 from coordinator.voa.gaussian_cost import expected_costs
@@ -36,9 +36,10 @@ from robots.model.motion import (
     resolve_candidates,
     step_covariances,
 )
+from robots.model.sensing import Fixes, as_cov, kalman_gain, predict, predict_from_many, updated
 
 FloatArray = NDArray[np.float64]
-Kind = Literal["relocation", "localization"]
+Kind = Literal["relocation", "localization", "approx_localization"]
 Method = Literal["exact", "paper"]
 
 #: The exact localization quadrature refines until successive levels agree to this
@@ -78,9 +79,20 @@ class _Setup:
     plan: Plan
     noise: MotionNoise
     start: int
-    sigma: FloatArray  # Σ_k, (m+1, 2, 2)
-    cumq: FloatArray  # S_k = Σ_{j≤k} Q_j, (m+1, 2, 2); Σ_{l→k} = S_k − S_l
+    sigma: FloatArray  # Σ_k, (m+1, 2, 2): D_k of §11, before step k's fix
+    cumq: FloatArray  # S_k = Σ_{j≤k} Q_j, (m+1, 2, 2); Σ_{l→k} = S_k − S_l without fixes
     unassisted: FloatArray  # E M(N(p_k, Σ_k)) for k = 0…m (0 before c+1)
+    fixes: Fixes | None = None
+    post: FloatArray | None = None  # P_k of §11, after step k's fix (None: equal to sigma)
+
+    @property
+    def q(self) -> FloatArray:
+        """``Q_k`` for k = 0…m (zero at 0)."""
+        return np.diff(self.cumq, axis=0, prepend=np.zeros((1, 2, 2)))
+
+    def fixed_after(self, l: int) -> bool:
+        """Does a landmark fix at some step ``k > l`` change the resumed plan's beliefs?"""
+        return self.fixes is not None and self.fixes.any_after(l)
 
 
 def _setup(
@@ -90,15 +102,24 @@ def _setup(
     belief: Belief,
     extra: Callable[[FloatArray], tuple[FloatArray, FloatArray]] | None = None,
     costs: Callable[[CostMap, FloatArray, FloatArray], FloatArray] = expected_costs,
+    fixes: Fixes | None = None,
 ) -> tuple[_Setup, FloatArray]:
     """The unassisted belief and costs; ``extra`` (from ``S_k``) names more Gaussians
     (means, covariances) to evaluate in the same ``costs`` call, whose costs come
-    back second (one call has one fixed cost, and shares CDF rows across both sets)."""
+    back second (one call has one fixed cost, and shares CDF rows across both sets).
+    ``fixes``: the landmark fixes of §11 (``Σ_k`` is then ``D_k``)."""
     start = check_step(plan, belief.step, "current step", lo=0, hi=plan.m)
+    start_cov = check_psd(belief.cov, "start covariance Σ_c")
+    q = step_covariances(plan, noise)
     # Σ_k = Σ_c + S_k − S_c (motion.belief_covariances, without a second pass over Q_k)
-    cumq = np.cumsum(step_covariances(plan, noise), axis=0)
-    sigma = np.zeros_like(cumq)
-    sigma[start:] = check_psd(belief.cov, "start covariance Σ_c") + (cumq[start:] - cumq[start])
+    cumq = np.cumsum(q, axis=0)
+    post: FloatArray | None = None
+    if fixes is not None and fixes.any_after(start):
+        sigma, post = predict(q, fixes, start, start_cov)
+    else:
+        fixes = None
+        sigma = np.zeros_like(cumq)
+        sigma[start:] = start_cov + (cumq[start:] - cumq[start])
     unassisted = np.zeros(plan.m + 1)
     means, covs = plan.points[start + 1 :], sigma[start + 1 :]
     if extra is not None:
@@ -107,7 +128,8 @@ def _setup(
         covs = np.concatenate([covs, more_covs])
     values = costs(cmap, means, covs)
     unassisted[start + 1 :] = values[: plan.m - start]
-    return _Setup(cmap, plan, noise, start, sigma, cumq, unassisted), values[plan.m - start :]
+    setup = _Setup(cmap, plan, noise, start, sigma, cumq, unassisted, fixes, post)
+    return setup, values[plan.m - start :]
 
 
 def compute_voa(
@@ -119,13 +141,29 @@ def compute_voa(
     belief: Belief | None = None,
     method: Method = "exact",
     rtol: float = LOCALIZATION_RTOL,
+    fixes: Fixes | None = None,
+    fix_cov: ArrayLike | None = None,
 ) -> VoaResult:
     """VOA of ``kind`` assistance at each candidate step (``"paper"``, ``"all"`` or steps).
 
     ``rtol`` is the relative tolerance to which the exact localization quadrature is
-    refined (two successive levels must agree to it)."""
+    refined (two successive levels must agree to it).  ``fixes``: the plan's landmark
+    fixes (§11, ``sensing.plan_fixes``); ``fix_cov``: the helper's fix covariance ``R_h``
+    of approx_localization (§12; required for that kind, refused for the others)."""
     belief = belief or Belief()
     steps = resolve_candidates(plan, candidates, belief.step)
+    if fixes is not None and len(fixes.steps) != plan.m + 1:
+        raise ValueError(f"fixes are for {len(fixes.steps) - 1} steps, the plan has m = {plan.m}")
+    if kind == "approx_localization":
+        if fix_cov is None:
+            raise ValueError("approx_localization needs the helper's fix covariance (fix_cov)")
+        if method != "exact":
+            raise ValueError("approx_localization has no paper recipe: use method exact")
+        r_h: FloatArray | None = as_cov(fix_cov, "fix covariance R")
+    elif fix_cov is not None:
+        raise ValueError(f"a fix covariance is for approx_localization, not {kind}")
+    else:
+        r_h = None
     levels: list[int] = []
     if kind == "relocation":
         owner, ls, ks = _relocation_terms(plan.m, steps)
@@ -134,27 +172,59 @@ def compute_voa(
             plan,
             noise,
             belief,
-            lambda cumq: (plan.points[ks], cumq[ks] - cumq[ls]),
+            lambda cumq: (plan.points[ks], _relocated_covs(cumq, fixes, ls, ks)),
             _relocation_costs,
+            fixes,
         )
         voa = _relocation(s, len(steps), owner, ks, assisted)
-    elif kind == "localization":
-        s = _setup(*in_step_units(cmap, plan, noise, belief))[0]
+    elif kind in ("localization", "approx_localization"):
+        scale = plan.step_length**2
+        s = _setup(*in_step_units(cmap, plan, noise, belief), fixes=_scaled(fixes, scale))[0]
+        if r_h is not None and not r_h.any():
+            r_h = None  # R_h = 0: §6 exactly, by the same rules
         if method == "exact":
-            voa, levels = _localization_exact(s, steps, rtol)
+            voa, levels = _localization_exact(s, steps, rtol, None if r_h is None else r_h / scale)
         elif method == "paper":
             voa = _localization_paper(s, steps)
         else:
             raise ValueError(f"unknown localization method {method!r} (use exact or paper)")
     else:
-        raise ValueError(f"unknown assistance kind {kind!r} (use relocation or localization)")
+        raise ValueError(
+            f"unknown assistance kind {kind!r} (use relocation, localization or "
+            "approx_localization)"
+        )
     total = float(s.unassisted.sum())
     return VoaResult(kind, method, steps, plan.tau(steps), voa, total, levels, s.unassisted)
 
 
-def unassisted_costs(cmap: CostMap, plan: Plan, noise: MotionNoise, belief: Belief) -> FloatArray:
-    """``E M(N(p_k, Σ_k))`` for k = 0…m, zero up to the belief's step (spec §3–4)."""
-    return _setup(cmap, plan, noise, belief)[0].unassisted
+def unassisted_costs(
+    cmap: CostMap, plan: Plan, noise: MotionNoise, belief: Belief, fixes: Fixes | None = None
+) -> FloatArray:
+    """``E M(N(p_k, Σ_k))`` for k = 0…m, zero up to the belief's step (spec §3–4, §11)."""
+    return _setup(cmap, plan, noise, belief, fixes=fixes)[0].unassisted
+
+
+def _scaled(fixes: Fixes | None, variance_scale: float) -> Fixes | None:
+    """The fixes with ``R`` in other units (step units: ×1/s²)."""
+    if fixes is None or variance_scale == 1.0:
+        return fixes
+    return Fixes(fixes.steps, fixes.cov / variance_scale)
+
+
+def _relocated_covs(
+    cumq: FloatArray,
+    fixes: Fixes | None,
+    ls: NDArray[np.int64],
+    ks: NDArray[np.int64],
+) -> FloatArray:
+    """``Σ_{l→k}`` of every relocation term (§5): ``S_k − S_l`` without fixes after the
+    earliest candidate, else §11's recursion from 0 at each candidate ``l``."""
+    if fixes is None or not len(ls) or not fixes.any_after(int(ls.min())):
+        return cumq[ks] - cumq[ls]
+    q = np.diff(cumq, axis=0, prepend=np.zeros((1, 2, 2)))
+    starts, row = np.unique(ls, return_inverse=True)
+    pre = predict_from_many(q, fixes, starts, np.zeros((len(starts), 2, 2)))
+    return pre[row, ks]
 
 
 def in_step_units(
@@ -262,7 +332,7 @@ def _smallest_sd(cov: FloatArray) -> float:
 
 
 def _localization_exact(
-    s: _Setup, steps: Sequence[int], rtol: float
+    s: _Setup, steps: Sequence[int], rtol: float, r_h: FloatArray | None = None
 ) -> tuple[FloatArray, list[int]]:
     """§6 with the outer expectation over ``x_l ~ N(p_l, Σ_l)`` by polar quadrature around
     ``p_l``: Gauss–Legendre in r on each annulus where ``m' = round(r)`` is constant (the
@@ -276,7 +346,10 @@ def _localization_exact(
     1e-11 of max|M|), unless it would need too many frequencies.  Other noise that does not
     turn with the heading (world frame, or isotropic) takes the fast
     rule of ``localization_quadrature`` (shared kernels ``K·Q``); noise in the path frame
-    the general rule ``_localization_level``."""
+    the general rule ``_localization_level``.
+
+    ``r_h`` (step units): approx_localization's fix covariance (§12).  It, and landmark
+    fixes after ``l`` (§11), take the general rule, which is written for them."""
     voa = np.zeros(len(steps))
     levels = [0] * len(steps)
     scale = max(float(np.abs(s.cmap.values).max()), abs(s.cmap.outside_cost), 1e-300)
@@ -290,22 +363,16 @@ def _localization_exact(
         lam = np.linalg.eigvalsh(s.sigma[l])
         if lam[1] <= 0:
             continue  # x_l = p_l surely: localization changes nothing.
+        if r_h is not None or s.fixed_after(l):
+            voa[i], levels[i] = _refined(s, l, rtol, floor, _posterior(s, l, r_h))
+            continue
         if iso_q and lam[1] - lam[0] <= 1e-13 * lam[1]:
             fourier.append(i)  # Q = q·I and Σ_l = σ_l²·I: localization_fourier's rule
             continue
         if q is not None and lam[0] > 1e-12 * lam[1]:
             fast.append(i)
             continue
-        previous = _localization_level(s, l, 0)
-        level = 1
-        while True:
-            current = _localization_level(s, l, level)
-            if abs(current - previous) <= rtol * max(abs(current), floor) or level >= 5:
-                break
-            previous = current
-            level += 1
-        voa[i] = current
-        levels[i] = level
+        voa[i], levels[i] = _refined(s, l, rtol, floor)
     if fourier:
         try:
             var = [float(np.linalg.eigvalsh(s.sigma[steps[i]]).mean()) for i in fourier]
@@ -350,6 +417,29 @@ def _localization_exact(
     return voa, levels
 
 
+def _refined(
+    s: _Setup, l: int, rtol: float, floor: float, p0: FloatArray | None = None
+) -> tuple[float, int]:
+    """The general rule at levels 0, 1, … until two agree to ``rtol`` (at most level 5)."""
+    previous = _localization_level(s, l, 0, p0=p0)
+    level = 1
+    while True:
+        current = _localization_level(s, l, level, p0=p0)
+        if abs(current - previous) <= rtol * max(abs(current), floor) or level >= 5:
+            return current, level
+        previous = current
+        level += 1
+
+
+def _posterior(s: _Setup, l: int, r_h: FloatArray | None) -> FloatArray | None:
+    """§12's ``P_0``: the covariance after the helper's fix ``R_h`` at ``l``, from the prior
+    ``D_l`` updated first by a landmark fix at ``l``; None for exact localization."""
+    if r_h is None:
+        return None
+    prior = s.sigma[l] if s.post is None else s.post[l]
+    return updated(prior, r_h)
+
+
 #: Isotropic inputs (``Q = q·I``, ``Σ_l = σ_l²·I``) take ``localization_fourier``'s rule,
 #: exact to 1e-11 of max|M| and faster on every map measured; False: the polar rules.
 FOURIER_ISOTROPIC = True
@@ -371,13 +461,22 @@ def _constant_q(noise: MotionNoise) -> StepQ | None:
 
 
 def _localization_level(
-    s: _Setup, l: int, level: int, n_r: int | None = None, beta: float | None = None
+    s: _Setup,
+    l: int,
+    level: int,
+    n_r: int | None = None,
+    beta: float | None = None,
+    p0: FloatArray | None = None,
 ) -> float:
-    """``Σ_{k>l} E M(N(p_k, Σ_k)) − E_{x_l}[G(x_l)]`` with quadrature ``level``."""
+    """``Σ_{k>l} E M(N(p_k, Σ_k)) − E_{x_l}[G(x_l)]`` with quadrature ``level``.
+
+    With ``p0`` (§12) the outer variable is the estimate ``x̂_l ~ N(p_l, Σ_l − P_0)`` and
+    every kernel carries ``P_0``; with ``p0`` or landmark fixes after ``l`` (§11) the
+    resumed plan's kernels are ``N(p_{l+j} + A_j r, C_j)`` from ``_resumed_chain``."""
     plan, noise = s.plan, s.noise
     m = plan.m
     p_l = plan.points[l]
-    cov_l = s.sigma[l]
+    cov_l = s.sigma[l] if p0 is None else s.sigma[l] - p0
     w, v = np.linalg.eigh(cov_l)
     w = np.clip(w, 0.0, None)
     if w[1] <= 0:
@@ -387,23 +486,48 @@ def _localization_level(
     q_sd = _smallest_sd(noise.q) if noise.q.any() else 0.0
     r_max = OUTER_SIGMAS * np.sqrt(w[1])
     n_max = int(np.floor(r_max + 0.5))
-    after = s.cumq[l + 1 : m + 1] - s.cumq[l]  # Σ_{l→l+j}, j = 1…m−l
+    after = s.cumq[l + 1 : m + 1] - s.cumq[l]  # Σ_{l→l+j}, j = 1…m−l (without fixes)
     shift = plan.points[l + 1 : m + 1] - p_l  # p_{l+j} − p_l
     gl_x, gl_w = np.polynomial.legendre.leggauss(n_r)
     batch = _Batch()
     rank_one = w[0] <= 1e-18 * w[1]
+    resume = p0 is not None or s.fixed_after(l)
+    # Noise that turns with the heading makes the chain depend on the direction: one set of
+    # angles per annulus then, so that the chain is run once for all its kernels.
+    rotating = resume and noise.frame == "path" and not noise.is_isotropic
+    base = np.zeros((2, 2)) if p0 is None else p0
     for n in range(n_max + 1):
         lo, hi = (0.0, 0.5) if n == 0 else (n - 0.5, n + 0.5)
         hi = min(hi, r_max + 0.5)
         r = lo + (hi - lo) * 0.5 * (gl_x + 1)
         wr = (hi - lo) * 0.5 * gl_w
+        chain_sd: FloatArray | None = None
+        if resume:
+            probe = _circle(16) if rotating else np.array([[1.0, 0.0]])
+            chain_sd = _resumed_chain(s, l, n, probe, base)[1]
+            chain_sd = np.sqrt(np.clip(np.linalg.eigvalsh(chain_sd)[..., 0], 0.0, None)).min(1)
         # Kernels of this annulus: corrective steps j = 1…n, then the resumed plan.
-        kernels: list[tuple[FloatArray | None, float, FloatArray, FloatArray]] = []
+        kernels: list[tuple[FloatArray | None, float, FloatArray, int]] = []
         for j in range(1, n + 1):
-            kernels.append((None, float(j), np.zeros(2), np.zeros((2, 2))))
+            kernels.append((None, float(j), np.zeros(2), j))
         for j in range(m - l):
-            kernels.append((after[j], float(n), shift[j], after[j]))
-        for base_cov, corr_steps, offset, _ in kernels:
+            kernels.append((after[j], float(n), shift[j], j))
+        n_thetas = []
+        for base_cov, corr_steps, _, j in kernels:
+            reach = (n - corr_steps + 0.5) if base_cov is None else 0.5
+            if base_cov is None:
+                kernel_sd = np.sqrt(corr_steps) * q_sd
+                if p0 is not None:
+                    kernel_sd = np.sqrt(corr_steps * q_sd**2 + _smallest_sd(p0) ** 2)
+            elif chain_sd is not None:
+                kernel_sd = float(chain_sd[j])
+            else:
+                kernel_sd = np.sqrt(max(corr_steps * q_sd**2 + _smallest_sd(base_cov) ** 2, 0.0))
+            n_thetas.append(_angular_nodes(reach, kernel_sd, beta, hi, w, level))
+        if rotating:
+            n_thetas = [max(n_thetas)] * len(n_thetas)
+        chain: tuple[FloatArray, FloatArray] | None = None
+        for (base_cov, corr_steps, offset, j), n_theta in zip(kernels, n_thetas, strict=True):
             if rank_one:
                 theta = np.array([np.arctan2(v[1, 1], v[0, 1]), np.arctan2(-v[1, 1], -v[0, 1])])
                 rr, tt = np.meshgrid(r, theta, indexing="ij")
@@ -411,13 +535,6 @@ def _localization_level(
                 dens = np.exp(-0.5 * rr**2 / w[1]) / np.sqrt(2 * np.pi * w[1])
                 weight = ww * dens
             else:
-                reach = (n - corr_steps + 0.5) if base_cov is None else 0.5
-                kernel_sd = (
-                    np.sqrt(corr_steps) * q_sd
-                    if base_cov is None
-                    else np.sqrt(max(corr_steps * q_sd**2 + _smallest_sd(base_cov) ** 2, 0.0))
-                )
-                n_theta = _angular_nodes(reach, kernel_sd, beta, hi, w, level)
                 theta = (np.arange(n_theta) + 0.5) * (2 * np.pi / n_theta)
                 rr, tt = np.meshgrid(r, theta, indexing="ij")
                 ww = wr[:, None] * (2 * np.pi / n_theta)
@@ -430,13 +547,49 @@ def _localization_level(
             q_u = noise.cov(-e)
             if base_cov is None:
                 means = p_l + (rr - corr_steps)[..., None] * e
-                covs = corr_steps * q_u
+                covs = corr_steps * q_u if p0 is None else corr_steps * q_u + p0
+            elif resume:
+                if chain is None or (rotating and chain[0].shape[1] != len(theta)):
+                    dirs = -e[0] if rotating else np.array([[1.0, 0.0]])
+                    chain = _resumed_chain(s, l, n, dirs, base)
+                residual = (rr - n)[..., None] * e
+                means = p_l + offset + (chain[0][j] @ residual[..., None])[..., 0]
+                covs = chain[1][j]
             else:
                 means = p_l + offset + (rr - n)[..., None] * e
                 covs = n * q_u + base_cov
             batch.add(means, covs, weight, 0)
     expected = batch.sums(s.cmap, 1)[0]
     return _remaining(s, l) - float(expected)
+
+
+def _circle(n: int) -> FloatArray:
+    t = np.arange(n) * (2 * np.pi / n)
+    return np.stack([np.cos(t), np.sin(t)], -1)
+
+
+def _resumed_chain(
+    s: _Setup, l: int, n: int, dirs: FloatArray, p0: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """§11's ``(A_j, C_j)``, j = 1…m−l, for a plan resumed at ``l`` after ``n`` corrective
+    steps in the directions ``dirs`` (N, 2) from ``P_0``: arrays (m−l, N, 2, 2).
+
+    ``C_j`` is the deviation's covariance at step ``l+j`` before its fix, ``A_j`` what is
+    left there of the residual ``r`` (the identity until the first fix)."""
+    q = step_covariances(s.plan, s.noise)
+    m = s.plan.m
+    c = p0 + n * s.noise.cov(dirs)
+    a = np.broadcast_to(np.eye(2), c.shape).copy()
+    gains = np.empty((m - l, *c.shape))
+    covs = np.empty_like(gains)
+    for j in range(1, m - l + 1):
+        c = c + q[l + j]
+        gains[j - 1], covs[j - 1] = a, c
+        if s.fixes is not None and s.fixes.steps[l + j]:
+            k = kalman_gain(c, s.fixes.cov)
+            a = (np.eye(2) - k) @ a
+            c = updated(c, s.fixes.cov, k)
+    return gains, covs
 
 
 def _angular_nodes(
@@ -497,7 +650,10 @@ def _localization_paper(s: _Setup, steps: Sequence[int]) -> FloatArray:
     after = _Batch()
     for i, l in enumerate(steps):
         ks = np.arange(l + 1, m + 1)
-        covs = mean_covs[i] + (s.cumq[ks] - s.cumq[l])
+        if s.fixed_after(l):  # §11: the fixes ahead from the mean corrective covariance
+            covs = predict(s.q, s.fixes, l, mean_covs[i])[0][ks]
+        else:
+            covs = mean_covs[i] + (s.cumq[ks] - s.cumq[l])
         after.add(plan.points[ks], covs, np.ones(len(ks)), i)
     resumed = after.sums(cmap, len(steps))
     for i, l in enumerate(steps):

@@ -99,8 +99,8 @@ def plan_fixes(plan: Plan, landmarks: Landmarks | None, sensing: Sensing | None)
     """The fixes a plan gets: step ``k ≥ 1`` is fixed when ``p_k`` is within ``sensing.range``
     of a landmark (several landmarks in range still give one fix). ``None`` when no step is,
     so that a plan without fixes takes exactly the computations it took without landmarks."""
-    if landmarks is None or sensing is None or len(landmarks.points) == 0:
-        return None
+    if landmarks is None or sensing is None or len(landmarks.points) == 0 or sensing.range == 0:
+        return None  # range 0 senses nothing, even a landmark on a planned point
     d2 = ((plan.points[:, None, :] - landmarks.points[None, :, :]) ** 2).sum(axis=2)
     steps = d2.min(axis=1) <= sensing.range**2
     steps[0] = False  # the start is known; no fix there
