@@ -12,13 +12,23 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from robots.wire.bus import BusOptions
 from robots.wire.config import Metavar
 
 Strategy = Literal["none", "path_length", "remaining_cost", "per_flight_second"]
-KindName = Literal["relocation", "localization"]
+KindName = Literal["relocation", "localization", "approx_localization"]
+
+
+def refuse_paper_approx(kinds: list[KindName], method: str) -> None:
+    """approx_localization has no paper recipe (docs/model.md §12): a policy asking for both
+    is refused rather than computed by another method than the one it names."""
+    if "approx_localization" in kinds and method == "paper":
+        raise ValueError(
+            "approx_localization has no paper recipe (docs/model.md §12): use "
+            "localization_method exact, or leave approx_localization out of the kinds"
+        )
 
 
 class CoordinatorSettings(BusOptions):
@@ -50,6 +60,20 @@ class CoordinatorSettings(BusOptions):
     #: Carlo interval on 0.05 m maps) and, summing a Gaussian per cell, slower there too.
     localization_method: Literal["exact", "paper"] = Field(
         "exact", description="engine method for localization"
+    )
+    #: Landmarks (§11): each robot's fixed steps come from its plan, these landmarks and its
+    #: own sensing (its plan's ``sensing``) or else this file's; without it the coordinator
+    #: predicts no fix, and a robot that reports one gets a new VOA table.
+    landmarks: Annotated[str | None, Metavar("FILE")] = Field(
+        None,
+        description="landmarks file (YAML or JSON: landmarks [{x, y}], optional sensing "
+        "{range, cov}) in the map file's frame; robots get fixes near them (docs/model.md §11)",
+    )
+    #: R_h of §12, in the map file's frame like the waypoints (turned into the map's own).
+    #: 0 is an exact fix: approx_localization is then localization exactly.
+    fix_cov: Annotated[tuple[float, float, float], Metavar("RXX,RXY,RYY")] = Field(
+        (0.0, 0.0, 0.0),
+        description="the helper's fix covariance R_h (m²) for approx_localization, §12",
     )
     #: The engine's own accuracy (1e-9 of max|M|): a covariance this close to the predicted
     #: one changes the VOA by no more than the engine's error, so the table still holds.
@@ -154,3 +178,16 @@ class CoordinatorSettings(BusOptions):
         if not value:
             raise ValueError("at least one assistance kind is needed")
         return list(dict.fromkeys(value))
+
+    @field_validator("fix_cov")
+    @classmethod
+    def _fix_cov_psd(cls, value: tuple[float, float, float]) -> tuple[float, float, float]:
+        from robots.model.sensing import as_cov
+
+        as_cov(value, "fix covariance R_h")  # a LandmarkError is a ValueError
+        return value
+
+    @model_validator(mode="after")
+    def _paper_has_no_approx(self) -> CoordinatorSettings:
+        refuse_paper_approx(self.kinds, self.localization_method)
+        return self

@@ -12,10 +12,10 @@ from __future__ import annotations
 import json
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from coordinator.service.store import Store
-from coordinator.settings import CoordinatorSettings, KindName, Strategy
+from coordinator.settings import CoordinatorSettings, KindName, Strategy, refuse_paper_approx
 
 
 class Policy(BaseModel):
@@ -32,6 +32,13 @@ class Policy(BaseModel):
     @classmethod
     def _distinct(cls, value: list[KindName]) -> list[KindName]:
         return list(dict.fromkeys(value))
+
+    @model_validator(mode="after")
+    def _paper_has_no_approx(self) -> Policy:
+        # Refused (PUT /policy: 422), as at start-up: approx_localization is computed by the
+        # exact rule only, and a policy naming the paper one would not say how it was.
+        refuse_paper_approx(self.kinds, self.localization_method)
+        return self
 
     def engine_part(self) -> tuple[tuple[str, ...], str]:
         """What the VOA tables depend on: a change here makes every table stale (the others
