@@ -33,18 +33,25 @@ from coordinator.service.store import Store
 from coordinator.service.tokens import TokenRepository, TokenUsage, read_tokens_file
 from coordinator.settings import CoordinatorSettings
 from robots.model.costmap import CostMap
+from robots.model.sensing import Landmarks
 
 
 def create_app(
-    settings: CoordinatorSettings, cmap: CostMap, dispatcher: Dispatcher | None = None
+    settings: CoordinatorSettings,
+    cmap: CostMap,
+    dispatcher: Dispatcher | None = None,
+    landmarks: Landmarks | None = None,
 ) -> FastAPI:
+    """``landmarks``: the ``--landmarks`` file's (None: the service loads
+    ``settings.landmarks`` itself when it names one)."""
+
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         with Store(settings.db) as store:
             tokens = TokenRepository(store)
             if settings.tokens_file:  # before the service starts: a bad file stops it here
                 tokens.load_file(read_tokens_file(settings.tokens_file))
-            with Service(settings, store, cmap, dispatcher) as service:
+            with Service(settings, store, cmap, dispatcher, landmarks=landmarks) as service:
                 app.state.store = store
                 app.state.service = service
                 app.state.metrics = metrics_registry(service, store)

@@ -36,7 +36,9 @@ from coordinator.decide.normalise import (
 from coordinator.settings import CoordinatorSettings
 from drone.feasibility import DroneState, feasibility
 from robots.model.costmap import CostMap
-from robots.model.motion import MotionNoise, Plan, belief_covariances
+from robots.model.motion import MotionNoise, Plan, belief_covariances, step_covariances
+from robots.model.sensing import Fixes, predict
+from robots.model.sensing import as_cov as sensing_cov
 from robots.wire.protocol import BeliefMsg, Kind, KindScores, VoaTableRef
 
 
@@ -82,6 +84,25 @@ def as_cov(c: Sequence[Sequence[float]]) -> Cov:
     return ((c[0][0], c[0][1]), (c[1][0], c[1][1]))
 
 
+def helper_fix_cov(settings: CoordinatorSettings, cmap: CostMap) -> Cov:
+    """The helper's fix covariance ``R_h`` of approx_localization (§12) in the map's own
+    frame: ``fix_cov`` is written in the map file's frame, as waypoints and ``--q`` are."""
+    r = cmap.cov_to_map_frame(sensing_cov(settings.fix_cov, "fix covariance R_h"))
+    return as_cov([[float(v) for v in row] for row in r])
+
+
+def predicted_beliefs(
+    plan: Plan, noise: MotionNoise, step: int, cov: np.ndarray, fixes: Fixes | None
+) -> np.ndarray:
+    """The beliefs the model predicts from ``(step, cov)`` for k = 0…m: ``Σ_k`` of §3, or
+    with landmark fixes the covariance after step k's fix, ``P_k`` of §11 — what the robot
+    reports at a fixed step, so a fix that was predicted keeps its table and one that was
+    not (the robot senses a landmark the coordinator does not know) does not."""
+    if fixes is None:
+        return belief_covariances(plan, noise, step, cov)  # bit for bit as without landmarks
+    return predict(step_covariances(plan, noise), fixes, step, cov)[1]
+
+
 @dataclass(frozen=True)
 class TableJob:
     """What the engine needs to tabulate one robot's VOA at ``steps``: its plan, noise and
@@ -102,6 +123,11 @@ class TableJob:
     #: force when the job was made, which may have changed since the workers started.
     kinds: tuple[Kind, ...] = ()
     method: Literal["exact", "paper"] | None = None
+    #: The plan's landmark fixes (§11, ``TrackedPlan.fixes``; None: no step is fixed).
+    fixes: Fixes | None = None
+    #: The helper's fix covariance R_h in the map's frame, for approx_localization (§12;
+    #: None: the settings', ``helper_fix_cov``).
+    fix_cov: Cov | None = None
 
 
 @dataclass(frozen=True)
@@ -110,9 +136,10 @@ class VoaTable:
 
     The VOA of a candidate ``l`` depends on the beliefs ``Σ_k`` for ``k ≥ l`` only, not on
     the step the robot is at (spec §5–6): while the robot's later beliefs are the ones the
-    model predicts — ``Σ_c = Σ_{step} + Σ_{j=step+1..c} Q_j``, same plan, no assist since —
-    every value here stays exact, and only feasibility and normalisation, which depend on
-    the robot's and the helper's positions now, are evaluated afresh (:func:`score_table`).
+    model predicts — ``Σ_c = Σ_{step} + Σ_{j=step+1..c} Q_j``, or with landmark fixes the
+    post-fix ``P_c`` of §11, same plan, no assist since — every value here stays exact, and
+    only feasibility and normalisation, which depend on the robot's and the helper's
+    positions now, are evaluated afresh (:func:`score_table`).
     """
 
     id: str
@@ -123,12 +150,16 @@ class VoaTable:
     cov: Cov
     computed_at: float
     method: str
-    #: Σ_k the model predicts for k = 0…m (meaningful from ``step`` on), (m + 1, 2, 2).
+    #: Σ_k the model predicts for k = 0…m (meaningful from ``step`` on), (m + 1, 2, 2); with
+    #: landmark fixes the covariance after step k's fix (``predicted_beliefs``).
     predicted: np.ndarray
     #: E M(N(p_k, Σ_k)) for k = 0…m (zero up to ``step``).
     unassisted: np.ndarray
     #: VOA per kind at steps 0…m (NaN where l ≤ step and at l = m: no candidate there).
     voa: dict[str, np.ndarray]
+    #: The inputs beyond the belief that the values depend on (what a fill job repeats).
+    fixes: Fixes | None = None
+    fix_cov: Cov | None = None
 
     def follows(self, plan_id: str, step: int, cov: Cov, rtol: float) -> bool:
         """Whether a belief at ``step`` with ``cov`` on ``plan_id`` is the predicted one:
@@ -207,6 +238,8 @@ def fill_job(
         piece,
         cast("tuple[Kind, ...]", tuple(table.voa)),
         cast('Literal["exact", "paper"]', table.method),
+        table.fixes,
+        table.fix_cov,
     )
 
 
@@ -215,7 +248,9 @@ def compute_table(settings: CoordinatorSettings, cmap: CostMap, job: TableJob) -
     unassisted cost of every step ahead and the predicted beliefs (the engine's work).
 
     The engine takes the belief as centred on the plan (spec §3: x_c ~ N(p_c, Σ_c)); the
-    reported mean is recorded with the decision but does not enter the VOA."""
+    reported mean is recorded with the decision but does not enter the VOA.  The plan's
+    landmark fixes (§11) enter every kind; approx_localization takes the helper's fix
+    covariance (§12: the job's, else the settings')."""
     from coordinator.voa.engine import Belief, compute_voa
 
     plan, m = job.plan, job.plan.m
@@ -226,7 +261,10 @@ def compute_table(settings: CoordinatorSettings, cmap: CostMap, job: TableJob) -
     voa: dict[str, np.ndarray] = {}
     seconds: list[float] = []
     unassisted: np.ndarray | None = None
+    fix_cov: Cov | None = job.fix_cov
     try:
+        if fix_cov is None and "approx_localization" in kinds:
+            fix_cov = helper_fix_cov(settings, cmap)
         for kind in kinds:
             values = np.full(m + 1, np.nan)
             voa[kind] = values
@@ -241,6 +279,8 @@ def compute_table(settings: CoordinatorSettings, cmap: CostMap, job: TableJob) -
                 steps,
                 belief=belief,
                 method=method,
+                fixes=job.fixes,
+                fix_cov=fix_cov if kind == "approx_localization" else None,
             )
             seconds.append(time.perf_counter() - t0)
             values[steps] = result.voa
@@ -250,8 +290,8 @@ def compute_table(settings: CoordinatorSettings, cmap: CostMap, job: TableJob) -
         elif unassisted is None:  # no step left to assist: only the remaining cost is needed
             from coordinator.voa.engine import unassisted_costs
 
-            unassisted = unassisted_costs(cmap, plan, job.noise, belief)
-        predicted = belief_covariances(plan, job.noise, job.step, belief.cov)
+            unassisted = unassisted_costs(cmap, plan, job.noise, belief, fixes=job.fixes)
+        predicted = predicted_beliefs(plan, job.noise, job.step, belief.cov, job.fixes)
     except ValueError as exc:  # ModelError / MapError are ValueErrors
         return TableResult(
             job.robot_id, job.plan_id, None, job.fill_of, job.piece, tuple(seconds), str(exc)
@@ -272,6 +312,8 @@ def compute_table(settings: CoordinatorSettings, cmap: CostMap, job: TableJob) -
         predicted,
         unassisted,
         voa,
+        job.fixes,
+        fix_cov,
     )
     return TableResult(job.robot_id, job.plan_id, table, job.fill_of, job.piece, tuple(seconds))
 

@@ -162,7 +162,7 @@ class Control:
             picks = intercepts_of(settings, plan.plan, b.step, plan.msg.speed, drone)
             if not picks:
                 raise Conflict(f"no step of robot {robot_id}'s plan ahead is feasible now")
-        job = job_of(view, [i.step for i in picks], settings)
+        job = job_of(view, [i.step for i in picks], settings, sh.fix_cov)
         assert job is not None
         t0 = time.perf_counter()
         result = compute_table(settings, sh.cmap, job)

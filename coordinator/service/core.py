@@ -47,6 +47,7 @@ from coordinator.service.shared import Dispatcher, Shared
 from coordinator.service.store import Decision, DecisionStatus, Store
 from coordinator.settings import CoordinatorSettings
 from robots.model.costmap import CostMap
+from robots.model.sensing import Landmarks
 from robots.wire.protocol import DECISION_SCHEMA, AssistMsg, BeliefMsg, Keys, PlanMsg
 
 log = logging.getLogger("voa.coordinator")
@@ -62,10 +63,18 @@ class Service:
         cmap: CostMap,
         dispatcher: Dispatcher | None = None,
         clock: Callable[[], float] = time.time,
+        landmarks: Landmarks | None = None,
     ) -> None:
+        """``landmarks``: the ``--landmarks`` file's, loaded in the map's frame (None: loaded
+        here from ``settings.landmarks`` when that names a file; LandmarkError if it is bad)."""
         self.store, self.cmap, self.dispatcher = store, cmap, dispatcher
         self.keys = Keys(settings.fleet)
-        self.fleet = FleetState(self.keys)
+        if landmarks is None and settings.landmarks:
+            from robots.model.sensing import load_landmarks
+
+            landmarks = load_landmarks(settings.landmarks, cmap)
+        self.landmarks = landmarks
+        self.fleet = FleetState(self.keys, landmarks)
         self.shared = Shared(settings, store, cmap, self.fleet, clock, dispatcher)
         self.outcomes = Outcomes(self.shared)
         self.decisions = Decisions(self.shared, self.outcomes)
@@ -119,6 +128,16 @@ class Service:
             self.cmap.version,
             self.settings.normalisation,
         )
+        if self.landmarks is not None:
+            sensing = self.landmarks.sensing
+            log.info(
+                "landmarks: %d from %s, fleet sensing %s",
+                len(self.landmarks.points),
+                self.settings.landmarks,
+                "none (robots declare their own)"
+                if sensing is None
+                else f"range {sensing.range:g}, cov {sensing.cov.tolist()}",
+            )
         return self
 
     def _declare(self) -> None:

@@ -16,7 +16,8 @@ payloads and liveliness changes under its own lock.  Beyond the wire schema
                      from before the robot process restarted (its plan id, a content hash,
                      and its sequence numbers repeat across runs, so only the run tells)
 ``step_out_of_range`` a belief step beyond the plan's ``m`` steps
-``bad_plan``         a plan the motion model refuses (e.g. all waypoints equal)
+``bad_plan``         a plan the motion model refuses (e.g. all waypoints equal, or a sensing
+                     covariance that is not one)
 ``plan_id_reused``   a different plan under the plan id already held
 ==================== =========================================================================
 
@@ -45,6 +46,7 @@ from functools import cached_property
 from typing import Any, Literal
 
 from robots.model.motion import ModelError, MotionNoise, Plan
+from robots.model.sensing import Fixes, Landmarks, Sensing, plan_fixes
 from robots.wire.protocol import BeliefMsg, Keys, PlanMsg, ProtocolError, decode
 
 MsgKind = Literal["plan", "belief"]
@@ -62,6 +64,9 @@ class TrackedPlan:
     msg: PlanMsg
     plan: Plan
     noise: MotionNoise
+    #: The steps with a landmark fix (§11): from the coordinator's landmarks and the plan's
+    #: own sensing, or else the landmarks file's (:func:`fixes_of`); None when no step is.
+    fixes: Fixes | None = None
 
     @cached_property
     def doc(self) -> dict[str, Any]:
@@ -95,9 +100,22 @@ class RobotView:
     version: int = 0
 
 
+def fixes_of(plan: Plan, msg: PlanMsg, landmarks: Landmarks | None) -> Fixes | None:
+    """The fixes ``plan`` gets (§11): near ``landmarks``, by the robot's own sensing when its
+    plan declares one (range 0: it senses nothing), else by the landmarks file's.  Raises
+    ModelError for a sensing covariance the model refuses."""
+    if landmarks is None:
+        return None
+    if msg.sensing is None:
+        return plan_fixes(plan, landmarks, landmarks.sensing)
+    return plan_fixes(plan, landmarks, Sensing.of(msg.sensing.range, msg.sensing.cov))
+
+
 class FleetState:
-    def __init__(self, keys: Keys) -> None:
+    def __init__(self, keys: Keys, landmarks: Landmarks | None = None) -> None:
         self._keys = keys
+        #: The coordinator's landmarks (``--landmarks``), in the map's frame.
+        self.landmarks = landmarks
         self._plans: dict[str, TrackedPlan] = {}
         self._beliefs: dict[str, BeliefMsg] = {}
         self._last_seq: dict[str, int] = {}
@@ -145,11 +163,12 @@ class FleetState:
         try:
             plan = Plan.from_waypoints(msg.waypoints, msg.step_length)
             noise = MotionNoise(msg.noise.q, frame=msg.noise.frame)  # type: ignore[arg-type]
+            fixes = fixes_of(plan, msg, self.landmarks)
         except ModelError as exc:
             return Verdict(False, robot_id, "bad_plan", str(exc))
         if robot_id not in self._plans and robot_id not in self._online:
             self._ids = None
-        self._plans[robot_id] = TrackedPlan(msg, plan, noise)
+        self._plans[robot_id] = TrackedPlan(msg, plan, noise, fixes)
         # The old plan's belief and sequence say nothing about the new plan.
         self._beliefs.pop(robot_id, None)
         self._last_seq.pop(robot_id, None)

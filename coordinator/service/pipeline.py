@@ -24,6 +24,7 @@ from typing import Any
 
 from coordinator.decide.normalise import Intercept, candidate_lattice
 from coordinator.decide.scoring import (
+    Cov,
     RobotScores,
     TableJob,
     TableResult,
@@ -306,7 +307,7 @@ class VoaPipeline:
                     self._why_new[rid] = "departed"
                 lattice = candidate_lattice(plan.plan.m, self.shared.settings.max_candidates)
                 ahead = [l for l in lattice if l > b.step]
-                job = job_of(view, ahead, self.shared.settings)
+                job = job_of(view, ahead, self.shared.settings, self.shared.fix_cov)
             if job is not None:
                 jobs.append(job)
                 self._in_flight[rid] = view
@@ -491,9 +492,16 @@ class VoaPipeline:
             self.voa_seconds.observe(seconds)
 
 
-def job_of(view: RobotView, steps: Iterable[int], settings: CoordinatorSettings) -> TableJob | None:
+def job_of(
+    view: RobotView,
+    steps: Iterable[int],
+    settings: CoordinatorSettings,
+    fix_cov: Cov | None = None,
+) -> TableJob | None:
     """The job of a new table from a robot's latest belief, starting with ``steps``, under
-    the policy of ``settings`` (None without a plan or a belief)."""
+    the policy of ``settings``, with its plan's landmark fixes and the helper's fix
+    covariance ``fix_cov`` (map frame; None: the settings') — None without a plan or a
+    belief."""
     if view.plan is None or view.belief is None:
         return None
     b, cov = view.belief, view.belief.cov
@@ -508,6 +516,8 @@ def job_of(view: RobotView, steps: Iterable[int], settings: CoordinatorSettings)
         tuple(steps),
         kinds=tuple(settings.kinds),
         method=settings.localization_method,
+        fixes=view.plan.fixes,
+        fix_cov=fix_cov,
     )
 
 

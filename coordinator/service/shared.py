@@ -15,7 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-from coordinator.decide.scoring import RobotScores
+from coordinator.decide.scoring import Cov, RobotScores, helper_fix_cov
 from coordinator.service.event_feed import decision_payload
 from coordinator.service.events import EventHub
 from coordinator.service.fleet import FleetState
@@ -131,11 +131,15 @@ class Shared:
     policy_version: int = 0
     #: The live event stream (``GET /events``): every part publishes to it, from any thread.
     events: EventHub = field(init=False)
+    #: The helper's fix covariance R_h in the map's frame (approx_localization, §12): what
+    #: its VOA is computed with and what its assists carry.
+    fix_cov: Cov = field(init=False)
 
     def __post_init__(self) -> None:
         self.events = EventHub(
             self.settings.events_ring, wake_interval_s=self.settings.events_wake_s
         )
+        self.fix_cov = helper_fix_cov(self.settings, self.cmap)
 
     def drone_state(self) -> DroneState | None:
         """The drone's real state (None without a drone or while it cannot fly)."""
