@@ -6,6 +6,9 @@ its ``VOA_*`` variable and default).  ``--mavlink`` (``VOA_MAVLINK``) attaches t
 e.g. ``tcp:127.0.0.1:5760``; without it decisions stay ``proposed``.  ``--mavlink-signing-key
 FILE`` (or ``--security DIR`` holding ``mavlink-signing.key``) signs that link with MAVLink 2
 (``drone/signing.py``); a key file that cannot be used is a bad setting (exit 2).
+``--landmarks FILE`` (``VOA_LANDMARKS``) gives the robots landmark fixes (docs/model.md §11);
+a file that cannot be read is a bad setting too, and so is ``approx_localization`` among
+the kinds with ``--localization-method paper`` (§12 has no paper recipe).
 
 SIGTERM or SIGINT: uvicorn stops accepting requests, waits at most ``shutdown_timeout_s`` for
 open ones, then the lifespan closes the service (worker, bus) and the store; exit 0.
@@ -17,10 +20,13 @@ import argparse
 import logging
 import signal
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from coordinator.settings import CoordinatorSettings
 from robots.wire.config import add_options, load
+
+if TYPE_CHECKING:
+    from robots.model.costmap import CostMap
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,10 +47,14 @@ def mavlink_signing_key(settings: CoordinatorSettings) -> bytes | None:
     return None
 
 
-def drone_dispatcher(settings: CoordinatorSettings, signing_key: bytes | None = None) -> Any:
-    """The DroneDispatcher ``settings`` describe, or None without ``mavlink``."""
+def drone_dispatcher(
+    settings: CoordinatorSettings, cmap: CostMap, signing_key: bytes | None = None
+) -> Any:
+    """The DroneDispatcher ``settings`` describe on ``cmap`` (its frame: the fix covariance's
+    approx_localization assists carry), or None without ``mavlink``."""
     if not settings.mavlink:
         return None
+    from coordinator.decide.scoring import helper_fix_cov
     from coordinator.service.dispatcher import DroneConfig, DroneDispatcher
     from drone.client.mapframe import MapFrame
     from drone.frames import Geodetic
@@ -60,6 +70,7 @@ def drone_dispatcher(settings: CoordinatorSettings, signing_key: bytes | None = 
             reserve_s=settings.helper_reserve_s,
             overhead_s=settings.helper_overhead_s,
             signing_key=signing_key,
+            fix_cov=helper_fix_cov(settings, cmap),
         )
     )
 
@@ -71,6 +82,7 @@ def run(args: argparse.Namespace) -> int:
     from coordinator.service.tokens import read_tokens_file
     from robots.model.costmap import MapError
     from robots.model.mapfiles import load_map
+    from robots.model.sensing import load_landmarks
     from robots.wire.security import COORDINATOR
 
     logging.basicConfig(
@@ -82,13 +94,15 @@ def run(args: argparse.Namespace) -> int:
         if settings.tokens_file:  # read again at start-up; a malformed line stops us here
             read_tokens_file(settings.tokens_file)
         cmap = load_map(settings.map)
+        landmarks = load_landmarks(settings.landmarks, cmap) if settings.landmarks else None
         signing_key = mavlink_signing_key(settings)
-    except (MapError, ValueError, OSError) as exc:  # ConfigError, TokenError, SigningKeyError
+    except (MapError, ValueError, OSError) as exc:  # ConfigError, TokenError, SigningKeyError,
+        # LandmarkError
         print(f"voa: error: {exc}", file=sys.stderr)
         return 2
     from coordinator.api.events import stop_streams
 
-    app = create_app(settings, cmap, drone_dispatcher(settings, signing_key))
+    app = create_app(settings, cmap, drone_dispatcher(settings, cmap, signing_key), landmarks)
     config = uvicorn.Config(
         app,
         host=settings.api_host,

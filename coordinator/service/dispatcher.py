@@ -10,7 +10,14 @@ One job at a time, on the dispatcher's own thread, through a :class:`~drone.clie
 - ``assisting``: the drone is over ``p_l`` and the robot has been sent its
   ``robots/<id>/assist`` (kept pending by the robot until it reaches step ``l``);
 - ``completed``: the robot's belief shows the reset — relocation: covariance ``Σ_{l→k}``
-  (zero at step ``l``); localization: a corrective path driven, then the plan resumed.
+  (zero at step ``l``); localization and approx_localization: a corrective path driven,
+  then the plan resumed (or, with no correction needed, the fix's covariance at step ``l``:
+  zero, or at most the helper's ``R_h``).
+
+approx_localization (docs/model.md §12) is flown as localization is — to the intercept
+``p_l``, hovering over the robot for the fix, served up to step ``l`` itself — and its
+assist carries the helper's fix covariance ``fix_cov`` (``DroneConfig.fix_cov``, R_h in the
+map's frame; no measured ``fix``: the simulated robot draws it).
 
 It follows the portable habits of ``spec/mavlink-vehicle.md`` through the Pilot: no reliance
 on ACKs ArduCopter does not send, bounded resends, position targets confirmed from
@@ -91,6 +98,8 @@ class DroneConfig:
     state_wait_s: float = 2.0
     #: MAVLink 2 signing key of the link (drone/signing.py); None: unsigned.
     signing_key: bytes | None = field(default=None, repr=False)
+    #: The helper's fix covariance R_h (map frame, m²): approx_localization's assists carry it.
+    fix_cov: tuple[tuple[float, float], tuple[float, float]] = ((0.0, 0.0), (0.0, 0.0))
 
 
 class JobEnded(Exception):
@@ -587,17 +596,8 @@ class DroneDispatcher:
         wait for its belief to show the reset.  ``reason``: the ``assisting`` entry's (None:
         the assist is sent first, as on arrival)."""
         c, d = self.config, job.decision
-        plan_id = d.record.plan_id
         held = fleet.belief_of(d.robot_id)  # its run: an assist replayed into another is refused
-        msg = AssistMsg(
-            schema="voa.assist/1",
-            robot_id=d.robot_id,
-            decision_id=d.id,
-            kind=d.kind,
-            step=d.step,
-            plan_id=plan_id,
-            run_id=held.run_id if held is not None else None,
-        )
+        msg = assist_message(d, held.run_id if held is not None else None, c.fix_cov)
         if reason is None:
             fleet.send_assist(msg)
             self._set_phase(job, "assisting", f"over p_{d.step}; assist sent")
@@ -606,12 +606,15 @@ class DroneDispatcher:
             self._set_phase(job, "assisting", reason)
             sent_at = -math.inf  # sent again below unless the robot is already at the step
         q_trace = float(plan.noise.q[0][0] + plan.noise.q[1][1])
+        fix_trace = c.fix_cov[0][0] + c.fix_cov[1][1] if d.kind == "approx_localization" else 0.0
         seen_correcting = False
         while True:
             self._watch(pilot, fleet, job, deadline, before_step=False)
             b = fleet.belief_of(d.robot_id)
             if b is not None and b.step >= d.step:
-                done, seen_correcting = _reset_seen(d.kind, d.step, b, q_trace, seen_correcting)
+                done, seen_correcting = _reset_seen(
+                    d.kind, d.step, b, q_trace, seen_correcting, fix_trace
+                )
                 if done:
                     self._set_phase(job, "completed", f"robot belief reset at step {d.step}")
                     return
@@ -748,15 +751,43 @@ def take_back(
     )
 
 
+def assist_message(
+    d: Decision,
+    run_id: str | None,
+    fix_cov: tuple[tuple[float, float], tuple[float, float]],
+) -> AssistMsg:
+    """The assist of decision ``d`` for the robot's run ``run_id``: approx_localization's
+    carries the helper's fix covariance ``fix_cov`` (the wire requires it there and refuses
+    it for the other kinds)."""
+    return AssistMsg(
+        schema="voa.assist/1",
+        robot_id=d.robot_id,
+        decision_id=d.id,
+        kind=d.kind,
+        step=d.step,
+        plan_id=d.record.plan_id,
+        run_id=run_id,
+        fix_cov=fix_cov if d.kind == "approx_localization" else None,
+        fix=None,  # measured by a real helper; a simulated robot draws its own
+    )
+
+
 def _reset_seen(
-    kind: str, step: int, b: BeliefMsg, q_trace: float, seen_correcting: bool
+    kind: str,
+    step: int,
+    b: BeliefMsg,
+    q_trace: float,
+    seen_correcting: bool,
+    fix_trace: float = 0.0,
 ) -> tuple[bool, bool]:
     """(reset shown, corrective path seen) for a belief at or past the assisted ``step``.
 
     Relocation: the covariance restarts at step ``l`` — ``Σ_{l→k}`` has trace
     ``(k − l)·tr Q`` (the trace of a per-step ``Q`` does not depend on its direction).
     Localization: ``correcting`` at step ``l`` and then the plan resumed, or no correction
-    needed (on ``p_l`` with zero covariance).
+    needed (on ``p_l`` with zero covariance).  approx_localization likewise, its belief
+    after a fix needing no correction being the Kalman posterior ``P_0``, whose trace is at
+    most ``fix_trace`` (tr R_h: the posterior is below the fix's own covariance).
     """
     trace = b.cov[0][0] + b.cov[1][1]
     if kind == "relocation":
@@ -766,4 +797,4 @@ def _reset_seen(
         return False, True
     if seen_correcting:
         return True, True
-    return b.step == step and trace <= RESET_TOL, False
+    return b.step == step and trace <= fix_trace + RESET_TOL * max(1.0, fix_trace), False
