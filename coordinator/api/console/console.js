@@ -8,12 +8,12 @@
 // the user gave (kept in localStorage, or taken from the URL's #token=...).
 
 const TOKEN_KEY = "voa.console.token";
-const KINDS = ["relocation", "localization"];
+const KINDS = ["relocation", "localization", "approx_localization"];
 const TERMINAL = new Set(["completed", "failed", "cancelled"]);
 const MAX_DECISIONS = 100;
 const MAX_AUDIT = 50;
 const COLOURS = ["#d92d20", "#1570ef", "#079455", "#dc6803", "#7a5af8", "#0e9384", "#dd2590", "#4e5ba6"];
-const KIND_COLOUR = { relocation: "#1f6feb", localization: "#e36209" };
+const KIND_COLOUR = { relocation: "#1f6feb", localization: "#e36209", approx_localization: "#9a6700" };
 const NOW_COLOUR = "#8250df";
 const STATUS_COLOUR = {
   proposed: "#98a2b3",
@@ -787,7 +787,7 @@ function sizeCanvas(canvas, cssWidth, cssHeight) {
   return ctx;
 }
 
-// One robot's VOA over its candidate steps, both kinds, on axes from step 0 to m.
+// One robot's VOA over its candidate steps, every kind, on axes from step 0 to m.
 function drawVoa(canvas, entry, shown, active) {
   const W = canvas.clientWidth || 240;
   const H = canvas.clientHeight || 110;
