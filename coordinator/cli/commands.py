@@ -4,6 +4,10 @@
 Bad arguments exit with status 2 and a one-line reason. ``--map paper:SEED`` generates the
 paper's random map for that seed, ``--map floorplan:SEED[:WxH]`` a floor plan, instead of
 reading a file.
+
+``--landmarks FILE`` gives the path landmark fixes (docs/model.md §11) by the file's own
+sensing model; ``--kind approx_localization`` (§12) needs the helper's fix covariance
+``--fix-cov RXX,RXY,RYY`` (in the map file's frame, like ``--q``) and the exact method.
 """
 
 from __future__ import annotations
@@ -11,12 +15,19 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from typing import Any
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from robots.model.costmap import CostMap, MapError
 from robots.model.motion import ModelError, MotionNoise, Plan
+
+if TYPE_CHECKING:
+    from robots.model.sensing import Fixes
+
+#: The kinds of assistance ``compute`` and ``aecd`` take.
+KINDS = ("relocation", "localization", "approx_localization")
 
 
 class UsageError(ValueError):
@@ -69,8 +80,25 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--step-length", type=float, default=1.0, help="metres per step (default 1)")
     add_noise_arguments(p, required=True)
-    p.add_argument("--kind", required=True, choices=["relocation", "localization"])
-    p.add_argument("--method", default="exact", choices=["exact", "paper"], help="localization")
+    p.add_argument("--kind", required=True, choices=KINDS)
+    p.add_argument(
+        "--method",
+        default="exact",
+        choices=["exact", "paper"],
+        help="localization (approx_localization: exact only)",
+    )
+    p.add_argument(
+        "--landmarks",
+        metavar="FILE",
+        help="landmarks file (YAML or JSON: landmarks [{x, y}] and sensing {range, cov}, in "
+        "the map file's frame): steps whose planned point is within range get a fix (§11)",
+    )
+    p.add_argument(
+        "--fix-cov",
+        metavar="RXX,RXY,RYY",
+        help="the helper's fix covariance R_h (m², map file's frame) of approx_localization "
+        "(§12; required for that kind, refused for the others)",
+    )
     p.add_argument(
         "--candidates",
         default="paper",
@@ -148,9 +176,41 @@ def run_map(args: argparse.Namespace) -> int:
     return 0
 
 
+@dataclass(frozen=True)
+class Inputs:
+    """What ``compute`` and ``aecd`` run on, every value in the map's own frame."""
+
+    cmap: CostMap
+    plan: Plan
+    noise: MotionNoise
+    candidates: str | list[int]
+    #: The plan's landmark fixes (None: no landmarks, or no step near one).
+    fixes: Fixes | None = None
+    #: R_h of approx_localization (None for the other kinds).
+    fix_cov: np.ndarray | None = None
+
+
 def load_inputs(args: argparse.Namespace) -> tuple[CostMap, Plan, MotionNoise, str | list[int]]:
+    """The map, plan, noise and candidates of ``args`` (:func:`inputs_of` has the rest)."""
+    i = inputs_of(args)
+    return i.cmap, i.plan, i.noise, i.candidates
+
+
+def inputs_of(args: argparse.Namespace) -> Inputs:
+    """The map, plan, noise, candidates, fixes and fix covariance of ``args``.  Raises
+    UsageError, MapError, ModelError (LandmarkError) or OSError."""
     from robots.model.mapfiles import load_map
 
+    if args.kind == "approx_localization" and args.method == "paper":
+        raise UsageError(
+            "--kind approx_localization has no paper recipe (docs/model.md §12): use --method exact"
+        )
+    if args.kind == "approx_localization" and args.fix_cov is None:
+        raise UsageError(
+            "--kind approx_localization needs the helper's fix covariance --fix-cov RXX,RXY,RYY"
+        )
+    if args.kind != "approx_localization" and args.fix_cov is not None:
+        raise UsageError(f"--fix-cov is for --kind approx_localization, not {args.kind}")
     origin = (args.origin[0], args.origin[1]) if args.origin else None
     cmap = load_map(
         args.map, resolution=args.resolution, origin=origin, outside_cost=args.outside_cost
@@ -160,7 +220,28 @@ def load_inputs(args: argparse.Namespace) -> tuple[CostMap, Plan, MotionNoise, s
     plan = Plan.from_waypoints(cmap.to_map_frame(parse_path(args.path)), args.step_length)
     noise = noise_of(args, cmap)
     assert noise is not None, "argparse requires one noise flag"
-    return cmap, plan, noise, parse_candidates(args.candidates)
+    fixes = landmark_fixes(args.landmarks, cmap, plan) if args.landmarks else None
+    fix_cov = None
+    if args.fix_cov is not None:
+        from robots.model.sensing import as_cov
+
+        rxx, rxy, ryy = _floats(args.fix_cov, 3, "--fix-cov")
+        fix_cov = cmap.cov_to_map_frame(as_cov([rxx, rxy, ryy], "--fix-cov"))
+    return Inputs(cmap, plan, noise, parse_candidates(args.candidates), fixes, fix_cov)
+
+
+def landmark_fixes(path: str, cmap: CostMap, plan: Plan) -> Fixes | None:
+    """The fixes of ``plan`` near the landmarks of file ``path``, by the file's sensing
+    (UsageError when it has none: there is no robot here to declare one)."""
+    from robots.model.sensing import load_landmarks, plan_fixes
+
+    landmarks = load_landmarks(path, cmap)
+    if landmarks.sensing is None:
+        raise UsageError(
+            f"--landmarks {path}: the file has no sensing model (sensing: {{range, cov}}), "
+            "so no step would get a fix"
+        )
+    return plan_fixes(plan, landmarks, landmarks.sensing)
 
 
 def _fail(message: str) -> int:
@@ -172,8 +253,18 @@ def run_compute(args: argparse.Namespace) -> int:
     from coordinator.voa.engine import compute_voa
 
     try:
-        cmap, plan, noise, candidates = load_inputs(args)
-        result = compute_voa(cmap, plan, noise, args.kind, candidates, method=args.method)
+        i = inputs_of(args)
+        plan = i.plan
+        result = compute_voa(
+            i.cmap,
+            plan,
+            i.noise,
+            args.kind,
+            i.candidates,
+            method=args.method,
+            fixes=i.fixes,
+            fix_cov=i.fix_cov,
+        )
     except (MapError, ModelError, UsageError, ValueError, OSError) as exc:
         return _fail(str(exc))
     rows = [
@@ -191,17 +282,20 @@ def run_aecd(args: argparse.Namespace) -> int:
     from coordinator.voa.aecd import run_aecd as aecd
 
     try:
-        cmap, plan, noise, candidates = load_inputs(args)
+        i = inputs_of(args)
+        plan = i.plan
         with tqdm(total=args.runs, unit="run", file=sys.stderr, disable=None, leave=False) as bar:
             result = aecd(
-                cmap,
+                i.cmap,
                 plan,
-                noise,
+                i.noise,
                 args.kind,
-                candidates,
+                i.candidates,
                 runs=args.runs,
                 seed=args.seed,
                 progress=lambda done, _total: bar.update(done - bar.n),
+                fixes=i.fixes,
+                fix_cov=i.fix_cov,
             )
     except (MapError, ModelError, UsageError, ValueError, OSError) as exc:
         return _fail(str(exc))
