@@ -26,7 +26,11 @@ Beliefs follow the model (spec §3): the belief at step ``k`` is centred on the 
 with the predicted covariance ``Σ_k = Σ_{j≤k} Q_j`` (``robots.model.motion.belief_covariances``,
 Σ_0 = 0), so the coordinator may score it from the robot's VOA table.  Noise: ``voa
 compute``'s flags (``--delta-sigma | --q | --q-path``), by default ΔΣ = 0.2 m² per metre
-driven (0.2 per 1 m step, 0.05 per 0.25 m step).  The robots drive ``--step-length ·
+driven (0.2 per 1 m step, 0.05 per 0.25 m step).  With ``--landmarks FILE`` the coordinator
+is given the file too, and the robots (declaring no sensing of their own: the file's) take
+the fixes it gives (docs/model.md §11): the belief at a fixed step is the covariance after
+its fix, ``P_k`` of ``robots.model.sensing.predict``, marked ``fixed``, so beliefs still
+follow the coordinator's prediction.  The robots drive ``--step-length ·
 --rate`` m/s (one step per belief), the helper waits at the map's centre and flies 10 m/s.
 
 Figures (the coordinator's from ``/metrics`` after the load has drained):
@@ -92,9 +96,10 @@ if TYPE_CHECKING:
 
     from robots.model.costmap import CostMap
     from robots.model.motion import MotionNoise, Plan
+    from robots.model.sensing import Landmarks
 
 #: Kinds of assistance the coordinator may be asked to consider.
-KINDS = ("relocation", "localization")
+KINDS = ("relocation", "localization", "approx_localization")
 #: Default noise: the paper's ΔΣ = 0.2 m² per 1 m step, i.e. per metre driven.
 NOISE_PER_M = 0.2
 #: How long to wait, after the load, for the last beliefs to be scored (s).
@@ -121,7 +126,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--kinds",
         default="relocation",
-        help="VOA_KINDS: relocation, localization or both comma-separated (relocation)",
+        help="VOA_KINDS: relocation, localization, approx_localization, comma-separated "
+        "(relocation)",
+    )
+    p.add_argument(
+        "--landmarks",
+        metavar="FILE",
+        help="landmarks file with a sensing model, for the coordinator (VOA_LANDMARKS) and "
+        "the robots' fixes",
+    )
+    p.add_argument(
+        "--fix-cov",
+        metavar="RXX,RXY,RYY",
+        help="VOA_FIX_COV: the helper's fix covariance of approx_localization (the default's)",
     )
     add_noise_arguments(p, required=False)
     p.add_argument("--candidates", type=int, default=5, help="VOA_MAX_CANDIDATES (5)")
@@ -163,6 +180,9 @@ class Setting:
     noise: MotionNoise
     kinds: list[str]
     helper_home: tuple[float, float]  # m, map frame
+    #: ``--landmarks``, resolved, and its landmarks in the map's frame (None: none).
+    landmarks_path: str | None = None
+    landmarks: Landmarks | None = None
 
 
 def parse_kinds(text: str) -> list[str]:
@@ -171,7 +191,8 @@ def parse_kinds(text: str) -> list[str]:
     bad = [k for k in kinds if k not in KINDS]
     if not kinds or bad or len(set(kinds)) != len(kinds):
         raise BenchError(
-            f"--kinds must be relocation, localization or both comma-separated, got {text!r}"
+            "--kinds must be relocation, localization, approx_localization or several "
+            f"comma-separated, got {text!r}"
         )
     return kinds
 
@@ -217,6 +238,7 @@ def build_setting(args: argparse.Namespace, log: Any = None) -> Setting:
     from robots.model.mapfiles import is_named, load_map
     from robots.model.mapgen import FreeSpace
     from robots.model.motion import ModelError, MotionNoise, Plan
+    from robots.model.sensing import load_landmarks
 
     n, rate = args.robots, args.rate
     kinds = parse_kinds(args.kinds)
@@ -272,12 +294,22 @@ def build_setting(args: argparse.Namespace, log: Any = None) -> Setting:
                 f"paths of {length:g} m at {step:g} m steps (m = {m})"
             )
         noise = noise_of(args, cmap) or MotionNoise.isotropic(NOISE_PER_M * step)
+        landmarks_path: str | None = None
+        landmarks: Landmarks | None = None
+        if getattr(args, "landmarks", None):
+            landmarks_path = str(Path(args.landmarks).resolve())
+            landmarks = load_landmarks(landmarks_path, cmap)
+            if landmarks.sensing is None:
+                raise BenchError(
+                    f"--landmarks {args.landmarks}: the file has no sensing model (sensing: "
+                    "{range, cov}); the bench's robots take the fleet's"
+                )
     except (MapError, ModelError, UsageError, OSError) as exc:
         raise BenchError(str(exc)) from None
     ny, nx = cmap.shape
     ox, oy = cmap.origin
     home = (ox + nx * cmap.resolution / 2, oy + ny * cmap.resolution / 2)
-    return Setting(cmap, spec, description, plans, noise, kinds, home)
+    return Setting(cmap, spec, description, plans, noise, kinds, home, landmarks_path, landmarks)
 
 
 def _noise_text(noise: MotionNoise) -> str:
@@ -305,24 +337,46 @@ def plan_message(rid: str, plan_id: str, plan: Plan, noise: MotionNoise, speed: 
     return json.dumps(doc).encode()
 
 
+def predicted_beliefs(
+    plan: Plan, noise: MotionNoise, landmarks: Landmarks | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """The covariances a robot on ``plan`` reports at steps 0…m from Σ_0 = 0, and which
+    steps have a fix: §3's ``Σ_k``, or with ``landmarks`` (their own sensing) §11's
+    ``P_k``, the covariance after step k's fix."""
+    import numpy as np
+
+    from robots.model.motion import belief_covariances, step_covariances
+    from robots.model.sensing import plan_fixes, predict
+
+    fixes = None if landmarks is None else plan_fixes(plan, landmarks, landmarks.sensing)
+    if fixes is None:
+        return belief_covariances(plan, noise), np.zeros(plan.m + 1, dtype=bool)
+    return predict(step_covariances(plan, noise), fixes, 0, np.zeros((2, 2)))[1], fixes.steps
+
+
 def robot_schedule(
-    rid: str, plans: list[Plan], noise: MotionNoise, first: int, beliefs: int, rate: float
+    rid: str,
+    plans: list[Plan],
+    noise: MotionNoise,
+    first: int,
+    beliefs: int,
+    rate: float,
+    landmarks: Landmarks | None = None,
 ) -> list[tuple[bytes | None, bytes]]:
     """Robot ``rid``'s ``beliefs`` messages in order: (a new plan to publish first or None,
     the belief).  It starts at step ``first`` of ``plans[0]``, one step per belief, each
     plan's steps 0…m, then the next plan; the belief at step k is ``N(p_k, Σ_k)`` with the
-    model's predicted ``Σ_k`` (Σ_0 = 0); seq counts on across plans."""
-    from robots.model.motion import belief_covariances
-
+    model's predicted ``Σ_k`` (Σ_0 = 0; with ``landmarks`` the post-fix ``P_k``, and
+    ``fixed`` at a fixed step); seq counts on across plans."""
     speed = plans[0].step_length * rate
     out: list[tuple[bytes | None, bytes]] = []
     j, k = 0, first
-    covs = belief_covariances(plans[0], noise)
+    covs, fixed = predicted_beliefs(plans[0], noise, landmarks)
     for seq in range(beliefs):
         new_plan = None
         if k > plans[j].m:
             j, k = j + 1, 0
-            covs = belief_covariances(plans[j], noise)
+            covs, fixed = predicted_beliefs(plans[j], noise, landmarks)
             new_plan = plan_message(rid, f"lb-{rid}-{j}", plans[j], noise, speed)
         cov = covs[k]
         belief = {
@@ -335,6 +389,8 @@ def robot_schedule(
             "mean": [float(v) for v in plans[j].points[k]],
             "cov": [[float(cov[0, 0]), float(cov[0, 1])], [float(cov[1, 0]), float(cov[1, 1])]],
         }
+        if fixed[k]:
+            belief["fixed"] = True
         out.append((new_plan, json.dumps(belief).encode()))
         k += 1
     return out
@@ -512,12 +568,19 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
         "VOA_NORMALISATION": "path_length",
         "VOA_KINDS": kinds,
     }
+    if getattr(args, "fix_cov", None):
+        env["VOA_FIX_COV"] = args.fix_cov
     m = setting.plans[0][0].m
     described = (
         f"{n} robots at {rate:g} Hz for {args.duration:g} s; {setting.description}, "
         f"{_noise_text(setting.noise)}, VOA_KINDS={kinds}, VOA_MAX_CANDIDATES={args.candidates}"
         f", VOA_DEBOUNCE_S={args.debounce:g}, VOA_WORKERS={args.workers}; REST {args.rest_rps:g}"
         " rps"
+        + (
+            f"; {len(setting.landmarks.points)} landmarks ({setting.landmarks_path})"
+            if setting.landmarks is not None
+            else ""
+        )
         + (
             f"; {args.sse_clients} /events clients (nice {READERS_NICE}), VOA_EVENTS_WAKE_S="
             + os.environ.get(
@@ -532,7 +595,15 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
     firsts = start_steps(n, m)
     log(f"building {n * beliefs_each} beliefs")
     schedules = [
-        robot_schedule(f"r{i}", setting.plans[i], setting.noise, firsts[i], beliefs_each, rate)
+        robot_schedule(
+            f"r{i}",
+            setting.plans[i],
+            setting.noise,
+            firsts[i],
+            beliefs_each,
+            rate,
+            setting.landmarks,
+        )
         for i in range(n)
     ]
     speed = setting.plans[0][0].step_length * rate
@@ -555,6 +626,7 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
         "step_length_m": setting.plans[0][0].step_length,
         "path_steps": m,
         "kinds": setting.kinds,
+        "landmarks": setting.landmarks_path,
         "noise_q": setting.noise.q.tolist(),
         "noise_frame": setting.noise.frame,
         "max_candidates": args.candidates,
@@ -583,6 +655,7 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
             str(tmp / "voa.db"),
             "--map",
             map_spec,
+            *(("--landmarks", setting.landmarks_path) if setting.landmarks_path else ()),
             *security,
         )
 
