@@ -25,7 +25,7 @@ from robots.model.motion import (
     resolve_candidates,
     step_covariances,
 )
-from robots.model.sensing import Fixes, as_cov, kalman_gain, predict, updated
+from robots.model.sensing import Fixes, Sensing, as_cov, kalman_gain, updated
 
 FloatArray = NDArray[np.float64]
 
@@ -74,12 +74,15 @@ def run_aecd(
     progress: Callable[[int, int], None] | None = None,
     fixes: Fixes | None = None,
     fix_cov: ArrayLike | None = None,
+    truth: TruthSensing | None = None,
 ) -> AecdResult:
     """AECD per candidate over ``runs`` paired runs, drawn in fixed-size chunks so that any
     number of runs fits in memory and the result depends only on (seed, runs).
 
     ``fixes``: the plan's landmark fixes (§11); ``fix_cov``: approx_localization's ``R_h``
-    (§12).  Without them the draws and the arithmetic are the ones they always were."""
+    (§12).  Without them the draws and the arithmetic are the ones they always were.
+    ``truth``: fixes decided by the runs' true positions instead of ``fixes`` (the study of
+    what §11's planned-point rule approximates; VOA is not expected to match it)."""
     belief = belief or Belief()
     check_step(plan, belief.step, "current step", lo=0, hi=plan.m)
     if kind not in ("relocation", "localization", "approx_localization"):
@@ -109,10 +112,12 @@ def run_aecd(
     done = 0
     while done < runs:
         n = min(CHUNK_RUNS, runs - done)
-        if fixes is None and r_h is None:
+        if fixes is None and r_h is None and truth is None:
             diffs, cost = _chunk(cmap, plan, noise, kind, steps, belief, rng, n)
         else:
-            diffs, cost = _chunk_sensing(cmap, plan, noise, kind, steps, belief, rng, n, fixes, r_h)
+            diffs, cost = _chunk_sensing(
+                cmap, plan, noise, kind, steps, belief, rng, n, fixes, r_h, truth
+            )
         total += diffs.sum(axis=0)
         total_sq += np.square(diffs).sum(axis=0)
         unassisted += float(cost.sum())
@@ -246,6 +251,7 @@ def _chunk_sensing(
     runs: int,
     fixes: Fixes | None,
     r_h: FloatArray | None,
+    truth: TruthSensing | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """``_chunk`` for robots that take fixes: each step's fix ``z = x_k + v`` is drawn and
     the robot steers from its Kalman estimate, so a run is driven step by step
@@ -259,27 +265,27 @@ def _chunk_sensing(
     eps = np.einsum("kij,nkj->nki", noise.factor(plan.step_directions()), z)
     w, v = np.linalg.eigh(start_cov)
     offset0 = z0 @ (v * np.sqrt(np.clip(w, 0.0, None))).T
-    vf = _draws(rng, runs, m, None if fixes is None else fixes.cov)
+    fix_cov = truth.sensing.cov if truth is not None else None if fixes is None else fixes.cov
+    vf = _draws(rng, runs, m, fix_cov)
     vh = rng.standard_normal((runs, 2)) @ _root(r_h).T if r_h is not None else None
-    x, err = _drive(plan, q, fixes, eps, vf, c, offset0, start_cov)
+    x, err, beliefs = _drive(plan, q, fixes, eps, vf, c, offset0, start_cov, truth)
     cost = cmap.lookup(x)
     cost[:, : c + 1] = 0.0
     diffs = np.empty((runs, len(steps)))
     zero = np.zeros((runs, 2))
     if kind == "relocation":
         for i, l in enumerate(steps):
-            xr, _ = _drive(plan, q, fixes, eps, vf, l, zero, np.zeros((2, 2)))
+            xr = _drive(plan, q, fixes, eps, vf, l, zero, np.zeros((2, 2)), truth)[0]
             assisted = float(cmap.lookup(plan.points[l])) + cmap.lookup(xr[:, l + 1 :]).sum(1)
             diffs[:, i] = cost[:, l:].sum(axis=1) - assisted
         return diffs, cost[:, c + 1 :].sum(axis=1)
-    post = predict(q, fixes, c, start_cov)[1]
     starts = []
     for l in steps:
         # The estimate the corrective path starts from, and the posterior P_0 (§12).
         if vh is None or r_h is None:
             starts.append((x[:, l], np.zeros((2, 2))))
             continue
-        prior = post[l]  # after a landmark fix at l, if any; else D_l
+        prior = beliefs[l]  # after a landmark fix at l, if any; else D_l
         gain = kalman_gain(prior, r_h)
         e_l = err[:, l]
         starts.append(
@@ -293,7 +299,7 @@ def _chunk_sensing(
     zc = rng.standard_normal((runs, int(np.ceil(far / plan.step_length)) + 1, 2))
     for i, (l, (estimate, p0)) in enumerate(zip(steps, starts, strict=True)):
         corrective, end, b0 = _corrective(cmap, noise, plan, l, x[:, l], estimate, p0, zc)
-        xa, _ = _drive(plan, q, fixes, eps, vf, l, end - plan.points[l], b0)
+        xa = _drive(plan, q, fixes, eps, vf, l, end - plan.points[l], b0, truth)[0]
         assisted = corrective + cmap.lookup(xa[:, l + 1 :]).sum(axis=1)
         diffs[:, i] = cost[:, l + 1 :].sum(axis=1) - assisted
     return diffs, cost[:, c + 1 :].sum(axis=1)
@@ -311,6 +317,19 @@ def _draws(rng: np.random.Generator, runs: int, m: int, cov: FloatArray | None) 
     return np.asarray(rng.standard_normal((runs, m, 2)) @ _root(cov).T, dtype=np.float64)
 
 
+@dataclass(frozen=True)
+class TruthSensing:
+    """Fixes decided by where a run truly *is* (a landmark within ``sensing.range`` of
+    ``x_k``), not by its plan: the rule §11 approximates, for measuring that gap."""
+
+    landmarks: FloatArray  # (n, 2)
+    sensing: Sensing
+
+    def fixed(self, x: FloatArray) -> NDArray[np.bool_]:
+        d2 = ((x[:, None, :] - self.landmarks[None, :, :]) ** 2).sum(axis=2)
+        return np.asarray(d2.min(axis=1) <= self.sensing.range**2)
+
+
 def _drive(
     plan: Plan,
     q: FloatArray,
@@ -320,31 +339,43 @@ def _drive(
     start: int,
     err0: FloatArray,
     b0: FloatArray,
-) -> tuple[FloatArray, FloatArray]:
-    """Positions ``x_k`` and estimation errors ``x_k − x̂_k`` (runs, m+1, 2) from step
-    ``start``, where the robot believes it is at ``p_start`` with covariance ``b0`` (2×2, or
-    per run) while it is at ``p_start + err0``.  Each step it drives the displacement from
-    its estimate to the next planned point with noise ``eps[:, k−1]``; at a fixed step it
-    takes ``z = x_k + vf[:, k−1]`` and updates by the Kalman rule (§11).  Zero before
-    ``start``."""
+    truth: TruthSensing | None = None,
+) -> tuple[FloatArray, FloatArray, list[FloatArray]]:
+    """Positions ``x_k``, estimation errors ``x_k − x̂_k`` (runs, m+1, 2) and the believed
+    covariances ``P_k`` (2×2 or per run) from step ``start``, where the robot believes it is
+    at ``p_start`` with covariance ``b0`` (2×2, or per run) while it is at
+    ``p_start + err0``.  Each step it drives the displacement from its estimate to the next
+    planned point with noise ``eps[:, k−1]``; at a fixed step (``fixes``, or per run by
+    ``truth``) it takes ``z = x_k + vf[:, k−1]`` and updates by the Kalman rule (§11).
+    Zero before ``start``."""
     runs, m = len(err0), plan.m
     x = np.zeros((runs, m + 1, 2))
     errs = np.zeros((runs, m + 1, 2))
     x[:, start] = plan.points[start] + err0
     errs[:, start] = err0
     err, b = err0, b0
+    if truth is not None:
+        b = np.broadcast_to(b0, (runs, 2, 2)).copy()
+    beliefs = [b] * (start + 1)
     for k in range(start + 1, m + 1):
         dev = err + eps[:, k - 1]
         x[:, k] = plan.points[k] + dev
         b = b + q[k]
-        if fixes is not None and fixes.steps[k]:
+        if truth is not None:
+            r = truth.sensing.cov
+            at = truth.fixed(x[:, k])
+            gain = kalman_gain(b, r) * at[:, None, None]
+            err = dev - (gain @ (dev + vf[:, k - 1])[..., None])[..., 0]
+            b = np.where(at[:, None, None], updated(b, r, gain), b)
+        elif fixes is not None and fixes.steps[k]:
             gain = kalman_gain(b, fixes.cov)
             err = dev - (gain @ (dev + vf[:, k - 1])[..., None])[..., 0]
             b = updated(b, fixes.cov, gain)
         else:
             err = dev
         errs[:, k] = err
-    return x, errs
+        beliefs.append(b)
+    return x, errs, beliefs
 
 
 def _corrective(

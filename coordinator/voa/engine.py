@@ -492,13 +492,16 @@ def _localization_level(
     batch = _Batch()
     rank_one = w[0] <= 1e-18 * w[1]
     resume = p0 is not None or s.fixed_after(l)
-    # Noise that turns with the heading makes the chain depend on the direction: one set of
-    # angles per annulus then, so that the chain is run once for all its kernels.
+    # Noise that turns with the heading makes the chain depend on the corrective direction.
     rotating = resume and noise.frame == "path" and not noise.is_isotropic
     base = np.zeros((2, 2)) if p0 is None else p0
     for n in range(n_max + 1):
         lo, hi = (0.0, 0.5) if n == 0 else (n - 0.5, n + 0.5)
-        hi = min(hi, r_max + 0.5)
+        # §12's estimate can be far narrower than a step (a blurred fix): its rule stops at
+        # the truncation radius itself, so that the nodes sit where its density is.
+        hi = min(hi, r_max + 0.5) if p0 is None else min(hi, r_max)
+        if hi <= lo:
+            break
         r = lo + (hi - lo) * 0.5 * (gl_x + 1)
         wr = (hi - lo) * 0.5 * gl_w
         chain_sd: FloatArray | None = None
@@ -524,9 +527,8 @@ def _localization_level(
             else:
                 kernel_sd = np.sqrt(max(corr_steps * q_sd**2 + _smallest_sd(base_cov) ** 2, 0.0))
             n_thetas.append(_angular_nodes(reach, kernel_sd, beta, hi, w, level))
-        if rotating:
-            n_thetas = [max(n_thetas)] * len(n_thetas)
-        chain: tuple[FloatArray, FloatArray] | None = None
+        # One chain per set of angles (few: most resumed kernels share the base count).
+        chains: dict[int, tuple[FloatArray, FloatArray]] = {}
         for (base_cov, corr_steps, offset, j), n_theta in zip(kernels, n_thetas, strict=True):
             if rank_one:
                 theta = np.array([np.arctan2(v[1, 1], v[0, 1]), np.arctan2(-v[1, 1], -v[0, 1])])
@@ -549,9 +551,11 @@ def _localization_level(
                 means = p_l + (rr - corr_steps)[..., None] * e
                 covs = corr_steps * q_u if p0 is None else corr_steps * q_u + p0
             elif resume:
-                if chain is None or (rotating and chain[0].shape[1] != len(theta)):
+                key = len(theta) if rotating else 0
+                if key not in chains:
                     dirs = -e[0] if rotating else np.array([[1.0, 0.0]])
-                    chain = _resumed_chain(s, l, n, dirs, base)
+                    chains[key] = _resumed_chain(s, l, n, dirs, base)
+                chain = chains[key]
                 residual = (rr - n)[..., None] * e
                 means = p_l + offset + (chain[0][j] @ residual[..., None])[..., 0]
                 covs = chain[1][j]
