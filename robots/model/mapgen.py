@@ -448,3 +448,15 @@ def free_space_path(
     anything else (see :class:`FreeSpace`; build that once to draw many paths on one map).
     Deterministic given ``rng``'s state; raises MapError when the map has no free space."""
     return FreeSpace.of(cmap, clearance_m, free_max).path(rng, length_m)
+
+
+def figure1_map() -> FloatArray:
+    """The cost map of the paper's Figure 1 as a scenario (``example:figure1``, 100 × 60
+    cells of 1 m): free floor (0) and two obstacles of cost 1 beside two straight corridors,
+    robot 1's 3 m above its path ``y = 30`` and robot 2's 4 m above its path ``y = 10``, both
+    over ``x ∈ [58, 80)``; robot 1's is the one that carries a landmark on its lower border
+    (robots/sim/scenarios/figure1_landmarks.yaml)."""
+    grid = np.zeros((60, 100))
+    grid[33:40, 58:80] = 1.0
+    grid[14:20, 58:80] = 1.0
+    return grid
