@@ -59,6 +59,25 @@ def test_report_structure(quick_run: Path) -> None:
     assert "Cordiality" in (quick_run / "report.md").read_text()
 
 
+def test_report_has_the_studies_beyond_the_paper(quick_run: Path) -> None:
+    beyond = json.loads((quick_run / "report.json").read_text())["beyond"]
+    fig1 = beyond["figure1"]
+    for row in fig1["settings"].values():
+        scores = {rid: r["score"] for rid, r in row["robots"].items()}
+        assert row["decision"] == max(sorted(scores), key=lambda rid: scores[rid])
+    assert fig1["settings"]["without_sensing"]["decision"] == "r1"
+    assert fig1["settings"]["with_sensing"]["decision"] == "r2"
+    gap = beyond["sensing_gap"]
+    assert 0.0 <= gap["inside_truth"] <= gap["inside_plan"] <= 1.0
+    kinds = beyond["three_kinds"]
+    assert {"relocation", "localization"} <= set(kinds["mean_voa"])
+    assert sum(kinds["best_kind_share"].values()) == pytest.approx(1.0)
+    text = (quick_run / "report.md").read_text()
+    assert "Figure 1" in text and "three kinds" in text.lower()
+    for name in ("figure1", "three_kinds"):
+        assert (quick_run / f"{name}.png").stat().st_size > 10_000
+
+
 def test_numbers_match_an_independent_recomputation(quick_run: Path) -> None:
     saved = json.loads((quick_run / "maps" / "map_001.json").read_text())
     cmap, plan = map_case(QUICK, 1)
@@ -111,6 +130,7 @@ def test_interrupted_run_resumes_without_redoing_maps(tmp_path: Path) -> None:
         (["--runs", "1"], "--runs must be at least 2"),
         (["--workers", "0"], "--workers must be at least 1"),
         (["--maps", "x"], "invalid int value"),
+        (["--landmarks", "/nonexistent/lm.yaml"], "/nonexistent/lm.yaml"),
     ],
 )
 def test_bad_arguments(tmp_path: Path, args: list[str], message: str) -> None:

@@ -19,7 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 
@@ -32,7 +32,7 @@ from robots.sim.scenario import fixes_of, load_cost_map, load_scenario, sensing_
 #: The waypoint the helper can serve (the paper's ``w_3``).
 WAYPOINT = 3
 SETTINGS = ("without_sensing", "with_sensing")
-NORMALISATION = "path_length"
+NORMALISATION: Final = "path_length"
 
 
 def bundled(name: str) -> Path:

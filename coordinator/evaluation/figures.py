@@ -24,7 +24,73 @@ def write_figures(
     ]
     paths.append(_cordiality(out / "cordiality.png", report))
     paths.append(_example1(out / "example1.png", example))
+    if "beyond" in report:
+        paths.append(_figure1(out / "figure1.png", report["beyond"]["figure1"]))
+        paths.append(_three_kinds(out / "three_kinds.png", report["beyond"]["three_kinds"]))
     return paths
+
+
+def _figure1(path: Path, fig1: dict[str, Any]) -> Path:
+    """The paper's Figure 1 with numbers: both corridors, each robot's 1-sd belief circle at
+    its waypoints, the landmark and its range, in both settings; the decision marked."""
+    from matplotlib.patches import Circle
+
+    from coordinator.evaluation.figure1 import load
+
+    cmap, _, _ = load()
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), sharey=True)
+    extent = (
+        cmap.origin[0],
+        cmap.origin[0] + cmap.values.shape[1] * cmap.resolution,
+        cmap.origin[1],
+        cmap.origin[1] + cmap.values.shape[0] * cmap.resolution,
+    )
+    colours = ("tab:blue", "tab:orange", "tab:green", "tab:red")
+    for ax, (setting, row) in zip(axes, fig1["settings"].items(), strict=True):
+        ax.imshow(cmap.values, origin="lower", extent=extent, cmap="Greys", vmin=0, vmax=1.5)
+        for (rid, info), colour in zip(fig1["robots"].items(), colours, strict=False):
+            w = np.array(info["waypoints"])
+            sd = row["robots"][rid]["sd"]
+            cum = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(w, axis=0), axis=1))]
+            step_of = np.rint(cum / cum[-1] * (len(sd) - 1)).astype(int)  # w_i's plan step
+            ax.plot(w[:, 0], w[:, 1], "-o", color=colour, ms=3, lw=1)
+            for (x, y), k in zip(w, step_of, strict=True):
+                ax.add_patch(Circle((x, y), sd[k], fill=False, ls="--", color=colour, lw=0.8))
+            r = row["robots"][rid]
+            label = f"{rid}: VOA {r['voa']:.3f}"
+            if row["decision"] == rid:
+                label += " (chosen)"
+                x3, y3 = w[fig1["waypoint"]]
+                ax.plot([x3], [y3], marker="*", ms=16, color=colour, mec="k")
+            ax.plot([], [], color=colour, label=label)
+        if setting == "with_sensing":
+            for x, y in fig1["landmarks"]:
+                ax.plot([x], [y], "^", color="gold", mec="k", ms=10)
+                reach = fig1["sensing"]["range"] if fig1["sensing"] else 0.0
+                ax.add_patch(Circle((x, y), reach, fill=False, color="goldenrod", lw=1))
+        ax.set_title(f"{setting.replace('_', ' ')}: the helper localizes {row['decision']}")
+        ax.set_xlim(extent[0], extent[1])
+        ax.set_ylim(extent[2], extent[3])
+        ax.set_aspect("equal")
+        ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _three_kinds(path: Path, kinds: dict[str, Any]) -> Path:
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    names = list(kinds["mean_voa"])
+    ax.bar(range(len(names)), [kinds["mean_voa"][n] for n in names], color="tab:gray")
+    ax.set_xticks(range(len(names)), names, rotation=20, fontsize=8)
+    ax.set_ylabel("mean VOA over (map, candidate)")
+    ax.set_title("Three kinds of assistance as the helper's fix blurs (R_h = r·I)")
+    ax.grid(alpha=0.3, axis="y")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def _voa_vs_tau(path: Path, results: list[dict[str, Any]], kind: str) -> Path:

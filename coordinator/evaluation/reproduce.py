@@ -56,6 +56,11 @@ class Config:
     scaling_maps: int = 20
     scaling_runs: tuple[int, ...] = (1000, 3000, 10000)
     mismatch_maps: int = 1000
+    #: Beyond the paper (coordinator/evaluation/beyond.py, figure1.py): maps of its studies,
+    #: runs of their AECD, and the Figure 1 scenario's landmarks file (None: the bundled one).
+    beyond_maps: int = 4
+    beyond_runs: int = 5000
+    landmarks: str | None = None
 
     def digest(self) -> str:
         return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:12]
@@ -69,6 +74,8 @@ QUICK = Config(
     scaling_maps=3,
     scaling_runs=(400, 1600),
     mismatch_maps=30,
+    beyond_maps=1,
+    beyond_runs=2000,
 )
 
 
@@ -82,6 +89,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes")
     p.add_argument("--quick", action="store_true", help="a small run for a first look (< 1 min)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument(
+        "--landmarks",
+        metavar="FILE",
+        help="landmarks of the Figure 1 scenario (default: robots/sim/scenarios/"
+        "figure1_landmarks.yaml)",
+    )
 
 
 def config_from_args(args: argparse.Namespace) -> Config:
@@ -101,6 +114,11 @@ def config_from_args(args: argparse.Namespace) -> Config:
         changes["seed"] = args.seed
     if args.workers < 1:
         raise ValueError("--workers must be at least 1")
+    if getattr(args, "landmarks", None) is not None:
+        from coordinator.evaluation.figure1 import load
+
+        load(args.landmarks)  # a bad file is refused before any work starts
+        changes["landmarks"] = str(Path(args.landmarks).resolve())
     return Config(**(asdict(base) | changes)) if changes else base
 
 
@@ -232,6 +250,7 @@ def run(args: argparse.Namespace) -> int:
     mismatch = run_mismatch_study(maps=config.mismatch_maps, seed=config.seed)
     example = _example1(config)
     report = build_report(config, results, mismatch.to_dict(), example)
+    report["beyond"] = _beyond(config)
     report["wall_seconds"] = time.perf_counter() - started
     report["machine"] = (
         f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
@@ -295,6 +314,26 @@ def _run_maps(config: Config, pending: list[int], maps_dir: Path, workers: int) 
             pool.shutdown(wait=True)
         finally:
             bar.close()
+
+
+def _beyond(config: Config) -> dict[str, Any]:
+    """The studies beyond the paper: Figure 1 with landmarks, sensing by plan or truth, the
+    three kinds as the helper's fix blurs (docs/model.md §11–§12)."""
+    from coordinator.evaluation import beyond, figure1
+
+    started = time.perf_counter()
+    print("beyond the paper: Figure 1 …", file=sys.stderr)
+    fig1 = figure1.run(config.landmarks, runs=config.beyond_runs, seed=config.seed)
+    print("beyond the paper: sensing by plan or by truth …", file=sys.stderr)
+    gap = beyond.sensing_gap(config.beyond_maps, config.seed, config.beyond_runs)
+    print("beyond the paper: three kinds of assistance …", file=sys.stderr)
+    kinds = beyond.three_kinds(config.beyond_maps, config.seed, config.beyond_runs)
+    return {
+        "figure1": fig1,
+        "sensing_gap": gap,
+        "three_kinds": kinds,
+        "seconds": time.perf_counter() - started,
+    }
 
 
 def _example1(config: Config) -> dict[str, Any]:
@@ -401,7 +440,17 @@ def summary_line(report: dict[str, Any]) -> str:
         f"{c['top1_within_20pct']:.0%}; localization top-1/2/3 {lc['top1']:.0%}/{lc['top2']:.0%}/"
         f"{lc['top3']:.0%}; agreement reloc {report['agreement']['relocation']:.1%}, "
         f"loc {report['agreement']['localization']:.1%}; mismatch within 1 sd "
-        f"{report['mismatch']['within_sd_share']:.1%} (paper 3999/4000)"
+        f"{report['mismatch']['within_sd_share']:.1%} (paper 3999/4000)" + _figure1_summary(report)
+    )
+
+
+def _figure1_summary(report: dict[str, Any]) -> str:
+    if "beyond" not in report:
+        return ""
+    decided = report["beyond"]["figure1"]["settings"]
+    return (
+        f"; Figure 1 localizes {decided['without_sensing']['decision']} without sensing, "
+        f"{decided['with_sensing']['decision']} with it"
     )
 
 
@@ -480,4 +529,11 @@ def render_markdown(report: dict[str, Any], mismatch_md: str) -> str:
         mismatch_md,
         "",
     ]
+    if "beyond" in report:
+        from coordinator.evaluation import beyond, figure1
+
+        b = report["beyond"]
+        lines += figure1.markdown(b["figure1"])
+        lines += beyond.markdown(b["sensing_gap"], b["three_kinds"])
+        lines += [f"The studies beyond the paper took {b['seconds']:.0f} s of the wall time.", ""]
     return "\n".join(lines)
