@@ -98,15 +98,42 @@ class Fixes:
 def plan_fixes(plan: Plan, landmarks: Landmarks | None, sensing: Sensing | None) -> Fixes | None:
     """The fixes a plan gets: step ``k ≥ 1`` is fixed when ``p_k`` is within ``sensing.range``
     of a landmark (several landmarks in range still give one fix). ``None`` when no step is,
-    so that a plan without fixes takes exactly the computations it took without landmarks."""
+    so that a plan without fixes takes exactly the computations it took without landmarks.
+
+    "Within" is ``(p_k − l)·(p_k − l) ≤ range²`` as numpy evaluates it, pair by pair. The
+    steps are found without the (steps × landmarks) array of every distance (1.6 GB for 1000
+    steps and 100 000 landmarks): the landmarks near the plan's bounding box go into a k-d
+    tree, each planned point's nearest one settles it unless that distance is within a
+    relative ``_FIX_BAND`` of the range, and those few points are decided by the exact
+    test over the landmarks the tree finds just beyond the range."""
     if landmarks is None or sensing is None or len(landmarks.points) == 0 or sensing.range == 0:
         return None  # range 0 senses nothing, even a landmark on a planned point
-    d2 = ((plan.points[:, None, :] - landmarks.points[None, :, :]) ** 2).sum(axis=2)
-    steps = d2.min(axis=1) <= sensing.range**2
+    points, r = plan.points, sensing.range
+    reach = r * (1.0 + _FIX_BAND)
+    lo, hi = points.min(axis=0) - reach, points.max(axis=0) + reach
+    marks = landmarks.points
+    marks = marks[((marks >= lo) & (marks <= hi)).all(axis=1)]
+    if len(marks) == 0:
+        return None
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(marks, balanced_tree=False, compact_nodes=False)
+    nearest, _ = tree.query(points, k=1, distance_upper_bound=reach)
+    steps = nearest < r * (1.0 - _FIX_BAND)
+    close = np.flatnonzero(~steps & (nearest <= reach))  # too close to call: exactly
+    for k, found in zip(close, tree.query_ball_point(points[close], reach), strict=True):
+        d2 = ((points[k] - marks[np.asarray(found, dtype=np.intp)]) ** 2).sum(axis=1)
+        steps[k] = bool((d2 <= r**2).any())
     steps[0] = False  # the start is known; no fix there
     if not steps.any():
         return None
     return Fixes(steps, sensing.cov)
+
+
+#: A planned point whose nearest landmark (by the k-d tree's arithmetic) is within this share
+#: of the sensing range of it is decided by the exact test of :func:`plan_fixes`; far wider
+#: than the rounding that can tell the two computations apart (a few ulps of the distance).
+_FIX_BAND = 1e-9
 
 
 def pinv2(a: FloatArray) -> FloatArray:
