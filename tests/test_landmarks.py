@@ -255,3 +255,23 @@ def test_truth_sensing_is_the_plan_rule_when_every_step_senses() -> None:
         truth = TruthSensing(every.points, every.sensing)
         by_truth = run_aecd(cmap, plan, NOISE, kind, STEPS, runs=200, seed=1, truth=truth)
         assert np.allclose(by_plan.aecd, by_truth.aecd, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.slow
+def test_approx_quadrature_meets_its_stated_tolerance() -> None:
+    """§12's error statement: the refined value agrees with the next, finer level to the
+    stated 1e-6 of the value (the refinement stopped because it had converged)."""
+    from coordinator.voa import engine
+
+    cmap, plan, fixes = problem()
+    r_h = np.array([[0.3, 0.0], [0.0, 0.2]])
+    belief = Belief()
+    s = engine._setup(*engine.in_step_units(cmap, plan, NOISE, belief), fixes=fixes)[0]
+    for l in (20, 44):
+        p0 = engine._posterior(s, l, r_h)
+        value, level = engine._refined(s, l, engine.LOCALIZATION_RTOL, 0.0, p0)
+        assert level < 5
+        finer = engine._localization_level(s, l, level + 1, p0=p0)
+        assert abs(finer - value) <= engine.LOCALIZATION_RTOL * abs(value)
+        full = compute_voa(cmap, plan, NOISE, "approx_localization", [l], fixes=fixes, fix_cov=r_h)
+        assert full.voa[0] == value and full.levels == [level]
