@@ -12,7 +12,10 @@ long-running coordinator is faster still: its allocator no longer hands out fres
 The oracle is far too slow to run whole (hours for localization), so its figure is its
 measured time per Gaussian (it sums every cell) times the number of Gaussians the direct
 formula needs for the job; the AECD oracle is a step-by-step simulator timed on a sample
-of runs.
+of runs.  The landmark table (``_landmark_figures``) times landmark fixes (§11) and
+approx_localization (§12) on the paper setting, each as a ratio against the same call
+without what it adds (approx_localization: against exact localization on the same
+inputs), both measured in the same run; its slow calls are timed once.
 
 Where the time goes (one core): the engine is numpy/scipy only.  Its dominant costs are
 the normal CDF (``scipy.special.ndtr``, ~15 ns a value; libm's ``erfc`` compiled by
@@ -162,6 +165,7 @@ def run(args: argparse.Namespace) -> int:
     oracle_ms["aecd_1000_runs"] = 1000 * (time.perf_counter() - t) * 1000 / sample
 
     fine = _fine_figures(args.repeats, log)
+    marks = _landmark_figures(args.repeats, log, cmap, plan, noise, steps)
     doc: dict[str, Any] = {
         "setting": f"paper map seed 0, path (10,10)->(70,70), m={m}, dsigma=0.2, 15 candidates",
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, "
@@ -176,6 +180,7 @@ def run(args: argparse.Namespace) -> int:
         doc[f"{name}_oracle_ms"] = oracle_ms[name]
         doc[f"{name}_speedup"] = oracle_ms[name] / fast[name]
     doc["fine"] = fine
+    doc["landmarks"] = marks
     if args.json:
         print(json.dumps(doc))
     else:
@@ -204,7 +209,138 @@ def run(args: argparse.Namespace) -> int:
             "cpu ms: this process's CPU time, which other jobs on a loaded machine inflate "
             "far less than the wall time)"
         )
+        print(f"\nlandmark setting: {marks['setting']}")
+        print(
+            f"{'figure':<35}{'cands':>6}{'ms':>9}{'cpu ms':>9}  {'baseline':<38}"
+            f"{'ms':>8}{'cpu ms':>8}{'ratio':>8}{'cpu':>8}"
+        )
+        for name, base in marks["baselines"].items():
+            print(
+                f"{name:<35}{len(marks['candidates'][name]):>6}{marks[name + '_ms']:>9.1f}"
+                f"{marks[name + '_cpu_ms']:>9.1f}  {base:<38}{marks[base + '_ms']:>8.1f}"
+                f"{marks[base + '_cpu_ms']:>8.1f}{marks[name + '_ratio']:>7.2f}×"
+                f"{marks[name + '_cpu_ratio']:>7.2f}×"
+            )
+        print(
+            "(ratio: figure ms / baseline ms, both from this run, cpu: the same of CPU "
+            "times — what the fixes or R_h cost "
+            "over the same call without them; baselines: the same kind, map, plan and "
+            "candidates without fixes, and for approx_localization exact localization on the "
+            f"same inputs (with the same fixes for *_fixes); cands: {marks['candidate_note']}; "
+            f"calls over {_SLOW_MS:.0f} ms timed once, the others medians of the repeats)"
+        )
     return 0
+
+
+#: Landmark figures and the baseline each is printed against (``_landmark_figures``).
+_LANDMARK_BASELINES = {
+    "relocation_fixes": "relocation_no_fixes",
+    "localization_exact_fixes": "localization_exact_no_fixes",
+    "approx_localization_iso": "localization_exact_no_fixes",
+    "approx_localization_corr": "localization_exact_no_fixes_1",
+    "approx_localization_iso_fixes": "localization_exact_fixes",
+    "aecd_1000_runs_fixes": "aecd_1000_runs_no_fixes",
+    "aecd_localization_1000_runs_fixes": "aecd_localization_1000_runs_no_fixes",
+}
+
+#: A job whose one call takes longer than this (ms) is timed once; the others are medians.
+_SLOW_MS = 500.0
+
+
+def _timed(fn: Callable[[], object], repeats: int) -> tuple[float, float, int]:
+    """Wall and CPU time (ms) of ``fn`` and how many timed calls they are the median of: one
+    untimed call first (warm caches) unless it takes over ``_SLOW_MS``, when that first call
+    is the figure (the map's caches are warm from the paper table; a slow call is dominated
+    by its own quadrature, not by them)."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    fn()
+    first = 1000 * (time.perf_counter() - wall), 1000 * (time.process_time() - cpu)
+    if first[0] > _SLOW_MS:
+        return first[0], first[1], 1
+    walls, cpus = [], []
+    for _ in range(repeats):
+        wall, cpu = time.perf_counter(), time.process_time()
+        fn()
+        walls.append(1000 * (time.perf_counter() - wall))
+        cpus.append(1000 * (time.process_time() - cpu))
+    return statistics.median(walls), statistics.median(cpus), repeats
+
+
+def _landmark_figures(
+    repeats: int,
+    log: Callable[[str], None],
+    cmap: Any,
+    plan: Any,
+    noise: Any,
+    steps: list[int],
+) -> dict[str, Any]:
+    """Landmark fixes (§11) and approx_localization (§12) on the paper setting, each beside
+    the same computation without what it adds, measured in the same run.
+
+    Two landmarks beside the paper path, (30, 31) and (52, 50), sensed within 4 m with
+    ``R = 0.05·I``: 14 fixed steps (26–32 and 55–61) of the 85.  The helper's ``R_h``:
+    ``0.3·I`` (isotropic) and ``[[0.3, 0.05], [0.05, 0.2]]`` (correlated).  Relocation takes
+    the 15 paper candidates.  Localization with fixes and approx_localization take the
+    general polar quadrature (no Fourier rule): ~0.5–2 s per candidate, and ~5–20 s with a
+    correlated ``R_h``, so they take the candidates 24, 40 and 56 (paper candidates 4, 8 and
+    12), the correlated ``R_h`` only 40, and their baselines the same candidates.  The Monte
+    Carlo: 1000 paired runs at candidate 40, relocation (as ``aecd_1000_runs``) and
+    localization, with and without fixes."""
+    from coordinator.voa.aecd import run_aecd
+    from coordinator.voa.engine import compute_voa
+    from robots.model.sensing import Landmarks, Sensing, plan_fixes
+
+    landmarks = Landmarks(np.array([[30.0, 31.0], [52.0, 50.0]]), Sensing.of(4.0, [0.05, 0, 0.05]))
+    fixes = plan_fixes(plan, landmarks, landmarks.sensing)
+    assert fixes is not None
+    iso, corr = [0.3, 0.0, 0.3], [0.3, 0.05, 0.2]
+    three = [steps[3], steps[7], steps[11]]
+    one = [steps[7]]
+
+    def voa(kind: Any, cands: list[int], **kw: Any) -> Callable[[], object]:
+        return lambda: compute_voa(cmap, plan, noise, kind, cands, method="exact", **kw)
+
+    def aecd(kind: Any, **kw: Any) -> Callable[[], object]:
+        return lambda: run_aecd(cmap, plan, noise, kind, one, runs=1000, seed=1, **kw)
+
+    # Each baseline just before the figures it is printed against.
+    jobs: dict[str, tuple[list[int], Callable[[], object]]] = {
+        "relocation_no_fixes": (steps, voa("relocation", steps)),
+        "relocation_fixes": (steps, voa("relocation", steps, fixes=fixes)),
+        "localization_exact_no_fixes": (three, voa("localization", three)),
+        "localization_exact_fixes": (three, voa("localization", three, fixes=fixes)),
+        "approx_localization_iso": (three, voa("approx_localization", three, fix_cov=iso)),
+        "approx_localization_iso_fixes": (
+            three,
+            voa("approx_localization", three, fixes=fixes, fix_cov=iso),
+        ),
+        "localization_exact_no_fixes_1": (one, voa("localization", one)),
+        "approx_localization_corr": (one, voa("approx_localization", one, fix_cov=corr)),
+        "aecd_1000_runs_no_fixes": (one, aecd("relocation")),
+        "aecd_1000_runs_fixes": (one, aecd("relocation", fixes=fixes)),
+        "aecd_localization_1000_runs_no_fixes": (one, aecd("localization")),
+        "aecd_localization_1000_runs_fixes": (one, aecd("localization", fixes=fixes)),
+    }
+    fixed = fixes.indices
+    out: dict[str, Any] = {
+        "setting": "the paper setting; landmarks (30,31), (52,50), range 4, R = 0.05 I: "
+        f"{len(fixed)} fixed steps {fixed}; R_h iso [0.3,0,0.3], corr [0.3,0.05,0.2] "
+        "([xx,xy,yy]); AECD: 1000 runs at step "
+        f"{one[0]}",
+        "fixed_steps": fixed,
+        "baselines": dict(_LANDMARK_BASELINES),
+        "ratio": "figure_ms / baseline_ms (cpu_ratio: of the *_cpu_ms)",
+        "candidates": {name: cands for name, (cands, _) in jobs.items()},
+        "candidate_note": f"relocation the {len(steps)} paper candidates, localization and "
+        f"approx_localization {three}, the correlated R_h and AECD {one}",
+    }
+    for name, (cands, job) in jobs.items():
+        log(f"timing {name} ({len(cands)} candidate{'s' if len(cands) > 1 else ''})")
+        out[f"{name}_ms"], out[f"{name}_cpu_ms"], out[f"{name}_timed_calls"] = _timed(job, repeats)
+    for name, base in _LANDMARK_BASELINES.items():
+        out[f"{name}_ratio"] = out[f"{name}_ms"] / out[f"{base}_ms"]
+        out[f"{name}_cpu_ratio"] = out[f"{name}_cpu_ms"] / out[f"{base}_cpu_ms"]
+    return out
 
 
 #: Fine-map figures and the baseline each is printed against.
