@@ -187,7 +187,14 @@ class Control:
                 robot_id, b.plan_id, kind, best.step, b.seq, view.last_change, f"{actor}|{now}"
             )
             record = decision_record(
-                settings, sh.cmap.version, b.plan_id, choice, sh.policy_version or None, actor
+                settings,
+                sh.cmap.version,
+                b.plan_id,
+                choice,
+                sh.policy_version or None,
+                actor,
+                fix_cov=sh.fix_cov,
+                landmarks=sh.landmarks,
             )
             d = self.decisions.hold(did, choice, record, now, actor)
         self.decisions.to_record.put((d, [(robot_id, fragment, b.step)]))

@@ -36,7 +36,7 @@ from typing import Any
 from coordinator.decide.scoring import RobotScores
 from coordinator.service.audit import AuditLog
 from coordinator.service.control import Control
-from coordinator.service.decisions import RELOAD_GRACE_S, Decisions
+from coordinator.service.decisions import RELOAD_GRACE_S, Decisions, landmarks_params
 from coordinator.service.event_feed import EventTicker
 from coordinator.service.fleet import FleetState, MsgKind, RobotView
 from coordinator.service.ingest import Ingest
@@ -76,6 +76,8 @@ class Service:
         self.landmarks = landmarks
         self.fleet = FleetState(self.keys, landmarks)
         self.shared = Shared(settings, store, cmap, self.fleet, clock, dispatcher)
+        if landmarks is not None:  # named in every decision record (an unreadable file: OSError)
+            self.shared.landmarks = landmarks_params(landmarks, settings.landmarks)
         self.outcomes = Outcomes(self.shared)
         self.decisions = Decisions(self.shared, self.outcomes)
         self.pipeline = VoaPipeline(self.shared, self.decisions.decide)

@@ -11,11 +11,15 @@ dispatcher before any new one, and those whose robot never comes back are let go
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import os
 import queue
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 from coordinator.decide.normalise import Scored, choose
-from coordinator.decide.scoring import best_candidate
+from coordinator.decide.scoring import Cov, best_candidate
 from coordinator.service.outcomes import Outcomes
 from coordinator.service.shared import Shared, decision_id
 from coordinator.service.store import (
@@ -26,7 +30,18 @@ from coordinator.service.store import (
     TransitionError,
 )
 from coordinator.settings import CoordinatorSettings
-from robots.wire.protocol import Choice, DecisionRecord, HelperParams, ModelParams
+from robots.wire.protocol import (
+    MAX_RECORDED_LANDMARKS,
+    Choice,
+    DecisionRecord,
+    HelperParams,
+    LandmarksParams,
+    ModelParams,
+    SensingMsg,
+)
+
+if TYPE_CHECKING:
+    from robots.model.sensing import Landmarks
 
 log = logging.getLogger("voa.coordinator")
 
@@ -37,6 +52,30 @@ RELOAD_GRACE_S = 3.0
 Inputs = list[tuple[str, bytes, int]]
 
 
+def landmarks_params(landmarks: Landmarks, path: str | None = None) -> LandmarksParams:
+    """What a decision record says of the landmarks the VOA uses (§11): the file ``path`` they
+    were loaded from (made absolute) and the SHA-256 of its bytes (read now: at start-up,
+    just after the landmarks were loaded from it), their count, the fleet's sensing and, for
+    at most ``MAX_RECORDED_LANDMARKS`` of them, their positions — in the map's own frame, as
+    ``landmarks`` holds them.  ``path`` None: landmarks given in process, without a file."""
+    sensing = None
+    if landmarks.sensing is not None:
+        (a, b), (c, d) = landmarks.sensing.cov.tolist()
+        sensing = SensingMsg(range=landmarks.sensing.range, cov=((a, b), (c, d)))
+    points = landmarks.points
+    return LandmarksParams(
+        path=os.path.abspath(path) if path else None,
+        sha256=hashlib.sha256(Path(path).read_bytes()).hexdigest() if path else None,
+        count=len(points),
+        sensing=sensing,
+        points=(
+            tuple((x, y) for x, y in points.tolist())
+            if len(points) <= MAX_RECORDED_LANDMARKS
+            else None
+        ),
+    )
+
+
 def decision_record(
     settings: CoordinatorSettings,
     map_version: str,
@@ -44,10 +83,14 @@ def decision_record(
     choice: Scored,
     policy_version: int | None = None,
     requested_by: str | None = None,
+    fix_cov: Cov | None = None,
+    landmarks: LandmarksParams | None = None,
 ) -> DecisionRecord:
     """The record of ``choice`` (on the robot's plan ``plan_id``) under ``settings`` (policy
     ``policy_version``) on the map of ``map_version``, without the robots considered (the
-    recorder splices them in)."""
+    recorder splices them in).  ``fix_cov`` (R_h in the map's frame, ``Shared.fix_cov``) is
+    written when approx_localization is among the kinds, ``landmarks`` when there are some:
+    a record with neither is written as before they existed."""
     s = settings
     return DecisionRecord(
         plan_id=plan_id,
@@ -60,6 +103,8 @@ def decision_record(
             localization_method=s.localization_method,
             max_candidates=s.max_candidates,
             helper=HelperParams(home=s.helper_home, speed=s.helper_speed, range=s.helper_range),
+            fix_cov=fix_cov if "approx_localization" in s.kinds else None,
+            landmarks=landmarks,
         ),
         choice=Choice(
             robot_id=choice.robot_id,
@@ -222,7 +267,13 @@ class Decisions:
                     break
                 spent.add(choice.robot_id)
             record = decision_record(
-                s, sh.cmap.version, chosen.plan_id, choice, sh.policy_version or None
+                s,
+                sh.cmap.version,
+                chosen.plan_id,
+                choice,
+                sh.policy_version or None,
+                fix_cov=sh.fix_cov,
+                landmarks=sh.landmarks,
             )
             d = self.hold(did, choice, record, now, "")
         self.to_record.put((d, inputs))

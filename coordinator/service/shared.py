@@ -24,7 +24,7 @@ from coordinator.service.store import Decision, DecisionStatus, Store
 from coordinator.settings import CoordinatorSettings
 from drone.feasibility import DroneState
 from robots.model.costmap import CostMap
-from robots.wire.protocol import AssistMsg, BeliefMsg, PlanMsg
+from robots.wire.protocol import AssistMsg, BeliefMsg, LandmarksParams, PlanMsg
 
 #: ``report(decision_id, status, reason)``: a dispatcher's progress, from any thread.
 StatusReport = Callable[[str, DecisionStatus, str], None]
@@ -134,6 +134,9 @@ class Shared:
     #: The helper's fix covariance R_h in the map's frame (approx_localization, §12): what
     #: its VOA is computed with and what its assists carry.
     fix_cov: Cov = field(init=False)
+    #: The landmarks the VOA uses (``--landmarks``), as decision records name them (None:
+    #: none); set by the service at start-up.
+    landmarks: LandmarksParams | None = None
 
     def __post_init__(self) -> None:
         self.events = EventHub(

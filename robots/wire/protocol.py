@@ -293,11 +293,50 @@ class HelperParams(_Msg):
     range: float
 
 
+#: A decision record writes the landmarks' positions when there are at most this many (40 kB
+#: of JSON); a larger set is named by its file's path, SHA-256 and count only.
+MAX_RECORDED_LANDMARKS = 1000
+_RecordedPoints = Annotated[tuple[Point, ...], Field(max_length=MAX_RECORDED_LANDMARKS)]
+
+
+class LandmarksParams(_Msg):
+    """The landmarks the coordinator's VOA used (§11, ``--landmarks``): the file as given
+    (``path``) and the SHA-256 of its bytes as read at start-up (both left out for landmarks
+    given in process, without a file), how many there are, the fleet's ``sensing`` (what a
+    plan without its own gets; null: the file has none, and such a plan gets no fix) and, for
+    at most :data:`MAX_RECORDED_LANDMARKS`, their ``points`` — all in the map's own frame, as
+    the engine used them (the file's are turned into a rotated map's frame)."""
+
+    path: str | None = Field(None, exclude_if=_absent)
+    sha256: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")] | None = Field(
+        None, exclude_if=_absent
+    )
+    count: Annotated[int, Field(ge=0)]
+    sensing: SensingMsg | None = None
+    points: _RecordedPoints | None = Field(None, exclude_if=_absent)
+
+    @model_validator(mode="after")
+    def _points_counted(self) -> LandmarksParams:
+        if self.points is not None and len(self.points) != self.count:
+            raise ValueError(f"{len(self.points)} landmark points for a count of {self.count}")
+        return self
+
+
 class ModelParams(_Msg):
     kinds: list[Kind]
     localization_method: str
     max_candidates: int
     helper: HelperParams
+    #: The helper's fix covariance R_h of approx_localization (§12) in the map's own frame, as
+    #: the engine used it; written when that kind is among ``kinds``, left out otherwise.
+    fix_cov: Matrix | None = Field(None, exclude_if=_absent)
+    #: The landmarks the VOA used (§11); left out without ``--landmarks``.
+    landmarks: LandmarksParams | None = Field(None, exclude_if=_absent)
+
+    @field_validator("fix_cov")
+    @classmethod
+    def _fix_cov_psd(cls, v: Matrix | None) -> Matrix | None:
+        return None if v is None else _psd(v, "fix_cov")
 
 
 class Choice(_Msg):
