@@ -144,3 +144,90 @@ def test_demo_map_scenario_paths_in_free_space_and_both_kinds_by_default(tmp_pat
     again = _fleet_map(args, tmp_path / "again")
     assert again.scenario == fleet.scenario
     assert len({tuple(map(tuple, r.waypoints)) for r in scenario.robots}) == 3
+
+
+@pytest.mark.usefixtures("no_voa_environment")
+@pytest.mark.parametrize("with_map", [False, True], ids=["bundled-map", "floor-plan"])
+def test_demo_gives_landmarks_and_fix_cov_to_its_children(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, with_map: bool
+) -> None:
+    """``--landmarks`` reaches the robots' and the coordinator's command lines (as an absolute
+    path), ``--fix-cov`` the coordinator's, and each child's own parser takes them: checked
+    on the argument lists the demo starts its children with, no process started."""
+    import argparse
+
+    from coordinator.cli.demo import (
+        _fleet_map,
+        add_arguments,
+        check_landmark_options,
+        coordinator_args,
+        demo_kinds,
+        robot_args,
+    )
+    from coordinator.cli.main import build_parser
+    from coordinator.settings import CoordinatorSettings
+    from robots.sim.process import settings_from
+    from robots.wire.config import load
+
+    (tmp_path / "lm.yaml").write_text(
+        "landmarks: [{x: 12.0, y: 30.5}, {x: 40.0, y: 41.0}]\n"
+        "sensing: {range: 2.0, cov: [0.01, 0.0, 0.01]}\n",
+        encoding="utf-8",
+    )
+    monkeypatch.chdir(tmp_path)  # a path relative to where the demo was started
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    words = ["--landmarks", "lm.yaml", "--fix-cov", "0.02,-0.005,0.03"]
+    words += ["--kinds", "relocation,approx_localization", "--robots", "2"]
+    if with_map:
+        words += ["--map", "floorplan:3:8x8"]
+    args = parser.parse_args(words)
+    kinds = demo_kinds(args)
+    check_landmark_options(args, kinds)
+    fleet = _fleet_map(args, tmp_path)
+    endpoint, db = "tcp/127.0.0.1:7447", str(tmp_path / "voa.db")
+    coord = coordinator_args(args, fleet, kinds, endpoint, "tcp:127.0.0.1:5760", db)
+    robots = robot_args(args, fleet, endpoint)
+    absolute = str(tmp_path / "lm.yaml")
+    assert coord[coord.index("--landmarks") + 1] == absolute
+    assert coord[coord.index("--fix-cov") + 1] == "0.02,-0.005,0.03"
+    assert robots[robots.index("--landmarks") + 1] == absolute and "--fix-cov" not in robots
+    settings = load(
+        CoordinatorSettings, build_parser(["coordinator"]).parse_args(["coordinator", *coord])
+    )
+    assert settings.landmarks == absolute and settings.fix_cov == (0.02, -0.005, 0.03)
+    assert settings.kinds == ["relocation", "approx_localization"] and settings.map == fleet.spec
+    robot = settings_from(build_parser(["robot"]).parse_args(["robot", *robots]))
+    assert robot.landmarks == absolute
+    # Without them, the children's command lines are as they were.
+    plain = parser.parse_args(words[words.index("--kinds") :])
+    check_landmark_options(plain, demo_kinds(plain))
+    assert "--landmarks" not in coordinator_args(plain, fleet, kinds, endpoint, "m", db)
+    assert "--fix-cov" not in coordinator_args(plain, fleet, kinds, endpoint, "m", db)
+    assert "--landmarks" not in robot_args(plain, fleet, endpoint)
+
+
+@pytest.mark.parametrize(
+    ("words", "message"),
+    [
+        (["--landmarks", "missing.yaml"], "missing.yaml"),
+        (["--landmarks", "bad.yaml"], "landmarks.0.y"),
+        (["--fix-cov", "0.1,0.2"], "three numbers"),
+        (["--fix-cov", "0.01,0.5,0.01"], "positive semi-definite"),
+    ],
+)
+def test_demo_refuses_a_bad_landmarks_file_or_fix_cov_before_starting_anything(
+    tmp_path: Path, words: list[str], message: str
+) -> None:
+    (tmp_path / "bad.yaml").write_text("landmarks: [{x: 1.0}]\n", encoding="utf-8")
+    done = subprocess.run(
+        [sys.executable, "-m", "coordinator.cli.main", "demo", *words],
+        cwd=tmp_path,
+        env=clean_env(),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 2, done.stderr
+    assert message in done.stderr and "voa: error:" in done.stderr, done.stderr
+    assert "VOA demo running" not in done.stdout

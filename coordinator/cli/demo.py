@@ -13,6 +13,11 @@ written to a scenario file the robot process reads) at ``--step-length`` metres 
 the paper's noise per metre, and both kinds of assistance are on unless ``--kinds`` says
 otherwise.
 
+``--landmarks FILE`` gives the robots and the coordinator the same landmarks file (YAML or JSON,
+docs/model.md §11, positions in the map file's frame): robots take a fix near a landmark and the
+coordinator's VOA predicts them; ``--fix-cov RXX,RXY,RYY`` is the drone's fix covariance for
+approx_localization (§12, m², map file's frame; put that kind in ``--kinds``).
+
 ``--compare`` also prints the realised effect of the assistance: the same seeded missions run
 without assistance (the same robot simulator, same seed, so the same noise — common random
 numbers), and the fleet's executed cost with minus without, beside the predicted VOA sum of the
@@ -67,6 +72,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "bundled map, where localization VOA costs longer than the missions at time scale 10)",
     )
     p.add_argument(
+        "--landmarks",
+        metavar="FILE",
+        help="landmarks file (YAML or JSON: landmarks [{x, y}] in the map file's frame and "
+        "sensing {range, cov}) given to the robots (voa robot --landmarks: they take fixes near "
+        "the landmarks) and to the coordinator (voa coordinator --landmarks: its VOA predicts "
+        "them); docs/model.md §11",
+    )
+    p.add_argument(
+        "--fix-cov",
+        metavar="RXX,RXY,RYY",
+        help="the drone's fix covariance R_h (m², map file's frame) for approx_localization, "
+        "given to the coordinator (voa coordinator --fix-cov; default 0: an exact fix); that "
+        "kind must be in --kinds, e.g. --kinds relocation,approx_localization (§12)",
+    )
+    p.add_argument(
         "--compare",
         action="store_true",
         help="also run the missions unassisted and print the realised cost reduction",
@@ -82,6 +102,11 @@ def run(args: argparse.Namespace) -> int:
         print("voa: error: --robots, --time-scale and --duration must be positive", file=sys.stderr)
         return 2
     kinds = demo_kinds(args)
+    try:
+        check_landmark_options(args, kinds)
+    except ValueError as exc:  # LandmarkError
+        print(f"voa: error: {exc}", file=sys.stderr)
+        return 2
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -98,6 +123,76 @@ def demo_kinds(args: argparse.Namespace) -> str:
     """``--kinds``, else both kinds on a ``--map`` and relocation alone on the bundled map
     (whose missions at time scale 10 end before a localization VOA would)."""
     return str(args.kinds or ("relocation,localization" if args.map else "relocation"))
+
+
+def check_landmark_options(args: argparse.Namespace, kinds: str) -> None:
+    """Refuse a bad ``--landmarks`` file or ``--fix-cov`` here, before any process starts
+    (LandmarkError naming it), and make the file's path absolute for the children."""
+    from robots.model.sensing import as_cov, load_landmarks
+
+    if args.landmarks:
+        args.landmarks = str(Path(args.landmarks).resolve())
+        load_landmarks(args.landmarks)
+    if args.fix_cov is not None:
+        try:
+            values = [float(v) for v in args.fix_cov.split(",")]
+        except ValueError:
+            values = []
+        if len(values) != 3:
+            raise ValueError(f"--fix-cov takes RXX,RXY,RYY (three numbers), got {args.fix_cov!r}")
+        as_cov(values, "--fix-cov")
+        if "approx_localization" not in kinds.split(","):
+            print(
+                "voa: warning: --fix-cov is for approx_localization, which is not in --kinds "
+                f"({kinds})",
+                file=sys.stderr,
+            )
+
+
+def coordinator_args(
+    args: argparse.Namespace,
+    fleet_map: _FleetMap,
+    kinds: str,
+    endpoint: str,
+    mavlink: str,
+    db: str,
+) -> list[str]:
+    """The ``voa coordinator`` arguments of the demo's coordinator."""
+    out = [
+        "--connect",
+        endpoint,
+        "--api-port",
+        str(args.api_port),
+        "--db",
+        db,
+        "--map",
+        fleet_map.spec,
+        "--mavlink",
+        mavlink,
+        "--kinds",
+        kinds,
+    ]
+    if args.landmarks:
+        out += ["--landmarks", args.landmarks]
+    if args.fix_cov is not None:
+        out += ["--fix-cov", args.fix_cov]
+    return out
+
+
+def robot_args(args: argparse.Namespace, fleet_map: _FleetMap, endpoint: str) -> list[str]:
+    """The ``voa robot`` arguments of the demo's robot process."""
+    out = [
+        "--connect",
+        endpoint,
+        *fleet_map.robot_args,
+        "--seed",
+        str(args.seed),
+        "--time-scale",
+        str(args.time_scale),
+    ]
+    if args.landmarks:
+        out += ["--landmarks", args.landmarks]
+    return out
 
 
 @dataclass(frozen=True)
@@ -159,38 +254,18 @@ def _run_fleet(
             "--time-scale",
             str(args.time_scale),
         )
+        mavlink = f"tcp:127.0.0.1:{mavlink_port}"
         fleet.start(
             "coordinator",
             "coordinator",
-            "--connect",
-            endpoint,
-            "--api-port",
-            str(args.api_port),
-            "--db",
-            db,
-            "--map",
-            fleet_map.spec,
-            "--mavlink",
-            f"tcp:127.0.0.1:{mavlink_port}",
-            "--kinds",
-            kinds,
+            *coordinator_args(args, fleet_map, kinds, endpoint, mavlink, db),
         )
         if not wait_until(lambda: _healthy(rest, api), 30):
             print("voa: error: the coordinator's API did not come up", file=sys.stderr)
             return 1
         if not wait_until(lambda: _drone_linked(rest, api), 15):
             print("voa: warning: no drone link yet; decisions wait for it", file=sys.stderr)
-        fleet.start(
-            "robots",
-            "robot",
-            "--connect",
-            endpoint,
-            *fleet_map.robot_args,
-            "--seed",
-            str(args.seed),
-            "--time-scale",
-            str(args.time_scale),
-        )
+        fleet.start("robots", "robot", *robot_args(args, fleet_map, endpoint))
         print(
             f"VOA demo running on {fleet_map.spec} ({kinds}): API {api} (docs {api}/docs); "
             f"Ctrl-C to stop\nconsole: {api}/\noperator token: {token}",
