@@ -50,10 +50,17 @@ services:
       VOA_MAVLINK: tcp:drone:5760
       VOA_KINDS: relocation
       VOA_TOKENS_FILE: /run/secrets/voa_tokens
+      # Landmark fixes (docs/model.md §11): the coordinator and the robots are given the same
+      # file (./landmarks.yaml, mounted below and in the robots' service).  For the third kind,
+      # approx_localization (§12), add it to VOA_KINDS above and give the drone's fix
+      # covariance R_h (m², map file's frame; default 0, an exact fix):
+      # VOA_LANDMARKS: /etc/voa/landmarks.yaml
+      # VOA_FIX_COV: "0.01,0.0,0.01"
     secrets:
       - voa_tokens
     volumes:
       - voa-data:/data
+      # - ./landmarks.yaml:/etc/voa/landmarks.yaml:ro
     ports:
       - "127.0.0.1:8080:8080"
     depends_on:
@@ -71,6 +78,12 @@ services:
   robots:
     <<: *voa
     command: ["robot", "--robots", "3", "--time-scale", "10", "--map", "example:paper_map_seed0"]
+    # With landmarks, the coordinator's file (see its environment) here too:
+    # environment:
+    #   <<: *voa-env
+    #   VOA_LANDMARKS: /etc/voa/landmarks.yaml
+    # volumes:
+    #   - ./landmarks.yaml:/etc/voa/landmarks.yaml:ro
     depends_on:
       zenoh:
         condition: service_healthy

@@ -131,3 +131,31 @@ def test_health_probes_against_live_processes() -> None:
         )
         assert probe("--mavlink", f"udpin:127.0.0.1:{udp_port}", "--timeout", "5") == 0
         assert probe("--http", f"http://127.0.0.1:{api_port}/health", "--timeout", "1") == 1
+
+
+def test_the_commented_landmarks_example_uncommented_is_a_working_configuration() -> None:
+    """docker-compose.yml's landmarks example (commented out): uncommented, it is valid
+    compose YAML in which the coordinator and the robots read the same file, mounted where
+    ``VOA_LANDMARKS`` says, and every variable it sets is one the code reads."""
+    lines = (ROOT / "docker-compose.yml").read_text().splitlines()
+    example = re.compile(
+        r"^(\s*)# (\s*(?:- \./landmarks|VOA_|environment:|volumes:|<<: \*voa-env).*)$"
+    )
+    uncommented = [m.group(1) + m.group(2) if (m := example.match(ln)) else ln for ln in lines]
+    assert uncommented != lines, "no commented landmarks example in docker-compose.yml"
+    doc = yaml.safe_load("\n".join(uncommented))
+    known = known_variables()
+    for name in ("coordinator", "robots"):
+        service = doc["services"][name]
+        env = service["environment"]
+        path = env["VOA_LANDMARKS"]
+        assert f"./landmarks.yaml:{path}:ro" in service["volumes"], name
+        assert env["VOA_CONNECT"] == "tcp/zenoh:7447", name  # the shared environment kept
+        assert set(env) <= known, name
+    coordinator = doc["services"]["coordinator"]
+    assert "voa-data:/data" in coordinator["volumes"]
+    assert tuple(float(v) for v in coordinator["environment"]["VOA_FIX_COV"].split(",")) == (
+        0.01,
+        0.0,
+        0.01,
+    )
