@@ -275,3 +275,26 @@ def test_approx_quadrature_meets_its_stated_tolerance() -> None:
         assert abs(finer - value) <= engine.LOCALIZATION_RTOL * abs(value)
         full = compute_voa(cmap, plan, NOISE, "approx_localization", [l], fixes=fixes, fix_cov=r_h)
         assert full.voa[0] == value and full.levels == [level]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("kind", "fix_cov"),
+    [("relocation", None), ("localization", None), ("approx_localization", [0.01, 0.0, 0.01])],
+)
+def test_fine_map_in_metres_with_a_landmark_inside_aecd(
+    fine_floor_map: CostMap, kind: Kind, fix_cov: list[float] | None
+) -> None:
+    """A ROS-style map in metres (0.05 m cells, 0.25 m steps): a landmark on the doorway's
+    frame gives fixes as the path goes through it."""
+    plan = Plan.from_waypoints([[-0.2, -0.6], [1.2, 0.45], [3.6, 0.45], [4.2, 1.6]], 0.25)
+    noise = MotionNoise.isotropic(0.02)
+    door = Landmarks(np.array([[1.95, 0.95]]), Sensing.of(0.6, [0.004, 0.0, 0.004]))
+    fixes = plan_fixes(plan, door, door.sensing)
+    assert fixes is not None and fixes.indices == [9, 10, 11]
+    steps = list(range(2, plan.m - 1, 3))
+    args = (fine_floor_map, plan, noise, kind, steps)
+    voa = compute_voa(*args, fixes=fixes, fix_cov=fix_cov).voa
+    aecd = run_aecd(*args, runs=20_000, seed=7, fixes=fixes, fix_cov=fix_cov)
+    assert agreement(voa, aecd).all_inside, f"z = {np.round(agreement(voa, aecd).z, 2)}"
+    assert not agreement(compute_voa(*args, fix_cov=fix_cov).voa, aecd).all_inside
