@@ -298,3 +298,12 @@ def test_fine_map_in_metres_with_a_landmark_inside_aecd(
     aecd = run_aecd(*args, runs=20_000, seed=7, fixes=fixes, fix_cov=fix_cov)
     assert agreement(voa, aecd).all_inside, f"z = {np.round(agreement(voa, aecd).z, 2)}"
     assert not agreement(compute_voa(*args, fix_cov=fix_cov).voa, aecd).all_inside
+
+
+def test_truth_sensing_with_many_landmarks_matches_the_direct_distances() -> None:
+    rng = np.random.default_rng(0)
+    points = rng.uniform(0, 100, (5000, 2))
+    x = rng.uniform(0, 100, (3000, 2))
+    got = TruthSensing(points, Sensing.of(1.0, [0.1, 0.0, 0.1])).fixed(x)
+    nearest = np.array([np.sqrt(((points - p) ** 2).sum(axis=1)).min() for p in x])
+    assert np.array_equal(got, nearest <= 1.0) and 0.1 < got.mean() < 0.9

@@ -326,8 +326,14 @@ class TruthSensing:
     sensing: Sensing
 
     def fixed(self, x: FloatArray) -> NDArray[np.bool_]:
-        d2 = ((x[:, None, :] - self.landmarks[None, :, :]) ** 2).sum(axis=2)
-        return np.asarray(d2.min(axis=1) <= self.sensing.range**2)
+        """Which runs at positions ``x`` (runs, 2) have a landmark within range."""
+        if len(self.landmarks) <= 16:  # a few: the direct distances are cheapest
+            d2 = ((x[:, None, :] - self.landmarks[None, :, :]) ** 2).sum(axis=2)
+            return np.asarray(d2.min(axis=1) <= self.sensing.range**2)
+        from scipy.spatial import cKDTree
+
+        dist, _ = cKDTree(self.landmarks).query(x, distance_upper_bound=self.sensing.range * 1.5)
+        return np.asarray(dist <= self.sensing.range)
 
 
 def _drive(
