@@ -26,8 +26,8 @@ import numpy as np
 from coordinator.decide.normalise import Scored, choose, normalise
 from robots.model.costmap import CostMap
 from robots.model.motion import MotionNoise, Plan, step_covariances
-from robots.model.sensing import Fixes, Landmarks, load_landmarks, predict
-from robots.sim.scenario import fixes_of, load_cost_map, load_scenario, sensing_of
+from robots.model.sensing import Fixes, Landmarks, load_landmarks, plan_fixes, predict
+from robots.sim.scenario import load_cost_map, load_scenario, sensing_of
 
 #: The waypoint the helper can serve (the paper's ``w_3``).
 WAYPOINT = 3
@@ -61,7 +61,7 @@ def load(landmarks_file: str | Path | None = None) -> tuple[CostMap, Landmarks, 
         plan = Plan.from_waypoints(cmap.to_map_frame(spec.waypoints), spec.step_length)
         w3 = cmap.to_map_frame(np.asarray(spec.waypoints[WAYPOINT], dtype=np.float64))
         step = int(np.argmin(np.linalg.norm(plan.points - w3, axis=1)))
-        fixes = fixes_of(plan, landmarks, sensing_of(spec, cmap, landmarks))
+        fixes = plan_fixes(plan, landmarks, sensing_of(spec, cmap, landmarks))
         robots.append(Robot(spec.id, plan, spec.noise.model(), step, fixes))
     return cmap, landmarks, robots
 

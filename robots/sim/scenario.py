@@ -42,7 +42,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from robots.model.costmap import CostMap, MapError
 from robots.model.motion import MotionNoise, Plan
-from robots.model.sensing import Fixes, Landmarks, Sensing, SensingSpec, plan_fixes
+from robots.model.sensing import Landmarks, Sensing, SensingSpec, plan_fixes
 from robots.sim.simulator import SimRobot
 from robots.wire.protocol import Matrix, NoiseMsg, PlanMsg, Point, RobotId, SensingMsg
 
@@ -215,19 +215,11 @@ def build_robots(
                 plan_id=plan_id_of(spec, sensing),
                 speed=spec.speed,
                 start_delay=spec.start_delay,
-                fixes=fixes_of(plan, landmarks, sensing),
+                fixes=plan_fixes(plan, landmarks, sensing),
                 sensing=sensing,
             )
         )
     return robots
-
-
-def fixes_of(plan: Plan, landmarks: Landmarks | None, sensing: Sensing | None) -> Fixes | None:
-    """The fixes a robot takes: ``plan_fixes``, except that range 0 senses nothing (not even
-    a landmark right on a planned point), as the coordinator reads ``PlanMsg.sensing``."""
-    if sensing is None or sensing.range == 0:
-        return None
-    return plan_fixes(plan, landmarks, sensing)
 
 
 #: What a robot given landmarks without any sensing senses: nothing.
