@@ -82,13 +82,9 @@ class _Setup:
     sigma: FloatArray  # Σ_k, (m+1, 2, 2): D_k of §11, before step k's fix
     cumq: FloatArray  # S_k = Σ_{j≤k} Q_j, (m+1, 2, 2); Σ_{l→k} = S_k − S_l without fixes
     unassisted: FloatArray  # E M(N(p_k, Σ_k)) for k = 0…m (0 before c+1)
+    q: FloatArray  # Q_k for k = 0…m (zero at 0), what cumq sums
     fixes: Fixes | None = None
     post: FloatArray | None = None  # P_k of §11, after step k's fix (None: equal to sigma)
-
-    @property
-    def q(self) -> FloatArray:
-        """``Q_k`` for k = 0…m (zero at 0)."""
-        return np.diff(self.cumq, axis=0, prepend=np.zeros((1, 2, 2)))
 
     def fixed_after(self, l: int) -> bool:
         """Does a landmark fix at some step ``k > l`` change the resumed plan's beliefs?"""
@@ -128,7 +124,7 @@ def _setup(
         covs = np.concatenate([covs, more_covs])
     values = costs(cmap, means, covs)
     unassisted[start + 1 :] = values[: plan.m - start]
-    setup = _Setup(cmap, plan, noise, start, sigma, cumq, unassisted, fixes, post)
+    setup = _Setup(cmap, plan, noise, start, sigma, cumq, unassisted, q, fixes, post)
     return setup, values[plan.m - start :]
 
 
@@ -504,11 +500,16 @@ def _localization_level(
             break
         r = lo + (hi - lo) * 0.5 * (gl_x + 1)
         wr = (hi - lo) * 0.5 * gl_w
+        # One chain per set of angles (few: most resumed kernels share the base count); noise
+        # that does not turn has one chain for every direction, the probe's own.
+        chains: dict[int, tuple[FloatArray, FloatArray]] = {}
         chain_sd: FloatArray | None = None
         if resume:
             probe = _circle(16) if rotating else np.array([[1.0, 0.0]])
-            chain_sd = _resumed_chain(s, l, n, probe, base)[1]
-            chain_sd = np.sqrt(np.clip(np.linalg.eigvalsh(chain_sd)[..., 0], 0.0, None)).min(1)
+            probed = _resumed_chain(s, l, n, probe, base)
+            if not rotating:
+                chains[0] = probed
+            chain_sd = np.sqrt(np.clip(np.linalg.eigvalsh(probed[1])[..., 0], 0.0, None)).min(1)
         # Kernels of this annulus: corrective steps j = 1…n, then the resumed plan.
         kernels: list[tuple[FloatArray | None, float, FloatArray, int]] = []
         for j in range(1, n + 1):
@@ -527,8 +528,6 @@ def _localization_level(
             else:
                 kernel_sd = np.sqrt(max(corr_steps * q_sd**2 + _smallest_sd(base_cov) ** 2, 0.0))
             n_thetas.append(_angular_nodes(reach, kernel_sd, beta, hi, w, level))
-        # One chain per set of angles (few: most resumed kernels share the base count).
-        chains: dict[int, tuple[FloatArray, FloatArray]] = {}
         for (base_cov, corr_steps, offset, j), n_theta in zip(kernels, n_thetas, strict=True):
             if rank_one:
                 theta = np.array([np.arctan2(v[1, 1], v[0, 1]), np.arctan2(-v[1, 1], -v[0, 1])])
@@ -580,8 +579,7 @@ def _resumed_chain(
 
     ``C_j`` is the deviation's covariance at step ``l+j`` before its fix, ``A_j`` what is
     left there of the residual ``r`` (the identity until the first fix)."""
-    q = step_covariances(s.plan, s.noise)
-    m = s.plan.m
+    q, m = s.q, s.plan.m
     c = p0 + n * s.noise.cov(dirs)
     a = np.broadcast_to(np.eye(2), c.shape).copy()
     gains = np.empty((m - l, *c.shape))
