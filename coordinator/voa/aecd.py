@@ -48,16 +48,23 @@ class AecdResult:
     expected_cost: float
 
 
+def _draws_of(
+    plan: Plan, noise: MotionNoise, z: FloatArray, start_cov: FloatArray, z0: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Each step's noise ``ε_k`` (runs, m, 2; ``[:, k−1]`` drives step k) and the starting
+    offsets ``N(0, Σ_c)`` (runs, 2) from the standard-normal draws ``z`` and ``z0``."""
+    eps = np.einsum("kij,nkj->nki", noise.factor(plan.step_directions()), z)
+    return eps, z0 @ _root(start_cov).T
+
+
 def simulate_unassisted(
     plan: Plan, noise: MotionNoise, z: FloatArray, belief: Belief, z0: FloatArray
 ) -> FloatArray:
     """True positions ``x_k`` (runs, m+1, 2) for standard-normal draws ``z`` (runs, m, 2)
     and ``z0`` (runs, 2) for the starting offset ``N(0, Σ_c)`` at step c (§3)."""
     c = belief.step
-    eps = np.einsum("kij,nkj->nki", noise.factor(plan.step_directions()), z)
+    eps, start = _draws_of(plan, noise, z, check_psd(belief.cov, "start covariance Σ_c"), z0)
     eps[:, :c] = 0.0
-    w, v = np.linalg.eigh(check_psd(belief.cov, "start covariance Σ_c"))
-    start = z0 @ (v * np.sqrt(np.clip(w, 0.0, None))).T
     drift = np.concatenate([np.zeros((len(z), 1, 2)), np.cumsum(eps, axis=1)], axis=1)
     return plan.points[None] + start[:, None, :] + drift
 
@@ -210,28 +217,8 @@ def _localized_cost(
     the rest of the plan from where the agent really is, with the same noise as the
     unassisted run.  ``x_after`` holds the unassisted ``x_l … x_m`` (runs, m−l+1, 2);
     ``zc`` the standard-normal corrective draws (runs, ≥ max m', 2)."""
-    runs = len(x_after)
     x_l = x_after[:, 0]
-    to_plan = p_l[None] - x_l
-    d = np.linalg.norm(to_plan, axis=1)
-    m_corr = np.rint(d / step_length).astype(np.int64)
-    u = np.divide(to_plan, d[:, None], out=np.zeros_like(to_plan), where=d[:, None] > 0)
-    k_max = int(m_corr.max(initial=0))
-    total = np.zeros(runs)
-    end = x_l
-    if k_max > 0:
-        u_safe = np.where(d[:, None] > 0, u, [1.0, 0.0])
-        corr_eps = np.einsum("nij,nkj->nki", noise.factor(u_safe), zc[:, :k_max])
-        j = np.arange(1, k_max + 1)
-        y = (
-            x_l[:, None]
-            + (step_length * j)[None, :, None] * u[:, None]
-            + np.cumsum(corr_eps, axis=1)
-        )
-        active = j[None, :] <= m_corr[:, None]
-        total += np.where(active, cmap.lookup(y), 0.0).sum(axis=1)
-        last = np.clip(m_corr - 1, 0, None)
-        end = np.where((m_corr > 0)[:, None], y[np.arange(runs), last], x_l)
+    total, end, _, _ = _corrective(cmap, noise, p_l, step_length, x_l, x_l, zc)
     # Resuming from `end` with the unassisted run's own noise: its path shifted by end − x_l.
     resumed = x_after[:, 1:] + (end - x_l)[:, None]
     return total + cmap.lookup(resumed).sum(axis=1)
@@ -262,9 +249,7 @@ def _chunk_sensing(
     z = rng.standard_normal((runs, m, 2))
     z0 = rng.standard_normal((runs, 2))
     start_cov = check_psd(belief.cov, "start covariance Σ_c")
-    eps = np.einsum("kij,nkj->nki", noise.factor(plan.step_directions()), z)
-    w, v = np.linalg.eigh(start_cov)
-    offset0 = z0 @ (v * np.sqrt(np.clip(w, 0.0, None))).T
+    eps, offset0 = _draws_of(plan, noise, z, start_cov, z0)
     fix_cov = truth.sensing.cov if truth is not None else None if fixes is None else fixes.cov
     vf = _draws(rng, runs, m, fix_cov)
     vh = rng.standard_normal((runs, 2)) @ _root(r_h).T if r_h is not None else None
@@ -298,7 +283,11 @@ def _chunk_sensing(
     )
     zc = rng.standard_normal((runs, int(np.ceil(far / plan.step_length)) + 1, 2))
     for i, (l, (estimate, p0)) in enumerate(zip(steps, starts, strict=True)):
-        corrective, end, b0 = _corrective(cmap, noise, plan, l, x[:, l], estimate, p0, zc)
+        p_l = plan.points[l]
+        corrective, end, m_corr, u = _corrective(
+            cmap, noise, p_l, plan.step_length, x[:, l], estimate, zc
+        )
+        b0 = p0 + m_corr[:, None, None] * noise.cov(u)  # what it believes after (§12)
         xa = _drive(plan, q, fixes, eps, vf, l, end - plan.points[l], b0, truth)[0]
         assisted = corrective + cmap.lookup(xa[:, l + 1 :]).sum(axis=1)
         diffs[:, i] = cost[:, l + 1 :].sum(axis=1) - assisted
@@ -387,21 +376,21 @@ def _drive(
 def _corrective(
     cmap: CostMap,
     noise: MotionNoise,
-    plan: Plan,
-    l: int,
+    p_l: FloatArray,
+    step_length: float,
     x_l: FloatArray,
     estimate: FloatArray,
-    p0: FloatArray,
     zc: FloatArray,
-) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """The corrective path of §6/§12 steered from ``estimate`` while the robot truly starts
-    at ``x_l``: its cost per run, where it ends and the covariance it then believes,
-    ``P_0 + m'·Q_u`` (runs, 2, 2)."""
+) -> tuple[FloatArray, FloatArray, NDArray[np.int64], FloatArray]:
+    """The corrective path of §6 (§12: steered from ``estimate``; §6: ``estimate = x_l``)
+    while the robot truly starts at ``x_l``: ``m' = round(d / s)`` steps of the plan's
+    ``step_length`` s along u, noise from the standard-normal draws ``zc`` (runs, ≥ max m',
+    2).  Its cost per run, where it ends, ``m'`` and the unit directions ``u`` (+x where
+    ``d = 0``)."""
     runs = len(x_l)
-    s = plan.step_length
-    to_plan = plan.points[l][None] - estimate
+    to_plan = p_l[None] - estimate
     d = np.linalg.norm(to_plan, axis=1)
-    m_corr = np.rint(d / s).astype(np.int64)
+    m_corr = np.rint(d / step_length).astype(np.int64)
     u = np.divide(to_plan, d[:, None], out=np.zeros_like(to_plan), where=d[:, None] > 0)
     u_safe = np.where(d[:, None] > 0, u, [1.0, 0.0])
     k_max = int(m_corr.max(initial=0))
@@ -410,10 +399,13 @@ def _corrective(
     if k_max > 0:
         corr_eps = np.einsum("nij,nkj->nki", noise.factor(u_safe), zc[:, :k_max])
         j = np.arange(1, k_max + 1)
-        y = x_l[:, None] + (s * j)[None, :, None] * u[:, None] + np.cumsum(corr_eps, axis=1)
+        y = (
+            x_l[:, None]
+            + (step_length * j)[None, :, None] * u[:, None]
+            + np.cumsum(corr_eps, axis=1)
+        )
         active = j[None, :] <= m_corr[:, None]
         total += np.where(active, cmap.lookup(y), 0.0).sum(axis=1)
         last = np.clip(m_corr - 1, 0, None)
         end = np.where((m_corr > 0)[:, None], y[np.arange(runs), last], x_l)
-    b0 = p0 + m_corr[:, None, None] * noise.cov(u_safe)
-    return total, end, b0
+    return total, end, m_corr, u_safe
