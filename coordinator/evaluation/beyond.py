@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from robots.model.costmap import CostMap
-from robots.model.mapgen import distance_to_polyline, paper_path, paper_random_map
+from robots.model.mapgen import distance_to_polyline
 from robots.model.motion import MotionNoise, Plan, paper_candidates
 from robots.model.sensing import Landmarks, Sensing, plan_fixes
 
@@ -36,10 +36,9 @@ FIX_VARIANCES = (0.0, 0.25, 1.0, 4.0)
 def _case(seed: int, index: int) -> tuple[CostMap, Plan, Landmarks]:
     """Map ``index`` of the paper's experiment for ``seed`` (the map and path the paper's part
     of the report uses) and landmarks drawn beside the path, away from its ends."""
-    maps = np.random.default_rng(np.random.SeedSequence([seed, index]))  # reproduce.map_case's
-    cmap = CostMap(paper_random_map(maps))
-    start, goal = paper_path(maps)
-    plan = Plan.from_waypoints([start, goal])
+    from coordinator.evaluation.reproduce import Config, map_case
+
+    cmap, plan = map_case(Config(seed=seed), index)
     rng = np.random.default_rng([seed, index, 11])
     along = plan.points[-1] - plan.points[0]
     normal = np.array([-along[1], along[0]]) / np.linalg.norm(along)
