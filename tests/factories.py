@@ -1,6 +1,10 @@
-"""Decisions as the tests need them: a stored-shape decision with a typed record header."""
+"""Objects as the tests need them: a stored-shape decision with a typed record header, and a
+bus sample as the service's ingest callbacks receive one."""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
 
 from coordinator.decide.normalise import Scored
 from coordinator.service.decisions import decision_record
@@ -25,3 +29,18 @@ def a_decision(
         ),
         history=[StatusChange(status="proposed", at=0.0, reason="")],
     )
+
+
+@dataclass
+class Sample:
+    """A Zenoh sample as ``ingest.on_sample`` reads it: key expression and payload bytes."""
+
+    key_expr: str
+    data: bytes
+
+    @property
+    def payload(self) -> Any:
+        return self
+
+    def to_bytes(self) -> bytes:
+        return self.data

@@ -13,13 +13,12 @@ import pickle
 import threading
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-from factories import a_decision
+from factories import Sample, a_decision
 from fastapi.testclient import TestClient
 from pydantic import ValidationError
 
@@ -346,19 +345,6 @@ def test_the_fix_covariance_is_turned_into_a_rotated_maps_frame() -> None:
 
 
 # --- the pipeline: plans and beliefs in, tables and scores out --------------------------------
-
-
-@dataclass
-class Sample:
-    key_expr: str
-    data: bytes
-
-    @property
-    def payload(self) -> Any:
-        return self
-
-    def to_bytes(self) -> bytes:
-        return self.data
 
 
 class Fleet:

@@ -12,13 +12,13 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 import yaml
+from factories import Sample
 from pydantic import ValidationError
 
 from coordinator.decide.normalise import HelperConfig, Scored, feasible_intercepts
@@ -57,19 +57,6 @@ R_H = (0.01, 0.002, 0.02)
 FILE_R = [0.004, 0.001, 0.006]
 #: Steps with a landmark next to their planned point (map frame).
 NEAR = (4, 9, 13)
-
-
-@dataclass
-class Sample:
-    key_expr: str
-    data: bytes
-
-    @property
-    def payload(self) -> Any:
-        return self
-
-    def to_bytes(self) -> bytes:
-        return self.data
 
 
 def a_map(yaw: float) -> CostMap:
