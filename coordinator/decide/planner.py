@@ -445,10 +445,16 @@ def _heuristic(
     max_rounds: int = 50,
 ) -> list[list[int]]:
     deadline = time.perf_counter() + budget_s
-    search = _Search(inst, start, max_assists)
-    search.run(deadline)
-    best = [list(s) for s in search.seqs]
-    best_obj = _objective(inst, best)
+    best: list[list[int]] = []
+    best_obj = -math.inf
+    # Two starts: the greedy plan, and best insertion from empty flights.
+    starts: list[list[list[int]]] = [start, [[] for _ in start]]
+    for first in starts:
+        search = _Search(inst, first, max_assists)
+        search.run(deadline)
+        obj = _objective(inst, search.seqs)
+        if obj > best_obj + 1e-12:
+            best, best_obj = [list(s) for s in search.seqs], obj
     rng = np.random.default_rng(seed)
     for _ in range(max_rounds):
         if time.perf_counter() >= deadline or not any(best):
