@@ -100,6 +100,7 @@ COMMANDS: list[Command] = [
         "fleet load: belief ingest, decision latency, REST latency",
         "coordinator.bench.load_bench",
     ),
+    Command("fleet-bench", "planner vs greedy vs none, paired", "coordinator.bench.fleet_bench"),
     Command("router", "a Zenoh router for the fleet (routing only)", "robots.wire.router"),
     Command("robot", "simulated ground robots publishing their beliefs", "robots.sim.process"),
     Command(
