@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -47,11 +48,13 @@ def alive(pid: int) -> bool:
 
 @pytest.mark.timeout(90)
 def test_demo_runs_compares_and_leaves_no_process(tmp_path: Path) -> None:
-    args = ["--robots", "2", "--seed", "1", "--duration", "40", "--compare"]
+    # One drone until the coordinator takes several --mavlink (the demo's default is 2).
+    args = ["--robots", "2", "--drones", "1", "--seed", "1", "--duration", "40", "--compare"]
     out, seen, code = run_demo(tmp_path, *args, timeout=80)
     assert code == 0, (tmp_path / "demo.log").read_text()[-3000:]
     assert re.search(r"robots: 2 \(online \d\), decisions: \d+ \(.*completed \d+", out), out
     assert "predicted VOA sum" in out and "realised cost reduction" in out, out
+    assert "with 1 drone:" in out, out
     assert len(seen) >= 4, seen  # router, drone, coordinator, robots
     left = [p for p in seen if alive(p)]
     assert not left, f"processes left behind: {left}"
@@ -96,6 +99,8 @@ def test_demo_on_a_floor_plan_brings_robots_online_and_decides(tmp_path: Path) -
     out, seen, code = run_demo(
         tmp_path,
         *("--map", "floorplan:3:8x8", "--robots", "2", "--seed", "2", "--duration", "30"),
+        "--drones",  # one until the coordinator takes several --mavlink
+        "1",
         *("--path-length", "30", "--step-length", "0.5", "--time-scale", "0.5"),
         timeout=100,
     )
@@ -186,7 +191,7 @@ def test_demo_gives_landmarks_and_fix_cov_to_its_children(
     check_landmark_options(args, kinds)
     fleet = _fleet_map(args, tmp_path)
     endpoint, db = "tcp/127.0.0.1:7447", str(tmp_path / "voa.db")
-    coord = coordinator_args(args, fleet, kinds, endpoint, "tcp:127.0.0.1:5760", db)
+    coord = coordinator_args(args, fleet, kinds, endpoint, ["tcp:127.0.0.1:5760"], db)
     robots = robot_args(args, fleet, endpoint)
     absolute = str(tmp_path / "lm.yaml")
     assert coord[coord.index("--landmarks") + 1] == absolute
@@ -202,8 +207,8 @@ def test_demo_gives_landmarks_and_fix_cov_to_its_children(
     # Without them, the children's command lines are as they were.
     plain = parser.parse_args(words[words.index("--kinds") :])
     check_landmark_options(plain, demo_kinds(plain))
-    assert "--landmarks" not in coordinator_args(plain, fleet, kinds, endpoint, "m", db)
-    assert "--fix-cov" not in coordinator_args(plain, fleet, kinds, endpoint, "m", db)
+    assert "--landmarks" not in coordinator_args(plain, fleet, kinds, endpoint, ["m"], db)
+    assert "--fix-cov" not in coordinator_args(plain, fleet, kinds, endpoint, ["m"], db)
     assert "--landmarks" not in robot_args(plain, fleet, endpoint)
 
 
@@ -231,3 +236,149 @@ def test_demo_refuses_a_bad_landmarks_file_or_fix_cov_before_starting_anything(
     assert done.returncode == 2, done.stderr
     assert message in done.stderr and "voa: error:" in done.stderr, done.stderr
     assert "VOA demo running" not in done.stdout
+
+
+def demo_parser() -> Any:
+    import argparse
+
+    from coordinator.cli.demo import add_arguments
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    return parser
+
+
+@pytest.mark.unit
+@pytest.mark.usefixtures("no_voa_environment")
+@pytest.mark.parametrize("count", [1, 2, 3])
+def test_demo_gives_the_coordinator_one_mavlink_per_drone_in_order(
+    tmp_path: Path, count: int
+) -> None:
+    """K drones: K drone-sims on distinct loopback ports with system ids 1..K, and the
+    coordinator's command line dials each of them once, in that order (its d1, d2, …); its
+    own parser takes that command line.  Two by default."""
+    from coordinator.cli.demo import _fleet_map, coordinator_args, demo_drones, demo_kinds
+    from coordinator.cli.main import build_parser
+
+    assert demo_parser().parse_args([]).drones == 2
+    args = demo_parser().parse_args(["--drones", str(count)])
+    fleet = _fleet_map(args, tmp_path)
+    drones = demo_drones(fleet.cmap, [5761 + k for k in range(count)])
+    names = ["drone"] if count == 1 else [f"drone{k}" for k in range(1, count + 1)]
+    assert [d.name for d in drones] == names
+    assert [d.sysid for d in drones] == list(range(1, count + 1))
+    db = str(tmp_path / "voa.db")
+    coord = coordinator_args(
+        args, fleet, demo_kinds(args), "tcp/127.0.0.1:7447", [d.link for d in drones], db
+    )
+    dialled = [coord[i + 1] for i, word in enumerate(coord) if word == "--mavlink"]
+    assert dialled == [f"tcp:127.0.0.1:{5761 + k}" for k in range(count)]
+    for drone in drones:
+        sim = drone.sim_args(10.0)
+        assert sim[sim.index("--mavlink") + 1] == f"tcpin:127.0.0.1:{drone.port}"
+        assert sim[sim.index("--sysid") + 1] == str(drone.sysid)
+    build_parser(["coordinator"]).parse_args(["coordinator", *coord])  # exits on a bad option
+
+
+@pytest.mark.unit
+@pytest.mark.usefixtures("no_voa_environment")
+@pytest.mark.parametrize("spec", [None, "floorplan:3:8x8"], ids=["bundled-map", "floor-plan"])
+def test_demo_drones_have_distinct_homes_inside_the_map_in_the_coordinators_frame(
+    tmp_path: Path, spec: str | None
+) -> None:
+    """Each drone's ``--home``, as drone-sim parses it: drone 1 at map point (0, 0), the
+    coordinator's map origin (drone-sim's own default home), the others elsewhere, all inside
+    the map's grid; back through the coordinator's map frame (MapFrame around its
+    default origin) each is its map point within 1e-6 m — and within a centimetre from the
+    1e-7° of HOME_POSITION, what the coordinator will read."""
+    from coordinator.cli.demo import _fleet_map, demo_drones, home_points, map_origin
+    from coordinator.cli.main import build_parser
+    from coordinator.settings import CoordinatorSettings
+    from drone.client.mapframe import MapFrame
+    from drone.frames import Geodetic, geodetic_to_ned
+    from drone.vehicle.sim import DEFAULT_HOME, Settings
+    from robots.wire.config import load
+
+    args = demo_parser().parse_args(["--map", spec] if spec else [])
+    cmap = _fleet_map(args, tmp_path).cmap
+    count = 9  # the spread points, and four of the Halton points after them
+    drones = demo_drones(cmap, list(range(5761, 5761 + count)))
+    points = home_points(cmap, count)
+    assert len(set(points)) == count and points[0] == (0.0, 0.0)
+    assert map_origin() == Geodetic(*CoordinatorSettings.model_fields["map_origin"].default)
+    assert map_origin() == Geodetic(*DEFAULT_HOME)
+    (x0, x1), (y0, y1) = cmap.x_edges()[[0, -1]], cmap.y_edges()[[0, -1]]
+    frame = MapFrame(map_origin())
+    for drone, (x, y) in zip(drones, points, strict=True):
+        sim = build_parser(["drone-sim"]).parse_args(["drone-sim", *drone.sim_args(10.0)])
+        home = Geodetic(*load(Settings, sim).home)
+        assert home == drone.home
+        assert x0 <= x < x1 and y0 <= y < y1, (x, y)
+        back = frame.from_local_ned(*geodetic_to_ned(home, frame.origin))
+        assert np.allclose(back, (x, y, 0.0), rtol=0, atol=1e-6), (back, x, y)
+        e7 = frame.from_global(round(home.lat_deg * 1e7), round(home.lon_deg * 1e7), home.alt_m)
+        assert np.allclose(e7, (x, y, 0.0), rtol=0, atol=0.01), (e7, x, y)
+    assert drones[0].home == map_origin()
+    # Spread: drone 2 near the corner opposite drone 1, across most of the map.
+    assert np.hypot(*np.subtract(points[1], points[0])) > 0.8 * np.hypot(x1 - x0, y1 - y0)
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize("count", ["0", "-1", "255"])
+def test_demo_refuses_a_drone_count_out_of_range_before_starting_anything(
+    count: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from coordinator.cli.demo import run
+
+    assert run(demo_parser().parse_args(["--drones", count])) == 2
+    out, err = capsys.readouterr()
+    assert "voa: error: --drones must be between 1 and 254" in err and count in err, err
+    assert "VOA demo running" not in out
+
+
+@pytest.mark.unit
+def test_demo_summary_counts_decisions_per_drone_when_they_say_which() -> None:
+    """Per drone (d2 before d10), from each summary's ``drone_id``; a summary without the
+    field or with null (no drone) is left out, and with none saying, there is no such line."""
+    from coordinator.cli.demo import decisions_per_drone
+
+    decisions: list[dict[str, Any]] = [
+        {"status": "completed", "drone_id": "d1"},
+        {"status": "failed", "drone_id": "d1"},
+        {"status": "completed", "drone_id": "d10"},
+        {"status": "completed", "drone_id": "d2"},
+        {"status": "proposed", "drone_id": None},
+        {"status": "proposed"},
+    ]
+    assert decisions_per_drone(decisions) == (
+        "per drone: d1 2 decisions (1 completed), d2 1 decision (1 completed), "
+        "d10 1 decision (1 completed)"
+    )
+    assert decisions_per_drone(decisions[-2:]) == ""
+    assert decisions_per_drone([]) == ""
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize("with_list", [False, True], ids=["drone-only", "drones-page"])
+def test_demo_waits_for_any_drone_linked_from_the_drones_page_or_the_first_drone(
+    with_list: bool,
+) -> None:
+    """``GET /drones`` where the coordinator has it (any item linked, any job open), else
+    ``GET /drone``; an in-process API (httpx's mock transport), no socket."""
+    import httpx
+
+    from coordinator.cli.demo import _drone_linked, _drones
+
+    items = [{"id": "d1", "link": False, "job": None}, {"id": "d2", "link": True, "job": "x"}]
+
+    def answer(request: httpx.Request) -> httpx.Response:
+        if request.url.path == "/drones" and with_list:
+            return httpx.Response(200, json={"items": items, "total": 2})
+        if request.url.path == "/drone":
+            return httpx.Response(200, json={"link": False, "job": None})
+        return httpx.Response(404, json={"detail": "Not Found"})
+
+    with httpx.Client(transport=httpx.MockTransport(answer)) as rest:
+        api = "http://coordinator"
+        assert _drone_linked(rest, api) is with_list
+        assert _drones(rest, api) == (items if with_list else [{"link": False, "job": None}])

@@ -1,10 +1,16 @@
 """``voa demo``: the whole fleet on this machine with embedded defaults — a Zenoh router, a
-robot process with a few robots, the SITL-style drone, and the coordinator with its REST
+robot process with a few robots, SITL-style drones, and the coordinator with its REST
 API — all on loopback, with the bundled paper map.  Prints the API URL, the web console's and
 an operator token (made in the demo's database before the coordinator starts; the demo reads
 the API with it too), runs until Ctrl-C or ``--duration`` seconds, then stops every process and
 prints what the coordinator decided.
-The coordinator flies the drone (``--mavlink``), so decisions go on to ``completed``.
+The coordinator flies the drones (one ``--mavlink`` each), so decisions go on to ``completed``.
+
+``--drones K`` (default 2, 1..254) starts K drone-sims, each on its own loopback port with
+MAVLink system id 1..K and its own home: drone 1 at map point (0, 0), where the coordinator's
+default ``--map-origin`` lies, the others spread over the map (near its far corner, its other
+two corners, its centre, then a Halton sequence over it; :func:`home_points`).  The end
+summary counts each drone's decisions when the coordinator says which drone flew them.
 
 ``--map FILE|example:NAME|floorplan:SEED[:WxH]|paper:SEED`` runs the fleet on that map instead: the
 coordinator and the robots load the same spec, each robot drives a random waypoint path of
@@ -33,21 +39,38 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from drone.frames import Geodetic
+    from robots.model.costmap import CostMap
     from robots.sim.scenario import Scenario
 
 #: The paper's map for seed 0, shipped inside the package: found from any directory and from an
 #: installed wheel.
 MAP = "example:paper_map_seed0"
+#: One MAVLink system id per drone, 1..K, and system ids end at 254.
+MAX_DRONES = 254
+#: How far inside the map's edges the spread homes lie, as a fraction of its width and height
+#: (strictly inside: a point on the far edge is off the grid).
+HOME_INSET = 0.05
+#: Where drones 2, 3, 4, 5 wait, as fractions of the map's (inset) extent: near the corner
+#: opposite map point (0, 0), the other two corners, the centre.
+SPREAD = ((1.0, 1.0), (1.0, 0.0), (0.0, 1.0), (0.5, 0.5))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--api-port", type=int, default=8080, help="REST port (default 8080)")
     p.add_argument("--robots", type=int, default=3, help="number of robots (default 3)")
+    p.add_argument(
+        "--drones",
+        type=int,
+        default=2,
+        help=f"number of drones, 1..{MAX_DRONES}, each with its own home on the map (default 2)",
+    )
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: Ctrl-C)")
     p.add_argument("--seed", type=int, default=0, help="seed of the robots' missions")
     p.add_argument("--time-scale", type=float, default=10.0, help="simulated s per wall s")
@@ -94,6 +117,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if not 1 <= args.drones <= MAX_DRONES:
+        print(
+            f"voa: error: --drones must be between 1 and {MAX_DRONES} (one MAVLink system id "
+            f"each), got {args.drones}",
+            file=sys.stderr,
+        )
+        return 2
     if (
         args.robots < 1
         or args.time_scale <= 0
@@ -154,24 +184,16 @@ def coordinator_args(
     fleet_map: _FleetMap,
     kinds: str,
     endpoint: str,
-    mavlink: str,
+    mavlinks: Sequence[str],
     db: str,
 ) -> list[str]:
-    """The ``voa coordinator`` arguments of the demo's coordinator."""
-    out = [
-        "--connect",
-        endpoint,
-        "--api-port",
-        str(args.api_port),
-        "--db",
-        db,
-        "--map",
-        fleet_map.spec,
-        "--mavlink",
-        mavlink,
-        "--kinds",
-        kinds,
-    ]
+    """The ``voa coordinator`` arguments of the demo's coordinator: one ``--mavlink`` per
+    drone, in the drones' order (the coordinator names them d1, d2, … in that order)."""
+    out = ["--connect", endpoint, "--api-port", str(args.api_port), "--db", db]
+    out += ["--map", fleet_map.spec]
+    for url in mavlinks:
+        out += ["--mavlink", url]
+    out += ["--kinds", kinds]
     if args.landmarks:
         out += ["--landmarks", args.landmarks]
     if args.fix_cov is not None:
@@ -196,11 +218,125 @@ def robot_args(args: argparse.Namespace, fleet_map: _FleetMap, endpoint: str) ->
 
 
 @dataclass(frozen=True)
+class DemoDrone:
+    """One ``voa drone-sim`` of the demo: its launcher name, MAVLink system id, loopback port
+    and home."""
+
+    name: str
+    sysid: int
+    port: int
+    home: Geodetic
+
+    @property
+    def link(self) -> str:
+        """The coordinator's ``--mavlink`` to this drone."""
+        return f"tcp:127.0.0.1:{self.port}"
+
+    def sim_args(self, time_scale: float) -> list[str]:
+        """The ``voa drone-sim`` arguments of this drone (the home at full precision)."""
+        home = self.home
+        return [
+            *("--mavlink", f"tcpin:127.0.0.1:{self.port}"),
+            *("--sysid", str(self.sysid)),
+            *("--home", f"{home.lat_deg!r},{home.lon_deg!r},{home.alt_m!r}"),
+            *("--time-scale", str(time_scale)),
+        ]
+
+
+def demo_drones(cmap: CostMap, ports: Sequence[int]) -> list[DemoDrone]:
+    """One drone per port, system ids 1, 2, … in that order, homes from :func:`home_points`
+    converted with the coordinator's default map origin.  Named ``drone`` when alone, else
+    ``drone1``, ``drone2``, …"""
+    origin = map_origin()
+    points = home_points(cmap, len(ports))
+    return [
+        DemoDrone(
+            "drone" if len(ports) == 1 else f"drone{k}",
+            k,
+            port,
+            map_to_geodetic(origin, x, y),
+        )
+        for k, (port, (x, y)) in enumerate(zip(ports, points, strict=True), start=1)
+    ]
+
+
+def home_points(cmap: CostMap, count: int) -> list[tuple[float, float]]:
+    """Where ``count`` drones wait, map metres (the cost map's own frame).
+
+    Drone 1 at map point (0, 0), where drone-sim's default home and the coordinator's default
+    ``--map-origin`` put the one drone the demo had.  Drone k ≥ 2 at the point of fractions
+    ``(u, v)`` of the map's extent inset by :data:`HOME_INSET` on every side,
+    ``x = x₀ + w·(i + (1 − 2i)·u)``, ``y = y₀ + h·(i + (1 − 2i)·v)`` with ``i = HOME_INSET``:
+    :data:`SPREAD` for drones 2–5, then the Halton points in bases 2 and 3 (index 1, 2, …),
+    which never repeat nor meet a corner or the centre.  Distinct, and strictly inside the grid
+    but for drone 1 when (0, 0) is not on the map.
+    """
+    x_edges, y_edges = cmap.x_edges(), cmap.y_edges()
+    x0, w = float(x_edges[0]), float(x_edges[-1] - x_edges[0])
+    y0, h = float(y_edges[0]), float(y_edges[-1] - y_edges[0])
+    i = HOME_INSET
+    points = [(0.0, 0.0)]
+    for k in range(count - 1):
+        if k < len(SPREAD):
+            u, v = SPREAD[k]
+        else:
+            index = k - len(SPREAD) + 1
+            u, v = _radical_inverse(index, 2), _radical_inverse(index, 3)
+        points.append((x0 + w * (i + (1 - 2 * i) * u), y0 + h * (i + (1 - 2 * i) * v)))
+    return points[:count]
+
+
+def _radical_inverse(index: int, base: int) -> float:
+    """The van der Corput value of ``index`` in ``base``: its digits mirrored after the point,
+    in (0, 1) for ``index`` ≥ 1."""
+    value, scale = 0.0, 1.0
+    while index:
+        index, digit = divmod(index, base)
+        scale /= base
+        value += digit * scale
+    return value
+
+
+def map_origin() -> Geodetic:
+    """The coordinator's default ``--map-origin``: where map point (0, 0) lies on the earth
+    (the demo's coordinator runs with it)."""
+    from coordinator.settings import CoordinatorSettings
+    from drone.frames import Geodetic
+
+    return Geodetic(*CoordinatorSettings.model_fields["map_origin"].default)
+
+
+def map_to_geodetic(origin: Geodetic, x: float, y: float) -> Geodetic:
+    """Map point ``(x, y)`` on the map's ground as a geodetic position, in the coordinator's
+    frame (:class:`drone.client.mapframe.MapFrame` around ``origin``): its LOCAL_NED point for
+    a vehicle whose EKF origin is the map origin, then the flat-earth conversion around that
+    origin — ``MapFrame.to_global`` without its 1e-7° rounding, a home being a decimal."""
+    from drone.client.mapframe import MapFrame
+    from drone.frames import ned_to_geodetic
+
+    return ned_to_geodetic(MapFrame(origin).to_local_ned(x, y, 0.0), origin)
+
+
+def _free_ports(count: int, taken: int) -> list[int]:
+    """``count`` distinct free loopback ports, none of them ``taken``."""
+    from coordinator.cli.launcher import free_port
+
+    ports: list[int] = []
+    while len(ports) < count:
+        port = free_port()
+        if port != taken and port not in ports:
+            ports.append(port)
+    return ports
+
+
+@dataclass(frozen=True)
 class _FleetMap:
-    """What the coordinator and the robots run on: one map spec for both, the robots'
-    scenario, and the ``voa robot`` arguments that give it to them."""
+    """What the coordinator and the robots run on: one map spec for both (and its cost map,
+    where the drones' homes are spread), the robots' scenario, and the ``voa robot``
+    arguments that give it to them."""
 
     spec: str
+    cmap: CostMap
     scenario: Scenario
     robot_args: list[str]
 
@@ -213,7 +349,7 @@ def _fleet_map(args: argparse.Namespace, tmp: Path) -> _FleetMap:
 
     if not args.map:
         scenario = generated_scenario(args.robots, args.seed)
-        return _FleetMap(MAP, scenario, ["--robots", str(args.robots), "--map", MAP])
+        return _FleetMap(MAP, load_map(MAP), scenario, ["--robots", str(args.robots), "--map", MAP])
 
     spec = args.map if is_named(args.map) else str(Path(args.map).resolve())
     cmap = load_map(spec)
@@ -225,7 +361,7 @@ def _fleet_map(args: argparse.Namespace, tmp: Path) -> _FleetMap:
     )
     path = tmp / "scenario.json"
     path.write_text(scenario.model_dump_json(indent=1), encoding="utf-8")
-    return _FleetMap(spec, scenario, ["--scenario", str(path)])
+    return _FleetMap(spec, cmap, scenario, ["--scenario", str(path)])
 
 
 def _run_fleet(
@@ -233,9 +369,10 @@ def _run_fleet(
 ) -> int:
     import httpx
 
-    from coordinator.cli.launcher import Launcher, free_port, wait_for_port, wait_until
+    from coordinator.cli.launcher import Launcher, wait_for_port, wait_until
 
-    router_port, mavlink_port = free_port(), free_port()
+    router_port, *drone_ports = _free_ports(1 + args.drones, taken=args.api_port)
+    drones = demo_drones(fleet_map.cmap, drone_ports)
     endpoint = f"tcp/127.0.0.1:{router_port}"
     api = f"http://127.0.0.1:{args.api_port}"
     db = args.db or str(tmp / "voa.db")
@@ -246,19 +383,13 @@ def _run_fleet(
         if not wait_for_port(router_port, 10):
             print("voa: error: the router did not start", file=sys.stderr)
             return 1
-        fleet.start(
-            "drone",
-            "drone-sim",
-            "--mavlink",
-            f"tcpin:127.0.0.1:{mavlink_port}",
-            "--time-scale",
-            str(args.time_scale),
-        )
-        mavlink = f"tcp:127.0.0.1:{mavlink_port}"
+        for drone in drones:
+            fleet.start(drone.name, "drone-sim", *drone.sim_args(args.time_scale))
+        mavlinks = [drone.link for drone in drones]
         fleet.start(
             "coordinator",
             "coordinator",
-            *coordinator_args(args, fleet_map, kinds, endpoint, mavlink, db),
+            *coordinator_args(args, fleet_map, kinds, endpoint, mavlinks, db),
         )
         if not wait_until(lambda: _healthy(rest, api), 30):
             print("voa: error: the coordinator's API did not come up", file=sys.stderr)
@@ -267,7 +398,8 @@ def _run_fleet(
             print("voa: warning: no drone link yet; decisions wait for it", file=sys.stderr)
         fleet.start("robots", "robot", *robot_args(args, fleet_map, endpoint))
         print(
-            f"VOA demo running on {fleet_map.spec} ({kinds}): API {api} (docs {api}/docs); "
+            f"VOA demo running on {fleet_map.spec} ({kinds}) with {len(drones)} "
+            f"drone{'s' if len(drones) > 1 else ''}: API {api} (docs {api}/docs); "
             f"Ctrl-C to stop\nconsole: {api}/\noperator token: {token}",
             flush=True,
         )
@@ -313,27 +445,39 @@ def _healthy(rest: Any, api: str) -> bool:
         return False
 
 
+def _drones(rest: Any, api: str) -> list[dict[str, Any]]:
+    """The coordinator's drones: the items of ``GET /drones`` where it has that page, else
+    ``GET /drone`` (its first drone) alone.  Raises httpx.HTTPError, ValueError (not JSON),
+    KeyError or TypeError (not a page)."""
+    reply = rest.get(f"{api}/drones", timeout=1.0)
+    if reply.status_code == 404:
+        return [rest.get(f"{api}/drone", timeout=1.0).raise_for_status().json()]
+    page = reply.raise_for_status().json()
+    return [dict(item) for item in (page["items"] if isinstance(page, dict) else page)]
+
+
 def _drone_linked(rest: Any, api: str) -> bool:
+    """At least one drone is linked."""
     import httpx
 
     try:
-        return bool(rest.get(f"{api}/drone", timeout=1.0).json().get("link"))
-    except (httpx.HTTPError, ValueError):
+        return any(drone.get("link") for drone in _drones(rest, api))
+    except (httpx.HTTPError, ValueError, KeyError, TypeError):
         return False
 
 
 def _all_finished(rest: Any, api: str, count: int) -> bool:
-    """Every robot's belief is at the last step of its plan, no drone job is open and every
+    """Every robot's belief is at the last step of its plan, no drone has a job open and every
     completed decision has its final executed cost."""
     import httpx
 
     try:
         robots = rest.get(f"{api}/robots", timeout=1.0).json()["items"]
-        busy = rest.get(f"{api}/drone", timeout=1.0).json().get("job") is not None
+        busy = any(drone.get("job") is not None for drone in _drones(rest, api))
         done = rest.get(
             f"{api}/decisions", params={"status": "completed", "limit": 1000}, timeout=1.0
         ).json()["items"]
-    except (httpx.HTTPError, ValueError, KeyError):
+    except (httpx.HTTPError, ValueError, KeyError, TypeError):
         return False
     if busy or len(robots) < count:
         return False
@@ -405,6 +549,9 @@ def _summary(rest: Any, api: str) -> str:
         f"robots: {robots['total']} (online {online}), decisions: {decisions['total']} "
         f"({', '.join(f'{k} {v}' for k, v in sorted(by_status.items())) or 'none'})"
     ]
+    per_drone = decisions_per_drone(decisions["items"])
+    if per_drone:
+        lines.append(per_drone)
     for d in decisions["items"][:10]:
         lines.append(
             f"  {d['id']}: {d['robot_id']} {d['kind']} at step {d['step']} → {d['status']}"
@@ -413,6 +560,24 @@ def _summary(rest: Any, api: str) -> str:
     if ack:
         lines.append(ack)
     return "\n".join(lines)
+
+
+def decisions_per_drone(decisions: list[dict[str, Any]]) -> str:
+    """``per drone: d1 5 decisions (4 completed), d2 …`` from the decision summaries'
+    ``drone_id``; empty when none has one (no drone, or a coordinator that does not say)."""
+    counts: dict[str, tuple[int, int]] = {}
+    for d in decisions:
+        drone = d.get("drone_id")
+        if isinstance(drone, str):
+            total, completed = counts.get(drone, (0, 0))
+            counts[drone] = (total + 1, completed + (d.get("status") == "completed"))
+    if not counts:
+        return ""
+    by_id = sorted(counts.items(), key=lambda item: (len(item[0]), item[0]))  # d2 before d10
+    return "per drone: " + ", ".join(
+        f"{drone} {total} decision{'s' if total != 1 else ''} ({completed} completed)"
+        for drone, (total, completed) in by_id
+    )
 
 
 def _first_ack(rest: Any, api: str) -> str:
