@@ -8,7 +8,7 @@
 # Every file of secrets/zenoh is a compose secret (mounted read-only under /run/secrets); each
 # service gets only its own: the router its certificate and router.json5, the coordinator its
 # certificate and the MAVLink passphrase, the robots their process's certificate and the
-# observer's (for their health probe), the drone the passphrase.  ca.key is nobody's.  Keys
+# observer's (for their health probe), each drone the passphrase.  ca.key is nobody's.  Keys
 # are written 0600 and compose mounts them as they are on the host, so give them to the
 # image's user `voa` (its uid: docker run --rm --entrypoint id voa-fleet; 1000 on
 # python:3.11-slim): chown 1000 secrets/zenoh/*.key (the router's image runs as root).
@@ -30,6 +30,12 @@ services:
   drone:
     environment:
       # drone-sim signs its link with /run/secrets/mavlink-signing.key.
+      VOA_DRONE_SECURITY: /run/secrets
+    secrets:
+      - { source: voa_mavlink_key, target: mavlink-signing.key }
+
+  drone2:
+    environment:
       VOA_DRONE_SECURITY: /run/secrets
     secrets:
       - { source: voa_mavlink_key, target: mavlink-signing.key }

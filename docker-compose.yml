@@ -38,6 +38,24 @@ services:
       timeout: 10s
       retries: 3
 
+  # A second drone, waiting at another point of the map: its own system id and home (map
+  # point (95, 95) of example:paper_map_seed0 around the coordinator's default map origin,
+  # where `voa demo` puts its second drone) and its own heartbeat port for its health probe.
+  drone2:
+    <<: *voa
+    command: ["drone-sim"]
+    environment:
+      <<: *voa-env
+      VOA_DRONE_MAVLINK: tcpin:0.0.0.0:5760,udpout:127.0.0.1:14556
+      VOA_DRONE_TIME_SCALE: "10"
+      VOA_DRONE_SYSID: "2"
+      VOA_DRONE_HOME: "-35.3624076,149.1662765,584.0"
+    healthcheck:
+      test: ["CMD", "voa", "healthcheck", "--mavlink", "udpin:127.0.0.1:14556"]
+      interval: 15s
+      timeout: 10s
+      retries: 3
+
   coordinator:
     <<: *voa
     command: ["coordinator"]
@@ -47,7 +65,8 @@ services:
       VOA_API_PORT: "8080"
       VOA_DB: /data/voa.db
       VOA_MAP: example:paper_map_seed0
-      VOA_MAVLINK: tcp:drone:5760
+      # One URL per drone: d1, d2 in this order.
+      VOA_MAVLINK: tcp:drone:5760,tcp:drone2:5760
       VOA_KINDS: relocation
       VOA_TOKENS_FILE: /run/secrets/voa_tokens
       # Landmark fixes (docs/model.md §11): the coordinator and the robots are given the same
@@ -67,6 +86,8 @@ services:
       zenoh:
         condition: service_healthy
       drone:
+        condition: service_started
+      drone2:
         condition: service_started
     healthcheck:
       # /health is open: the probe needs no token.

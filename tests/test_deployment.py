@@ -52,7 +52,7 @@ def known_variables() -> set[str]:
 
 def test_services_and_policies() -> None:
     doc = compose()
-    assert {"zenoh", "coordinator", "robots", "drone"} <= set(doc["services"])
+    assert {"zenoh", "coordinator", "robots", "drone", "drone2"} <= set(doc["services"])
     assert doc["services"]["zenoh"]["image"].startswith("eclipse/zenoh")
     for name, service in doc["services"].items():
         assert service.get("restart") == "unless-stopped", name
@@ -63,7 +63,7 @@ def test_services_and_policies() -> None:
     assert any(v.startswith("voa-data:") for v in doc["services"]["coordinator"]["volumes"])
 
 
-@pytest.mark.parametrize("name", ["coordinator", "robots", "drone"])
+@pytest.mark.parametrize("name", ["coordinator", "robots", "drone", "drone2"])
 def test_commands_exist_and_parse(name: str) -> None:
     service = voa_services()[name]
     commands = {c.name for c in COMMANDS}
@@ -78,6 +78,49 @@ def test_every_variable_is_read_by_the_code() -> None:
     for name, service in voa_services().items():
         for var in service["environment"]:
             assert var in known, f"{name} sets {var}, which no module reads"
+
+
+@pytest.mark.usefixtures("no_voa_environment")
+def test_two_drones_each_with_its_own_id_home_and_probe_and_the_coordinator_flies_both(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """``drone`` and ``drone2``, their settings read from their environment as in their
+    containers: the second has system id 2, a home at another point of the coordinator's map
+    (where ``voa demo`` puts its second drone, to the centimetre of the file's seven decimals)
+    and its own heartbeat port for its probe; the coordinator dials both, ``drone`` first
+    (d1), and waits for both to start."""
+    from coordinator.cli.demo import home_points, map_origin
+    from drone.client.mapframe import MapFrame
+    from drone.frames import Geodetic, geodetic_to_ned
+    from drone.vehicle.sim import Settings
+    from robots.model.mapfiles import load_map
+    from robots.wire.config import load
+
+    services = voa_services()
+    coordinator = services["coordinator"]
+    assert coordinator["environment"]["VOA_MAVLINK"] == "tcp:drone:5760,tcp:drone2:5760"
+    assert {"drone", "drone2"} <= set(coordinator["depends_on"])
+    drones: dict[str, Settings] = {}
+    for name in ("drone", "drone2"):
+        with monkeypatch.context() as env:
+            for var, value in services[name]["environment"].items():
+                env.setenv(var, str(value))
+            drones[name] = load(Settings, build_parser(["drone-sim"]).parse_args(["drone-sim"]))
+        assert "tcpin:0.0.0.0:5760" in drones[name].mavlink, name
+        heartbeats = [u for u in drones[name].mavlink if u.startswith("udpout:127.0.0.1:")]
+        probe_url = services[name]["healthcheck"]["test"][-1]
+        assert [probe_url] == [u.replace("udpout:", "udpin:") for u in heartbeats], name
+    assert (drones["drone"].sysid, drones["drone2"].sysid) == (1, 2)
+    probes = {services[name]["healthcheck"]["test"][-1] for name in drones}
+    assert len(probes) == 2  # each drone heartbeats to its own port
+    origin = map_origin()
+    assert Geodetic(*drones["drone"].home) == origin  # drone-sim's default: map point (0, 0)
+    frame = MapFrame(origin)
+    second = frame.from_local_ned(*geodetic_to_ned(Geodetic(*drones["drone2"].home), origin))
+    cmap = load_map(coordinator["environment"]["VOA_MAP"])
+    assert second[0] == pytest.approx(home_points(cmap, 2)[1][0], abs=0.01)
+    assert second[1] == pytest.approx(home_points(cmap, 2)[1][1], abs=0.01)
+    assert second[2] == pytest.approx(0.0)
 
 
 def test_the_coordinator_takes_its_tokens_from_a_secret_file() -> None:

@@ -734,6 +734,7 @@ def test_the_secure_compose_variant_gives_each_service_its_own_files_only(
         "robots": {p.name for p in sec.required_files(folder, "robots-sim")}
         | {"observer.crt", "observer.key"},  # its health probe is the observer
         "drone": {sec.MAVLINK_KEY},
+        "drone2": {sec.MAVLINK_KEY},  # every drone signs with the coordinator's passphrase
     }
     for name, files in need.items():
         assert mounted(services[name]) == files, name
@@ -766,7 +767,7 @@ def test_the_secure_compose_variant_gives_each_service_its_own_files_only(
             assert var in known, f"{name} sets {var}, which no module reads"
         for argv in (service["command"], service["healthcheck"]["test"][2:]):
             build_parser(argv).parse_args(argv)
-        if name == "drone":
+        if name in ("drone", "drone2"):
             assert env["VOA_DRONE_SECURITY"] == "/run/secrets"
             continue
         assert env["VOA_SECURITY"] == "/run/secrets"
