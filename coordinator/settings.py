@@ -100,10 +100,31 @@ class CoordinatorSettings(BusOptions):
     helper_home: Annotated[tuple[float, float], Metavar("X,Y")] = Field(
         (0.0, 0.0), description="where the helper waits, map metres"
     )
-    mavlink: Annotated[str | None, Metavar("URL")] = Field(
-        None,
-        description="the helper drone's pymavlink connection, e.g. tcp:127.0.0.1:5760; "
-        "without it no drone is attached and decisions stay proposed",
+    #: Each occurrence (or comma-separated item) is one drone, ``d1``, ``d2``, … in this order.
+    mavlink: Annotated[list[str], Metavar("URL")] = Field(
+        default_factory=list,
+        description="a helper drone's pymavlink connection, e.g. tcp:127.0.0.1:5760; repeat "
+        "for several drones (d1, d2, … in order); without one no drone is attached and "
+        "decisions stay proposed",
+    )
+    #: 1 is one job at a time, the choice of spec §10 exactly (docs/model.md §13).
+    flight_assists: Annotated[int, Field(ge=1, le=20), Metavar("N")] = Field(
+        3, description="most assists the planner puts in one drone's flight"
+    )
+    #: The exact MILP answers small instances within this; larger ones get the heuristic.
+    planner_budget_s: Annotated[
+        float, Field(gt=0, le=10, allow_inf_nan=False), Metavar("SECONDS")
+    ] = Field(0.05, description="time the flight planner may take per plan")
+    #: 0: charging is not modelled (a landed drone is planned with the charge it reports).
+    helper_charge_rate: Annotated[
+        float, Field(ge=0, le=6000, allow_inf_nan=False), Metavar("PCT_PER_MIN")
+    ] = Field(0.0, description="how fast a drone charges at home, percent per simulated minute")
+    helper_recharge_pct: Annotated[
+        float, Field(ge=0, le=100, allow_inf_nan=False), Metavar("PCT")
+    ] = Field(
+        50.0,
+        description="a drone landed at home below this charges to full before its next job "
+        "(with --helper-charge-rate)",
     )
     #: The 32-byte key is SHA-256 of the passphrase, as MAVProxy's ``signing key`` derives it.
     mavlink_signing_key: Annotated[str | None, Metavar("FILE")] = Field(

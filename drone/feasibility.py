@@ -39,6 +39,8 @@ class DroneState:
     takeoff_overhead_s: float = 0.0
     reserve_s: float = 60.0
     wait_in_air: bool = False
+    #: On the ground and disarmed (where a drone at home charges).
+    landed: bool = False
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.cruise_speed_mps) and self.cruise_speed_mps > 0):

@@ -133,10 +133,12 @@ def test_every_process_keeps_its_variable_names() -> None:
     assert set(env_names(DroneSettings).values()) == {
         "VOA_DRONE_MAVLINK", "VOA_DRONE_TIME_SCALE", "VOA_DRONE_HOME",
         "VOA_DRONE_BATTERY_CAPACITY_S", "VOA_DRONE_SYSID", "VOA_DRONE_PREARM_FAIL",
-        "VOA_DRONE_SIGNING_KEY", "VOA_DRONE_SECURITY",
+        "VOA_DRONE_SIGNING_KEY", "VOA_DRONE_SECURITY", "VOA_DRONE_CHARGE_RATE",
     }  # fmt: skip
     names = env_names(CoordinatorSettings)
     assert names["api_port"] == "VOA_API_PORT" and names["helper_home"] == "VOA_HELPER_HOME"
+    assert names["mavlink"] == "VOA_MAVLINK" and names["flight_assists"] == "VOA_FLIGHT_ASSISTS"
+    assert names["helper_charge_rate"] == "VOA_HELPER_CHARGE_RATE"
 
 
 @pytest.mark.parametrize(

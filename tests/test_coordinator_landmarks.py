@@ -578,6 +578,7 @@ class VehicleAtOnce:
     """A vehicle that is wherever it is told to be, at once (no link to lose)."""
 
     link_ok = True
+    home = None  # no HOME_POSITION heard: the configured home holds
 
     def __init__(self, config: PilotConfig) -> None:
         self.timings: list[Any] = []

@@ -48,14 +48,13 @@ def alive(pid: int) -> bool:
 
 @pytest.mark.timeout(90)
 def test_demo_runs_compares_and_leaves_no_process(tmp_path: Path) -> None:
-    # One drone until the coordinator takes several --mavlink (the demo's default is 2).
-    args = ["--robots", "2", "--drones", "1", "--seed", "1", "--duration", "40", "--compare"]
+    args = ["--robots", "2", "--seed", "1", "--duration", "40", "--compare"]  # two drones
     out, seen, code = run_demo(tmp_path, *args, timeout=80)
     assert code == 0, (tmp_path / "demo.log").read_text()[-3000:]
     assert re.search(r"robots: 2 \(online \d\), decisions: \d+ \(.*completed \d+", out), out
     assert "predicted VOA sum" in out and "realised cost reduction" in out, out
-    assert "with 1 drone:" in out, out
-    assert len(seen) >= 4, seen  # router, drone, coordinator, robots
+    assert "with 2 drones:" in out, out
+    assert len(seen) >= 5, seen  # router, two drones, coordinator, robots
     left = [p for p in seen if alive(p)]
     assert not left, f"processes left behind: {left}"
 
@@ -99,8 +98,6 @@ def test_demo_on_a_floor_plan_brings_robots_online_and_decides(tmp_path: Path) -
     out, seen, code = run_demo(
         tmp_path,
         *("--map", "floorplan:3:8x8", "--robots", "2", "--seed", "2", "--duration", "30"),
-        "--drones",  # one until the coordinator takes several --mavlink
-        "1",
         *("--path-length", "30", "--step-length", "0.5", "--time-scale", "0.5"),
         timeout=100,
     )

@@ -164,6 +164,8 @@ class FakePilot:
         self.armed = vehicle.armed
         self.pos = vehicle.position
         self.pct = vehicle.battery_pct
+        #: HOME_POSITION as heard (None: not yet; the configured home holds).
+        self.home: Geodetic | None = None
         self.timings: list[Any] = []
         self.calls: list[str] = []
         #: Called after each goto (a test's hook, e.g. to drop the link on the way).

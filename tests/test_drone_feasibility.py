@@ -92,6 +92,8 @@ class FakePilot:
         self.armed = False
         self.pos: tuple[float, float, float] | None = (3.0, 4.0, 0.0)
         self.pct: float | None = 50.0
+        #: HOME_POSITION as heard (None: not yet; the configured home holds).
+        self.home: Geodetic | None = None
 
     def position_map(self) -> tuple[float, float, float]:
         if self.pos is None:
@@ -170,7 +172,7 @@ def test_no_link_no_position_or_busy_means_no_helper() -> None:
     assert d2.helper_state() is None
 
 
-DRONE_KEYS = {"url", "link", "link_error", "mode", "armed", "position", "battery_pct", "job"}
+DRONE_KEYS = {"id", "url", "link", "link_error", "mode", "armed", "position", "battery_pct", "job"}
 
 
 def test_status_document_with_and_without_a_link() -> None:
@@ -181,6 +183,7 @@ def test_status_document_with_and_without_a_link() -> None:
     d, pilot = connected()
     up = d.status()
     assert up == {
+        "id": "d1",
         "url": CONFIG.url,
         "link": True,
         "link_error": None,

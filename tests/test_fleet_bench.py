@@ -79,7 +79,7 @@ def test_planned_assist_reduces_cost_by_its_voa() -> None:
     runs = 4000
     res = fb.evaluate(sc, runs=runs, seed=5, voas=voas)
     flights = fb.policy_flights(sc, fb.candidates(sc, voas), seed=5)[0]
-    (kind, step), = fb.assignment(flights["planner"]).values()
+    ((kind, step),) = fb.assignment(flights["planner"]).values()
     voa = float(voas[0].voa[kind][voas[0].steps.index(step)])
     red = res.policies["planner"].reduction
     assert res.policies["planner"].planned_voa == pytest.approx(voa)

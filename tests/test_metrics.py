@@ -56,7 +56,10 @@ PROCESS_FAMILIES = {
 
 
 class AckTimer:
-    """The one attribute of a drone dispatcher that ``/metrics`` reads."""
+    """What ``/metrics`` reads of a drone dispatcher: its first-ACK window and its drones
+    (none here)."""
+
+    has_drone = False
 
     def __init__(self) -> None:
         self.first_ack = LatencyWindow()

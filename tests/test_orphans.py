@@ -76,8 +76,10 @@ def test_the_children_of_a_killed_demo_are_gone_within_seconds(tmp_path: Path) -
         assert running.wait(90), (tmp_path / "demo.log").read_text()[-3000:]
         children = children_of(demo.pid)  # with grandchildren (the engine's worker)
         ports = {p for pid in children for p in _ports_of(pid)} | {api_port}
-        assert len(children) >= 5, children  # router, drone, coordinator (+ worker), robots
-        assert len(ports) == 3 and all(_listening(p) for p in ports), ports  # Zenoh, MAVLink, API
+        # router, two drones, coordinator (+ worker), robots
+        assert len(children) >= 6, children
+        # Zenoh, a MAVLink port per drone (two by default), API
+        assert len(ports) == 4 and all(_listening(p) for p in ports), ports
         demo.send_signal(signal.SIGKILL)
         demo.wait(5)
         killed = time.monotonic()

@@ -1,4 +1,4 @@
-"""The fleet planner (coordinator/decide/planner.py, draft docs/planner-draft.md): exact against
+"""The fleet planner (coordinator/decide/planner.py, docs/model.md §13): exact against
 brute force, the heuristic never above the optimum, every flight feasible, and one drone with
 one job at a time is today's choice (normalise.choose) exactly."""
 
@@ -230,8 +230,15 @@ def _one_drone_case(seed: int) -> tuple[DroneState, list[Candidate], float, list
             score = None if rng.uniform() < 0.1 else float(np.round(rng.uniform(-0.2, 1), 1))
             voa = float(rng.uniform(0, 3))
             cands.append(
-                Candidate(robot, kind, l, score, voa, (float(points[i, 0]), float(points[i, 1])),
-                          float(f.robot_s[i]))
+                Candidate(
+                    robot,
+                    kind,
+                    l,
+                    score,
+                    voa,
+                    (float(points[i, 0]), float(points[i, 1])),
+                    float(f.robot_s[i]),
+                )
             )
             if f.eligible[i]:
                 eligible.append(Scored(robot, kind, l, voa, score))
@@ -243,8 +250,14 @@ def _one_drone_case(seed: int) -> tuple[DroneState, list[Candidate], float, list
 def test_one_drone_one_job_is_todays_choice(seed: int, solver: str) -> None:
     state, cands, thr, eligible = _one_drone_case(seed)
     today = choose(eligible, thr)
-    res = plan([Drone.from_state("d1", state)], cands, thr, max_assists=1,
-               solver=solver, time_budget_s=0.02)  # type: ignore[arg-type]
+    res = plan(
+        [Drone.from_state("d1", state)],
+        cands,
+        thr,
+        max_assists=1,
+        solver=solver,
+        time_budget_s=0.02,
+    )  # type: ignore[arg-type]
     (flight,) = res.flights
     got = [v.candidate.scored() for v in flight.visits]
     assert got == ([] if today is None else [today])
@@ -258,8 +271,9 @@ def test_one_drone_single_candidate_is_todays_choice(seed: int) -> None:
     one = cands[:1]
     today = choose([s for s in eligible if s == one[0].scored()], thr)
     res = plan([Drone.from_state("d1", state)], one, thr)
-    assert [v.candidate.scored() for v in res.flights[0].visits] == ([] if today is None
-                                                                      else [today])
+    assert [v.candidate.scored() for v in res.flights[0].visits] == (
+        [] if today is None else [today]
+    )
 
 
 def test_input_order_never_matters() -> None:

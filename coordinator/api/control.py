@@ -25,6 +25,8 @@ from coordinator.settings import KindName
 
 T = TypeVar("T")
 RobotIdPath = Annotated[str, Path(pattern=r"^[A-Za-z0-9_-]{1,64}$")]
+#: A drone's id (``d1``, ``d2``, …: ``--mavlink`` order).
+DRONE_ID = r"^[A-Za-z0-9_-]{1,64}$"
 Operator = Annotated[Principal, Depends(require_operator)]
 
 _ERRORS: dict[int | str, dict[str, str]] = {
@@ -49,6 +51,8 @@ class AssistBody(_Body):
     kind: KindName
     #: The plan step to assist at; left out: the best-scoring feasible step of that kind.
     step: Annotated[int | None, Field(ge=1)] = None
+    #: The drone to fly it (``d1``, …); left out: the free drone that gets there soonest.
+    drone: Annotated[str | None, Field(pattern=DRONE_ID)] = None
 
 
 class Dispatch(BaseModel):
@@ -60,8 +64,14 @@ class Dispatch(BaseModel):
 
 
 class RtlResult(BaseModel):
-    #: The decision the RTL ended (cancelled), if one was active.
+    #: The decision the RTL ended (cancelled), if one was active (the first, when several).
     decision: Decision | None
+    #: Every decision it ended (several for ``POST /drones/rtl``).
+    decisions: list[Decision] = []
+
+
+def _rtl(ended: list[Decision]) -> RtlResult:
+    return RtlResult(decision=ended[0] if ended else None, decisions=ended)
 
 
 def _control(request: Request) -> Control:
@@ -151,16 +161,36 @@ async def assist(
     # The VOA of the robot's belief is computed here (up to a few hundred ms on a fine map):
     # in the thread pool, not on the loop that serves every other request.
     return await run_in_threadpool(
-        _conflicts, lambda: control.request_assist(robot_id, body.kind, body.step, who.actor)
+        _conflicts,
+        lambda: control.request_assist(robot_id, body.kind, body.step, who.actor, body.drone),
     )
 
 
 @writers.post("/drone/rtl")
 def rtl(request: Request, who: Operator, body: ReasonBody | None = None) -> RtlResult:
-    """Abort whatever the drone does and bring it home; the active decision ends cancelled.
-    409 without a drone."""
+    """Abort whatever the first drone does and bring it home; its active decision ends
+    cancelled.  409 without a drone."""
     reason = "" if body is None else body.reason
-    return RtlResult(decision=_conflicts(lambda: _control(request).return_home(who.actor, reason)))
+    return _rtl(_conflicts(lambda: _control(request).return_home(who.actor, reason)))
+
+
+@writers.post("/drones/rtl")
+def rtl_all(request: Request, who: Operator, body: ReasonBody | None = None) -> RtlResult:
+    """Every drone home now; their active decisions end cancelled.  409 without a drone."""
+    reason = "" if body is None else body.reason
+    return _rtl(_conflicts(lambda: _control(request).return_home(who.actor, reason, every=True)))
+
+
+@writers.post("/drones/{drone_id}/rtl", responses={404: {"description": "unknown drone"}})
+def rtl_one(
+    request: Request,
+    drone_id: Annotated[str, Path(pattern=DRONE_ID)],
+    who: Operator,
+    body: ReasonBody | None = None,
+) -> RtlResult:
+    """That drone home now; its active decision ends cancelled (the others fly on)."""
+    reason = "" if body is None else body.reason
+    return _rtl(_conflicts(lambda: _control(request).return_home(who.actor, reason, drone_id)))
 
 
 @writers.put("/policy")

@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterable, Iterator
-from typing import Annotated, Any
 
-from fastapi import Path
 from prometheus_client import CollectorRegistry, GCCollector, PlatformCollector, ProcessCollector
 from prometheus_client.core import (
     CounterMetricFamily,
@@ -14,71 +12,49 @@ from prometheus_client.core import (
     Metric,
     SummaryMetricFamily,
 )
-from pydantic import BaseModel
 
 from coordinator.service.core import Service
 from coordinator.service.metrics import QUANTILES, LatencyWindow
 from coordinator.service.store import (
     Store,
 )
-from robots.wire.protocol import BeliefMsg, Kind, KindScores, VoaTableRef
-
-RobotIdPath = Annotated[str, Path(pattern=r"^[A-Za-z0-9_-]{1,64}$")]
 
 
-class Health(BaseModel):
-    ok: bool
-    bus_connected: bool
-    store_open: bool
-    robots_online: int
-
-
-class RobotSummary(BaseModel):
-    """A robot as listed: presence, where it is on its plan, its latest belief."""
-
-    robot_id: str
-    online: bool
-    #: When it last came online, went offline or changed plan (unix s).
-    last_change: float
-    #: When a plan or belief of it was last accepted (unix s; None: never).
-    last_seen: float | None
-    plan_id: str | None
-    step: int | None
-    #: ``step / m`` (spec §2's τ) of the latest belief.
-    progress: float | None
-    belief: dict[str, Any] | None
-    active_decision: str | None
-
-
-class Robot(RobotSummary):
-    """One robot in full: its summary and its plan."""
-
-    plan: dict[str, Any] | None
-
-
-class RobotVoa(BaseModel):
-    """A robot's latest scores: per kind its candidates (``protocol.KindScores``, the shape a
-    decision record holds too) and the belief they answer."""
-
-    robot_id: str
-    plan_id: str | None
-    strategy: str
-    computed_at: float | None
-    belief: BeliefMsg | None
-    kinds: dict[Kind, KindScores]
-    #: The VOA table the values came from: id, when it was computed, from which belief.
-    table: VoaTableRef | None = None
-
-
-class Drone(BaseModel):
-    url: str | None = None
-    link: bool
-    link_error: str | None = None
-    mode: str | None = None
-    armed: bool | None = None
-    position: dict[str, float] | None = None
-    battery_pct: float | None = None
-    job: dict[str, Any] | None = None
+def _fleet_of_helpers(service: Service) -> Iterator[Metric]:
+    """The drones (linked, busy, battery) and the flight planner's latest plan (§13)."""
+    helpers = service.shared.helpers()
+    if not helpers:
+        return
+    linked = GaugeMetricFamily(
+        "voa_drone_linked", "1 while the drone's link answers with a position.", labels=["drone"]
+    )
+    busy = GaugeMetricFamily("voa_drone_busy", "1 while the drone has a job.", labels=["drone"])
+    battery = GaugeMetricFamily(
+        "voa_drone_battery_seconds", "Flight time the drone's battery holds.", labels=["drone"]
+    )
+    for h in helpers:
+        linked.add_metric([h.id], float(h.state is not None))
+        busy.add_metric([h.id], float(h.busy is not None))
+        if h.state is not None:
+            battery.add_metric([h.id], h.state.battery_left_s)
+    yield from (linked, busy, battery)
+    book = service.decisions
+    yield CounterMetricFamily(
+        "voa_planner_plans_total", "Flight plans made over every drone.", value=book.plans
+    )
+    last = book.last_plan
+    if last is not None:
+        yield GaugeMetricFamily(
+            "voa_planner_objective", "The latest plan's total score.", value=last.objective
+        )
+        yield GaugeMetricFamily(
+            "voa_planner_greedy_objective",
+            "The greedy alternative's total score on the same inputs.",
+            value=last.greedy_objective,
+        )
+        yield GaugeMetricFamily(
+            "voa_planner_seconds", "Time the latest plan took.", value=last.elapsed_s
+        )
 
 
 def metrics_registry(service: Service, store: Store) -> CollectorRegistry:
@@ -155,6 +131,7 @@ class _VoaCollector:
             "Decision status changes the lifecycle does not allow, refused (store.TRANSITIONS).",
             value=service.decisions.refused_transitions,
         )
+        yield from _fleet_of_helpers(service)
         first_ack = getattr(service.dispatcher, "first_ack", None)
         if isinstance(first_ack, LatencyWindow):
             yield _latency(

@@ -2,10 +2,12 @@
 
 Every option also comes from the environment, options winning over variables: the fields of
 :class:`~coordinator.settings.CoordinatorSettings` (``voa coordinator --help`` lists each with
-its ``VOA_*`` variable and default).  ``--mavlink`` (``VOA_MAVLINK``) attaches the helper drone,
-e.g. ``tcp:127.0.0.1:5760``; without it decisions stay ``proposed``.  ``--mavlink-signing-key
-FILE`` (or ``--security DIR`` holding ``mavlink-signing.key``) signs that link with MAVLink 2
-(``drone/signing.py``); a key file that cannot be used is a bad setting (exit 2).
+its ``VOA_*`` variable and default).  ``--mavlink`` (``VOA_MAVLINK``) attaches a helper drone,
+e.g. ``tcp:127.0.0.1:5760``; repeated (or comma-separated) it attaches several, ``d1``,
+``d2``, … in that order (docs/model.md §13); without it decisions stay ``proposed``.
+``--mavlink-signing-key FILE`` (or ``--security DIR`` holding ``mavlink-signing.key``) signs
+the links with MAVLink 2 (``drone/signing.py``); a key file that cannot be used is a bad
+setting (exit 2).
 ``--landmarks FILE`` (``VOA_LANDMARKS``) gives the robots landmark fixes (docs/model.md §11);
 a file that cannot be read is a bad setting too, and so is ``approx_localization`` among
 the kinds with ``--localization-method paper`` (§12 has no paper recipe).
@@ -50,28 +52,39 @@ def mavlink_signing_key(settings: CoordinatorSettings) -> bytes | None:
 def drone_dispatcher(
     settings: CoordinatorSettings, cmap: CostMap, signing_key: bytes | None = None
 ) -> Any:
-    """The DroneDispatcher ``settings`` describe on ``cmap`` (its frame: the fix covariance's
-    approx_localization assists carry), or None without ``mavlink``."""
+    """The drones ``settings`` describe on ``cmap`` — one DroneDispatcher per ``--mavlink``,
+    ``d1``, ``d2``, … in order, behind one DroneFleet — or None without ``mavlink``.  They
+    share the configured performance, reserve, signing key and fix covariance (the one
+    approx_localization's assists carry, in the map's frame); each takes its home from its
+    vehicle."""
     if not settings.mavlink:
         return None
     from coordinator.decide.scoring import helper_fix_cov
     from coordinator.service.dispatcher import DroneConfig, DroneDispatcher
+    from coordinator.service.drones import DroneFleet
     from drone.client.mapframe import MapFrame
     from drone.frames import Geodetic
 
-    return DroneDispatcher(
-        DroneConfig(
-            url=settings.mavlink,
-            frame=MapFrame(Geodetic(*settings.map_origin)),
-            home=settings.helper_home,
-            cruise_mps=settings.helper_speed,
-            takeoff_alt=settings.takeoff_alt,
-            battery_s=settings.helper_battery_s,
-            reserve_s=settings.helper_reserve_s,
-            overhead_s=settings.helper_overhead_s,
-            signing_key=signing_key,
-            fix_cov=helper_fix_cov(settings, cmap),
-        )
+    fix_cov = helper_fix_cov(settings, cmap)
+    return DroneFleet(
+        [
+            DroneDispatcher(
+                DroneConfig(
+                    url=url,
+                    id=f"d{i}",
+                    frame=MapFrame(Geodetic(*settings.map_origin)),
+                    home=settings.helper_home,
+                    cruise_mps=settings.helper_speed,
+                    takeoff_alt=settings.takeoff_alt,
+                    battery_s=settings.helper_battery_s,
+                    reserve_s=settings.helper_reserve_s,
+                    overhead_s=settings.helper_overhead_s,
+                    signing_key=signing_key,
+                    fix_cov=fix_cov,
+                )
+            )
+            for i, url in enumerate(settings.mavlink, start=1)
+        ]
     )
 
 
@@ -125,7 +138,11 @@ def run(args: argparse.Namespace) -> int:
     logger = logging.getLogger("voa.coordinator")
     logger.info("REST on http://%s:%d (db %s)", settings.api_host, settings.api_port, settings.db)
     if settings.mavlink:
-        logger.info("drone link %s", "MAVLink 2 signed" if signing_key else "unsigned")
+        logger.info(
+            "%d drone link(s), %s",
+            len(settings.mavlink),
+            "MAVLink 2 signed" if signing_key else "unsigned",
+        )
     # uvicorn restores the handlers it found and re-raises the signal after its graceful
     # shutdown; with these no-op handlers in place a SIGTERM ends the process with status 0.
     for signum in (signal.SIGTERM, signal.SIGINT):

@@ -18,6 +18,7 @@ from pydantic import BaseModel
 from coordinator.api.errors import invalid
 from coordinator.service.core import Service
 from coordinator.service.fleet import RobotView
+from coordinator.service.flights import availability
 from coordinator.service.store import (
     Decision,
     DecisionQuery,
@@ -71,6 +72,8 @@ class RobotVoa(BaseModel):
 
 
 class Drone(BaseModel):
+    #: ``d1``, ``d2``, … in ``--mavlink`` order (None: no drone attached).
+    id: str | None = None
     url: str | None = None
     link: bool
     link_error: str | None = None
@@ -79,6 +82,36 @@ class Drone(BaseModel):
     position: dict[str, float] | None = None
     battery_pct: float | None = None
     job: dict[str, Any] | None = None
+    #: Where it lands and charges (map metres): the vehicle's HOME_POSITION once heard.
+    home: dict[str, float] | None = None
+    #: Landed at home below the recharge level: charging to full before its next job.
+    charging: bool | None = None
+    #: Simulated seconds until it can start a flight (0: now; None: unknown).
+    available_in_s: float | None = None
+
+
+def _drone_docs(service: Service) -> list[Drone]:
+    """Every drone's state, in ``d1``, ``d2``, … order (empty without a drone)."""
+    d = service.dispatcher
+    if d is None or not d.has_drone:
+        return []
+    statuses = getattr(d, "statuses", None)
+    docs = statuses() if statuses is not None else [d.status()]  # type: ignore[attr-defined]
+    views = {h.id: h for h in service.shared.helpers()}
+    out = []
+    for doc in docs:
+        view = views.get(doc.get("id", ""))
+        if view is not None and view.state is not None:
+            a = availability(view.state, service.settings)
+            hx, hy = view.state.home
+            busy = view.busy is not None
+            doc |= {
+                "home": {"x": hx, "y": hy},
+                "charging": a.charging,
+                "available_in_s": None if busy else a.from_s,
+            }
+        out.append(Drone(**doc))
+    return out
 
 
 def _service(request: Request) -> Service:
@@ -232,6 +265,7 @@ async def decisions(
     robot: Annotated[str | None, Query(pattern=r"^[A-Za-z0-9_-]{1,64}$")] = None,
     status: DecisionStatus | None = None,
     kind: KindName | None = None,
+    drone: Annotated[str | None, Query(pattern=r"^[A-Za-z0-9_-]{1,64}$")] = None,
     since: Annotated[float | None, Query(allow_inf_nan=False, description="unix s")] = None,
     until: Annotated[float | None, Query(allow_inf_nan=False, description="unix s")] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 50,
@@ -249,6 +283,7 @@ async def decisions(
         robot_id=robot,
         status=status,
         kind=kind,
+        drone_id=drone,
         since=since,
         until=until,
         limit=limit,
@@ -293,12 +328,35 @@ def decision(request: Request, decision_id: Annotated[str, Path(max_length=64)])
 
 @router.get("/drone")
 def drone(request: Request) -> Drone:
-    """The helper drone: link, mode, armed, position (map metres), battery, current job.
-    Always 200; ``link`` is false when no drone is attached or it is not answering."""
-    status = getattr(_service(request).dispatcher, "status", None)
-    if status is None:
+    """The first drone (``d1``): link, mode, armed, position (map metres), battery, current
+    job, home, charging.  Always 200; ``link`` is false when no drone is attached or it is
+    not answering.  Every drone: ``/drones``."""
+    docs = _drone_docs(_service(request))
+    if not docs:
         return Drone(link=False, link_error="no drone attached (start with --mavlink)")
-    return Drone(**status())
+    return docs[0]
+
+
+@router.get("/drones", response_model=Page[Drone])
+def drones(
+    request: Request,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    offset: Annotated[int, Query(ge=0, le=10**9)] = 0,
+) -> Page[Drone]:
+    """Every drone, in ``--mavlink`` order (``d1``, ``d2``, …); empty without one."""
+    docs = _drone_docs(_service(request))
+    return Page[Drone](items=docs[offset : offset + limit], total=len(docs))
+
+
+@router.get("/drones/{drone_id}", responses={404: {"description": "unknown drone"}})
+def drone_by_id(
+    request: Request, drone_id: Annotated[str, Path(pattern=r"^[A-Za-z0-9_-]{1,64}$")]
+) -> Drone:
+    """One drone, as in ``/drones``."""
+    for doc in _drone_docs(_service(request)):
+        if doc.id == drone_id:
+            return doc
+    raise HTTPException(404, f"unknown drone {drone_id!r}")
 
 
 @router.get("/metrics", response_class=PlainTextResponse)

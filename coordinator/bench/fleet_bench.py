@@ -1,5 +1,5 @@
 """``voa fleet-bench``: the fleet planner against today's greedy policy and no assistance,
-by *realised* cost from paired simulations (docs/fleet-bench-draft.md).
+by *realised* cost from paired simulations (docs/fleet-bench.md).
 
 Pure and seeded, no processes, no bus. A :class:`Scenario` is a cost map (the paper's random
 map with paper paths, or a floor plan with free-space paths), N robots with plans and motion
@@ -39,7 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import t as student_t
 
-from coordinator.decide.planner import Candidate, Drone, Flight, plan
+from coordinator.decide.planner import EXACT_MAX_VARS, Candidate, Drone, Flight, plan
 from coordinator.settings import KindName
 from coordinator.voa.aecd import _localized_cost, simulate_unassisted
 from coordinator.voa.engine import Belief, compute_voa
@@ -98,12 +98,15 @@ def paper_scenario(
     for i in range(robots):
         a, b = paper_path(rng)
         fleet.append(
-            Robot(f"r{i + 1:02d}", Plan.from_waypoints([a, b], 1.0),
-                  MotionNoise.isotropic(delta_sigma), float(rng.uniform(*robot_speed)))
+            Robot(
+                f"r{i + 1:02d}",
+                Plan.from_waypoints([a, b], 1.0),
+                MotionNoise.isotropic(delta_sigma),
+                float(rng.uniform(*robot_speed)),
+            )
         )
     helpers = _drones(rng, drones, (30.0, 70.0), drone_speed, battery_s, reserve_s, overhead_s)
-    return Scenario(f"paper:{seed}", cmap, tuple(fleet), helpers, (battery_s,) * drones,
-                    service_s)
+    return Scenario(f"paper:{seed}", cmap, tuple(fleet), helpers, (battery_s,) * drones, service_s)
 
 
 def floorplan_scenario(
@@ -134,19 +137,28 @@ def floorplan_scenario(
     for i in range(robots):
         w = space.path(np.random.default_rng([seed, i]), length_m)
         fleet.append(
-            Robot(f"r{i + 1:02d}", Plan.from_waypoints(w, step_length),
-                  MotionNoise.isotropic(noise_per_m * step_length),
-                  float(rng.uniform(*robot_speed)))
+            Robot(
+                f"r{i + 1:02d}",
+                Plan.from_waypoints(w, step_length),
+                MotionNoise.isotropic(noise_per_m * step_length),
+                float(rng.uniform(*robot_speed)),
+            )
         )
     lo, hi = 0.3 * size_m, 0.7 * size_m
     helpers = _drones(rng, drones, (lo, hi), drone_speed, battery_s, reserve_s, overhead_s)
-    return Scenario(f"floorplan:{seed}", cmap, tuple(fleet), helpers, (battery_s,) * drones,
-                    service_s)
+    return Scenario(
+        f"floorplan:{seed}", cmap, tuple(fleet), helpers, (battery_s,) * drones, service_s
+    )
 
 
 def _drones(
-    rng: np.random.Generator, k: int, box: tuple[float, float], speed: float,
-    battery_s: float, reserve_s: float, overhead_s: float,
+    rng: np.random.Generator,
+    k: int,
+    box: tuple[float, float],
+    speed: float,
+    battery_s: float,
+    reserve_s: float,
+    overhead_s: float,
 ) -> tuple[Drone, ...]:
     out = []
     for i in range(k):
@@ -186,8 +198,16 @@ def candidates(scenario: Scenario, voas: Sequence[RobotVoa]) -> list[Candidate]:
             for l, v in zip(rv.steps, rv.voa[kind].tolist(), strict=True):
                 p = robot.plan.points[l]
                 out.append(
-                    Candidate(robot.id, kind, l, v / robot.plan.length, v,
-                              (float(p[0]), float(p[1])), l * pace, scenario.service_s)
+                    Candidate(
+                        robot.id,
+                        kind,
+                        l,
+                        v / robot.plan.length,
+                        v,
+                        (float(p[0]), float(p[1])),
+                        l * pace,
+                        scenario.service_s,
+                    )
                 )
     return out
 
@@ -202,16 +222,24 @@ def policy_flights(
     seed: int = 0,
 ) -> tuple[dict[PolicyName, tuple[Flight, ...]], dict[str, Any]]:
     """Each policy's flights (``none``: empty), and what the planner reported."""
-    kw: dict[str, object] = {}
-    if exact_max_vars is not None:
-        kw["exact_max_vars"] = exact_max_vars
-    res = plan(scenario.drones, cands, scenario.threshold, max_assists=max_assists,
-               time_budget_s=time_budget_s, seed=seed, **kw)  # type: ignore[arg-type]
+    res = plan(
+        scenario.drones,
+        cands,
+        scenario.threshold,
+        max_assists=max_assists,
+        time_budget_s=time_budget_s,
+        seed=seed,
+        exact_max_vars=EXACT_MAX_VARS if exact_max_vars is None else exact_max_vars,
+    )
     empty = tuple(Flight(d.id, (), 0.0, 0.0, 0.0, 0.0) for d in scenario.drones)
     info: dict[str, Any] = {
-        "solver": res.solver, "optimal": res.optimal, "objective": res.objective,
-        "greedy_objective": res.greedy_objective, "n_candidates": res.n_candidates,
-        "n_vars": res.n_vars, "plan_s": res.elapsed_s,
+        "solver": res.solver,
+        "optimal": res.optimal,
+        "objective": res.objective,
+        "greedy_objective": res.greedy_objective,
+        "n_candidates": res.n_candidates,
+        "n_vars": res.n_vars,
+        "plan_s": res.elapsed_s,
     }
     return {"none": empty, "greedy": res.greedy, "planner": res.flights}, info
 
@@ -253,8 +281,7 @@ def simulate_robot(
             after = cmap.lookup(x[:, l:] - (x[:, l] - plan_.points[l])[:, None]).sum(axis=1)
             out[(kind, l)] = before[:, l] - cost[:, 0] + after
         elif kind == "localization":
-            after = _localized_cost(cmap, noise, plan_.points[l], plan_.step_length,
-                                    x[:, l:], zc)
+            after = _localized_cost(cmap, noise, plan_.points[l], plan_.step_length, x[:, l:], zc)
             out[(kind, l)] = before[:, l + 1] - cost[:, 0] + after
         else:
             raise ValueError(f"fleet-bench simulates relocation and localization, not {kind}")
@@ -316,17 +343,28 @@ class BenchResult:
             return {"mean": i.mean, "lo": i.lo, "hi": i.hi, "stderr": i.stderr}
 
         return {
-            "scenario": self.scenario, "robots": self.robots, "drones": self.drones,
-            "runs": self.runs, "confidence": CONFIDENCE, "planner": self.planner,
+            "scenario": self.scenario,
+            "robots": self.robots,
+            "drones": self.drones,
+            "runs": self.runs,
+            "confidence": CONFIDENCE,
+            "planner": self.planner,
             "policies": {
-                n: {"assists": p.assists, "planned_voa": p.planned_voa, "flight_s": p.flight_s,
-                    "battery_cycles": p.battery_cycles, "cost": iv(p.cost),
-                    "reduction": iv(p.reduction), "per_flight_hour": iv(p.per_flight_hour),
-                    "per_cycle": iv(p.per_cycle)}
+                n: {
+                    "assists": p.assists,
+                    "planned_voa": p.planned_voa,
+                    "flight_s": p.flight_s,
+                    "battery_cycles": p.battery_cycles,
+                    "cost": iv(p.cost),
+                    "reduction": iv(p.reduction),
+                    "per_flight_hour": iv(p.per_flight_hour),
+                    "per_cycle": iv(p.per_cycle),
+                }
                 for n, p in self.policies.items()
             },
             "planner_minus_greedy": iv(self.planner_minus_greedy),
-            "ratios": self.ratios, "elapsed_s": self.elapsed_s,
+            "ratios": self.ratios,
+            "elapsed_s": self.elapsed_s,
         }
 
 
@@ -349,13 +387,20 @@ def evaluate(
     if voas is None:
         voas = []
         for i, r in enumerate(scenario.robots):
-            say(f"{scenario.name}: VOA of robot {r.id} ({i + 1}/{len(scenario.robots)}, "
-                f"m = {r.plan.m})")
+            say(
+                f"{scenario.name}: VOA of robot {r.id} ({i + 1}/{len(scenario.robots)}, "
+                f"m = {r.plan.m})"
+            )
             voas.append(robot_voa(scenario.cmap, r))
     cands = candidates(scenario, voas)
-    flights, info = policy_flights(scenario, cands, max_assists=max_assists,
-                                   time_budget_s=time_budget_s, exact_max_vars=exact_max_vars,
-                                   seed=seed)
+    flights, info = policy_flights(
+        scenario,
+        cands,
+        max_assists=max_assists,
+        time_budget_s=time_budget_s,
+        exact_max_vars=exact_max_vars,
+        seed=seed,
+    )
     say(f"{scenario.name}: planned ({info['solver']}, {info['n_candidates']} candidates)")
     assigned = {p: assignment(flights[p]) for p in POLICIES}
     n = len(scenario.robots)
@@ -378,8 +423,9 @@ def evaluate(
     for p in POLICIES:
         fl = flights[p]
         flight_s = float(sum(f.home_s - f.takeoff_s for f in fl if f.visits))
-        cycles = float(sum(f.battery_used_s / c for f, c in zip(fl, scenario.capacity_s,
-                                                                strict=True)))
+        cycles = float(
+            sum(f.battery_used_s / c for f, c in zip(fl, scenario.capacity_s, strict=True))
+        )
         diff = total["none"] - total[p]
         results[p] = PolicyResult(
             p,
@@ -399,9 +445,16 @@ def evaluate(
         "per_cycle": _ratio(pl.per_cycle.mean, g.per_cycle.mean),
     }
     return BenchResult(
-        scenario.name, n, len(scenario.drones), runs, info, results,
-        Interval.of(total["greedy"] - total["planner"]), ratios,
-        time.perf_counter() - t0, costs,
+        scenario.name,
+        n,
+        len(scenario.drones),
+        runs,
+        info,
+        results,
+        Interval.of(total["greedy"] - total["planner"]),
+        ratios,
+        time.perf_counter() - t0,
+        costs,
     )
 
 
@@ -434,18 +487,26 @@ def format_result(r: BenchResult) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--map", choices=("paper", "floorplan", "both"), default="both",
-                        help="which scenario family (default both)")
+    parser.add_argument(
+        "--map",
+        choices=("paper", "floorplan", "both"),
+        default="both",
+        help="which scenario family (default both)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="scenario and noise seed")
     parser.add_argument("--robots", type=int, default=8, help="robots N (default 8)")
     parser.add_argument("--drones", type=int, default=2, help="drones K (default 2)")
     parser.add_argument("--runs", type=int, default=2000, help="paired runs (default 2000)")
-    parser.add_argument("--max-assists", type=int, default=None,
-                        help="cap on assists per flight for both greedy and planner")
-    parser.add_argument("--time-budget", type=float, default=0.5,
-                        help="planner time budget, s (default 0.5)")
-    parser.add_argument("--quick", action="store_true",
-                        help="a smoke test: 4 robots, 200 runs")
+    parser.add_argument(
+        "--max-assists",
+        type=int,
+        default=None,
+        help="cap on assists per flight for both greedy and planner",
+    )
+    parser.add_argument(
+        "--time-budget", type=float, default=0.5, help="planner time budget, s (default 0.5)"
+    )
+    parser.add_argument("--quick", action="store_true", help="a smoke test: 4 robots, 200 runs")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
 
@@ -460,8 +521,14 @@ def run(args: argparse.Namespace) -> int:
     for m in maps:
         make = paper_scenario if m == "paper" else floorplan_scenario
         sc = make(args.seed, robots, args.drones)
-        res = evaluate(sc, runs, args.seed, max_assists=args.max_assists,
-                       time_budget_s=args.time_budget, log=log)
+        res = evaluate(
+            sc,
+            runs,
+            args.seed,
+            max_assists=args.max_assists,
+            time_budget_s=args.time_budget,
+            log=log,
+        )
         out.append(res)
         if not args.json:
             print(format_result(res), flush=True)

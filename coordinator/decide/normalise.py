@@ -81,23 +81,24 @@ def drone_intercepts(
     plan: Plan,
     current_step: int,
     robot_speed: float,
-    drone: DroneState,
+    drone: DroneState | Sequence[DroneState],
     max_candidates: int,
 ) -> list[Intercept]:
-    """Like :func:`feasible_intercepts`, from the drone's real state: steps ``c < l < m``
-    whose ``p_l`` the drone reaches from where it is before the robot reaches step ``l``,
-    and within its battery (drone/feasibility.py), among the plan's :func:`candidate_lattice`.
-    The robot's step takes ``step_length / speed`` simulated seconds, the clock the drone flies
-    on too."""
+    """Like :func:`feasible_intercepts`, from the drones' real state: steps ``c < l < m``
+    whose ``p_l`` a drone reaches from where it is before the robot reaches step ``l``, and
+    within its battery (drone/feasibility.py), among the plan's :func:`candidate_lattice`.
+    With several drones a step is open when one of them can serve it, its flight time the
+    shortest of theirs (docs/model.md §13).  The robot's step takes ``step_length / speed``
+    simulated seconds, the clock the drones fly on too."""
+    drones = [drone] if isinstance(drone, DroneState) else list(drone)
     steps = np.arange(current_step + 1, plan.m, dtype=np.int64)
-    if steps.size == 0:
+    if steps.size == 0 or not drones:
         return []
-    f = feasibility(drone, current_step, plan.step_length / robot_speed, steps, plan.points[steps])
-    out = [
-        Intercept(int(l), float(t))
-        for l, t, ok in zip(f.steps, f.flight_s, f.eligible, strict=True)
-        if ok
-    ]
+    best = np.full(steps.size, np.inf)
+    for d in drones:
+        f = feasibility(d, current_step, plan.step_length / robot_speed, steps, plan.points[steps])
+        best = np.where(f.eligible, np.minimum(best, f.flight_s), best)
+    out = [Intercept(int(l), float(t)) for l, t in zip(steps, best, strict=True) if np.isfinite(t)]
     return _on_lattice(out, plan.m, max_candidates)
 
 

@@ -1,6 +1,6 @@
 """Flights for a fleet of helpers: which drone serves which (robot, kind, step), in what order.
 
-Pure, typed, no I/O (the draft of its section is docs/planner-draft.md). The inputs are the
+Pure, typed, no I/O (its section is docs/model.md §13). The inputs are the
 drones — where each is, how fast it flies, its battery, reserve, home, take-off overhead and
 from when it is free — and the candidates the service already scored by the policy of
 voa-model.md §10: a robot, a kind, a step ``l``, the normalised score, the raw VOA, the
@@ -67,7 +67,7 @@ SolverName = Literal["milp", "heuristic", "none"]
 
 #: ``solver="auto"`` solves exactly up to this many MILP variables (start, end and arc
 #: variables over all drones); measured: such instances solve within ~50 ms (see
-#: docs/planner-draft.md).
+#: docs/model.md §13).
 EXACT_MAX_VARS = 500
 #: Scores closer than this (relative) count as tied in the MILP's tie-breaking solve.
 TIE_RTOL = 1e-9
@@ -273,9 +273,13 @@ class _Instance:
         visits = []
         f = seq[0]
         first_leg = float(self.first_use[d, f])
-        fly = first_leg if not dr.wait_in_air else float(
-            _dist(self.px[f], self.py[f], dr.position[0], dr.position[1]) / dr.speed
-            + dr.takeoff_overhead_s
+        fly = (
+            first_leg
+            if not dr.wait_in_air
+            else float(
+                _dist(self.px[f], self.py[f], dr.position[0], dr.position[1]) / dr.speed
+                + dr.takeoff_overhead_s
+            )
         )
         takeoff = dr.available_from_s if dr.wait_in_air else float(self.t[f]) - fly
         arrive = takeoff + fly
@@ -316,8 +320,9 @@ def _greedy(inst: _Instance, max_assists: int | None) -> list[list[int]]:
     planned = np.zeros(inst.n, dtype=bool)
     while not all(done):
         free_at = [
-            math.inf if done[d] else
-            (inst.dep[seqs[d][-1]] if seqs[d] else inst.drones[d].available_from_s)
+            math.inf
+            if done[d]
+            else (inst.dep[seqs[d][-1]] if seqs[d] else inst.drones[d].available_from_s)
             for d in range(k)
         ]
         d = int(np.argmin(free_at))
@@ -593,8 +598,9 @@ def _solve_milp(
     # HiGHS's presolve costs more than it saves on these small graphs (measured: 8 ms against
     # 88 ms at 527 variables), whose relaxation is often integral already.
     opts = {"mip_rel_gap": 0.0, "time_limit": max(budget_s, 1e-3), "presolve": False}
-    res = milp(-model.c, constraints=cons, integrality=np.ones(nv), bounds=Bounds(0, 1),
-               options=opts)
+    res = milp(
+        -model.c, constraints=cons, integrality=np.ones(nv), bounds=Bounds(0, 1), options=opts
+    )
     if res.x is None:
         return None
     optimal = res.status == 0
@@ -609,8 +615,13 @@ def _solve_milp(
         for v, _, _, j in model.arcs:
             prio[v] = inst.prio[j] + 1.0
         tie = LinearConstraint(model.c, opt - TIE_RTOL * max(1.0, abs(opt)), np.inf)
-        res2 = milp(prio, constraints=[*cons, tie], integrality=np.ones(nv), bounds=Bounds(0, 1),
-                    options={**opts, "time_limit": max(left, 1e-3)})
+        res2 = milp(
+            prio,
+            constraints=[*cons, tie],
+            integrality=np.ones(nv),
+            bounds=Bounds(0, 1),
+            options={**opts, "time_limit": max(left, 1e-3)},
+        )
         if res2.x is not None and res2.status == 0:
             seqs2 = _extract(inst, model, np.round(res2.x))
             ok = all(inst.feasible(d, s) for d, s in enumerate(seqs2))
@@ -728,8 +739,16 @@ def random_instance(
             voa = float(hump[i] * rng.gamma(2.0, 1.0))
             kind: KindName = "relocation" if i % 2 == 0 else "localization"
             cands.append(
-                Candidate(f"r{r:03d}", kind, i + 1, voa / length, voa,
-                          (float(p[0]), float(p[1])), float(t), service_s)
+                Candidate(
+                    f"r{r:03d}",
+                    kind,
+                    i + 1,
+                    voa / length,
+                    voa,
+                    (float(p[0]), float(p[1])),
+                    float(t),
+                    service_s,
+                )
             )
     fleet = [
         Drone(

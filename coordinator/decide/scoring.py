@@ -323,12 +323,13 @@ def intercepts_of(
     plan: Plan,
     step: int,
     speed: float,
-    drone: DroneState | None = None,
+    drone: DroneState | Sequence[DroneState] | None = None,
     max_candidates: int | None = None,
 ) -> list[Intercept]:
-    """The candidates open to a robot at ``step`` now: with ``drone`` feasibility is
-    drone/feasibility.py's, else the configured helper's (spec §10); among the plan's
-    lattice of ``max_candidates`` steps (the settings' by default; ``plan.m``: every step)."""
+    """The candidates open to a robot at ``step`` now: with ``drone`` (one, or the drones free
+    now: a step one of them serves) feasibility is drone/feasibility.py's, else the
+    configured helper's (spec §10); among the plan's lattice of ``max_candidates`` steps (the
+    settings' by default; ``plan.m``: every step)."""
     n = settings.max_candidates if max_candidates is None else max_candidates
     if drone is not None:
         return drone_intercepts(plan, step, speed, drone, n)
@@ -341,7 +342,7 @@ def intercept_at(
     plan: Plan,
     step: int,
     speed: float,
-    drone: DroneState | None,
+    drone: DroneState | Sequence[DroneState] | None,
     l: int,
 ) -> Intercept | str:
     """Step ``l``'s intercept for a robot at ``step`` now, or why the helper cannot assist
@@ -351,6 +352,10 @@ def intercept_at(
     for i in intercepts_of(settings, plan, step, speed, drone, plan.m):
         if i.step == l:
             return i
+    if isinstance(drone, Sequence) and len(drone) != 1:
+        return f"none of the {len(drone)} free drones can reach step {l} in time on its battery"
+    if isinstance(drone, Sequence):
+        drone = drone[0]
     if drone is not None:
         f = feasibility(drone, step, plan.step_length / speed, [l], plan.points[[l]])
         if not f.in_time[0]:

@@ -20,6 +20,7 @@ from coordinator.decide.normalise import Scored
 from coordinator.decide.scoring import compute_table, intercept_at, intercepts_of, score_table
 from coordinator.service.audit import AuditLog
 from coordinator.service.decisions import Decisions, decision_record
+from coordinator.service.flights import sendable_helpers, serving_drone
 from coordinator.service.pipeline import VoaPipeline, fragment_of, job_of
 from coordinator.service.policy import (
     Policy,
@@ -28,7 +29,7 @@ from coordinator.service.policy import (
     applied,
     policy_of,
 )
-from coordinator.service.shared import Shared, decision_id
+from coordinator.service.shared import HelperView, Shared, decision_id
 from coordinator.service.store import ACTIVE, Decision
 from robots.wire.protocol import Kind
 
@@ -140,26 +141,29 @@ class Control:
         self.audit.record(actor, "decision.cancel", decision_id, reason=reason, robot=d.robot_id)
         return sh.store.get_decision(decision_id) or d
 
-    def request_assist(self, robot_id: str, kind: Kind, step: int | None, actor: str) -> Decision:
+    def request_assist(
+        self, robot_id: str, kind: Kind, step: int | None, actor: str, drone: str | None = None
+    ) -> Decision:
         """An operator's request for ``kind`` at ``step`` (None: the best-scoring feasible step
         of that kind) for ``robot_id``: scored like any candidate — the VOA of the robot's
         belief now, normalised by the policy — then decided, recorded (``requested_by``) and
-        flown like any other decision.  The threshold does not apply: the operator chose."""
+        flown like any other decision.  The threshold does not apply: the operator chose.
+        With drones it is flown by ``drone`` (an id), or else by the free drone that gets
+        there soonest."""
         sh = self.shared
         view = self._requestable(robot_id, kind)
         settings = sh.settings
         assert view.plan is not None and view.belief is not None
         plan, b = view.plan, view.belief
-        drone = sh.drone_state()
-        if sh.flies_a_drone() and drone is None:
-            raise Conflict("the drone cannot take a job now (no link, no position, or busy)")
+        free = self._free_helpers(drone)
+        states = [h.free for h in free if h.free is not None] if sh.flies_a_drone() else None
         if step is not None:
-            found = intercept_at(settings, plan.plan, b.step, plan.msg.speed, drone, step)
+            found = intercept_at(settings, plan.plan, b.step, plan.msg.speed, states, step)
             if isinstance(found, str):
                 raise Conflict(found)
             picks = [found]
         else:
-            picks = intercepts_of(settings, plan.plan, b.step, plan.msg.speed, drone)
+            picks = intercepts_of(settings, plan.plan, b.step, plan.msg.speed, states)
             if not picks:
                 raise Conflict(f"no step of robot {robot_id}'s plan ahead is feasible now")
         job = job_of(view, [i.step for i in picks], settings, sh.fix_cov)
@@ -175,6 +179,7 @@ class Control:
             key=lambda c: (c.score if c.score is not None else c.voa, -c.step),
         )
         choice = Scored(robot_id, kind, best.step, best.voa, best.score)
+        flier = serving_drone(free, view, best.step, settings) if sh.flies_a_drone() else None
         described = result.table.describe()
         fragment = fragment_of(view, kinds, described)
         now = sh.clock()
@@ -195,7 +200,10 @@ class Control:
                 actor,
                 fix_cov=sh.fix_cov,
                 landmarks=sh.landmarks,
+                drone_id=flier,
             )
+            if flier is not None and flier not in {h.id for h in self._free_helpers(flier)}:
+                raise Conflict(f"drone {flier} took another job meanwhile")
             d = self.decisions.hold(did, choice, record, now, actor)
         self.decisions.to_record.put((d, [(robot_id, fragment, b.step)]))
         self.audit.record(
@@ -238,27 +246,73 @@ class Control:
         sh = self.shared
         if sh.paused:
             raise Conflict("dispatch is paused (POST /dispatch/resume)")
+        mine = sh.active.get(robot_id)
+        if mine is not None:
+            raise Conflict(
+                f"robot {robot_id} is being assisted: decision {mine.id} ({mine.status})"
+            )
+        if sh.flies_a_drone():
+            return  # which drone is free is the request's own question (_free_helpers)
         for rid, d in sh.active.items():
-            who = "this robot" if rid == robot_id else f"robot {rid}"
-            raise Conflict(f"the helper is busy: decision {d.id} ({d.status}) for {who}")
+            raise Conflict(f"the helper is busy: decision {d.id} ({d.status}) for robot {rid}")
+
+    def _free_helpers(self, drone: str | None) -> list[HelperView]:
+        """The drones that can take a job now (all of them, or ``drone`` only); Conflict when
+        none can, NotFound for an unknown ``drone``.  Without a vehicle: none (the configured
+        helper serves)."""
+        sh = self.shared
+        helpers = sh.helpers()
+        if not sh.flies_a_drone():
+            if drone is not None:
+                raise Conflict("no drone attached (start the coordinator with --mavlink)")
+            return []
+        ids = [h.id for h in helpers]
+        if drone is not None and drone not in ids:
+            raise NotFound(f"unknown drone {drone!r} (drones: {', '.join(ids)})")
+        with sh.lock:
+            held = [d.drone_id or ids[0] for d in sh.active.values()]
+        free = sendable_helpers(helpers, held)
+        if drone is not None:
+            free = [h for h in free if h.id == drone]
+            if not free:
+                raise Conflict(
+                    f"drone {drone} cannot take a job now (no link, no position, or busy)"
+                )
+        if not free:
+            raise Conflict("no drone can take a job now (no link, no position, or all busy)")
+        return free
 
     # --- the drone -----------------------------------------------------------------------------
 
-    def return_home(self, actor: str, reason: str = "") -> Decision | None:
-        """Abort what the drone does and bring it home; the active decision ends cancelled.
-        The decision it ended, if any."""
+    def return_home(
+        self, actor: str, reason: str = "", drone: str | None = None, every: bool = False
+    ) -> list[Decision]:
+        """Abort what a drone does — the first one, ``drone``, or with ``every`` all of them —
+        and bring it home; its active decision ends cancelled.  The decisions it ended."""
         sh = self.shared
         why = f"drone sent home{': ' + reason if reason else ''}"
-        if sh.dispatcher is None or not sh.dispatcher.return_home(why):
+        helpers = sh.helpers()
+        if sh.dispatcher is None or not sh.flies_a_drone():
             raise Conflict("no drone attached (start the coordinator with --mavlink)")
+        ids = [h.id for h in helpers]
+        if drone is not None and drone not in ids:
+            raise NotFound(f"unknown drone {drone!r} (drones: {', '.join(ids)})")
+        targets = ids if every else [drone or ids[0]]
+        for t in targets:
+            sh.dispatcher.return_home(why, t)
         with sh.lock:
-            ended = next(iter(sh.active.values()), None)
-            if ended is not None:
-                self.decisions.cancel(ended.robot_id, why, sh.clock(), actor)
+            ended = [d for d in sh.active.values() if (d.drone_id or ids[0]) in targets]
+            for d in ended:
+                self.decisions.cancel(d.robot_id, why, sh.clock(), actor)
         self.audit.record(
-            actor, "drone.rtl", "drone", reason=reason, decision=ended.id if ended else None
+            actor,
+            "drone.rtl",
+            "drones" if every else targets[0],
+            reason=reason,
+            decisions=[d.id for d in ended],
         )
-        return None if ended is None else sh.store.get_decision(ended.id)
+        out = [sh.store.get_decision(d.id) for d in ended]
+        return [d for d in out if d is not None]
 
     # --- policy --------------------------------------------------------------------------------
 

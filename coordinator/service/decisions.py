@@ -15,13 +15,21 @@ import hashlib
 import logging
 import os
 import queue
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from coordinator.decide.normalise import Scored, choose
+from coordinator.decide.planner import PlanResult, plan
 from coordinator.decide.scoring import Cov, best_candidate
+from coordinator.service.flights import (
+    first_visits,
+    flight_params,
+    planner_candidates,
+    planner_drone,
+)
 from coordinator.service.outcomes import Outcomes
-from coordinator.service.shared import Shared, decision_id
+from coordinator.service.shared import HelperView, Shared, decision_id
 from coordinator.service.store import (
     ACTIVE,
     Decision,
@@ -34,6 +42,7 @@ from robots.wire.protocol import (
     MAX_RECORDED_LANDMARKS,
     Choice,
     DecisionRecord,
+    FlightPlanParams,
     HelperParams,
     LandmarksParams,
     ModelParams,
@@ -47,6 +56,8 @@ log = logging.getLogger("voa.coordinator")
 
 #: After a restart, reloaded decisions of robots not seen online within this time are dropped.
 RELOAD_GRACE_S = 3.0
+#: A plan that sent no drone is tried again after this long (sooner when one is sent).
+PLAN_RETRY_S = 0.25
 
 #: (robot, record fragment, current step) of each robot a decision considered.
 Inputs = list[tuple[str, bytes, int]]
@@ -85,12 +96,15 @@ def decision_record(
     requested_by: str | None = None,
     fix_cov: Cov | None = None,
     landmarks: LandmarksParams | None = None,
+    drone_id: str | None = None,
+    flight: FlightPlanParams | None = None,
 ) -> DecisionRecord:
     """The record of ``choice`` (on the robot's plan ``plan_id``) under ``settings`` (policy
     ``policy_version``) on the map of ``map_version``, without the robots considered (the
     recorder splices them in).  ``fix_cov`` (R_h in the map's frame, ``Shared.fix_cov``) is
     written when approx_localization is among the kinds, ``landmarks`` when there are some:
-    a record with neither is written as before they existed."""
+    a record with neither is written as before they existed; ``drone_id`` and ``flight``
+    (the plan it belongs to, §13) when a drone flies it."""
     s = settings
     return DecisionRecord(
         plan_id=plan_id,
@@ -115,6 +129,8 @@ def decision_record(
         ),
         policy_version=policy_version,
         requested_by=requested_by,
+        drone_id=drone_id,
+        flight=flight,
     )
 
 
@@ -134,6 +150,14 @@ class Decisions:
         self.started = 0.0
         #: Status changes the lifecycle does not allow, refused (``store.TRANSITIONS``).
         self.refused_transitions = 0
+        #: Robots decided before from their belief of this seq (left out until a new one).
+        self._spent: dict[str, int] = {}
+        #: When (monotonic) the planner last ran without a flight to send, to try again
+        #: at most every ``PLAN_RETRY_S`` while nothing changes that much.
+        self._idle_plan_at = -1e9
+        #: The latest plan's figures (``/metrics``, ``/drones``): solver, objective, greedy.
+        self.last_plan: PlanResult | None = None
+        self.plans = 0
 
     def reload(self) -> list[Decision]:
         """Take back the decisions stored active (at start-up, before anything else)."""
@@ -223,6 +247,7 @@ class Decisions:
 
     def decide(self, now: float) -> Decision | None:
         """Choose over the fleet's latest scores (spec §10); the recorder thread records it.
+        With drones the flight planner chooses (:meth:`plan_flights`, §13).
 
         Only choosing happens here, under the lock: with a thousand robots the record (every
         robot considered, about a megabyte), its fsync and its publication take tens of
@@ -230,6 +255,9 @@ class Decisions:
         holds its robot and the helper from now on; it is stored before it is published or
         dispatched (:mod:`coordinator.service.recorder`)."""
         sh = self.shared
+        if sh.flies_a_drone():
+            made = self.plan_flights(now)
+            return made[0] if made else None
         s = sh.settings
         with sh.lock:
             self._refresh_active(now)
@@ -278,6 +306,103 @@ class Decisions:
             d = self.hold(did, choice, record, now, "")
         self.to_record.put((d, inputs))
         return d
+
+    def plan_flights(self, now: float) -> list[Decision]:
+        """Plan every drone's flight over the fleet's latest scores (§13) and decide the first
+        assist of each flight whose drone can go now; the recorder records them.
+
+        The inputs are gathered under the lock, the planner runs outside it (up to
+        ``planner_budget_s``: ingest and REST go on meanwhile), and each chosen assist is
+        checked again under the lock before it holds its robot and its drone."""
+        sh = self.shared
+        s = sh.settings
+        helpers = sh.helpers()
+        with sh.lock:
+            self._refresh_active(now)
+            if sh.paused or not helpers:
+                return []
+            first = helpers[0].id
+            held = {d.drone_id or first: d for d in sh.active.values()}
+            drones, sendable = [], {}
+            for h in helpers:
+                if h.busy is None and h.id in held:  # chosen, not handed over yet
+                    h = HelperView(h.id, h.state, held[h.id])
+                job_robot = None if h.busy is None else sh.fleet.robot(h.busy.robot_id)
+                planned = planner_drone(h, s, job_robot)
+                if planned is not None:
+                    drones.append(planned[0])
+                    sendable[h.id] = planned[1] and h.id not in held
+            if not any(sendable.values()):
+                return []
+            if time.monotonic() - self._idle_plan_at < PLAN_RETRY_S:
+                return []
+            inputs: Inputs = []
+            entries = []
+            fleet = sh.fleet
+            for rid, scores in sh.scores.items():
+                view = fleet.robot(rid)
+                if view is None or not view.online or view.belief is None or view.plan is None:
+                    continue
+                belief = view.belief
+                if rid in sh.active or belief.correcting or belief.plan_id != scores.plan_id:
+                    continue
+                if self._spent.get(rid) == belief.seq:
+                    continue
+                entries.append((scores, view))
+                inputs.append((rid, scores.fragment, belief.step))
+            candidates = planner_candidates(entries, s.threshold)
+        result = plan(
+            drones,
+            candidates,
+            s.threshold,
+            max_assists=s.flight_assists,
+            time_budget_s=s.planner_budget_s,
+        )
+        made: list[Decision] = []
+        with sh.lock:
+            self.last_plan, self.plans = result, self.plans + 1
+            busy = {d.drone_id or first for d in sh.active.values()}
+            for flight, choice in first_visits(result, sendable):
+                rid = choice.robot_id
+                chosen = sh.scores.get(rid)
+                view = sh.fleet.robot(rid)
+                if (
+                    flight.drone_id in busy
+                    or rid in sh.active
+                    or sh.paused
+                    or chosen is None
+                    or view is None
+                    or view.belief is None
+                    or view.belief.plan_id != chosen.plan_id
+                    or view.belief.step >= choice.step
+                ):
+                    continue  # moved on while we planned: the next plan sees it
+                seq = chosen.belief.seq
+                did = decision_id(
+                    rid, chosen.plan_id, choice.kind, choice.step, seq, view.last_change
+                )
+                if sh.store.has_decision(did):  # decided before from these very inputs
+                    self._spent[rid] = seq
+                    continue
+                record = decision_record(
+                    s,
+                    sh.cmap.version,
+                    chosen.plan_id,
+                    choice,
+                    sh.policy_version or None,
+                    fix_cov=sh.fix_cov,
+                    landmarks=sh.landmarks,
+                    drone_id=flight.drone_id,
+                    flight=flight_params(result, flight, len(drones)),
+                )
+                made.append(self.hold(did, choice, record, now, ""))
+                busy.add(flight.drone_id)
+            self._idle_plan_at = -1e9 if made else time.monotonic()
+            for rid in [r for r, seq in self._spent.items() if sh.fleet.belief_of(r) is None]:
+                del self._spent[rid]
+        for d in made:
+            self.to_record.put((d, inputs))
+        return made
 
     def hold(
         self, did: str, choice: Scored, record: DecisionRecord, now: float, by: str

@@ -48,11 +48,11 @@ import queue
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from coordinator.service.metrics import LatencyWindow
-from coordinator.service.shared import FleetLink, StatusReport
+from coordinator.service.shared import FleetLink, HelperView, StatusReport
 from coordinator.service.store import Decision, DecisionStatus
 from drone.client.mapframe import MapFrame
 from drone.client.pilot import ArmRefused, LinkLost, Pilot, PilotConfig, PilotError, PilotTimeout
@@ -78,7 +78,10 @@ class DroneConfig:
 
     url: str
     frame: MapFrame
+    #: Where it lands and charges until the vehicle reports its own HOME_POSITION.
     home: tuple[float, float] = (0.0, 0.0)
+    #: Its name in the fleet of helpers (``d1``, ``d2``, … in ``--mavlink`` order).
+    id: str = "d1"
     cruise_mps: float = 5.0
     takeoff_alt: float = 10.0
     battery_s: float = 1200.0
@@ -88,6 +91,9 @@ class DroneConfig:
     connect_timeout_s: float = 2.0
     reconnect_s: float = 1.0
     linger_s: float = 0.5  # idle this long after a job before returning home
+    #: … and this long when the job's flight plan has more assists after it (§13): the
+    #: coordinator re-plans from where the drone hovers and sends the next one.
+    linger_planned_s: float = 3.0
     poll_s: float = 0.02
     job_timeout_s: float = 600.0  # wall seconds: a job never runs longer
     #: Wall seconds a job in flight waits for the link (back) before it fails.
@@ -171,6 +177,7 @@ class DroneDispatcher:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._idle_since = time.monotonic()
+        self._linger = config.linger_s
         self._homing = False
         #: An operator asked for RTL: sent at once, without the idle wait (then cleared).
         self._rtl_now = threading.Event()
@@ -188,7 +195,9 @@ class DroneDispatcher:
 
     def start(self) -> None:
         if self._thread is None:
-            self._thread = threading.Thread(target=self._run, name="voa-drone", daemon=True)
+            self._thread = threading.Thread(
+                target=self._run, name=f"voa-drone-{self.config.id}", daemon=True
+            )
             self._thread.start()
 
     def close(self) -> None:
@@ -224,9 +233,12 @@ class DroneDispatcher:
                 if job is not None and job.decision.id == decision_id:
                     job.cancelled = reason
 
-    def return_home(self, reason: str) -> bool:
+    def return_home(self, reason: str, drone_id: str | None = None) -> bool:
         """Cancel the current and queued jobs; the thread sends RTL as soon as they end, and
-        the drone takes no new job (``helper_state`` is None) until it has landed."""
+        the drone takes no new job (``helper_state`` is None) until it has landed.  False for
+        another drone's ``drone_id``."""
+        if drone_id not in (None, self.config.id):
+            return False
         self._sent_home.set()
         with self._lock:
             for job in (self._job, *self._queued.values()):
@@ -241,8 +253,19 @@ class DroneDispatcher:
         """The helper for feasibility (drone/feasibility.py) from the vehicle's real state, or
         None when it cannot take a job now (no link, no position, or busy)."""
         with self._lock:
-            pilot, busy = self._pilot, self._job is not None or bool(self._queued)
-        if pilot is None or busy or not pilot.link_ok:
+            busy = self._job is not None or bool(self._queued)
+        return None if busy else self.vehicle_state()
+
+    def helpers(self) -> list[HelperView]:
+        return [HelperView(self.config.id, self.vehicle_state(), self.busy_with())]
+
+    def vehicle_state(self) -> DroneState | None:
+        """The vehicle's real state, busy or not (None: no link or position, or on its way
+        home after an operator's RTL).  Home is where the vehicle says (HOME_POSITION), else
+        the configured one."""
+        with self._lock:
+            pilot = self._pilot
+        if pilot is None or not pilot.link_ok:
             return None
         if self._sent_home.is_set():
             if pilot.armed or self._rtl_now.is_set():
@@ -257,19 +280,39 @@ class DroneDispatcher:
         overhead = c.overhead_s + (c.takeoff_alt / CLIMB_MPS if alt < GROUND_M else 0.0)
         return DroneState(
             position=(x, y),
-            home=c.home,
+            home=self.home(pilot),
             cruise_speed_mps=c.cruise_mps,
             battery_left_s=c.battery_s * (100.0 if pct is None else pct) / 100.0,
             takeoff_overhead_s=overhead,
             reserve_s=c.reserve_s,
             wait_in_air=True,
+            landed=alt < GROUND_M and not pilot.armed,
         )
+
+    def home(self, pilot: Pilot | None = None) -> tuple[float, float]:
+        """Map (x, y) of the vehicle's home: its HOME_POSITION once heard, else the
+        configured one (a drone booted elsewhere than ``--helper-home`` lands at its own)."""
+        pilot = self._pilot if pilot is None else pilot
+        g = None if pilot is None else pilot.home
+        if g is None:
+            return self.config.home
+        x, y, _ = self.config.frame.from_global(
+            round(g.lat_deg * 1e7), round(g.lon_deg * 1e7), g.alt_m
+        )
+        return (x, y)
+
+    def busy_with(self) -> Decision | None:
+        """The decision the drone flies now or has queued next (None: idle)."""
+        with self._lock:
+            job = self._job or next(iter(self._queued.values()), None)
+        return None if job is None else job.decision
 
     def status(self) -> dict[str, Any]:
         """The vehicle and the current job, for ``GET /drone``."""
         with self._lock:
             pilot, job, error = self._pilot, self._job, self._link_error
         doc: dict[str, Any] = {
+            "id": self.config.id,
             "url": self.config.url,
             "link": False,
             "mode": None,
@@ -315,6 +358,9 @@ class DroneDispatcher:
             if job is not None:
                 self._run_job(job)
                 self._idle_since = time.monotonic()
+                flight = job.decision.record.flight
+                more = flight is not None and len(flight.sequence) > 1
+                self._linger = self.config.linger_planned_s if more else self.config.linger_s
                 continue
             if self._pilot is None and time.monotonic() - last_try >= self.config.reconnect_s:
                 last_try = time.monotonic()
@@ -349,7 +395,7 @@ class DroneDispatcher:
             with self._lock:
                 self._link_error = exc.reason
             return None
-        log.info("drone link up on %s", c.url)
+        log.info("drone %s link up on %s", c.id, c.url)
         with self._lock:
             self._pilot, self._link_error = pilot, ""
         return pilot
@@ -371,10 +417,12 @@ class DroneDispatcher:
         if not pilot.armed:
             self._rtl_now.clear()  # on the ground already: nothing to bring home
             return
-        if not asked and time.monotonic() - self._idle_since < self.config.linger_s:
+        if not asked and time.monotonic() - self._idle_since < self._linger:
             return
         try:
-            log.info("returning home%s", " (operator)" if asked else ": no job")
+            log.info(
+                "drone %s returning home%s", self.config.id, " (operator)" if asked else ": no job"
+            )
             self._rtl_now.clear()
             pilot.rtl()
             self._homing = True
@@ -512,7 +560,7 @@ class DroneDispatcher:
             target,
             plan.step_length / plan.speed,
             vehicle,
-            self.config,
+            replace(self.config, home=self.home(pilot)),
             why,
         )
         log.info("decision %s taken back (%s): %s %s", d.id, job.phase, status, reason)
@@ -673,7 +721,8 @@ class DroneDispatcher:
         if pct is None:
             return
         x, y, _ = pilot.position_map()
-        back = math.hypot(x - c.home[0], y - c.home[1]) / c.cruise_mps
+        hx, hy = self.home(pilot)
+        back = math.hypot(x - hx, y - hy) / c.cruise_mps
         if pct / 100.0 * c.battery_s < back + c.reserve_s:
             raise JobEnded("failed", f"low battery: {pct:.0f}% left, needed to return home")
 

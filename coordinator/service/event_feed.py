@@ -124,7 +124,8 @@ class EventTicker:
         self.tick_s = tick_s
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="voa-events", daemon=True)
-        self._drone_body = b""
+        #: The last state sent of each drone (by id).
+        self._drone_body: dict[str, bytes] = {}
 
     def start(self) -> None:
         self._thread.start()
@@ -147,11 +148,15 @@ class EventTicker:
                 log.exception("event stream tick failed")
 
     def drone(self) -> None:
-        """The drone's state, if a drone is attached and it changed since the last one sent."""
-        status = getattr(self.shared.dispatcher, "status", None)
-        if status is None or not self.shared.flies_a_drone():
+        """Each drone's state (its ``id`` in it) that changed since the last one sent."""
+        d = self.shared.dispatcher
+        if d is None or not self.shared.flies_a_drone():
             return
-        body = payload_json(status())
-        if body != self._drone_body:
-            self._drone_body = body
-            self.shared.events.publish_json("drone", body)
+        statuses = getattr(d, "statuses", None)
+        docs = statuses() if statuses is not None else [d.status()]  # type: ignore[attr-defined]
+        for doc in docs:
+            body = payload_json(doc)
+            key = str(doc.get("id", ""))
+            if body != self._drone_body.get(key):
+                self._drone_body[key] = body
+                self.shared.events.publish_json("drone", body)

@@ -274,13 +274,13 @@ class VoaPipeline:
             if self._tables.pop(rid, None) is not None:
                 self._why_new[rid] = why
         flies = self.shared.flies_a_drone()
-        drone = self.shared.drone_state()
+        drones = self.shared.free_drones() if flies else None
         jobs: list[TableJob] = []
         for view in views:
             if not view.online or view.belief is None or view.belief.correcting:
                 continue
-            if drone is None and flies:
-                with self.shared.lock:  # no drone to fly: no candidates until it can
+            if flies and not drones:
+                with self.shared.lock:  # no drone to fly: no candidates until one can
                     self.shared.scores.pop(view.robot_id, None)
                 continue
             rid, b, plan = view.robot_id, view.belief, view.plan
@@ -292,7 +292,7 @@ class VoaPipeline:
             if not follows and len(jobs) >= room:  # no room for its job: due again later
                 self._block(rid, since_of[rid])
                 continue
-            picks = intercepts_of(self.shared.settings, plan.plan, b.step, plan.msg.speed, drone)
+            picks = intercepts_of(self.shared.settings, plan.plan, b.step, plan.msg.speed, drones)
             if follows:
                 assert table is not None
                 missing = table.missing(i.step for i in picks)
@@ -424,15 +424,16 @@ class VoaPipeline:
                 if table.ahead_missing() and rid not in self._filling:
                     self._filling.add(rid)
                     self._fill_queue.append((rid, table.id))
-                drone = self.shared.drone_state()
-                if drone is None and self.shared.flies_a_drone():
-                    continue  # no drone to fly now: scored when it can
+                flies = self.shared.flies_a_drone()
+                drones = self.shared.free_drones() if flies else None
+                if flies and not drones:
+                    continue  # no drone to fly now: scored when one can
                 assert view.plan is not None and view.belief is not None
                 b = view.belief
                 picks = intercepts_of(
-                    self.shared.settings, view.plan.plan, b.step, view.plan.msg.speed, drone
+                    self.shared.settings, view.plan.plan, b.step, view.plan.msg.speed, drones
                 )
-                if table.missing(i.step for i in picks):  # the drone moved meanwhile
+                if table.missing(i.step for i in picks):  # a drone moved meanwhile
                     with self.shared.lock:
                         self._dirty.setdefault(rid, time.monotonic())
                     continue

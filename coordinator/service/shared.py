@@ -42,6 +42,22 @@ class FleetLink(Protocol):
     def send_assist(self, msg: AssistMsg) -> None: ...
 
 
+@dataclass(frozen=True)
+class HelperView:
+    """One drone as deciding sees it: its id, the vehicle's real state (None: no link or
+    position, or on its way home after an operator's RTL) and the decision it flies or has
+    queued (None: free)."""
+
+    id: str
+    state: DroneState | None
+    busy: Decision | None = None
+
+    @property
+    def free(self) -> DroneState | None:
+        """Its state when it can take a job now."""
+        return self.state if self.busy is None else None
+
+
 class Dispatcher(Protocol):
     """Takes decisions to a helper.  The service calls, in this order: ``bind`` (once, with
     its view of the fleet), ``resume`` for each decision reloaded active after a restart,
@@ -63,12 +79,16 @@ class Dispatcher(Protocol):
 
     def cancel(self, decision_id: str, reason: str) -> None: ...
 
-    def return_home(self, reason: str) -> bool:
-        """End whatever the helper does (its jobs cancelled with ``reason``) and bring it home
-        now; False when there is no vehicle to send."""
+    def return_home(self, reason: str, drone_id: str | None = None) -> bool:
+        """End whatever the helper (``drone_id``; None: every one) does — its jobs cancelled
+        with ``reason`` — and bring it home now; False when there is no vehicle to send."""
         ...
 
     def helper_state(self) -> DroneState | None: ...
+
+    def helpers(self) -> list[HelperView]:
+        """Every drone, in ``d1``, ``d2``, … order (empty without a vehicle)."""
+        ...
 
     def close(self) -> None: ...
 
@@ -94,11 +114,14 @@ class BaseDispatcher:
     def cancel(self, decision_id: str, reason: str) -> None:
         pass
 
-    def return_home(self, reason: str) -> bool:
+    def return_home(self, reason: str, drone_id: str | None = None) -> bool:
         return False
 
     def helper_state(self) -> DroneState | None:
         return None
+
+    def helpers(self) -> list[HelperView]:
+        return []
 
     def close(self) -> None:
         pass
@@ -145,9 +168,19 @@ class Shared:
         self.fix_cov = helper_fix_cov(self.settings, self.cmap)
 
     def drone_state(self) -> DroneState | None:
-        """The drone's real state (None without a drone or while it cannot fly)."""
+        """The first drone's real state (None without a drone or while it cannot fly)."""
         d = self.dispatcher
         return d.helper_state() if d is not None and d.has_drone else None
+
+    def helpers(self) -> list[HelperView]:
+        """Every drone (empty without one)."""
+        d = self.dispatcher
+        return d.helpers() if d is not None and d.has_drone else []
+
+    def free_drones(self) -> list[DroneState]:
+        """The states of the drones that can take a job now: what scoring's feasibility sees
+        (a candidate is open when one of them can serve it)."""
+        return [s for s in (h.free for h in self.helpers()) if s is not None]
 
     def flies_a_drone(self) -> bool:
         return self.dispatcher is not None and self.dispatcher.has_drone

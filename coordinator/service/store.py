@@ -165,10 +165,17 @@ MIGRATIONS: list[str] = [
         policy TEXT NOT NULL
     )
     """,
+    # 5: a fleet of helpers (docs/model.md §13) — the drone flying each decision, from its
+    # record's header, so lists filter by drone without reading the header.
+    """
+    ALTER TABLE decisions ADD COLUMN drone_id TEXT;
+    UPDATE decisions SET drone_id = json_extract(header, '$.drone_id');
+    CREATE INDEX decisions_drone ON decisions (drone_id, created_at)
+    """,
 ]
 
 _SUMMARY_COLUMNS = (
-    "id, robot_id, kind, step, status, created_at, updated_at, history, choice, outcome"
+    "id, robot_id, kind, step, status, created_at, updated_at, history, choice, outcome, drone_id"
 )
 _DECISION_COLUMNS = _SUMMARY_COLUMNS + ", header"
 _FULL_FROM = "decisions JOIN decision_records USING (id)"
@@ -188,6 +195,8 @@ class DecisionSummary(BaseModel):
     choice: Choice
     outcome: Outcome | None = None
     history: list[StatusChange] = Field(default_factory=list)
+    #: The drone flying it (None: no drone attached).
+    drone_id: str | None = None
 
 
 class RobotEvent(BaseModel):
@@ -214,6 +223,7 @@ class DecisionQuery:
     robot_id: str | None = None
     status: str | None = None
     kind: str | None = None
+    drone_id: str | None = None
     since: float | None = None
     until: float | None = None
     limit: int = 50
@@ -225,6 +235,7 @@ class DecisionQuery:
                 ("robot_id = ?", self.robot_id),
                 ("status = ?", self.status),
                 ("kind = ?", self.kind),
+                ("drone_id = ?", self.drone_id),
                 ("created_at >= ?", self.since),
                 ("created_at < ?", self.until),
             ]
@@ -372,7 +383,7 @@ class Store:
         with self.transaction() as db:
             cur = db.execute(
                 f"INSERT OR IGNORE INTO decisions ({_DECISION_COLUMNS}) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     d.id,
                     d.robot_id,
@@ -384,6 +395,7 @@ class Store:
                     json.dumps([h.model_dump() for h in d.history]),
                     d.record.choice.model_dump_json(),
                     None if outcome is None else outcome.model_dump_json(),
+                    d.record.drone_id,
                     header.decode(),
                 ),
             )
@@ -625,7 +637,7 @@ def sql_filters(pairs: list[tuple[str, object]]) -> tuple[str, list[object]]:
 
 
 def _summary(row: tuple[Any, ...]) -> DecisionSummary:
-    did, robot_id, kind, step, status, created, updated, history, choice, outcome = row[:10]
+    did, robot_id, kind, step, status, created, updated, history, choice, outcome, drone = row[:11]
     return DecisionSummary(
         id=did,
         robot_id=robot_id,
@@ -637,13 +649,14 @@ def _summary(row: tuple[Any, ...]) -> DecisionSummary:
         choice=Choice.model_validate_json(choice),
         outcome=Outcome.model_validate_json(outcome) if outcome else None,
         history=json.loads(history),
+        drone_id=drone,
     )
 
 
 def _decision(row: tuple[Any, ...]) -> Decision:
     """A decision from its row (``_DECISION_COLUMNS``): its record's header, the outcome."""
     s = _summary(row)
-    record = DecisionRecord.model_validate_json(row[10])
+    record = DecisionRecord.model_validate_json(row[11])
     if s.outcome is not None:
         record = record.model_copy(update={"outcome": s.outcome})
     return Decision(

@@ -349,6 +349,34 @@ class Choice(_Msg):
     score: float | None
 
 
+class PlannedVisit(_Msg):
+    """One assist of a drone's planned flight (docs/model.md §13): the candidate, its score
+    and VOA, and when (seconds after the decision, the robot's clock) the robot reaches it."""
+
+    robot_id: RobotId
+    kind: Kind
+    step: int
+    voa: float
+    score: float | None
+    time_s: float
+
+
+class FlightPlanParams(_Msg):
+    """The flight plan a decision belongs to (§13): its drone's planned ``sequence`` (this
+    decision's assist first), the planner's ``objective`` over every drone, the ``greedy``
+    alternative's (today's choice applied one drone at a time) it was compared with, the
+    ``solver`` (milp: proven optimal when ``optimal``; heuristic), and the instance's size."""
+
+    sequence: list[PlannedVisit]
+    objective: float
+    greedy_objective: float
+    solver: str
+    optimal: bool
+    drones: int
+    candidates: int
+    elapsed_s: float
+
+
 class Outcome(_Msg):
     """What a completed assist realised (from the robot's truth, evaluation only) beside the
     VOA predicted for it; fields are null until known."""
@@ -379,6 +407,10 @@ class DecisionRecord(_Msg):
     #: Who asked for it, when an operator did (``POST /robots/{id}/assist``); None when the
     #: service chose it.
     requested_by: str | None = None
+    #: The drone that flies it (``d1``, ``d2``, …; left out without a drone).
+    drone_id: Label | None = Field(None, exclude_if=_absent)
+    #: The planned flight it belongs to (left out for an operator's request).
+    flight: FlightPlanParams | None = Field(None, exclude_if=_absent)
     robots: dict[RobotId, RobotRecord] = Field(default_factory=dict)
     outcome: Outcome | None = Field(default=None, exclude_if=_absent)
 
@@ -396,6 +428,11 @@ class Decision(_Msg):
     updated_at: float
     record: DecisionRecord
     history: list[StatusChange] = Field(default_factory=list)
+
+    @property
+    def drone_id(self) -> str | None:
+        """The drone flying it, as its record says (None: no drone)."""
+        return self.record.drone_id
 
 
 class DecisionMsg(Decision):
