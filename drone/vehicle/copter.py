@@ -68,6 +68,7 @@ ARRIVAL_SPEED = 0.3  # m/s: "stopped" for the arrival checks
 LEG_RADIUS = 0.1  # m: arrival radius of internal legs (takeoff, RTL)
 GROUND_IDLE_DRAIN = 0.1  # fraction of the hover current drawn armed on the ground
 BATTERY_FULL_V, BATTERY_EMPTY_V = 12.6, 10.2  # a 3S LiPo, linear in remaining charge
+CHARGER_RADIUS_M = 2.0  # horizontal distance from home within which a landed vehicle charges
 
 _TERMINATE = "terminate"
 _FailsafeAction = Mode | str | None
@@ -188,12 +189,15 @@ class Vehicle:
         *,
         sysid: int = 1,
         battery_capacity_s: float = 1200.0,
+        charge_rate: float = 0.0,
         params: Mapping[str, float] | None = None,
         ready_after_s: float = READY_AFTER_S,
         prearm_fail: str | None = None,
     ) -> None:
         if not battery_capacity_s > 0:
             raise ValueError(f"battery capacity must be positive seconds, got {battery_capacity_s}")
+        if not (math.isfinite(charge_rate) and charge_rate >= 0):
+            raise ValueError(f"charge rate must be finite and >= 0 %/min, got {charge_rate}")
         self.params = Params({"SYSID_THISMAV": sysid, **(params or {})})
         self.origin = home
         self.home = home
@@ -210,9 +214,12 @@ class Vehicle:
         self.yaw = 0.0
         self.yaw_rate = 0.0
         self.consumed_mah = 0.0
-        self.battery_failsafe = 0  # 0 none, 1 low, 2 critical; never clears, as in ArduPilot
+        # 0 none, 1 low, 2 critical; latched, as in ArduPilot, except by charging at home.
+        self.battery_failsafe = 0
         self.gcs_failsafe = False
         self.battery_capacity_s = float(battery_capacity_s)
+        #: Percent of capacity gained per simulated minute on the charger (0: no charger).
+        self.charge_rate = float(charge_rate)
         self._ready_after_s = ready_after_s
         #: A pre-arm check that always fails with this text (to test refusals).
         self.prearm_fail = prearm_fail
@@ -273,7 +280,24 @@ class Vehicle:
         return BATTERY_EMPTY_V + (BATTERY_FULL_V - BATTERY_EMPTY_V) * self.battery_remaining
 
     @property
+    def on_charger(self) -> bool:
+        """Disarmed on the ground within ``CHARGER_RADIUS_M`` of home, with a charger there
+        (``charge_rate`` > 0)."""
+        if self.charge_rate <= 0 or self.armed or not self.landed:
+            return False
+        north, east, _ = self.pos - self.home_ned
+        return math.hypot(north, east) <= CHARGER_RADIUS_M
+
+    @property
+    def charging(self) -> bool:
+        """On the charger and not yet full."""
+        return self.consumed_mah > 0 and self.on_charger
+
+    @property
     def battery_current_a(self) -> float:
+        """The current drawn, in A; negative while charging."""
+        if self.charging:
+            return -self.capacity_mah * self.charge_rate / 100.0 / 60.0 * 3.6  # mAh/s → A
         if not self.armed:
             return 0.0
         hover = self.capacity_mah * 3.6 / self.battery_capacity_s  # mAh over s → A
@@ -626,9 +650,8 @@ class Vehicle:
 
     def _substep(self, h: float, events: list[Event]) -> None:
         self.time_s += h
-        self.consumed_mah = min(
-            self.consumed_mah + self.battery_current_a / 3.6 * h, self.capacity_mah
-        )
+        consumed = self.consumed_mah + self.battery_current_a / 3.6 * h
+        self.consumed_mah = min(max(consumed, 0.0), self.capacity_mah)
         if self.phase is Phase.GROUND:
             self.vel[:] = 0.0
             self.accel[:] = 0.0
@@ -799,9 +822,8 @@ class Vehicle:
             self.gcs_failsafe = False
             events.append(_warning("GCS Failsafe Cleared"))
 
-    def _check_battery_failsafe(self, events: list[Event]) -> None:
-        if not self.armed:
-            return  # ArduPilot evaluates battery failsafes only while armed
+    def _battery_level(self) -> int:
+        """The failsafe level the charge is at: 0 above both thresholds, 1 low, 2 critical."""
         p = self.params
         remaining_mah = self.capacity_mah - self.consumed_mah
         volts = self.battery_voltage
@@ -809,18 +831,35 @@ class Vehicle:
         def below(mah: str, volt: str) -> bool:
             return (p[mah] > 0 and remaining_mah < p[mah]) or (p[volt] > 0 and volts < p[volt])
 
-        level = (
-            2
-            if below("BATT_CRT_MAH", "BATT_CRT_VOLT")
-            else 1
-            if below("BATT_LOW_MAH", "BATT_LOW_VOLT")
-            else 0
-        )
+        if below("BATT_CRT_MAH", "BATT_CRT_VOLT"):
+            return 2
+        return 1 if below("BATT_LOW_MAH", "BATT_LOW_VOLT") else 0
+
+    def _check_battery_failsafe(self, events: list[Event]) -> None:
+        if not self.armed:
+            self._clear_charged_failsafe(events)
+            return  # ArduPilot evaluates battery failsafes only while armed
+        level = self._battery_level()
         if level <= self.battery_failsafe:
             return
         self.battery_failsafe = level
         name, act = ("critical", "BATT_FS_CRT_ACT") if level == 2 else ("low", "BATT_FS_LOW_ACT")
+        volts = self.battery_voltage
         events.append(
             _warning(f"Battery 1 is {name} {volts:.2f}V used {self.consumed_mah:.0f} mAh")
         )
-        self._failsafe(BATTERY_FAILSAFE_ACTIONS.get(int(p[act])), events)
+        self._failsafe(BATTERY_FAILSAFE_ACTIONS.get(int(self.params[act])), events)
+
+    def _clear_charged_failsafe(self, events: list[Event]) -> None:
+        """On the charger, the failsafe falls back to the level the charge has risen above.
+
+        ArduPilot latches a battery failsafe until it reboots, which swapping the pack
+        entails; charging at home stands for that swap here (a charged pack is as good as a
+        fresh one), so a vehicle charged above the thresholds may arm again."""
+        if not (self.battery_failsafe and self.on_charger):
+            return
+        level = self._battery_level()
+        if level < self.battery_failsafe:
+            self.battery_failsafe = level
+            if level == 0:
+                events.append(_warning("Battery Failsafe Cleared"))

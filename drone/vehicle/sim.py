@@ -11,7 +11,10 @@ Options, each overriding its environment variable ``VOA_DRONE_*``, which overrid
 (:class:`Settings`; ``voa drone-sim --help`` lists them with their variables and defaults):
 ``--mavlink URL`` (repeatable, or comma-separated: one link each, e.g. ``tcpin:127.0.0.1:5760``,
 SITL's SERIAL0 and the default, or ``udpout:127.0.0.1:14550``), ``--time-scale F``, ``--home
-LAT,LON,ALT``, ``--battery-capacity-s S``, ``--sysid N``, ``--prearm-fail TEXT`` (a pre-arm check
+LAT,LON,ALT``, ``--battery-capacity-s S``, ``--charge-rate PCT_PER_MIN`` (disarmed on the
+ground within 2 m of home the battery charges this many percent of its capacity per simulated
+minute, up to full, and a battery failsafe clears once the charge is above its threshold; 0, the
+default, is no charging), ``--sysid N``, ``--prearm-fail TEXT`` (a pre-arm check
 that always fails with this text: arming is refused with STATUSTEXT "Arm: TEXT" unless
 ``ARMING_CHECK`` is 0; for testing a ground station's refusal handling), ``--signing-key FILE``
 or ``--security DIR`` (``DIR/mavlink-signing.key``): MAVLink 2 signing with the key of the
@@ -91,6 +94,11 @@ class Settings(FleetSettings):
     battery_capacity_s: Annotated[float, Field(gt=0, allow_inf_nan=False), Metavar("SECONDS")] = (
         Field(DEFAULT_BATTERY_CAPACITY_S, description="flight time on a full battery")
     )
+    charge_rate: Annotated[float, Field(ge=0, allow_inf_nan=False), Metavar("PCT_PER_MIN")] = Field(
+        0.0,
+        description="percent of capacity charged per simulated minute while disarmed on "
+        "the ground at home (0: no charging)",
+    )
     sysid: Annotated[int, Field(ge=1, le=254), Metavar("N")] = Field(
         1, description="MAVLink system id"
     )
@@ -139,6 +147,7 @@ def run(args: argparse.Namespace) -> int:
         Geodetic(*settings.home),
         sysid=settings.sysid,
         battery_capacity_s=settings.battery_capacity_s,
+        charge_rate=settings.charge_rate,
         params={"SIM_SPEEDUP": settings.time_scale},
         prearm_fail=settings.prearm_fail,
     )

@@ -109,8 +109,9 @@ def sys_status(v: Vehicle, _unix: float) -> Message:
 
 def _centiamps(amps: float) -> int:
     """A current in the int16 cA field of SYS_STATUS / BATTERY_STATUS, saturated at INT16_MAX
-    (a tiny ``--battery-capacity-s`` draws more than 327.67 A and would not pack)."""
-    return min(round(amps * 100), 32767)
+    and INT16_MIN (a tiny ``--battery-capacity-s`` draws more than 327.67 A, a huge
+    ``--charge-rate`` charges with more, and neither would pack)."""
+    return max(min(round(amps * 100), 32767), -32768)
 
 
 def gps_raw_int(v: Vehicle, _unix: float) -> Message:
@@ -183,7 +184,9 @@ def system_time(v: Vehicle, unix: float) -> Message:
 
 def battery_status(v: Vehicle, _unix: float) -> Message:
     state = (
-        mavlink.MAV_BATTERY_CHARGE_STATE_CRITICAL
+        mavlink.MAV_BATTERY_CHARGE_STATE_CHARGING
+        if v.charging
+        else mavlink.MAV_BATTERY_CHARGE_STATE_CRITICAL
         if v.battery_failsafe >= 2
         else mavlink.MAV_BATTERY_CHARGE_STATE_LOW
         if v.battery_failsafe
