@@ -494,7 +494,7 @@ def test_the_dispatcher_flies_a_decision_to_completed_over_a_signed_link(
     finally:
         sim.stop()
     coordinator_log = (tmp_path / "coordinator.log").read_text()
-    assert "drone link MAVLink 2 signed" in coordinator_log
+    assert "1 drone link(s), MAVLink 2 signed" in coordinator_log
     drone_log = (tmp_path / "drone.log").read_text()
     assert "MAV_CMD_NAV_TAKEOFF from 200/190 → ACCEPTED" in drone_log
     # Every message the dispatcher sent was taken: nothing unsigned or badly signed.
