@@ -362,7 +362,9 @@ class DroneDispatcher:
                 more = flight is not None and len(flight.sequence) > 1
                 self._linger = self.config.linger_planned_s if more else self.config.linger_s
                 continue
-            if self._pilot is None and time.monotonic() - last_try >= self.config.reconnect_s:
+            pilot = self._pilot
+            down = pilot is None or not pilot.link_ok  # a dead link is reopened too
+            if down and time.monotonic() - last_try >= self.config.reconnect_s:
                 last_try = time.monotonic()
                 self._try_connect()
             self._maybe_return_home()
