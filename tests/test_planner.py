@@ -198,10 +198,15 @@ def test_fleet_size_instance_is_planned_feasibly() -> None:
     assert res.objective > 0
 
 
-def test_plan_bench_prints(capsys: pytest.CaptureFixture[str]) -> None:
-    out = plan_bench(seeds=2)
-    assert "p50" in capsys.readouterr().out
-    assert set(out) >= {"p50_ms", "p99_ms"}
+def test_plan_bench_prints_the_planner_against_the_greedy_baseline(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    out = plan_bench(seeds=2, robots=10, per_robot=5, drones=2)
+    printed = capsys.readouterr().out
+    assert "p99" in printed and "× greedy" in printed, printed
+    assert out["p99_over_greedy"] == pytest.approx(out["p99_ms"] / out["greedy_p99_ms"])
+    assert 0 < out["greedy_p99_ms"] and out["p50_ms"] <= out["p99_ms"] <= out["max_ms"]
+    assert out["objective_over_greedy"] >= 1.0 - 1e-9  # never below the greedy plan
 
 
 def _one_drone_case(seed: int) -> tuple[DroneState, list[Candidate], float, list[Scored]]:

@@ -39,7 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import t as student_t
 
-from coordinator.decide.planner import EXACT_MAX_VARS, Candidate, Drone, Flight, plan
+from coordinator.decide.planner import EXACT_MAX_VARS, Candidate, Drone, Flight, plan, plan_bench
 from coordinator.settings import KindName
 from coordinator.voa.aecd import _localized_cost, simulate_unassisted
 from coordinator.voa.engine import Belief, compute_voa
@@ -532,8 +532,11 @@ def run(args: argparse.Namespace) -> int:
         out.append(res)
         if not args.json:
             print(format_result(res), flush=True)
+    # The service's planning time at fleet scale (docs/model.md §13: 50 ms budget).
+    log("planning time: 50 robots × 15 candidates × 3 drones …")
+    timing = plan_bench(seeds=5 if args.quick else 30, quiet=args.json)
     if args.json:
-        print(json.dumps([r.as_dict() for r in out], indent=2))
+        print(json.dumps({"scenarios": [r.as_dict() for r in out], "planning": timing}, indent=2))
     return 0
 
 

@@ -769,30 +769,45 @@ def random_instance(
 
 
 def plan_bench(
-    seeds: int = 30, robots: int = 50, per_robot: int = 15, drones: int = 3, **kw: object
+    seeds: int = 30,
+    robots: int = 50,
+    per_robot: int = 15,
+    drones: int = 3,
+    quiet: bool = False,
+    **kw: object,
 ) -> dict[str, float]:
-    """Planning time over seeded :func:`random_instance`\\ s: prints and returns p50/p99 (ms),
-    how often the MILP answered, and the mean objective over the greedy plan's."""
-    times, ratios, exact = [], [], 0
+    """Planning time over seeded :func:`random_instance`\\ s against the greedy plan's on the
+    same instances (the baseline, measured in the same run): prints and returns p50/p99 (ms)
+    of both, their ratio, how often the MILP answered, and the mean objective over greedy's."""
+    times, greedy_times, ratios, exact = [], [], [], 0
     for seed in range(seeds):
         fleet, cands, thr = random_instance(seed, robots, per_robot, drones)
+        t0 = time.perf_counter()
+        _greedy(_Instance(fleet, cands, thr), None)
+        greedy_times.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         res = plan(fleet, cands, thr, seed=seed, **kw)  # type: ignore[arg-type]
         times.append(time.perf_counter() - t0)
         exact += res.solver == "milp"
         if res.greedy_objective > 0:
             ratios.append(res.objective / res.greedy_objective)
-    ms = np.array(times) * 1e3
+    ms, greedy_ms = np.array(times) * 1e3, np.array(greedy_times) * 1e3
     out = {
         "p50_ms": float(np.percentile(ms, 50)),
         "p99_ms": float(np.percentile(ms, 99)),
         "max_ms": float(ms.max()),
+        "greedy_p50_ms": float(np.percentile(greedy_ms, 50)),
+        "greedy_p99_ms": float(np.percentile(greedy_ms, 99)),
         "milp_share": exact / seeds,
         "objective_over_greedy": float(np.mean(ratios)) if ratios else float("nan"),
     }
-    print(
-        f"plan_bench {robots} robots × {per_robot} candidates × {drones} drones, {seeds} seeds: "
-        f"p50 {out['p50_ms']:.1f} ms, p99 {out['p99_ms']:.1f} ms, max {out['max_ms']:.1f} ms, "
-        f"milp {out['milp_share']:.0%}, objective/greedy {out['objective_over_greedy']:.3f}"
-    )
+    out["p99_over_greedy"] = out["p99_ms"] / max(out["greedy_p99_ms"], 1e-9)
+    if not quiet:
+        print(
+            f"planning {robots} robots × {per_robot} candidates × {drones} drones, {seeds} "
+            f"seeds: p50 {out['p50_ms']:.1f} ms, p99 {out['p99_ms']:.1f} ms, max "
+            f"{out['max_ms']:.1f} ms; greedy plan p99 {out['greedy_p99_ms']:.1f} ms (planner "
+            f"{out['p99_over_greedy']:.1f}× greedy); milp {out['milp_share']:.0%}, "
+            f"objective/greedy {out['objective_over_greedy']:.3f}"
+        )
     return out
