@@ -54,9 +54,12 @@ class Helpers:
     api: Api
     ports: dict[str, int]
 
+    #: Extra ``voa drone-sim`` arguments per drone (a fault to inject).
+    extra: dict[str, list[str]]
+
     def drone(self, did: str) -> subprocess.Popen[bytes]:
         """Start drone ``did``'s vehicle (again) on its port."""
-        args = ["--sysid", did[1:]]
+        args = ["--sysid", did[1:], *self.extra.get(did, [])]
         if did == "d2":
             home = map_to_geodetic(map_origin(), *D2_HOME)
             args += ["--home", f"{home.lat_deg!r},{home.lon_deg!r},{home.alt_m!r}"]
@@ -80,11 +83,14 @@ class Helpers:
 
 
 @contextmanager
-def two_drones(tmp: Path) -> Iterator[tuple[Helpers, dict[str, subprocess.Popen[bytes]]]]:
+def two_drones(
+    tmp: Path, **extra: list[str]
+) -> Iterator[tuple[Helpers, dict[str, subprocess.Popen[bytes]]]]:
     fleet = Fleet(tmp, "test/helpers")
     with ExitStack() as stack:
         stack.enter_context(fleet.router())
-        helpers = Helpers(tmp, stack, Api(""), {"d1": free_port(), "d2": free_port()})
+        ports = {"d1": free_port(), "d2": free_port()}
+        helpers = Helpers(tmp, stack, Api(""), ports, extra)
         procs = {did: helpers.drone(did) for did in ("d1", "d2")}
         _, helpers.api = stack.enter_context(
             fleet.coordinator(
@@ -195,3 +201,39 @@ def test_two_drones_both_serve_and_one_failing_never_blocks_the_other(tmp_path: 
         metrics = api.get("/metrics").text
         assert 'voa_drone_linked{drone="d2"} 1.0' in metrics, metrics
         assert "voa_planner_plans_total" in metrics
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize(
+    ("fault", "reason"),
+    [
+        (["--prearm-fail", "Compass not calibrated"], "arming refused"),
+        (["--battery-capacity-s", "45"], "low battery"),
+    ],
+    ids=["refuses-to-arm", "low-battery"],
+)
+def test_a_drone_that_refuses_or_runs_low_never_blocks_the_other(
+    tmp_path: Path, fault: list[str], reason: str
+) -> None:
+    """d2's vehicle refuses to arm, or its battery (45 s of flight) runs low on the way: its
+    jobs end failed with that reason, and d1 serves meanwhile."""
+    with two_drones(tmp_path, d2=fault) as (h, _):
+        failed = wait_for(
+            lambda: [
+                d
+                for d in h.decisions(drone="d2", status="failed")
+                if reason in d["history"][-1]["reason"]
+            ],
+            70,
+            f"a d2 decision failed with {reason!r}",
+        )
+        since = failed[-1]["updated_at"]
+        wait_for(
+            lambda: [
+                d for d in h.decisions(drone="d1", status="completed") if d["updated_at"] > since
+            ],
+            60,
+            "a decision completed by d1 after d2's failure",
+        )
+        assert h.drone_doc("d1")["link"]
