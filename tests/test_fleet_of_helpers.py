@@ -84,7 +84,7 @@ class Helpers:
 
 @contextmanager
 def two_drones(
-    tmp: Path, **extra: list[str]
+    tmp: Path, env: dict[str, str] | None = None, **extra: list[str]
 ) -> Iterator[tuple[Helpers, dict[str, subprocess.Popen[bytes]]]]:
     fleet = Fleet(tmp, "test/helpers")
     with ExitStack() as stack:
@@ -97,6 +97,7 @@ def two_drones(
                 tmp / "voa.db",
                 VOA_MAVLINK=",".join(f"tcp:127.0.0.1:{p}" for p in helpers.ports.values()),
                 VOA_KINDS="relocation",
+                **(env or {}),
             )
         )
         wait_for(lambda: all(helpers.drone_doc(d)["link"] for d in ("d1", "d2")), 20, "both links")
@@ -237,3 +238,40 @@ def test_a_drone_that_refuses_or_runs_low_never_blocks_the_other(
             "a decision completed by d1 after d2's failure",
         )
         assert h.drone_doc("d1")["link"]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_a_drone_that_ran_low_charges_at_home_and_comes_back_into_the_plan(
+    tmp_path: Path,
+) -> None:
+    """d2 (45 s of flight) runs low on a job, goes home, charges (600 % a simulated minute),
+    and the planner — told the charge rate — sends it again once it is full."""
+    charging = ["--battery-capacity-s", "45", "--charge-rate", "600"]
+    env = {"VOA_HELPER_CHARGE_RATE": "600", "VOA_HELPER_BATTERY_S": "1200"}
+    with two_drones(tmp_path, env, d2=charging) as (h, _):
+        failed = wait_for(
+            lambda: [
+                d
+                for d in h.decisions(drone="d2", status="failed")
+                if "low battery" in d["history"][-1]["reason"]
+            ],
+            70,
+            "a d2 decision failed with low battery",
+        )
+        since = failed[-1]["updated_at"]
+        seen_charging = wait_for(
+            lambda: (
+                h.drone_doc("d2")["battery_pct"] is not None
+                and h.drone_doc("d2")["battery_pct"] > 99.0
+                and h.drone_doc("d2")["link"]
+            ),
+            40,
+            "d2 home and charged",
+        )
+        assert seen_charging
+        wait_for(
+            lambda: [d for d in h.decisions(drone="d2") if d["created_at"] > since],
+            60,
+            "a new d2 decision after it charged",
+        )
