@@ -86,13 +86,25 @@ def flight_ok(drone: Drone, seq: Sequence[Candidate], tol: float = 1e-9) -> bool
     return used + drone.reserve_s <= drone.battery_s + tol
 
 
+def who(c: Candidate) -> tuple[str, bool]:
+    """Whose assist it is: a robot's first, or its second (after a relocation)."""
+    return (c.robot_id, c.after is not None)
+
+
+def parents_planned(chosen: Sequence[Candidate]) -> bool:
+    """Every second assist has its relocation in the plan."""
+    firsts = {(c.robot_id, c.step) for c in chosen if c.after is None and c.kind == "relocation"}
+    return all(c.after is None or (c.robot_id, c.after) in firsts for c in chosen)
+
+
 def brute_force(
     drones: Sequence[Drone],
     cands: Sequence[Candidate],
     threshold: float,
     max_assists: int | None = None,
 ) -> float:
-    """Every sequence of every subset for every drone, then every robot-disjoint combination."""
+    """Every sequence of every subset for every drone, then every combination with at most
+    one first and one second assist per robot, each second with its relocation."""
     good = [c for c in cands if c.score is not None and c.score > threshold]
     best_per_drone = []
     for d in drones:
@@ -100,19 +112,19 @@ def brute_force(
         top = len(good) if max_assists is None else min(max_assists, len(good))
         for k in range(1, top + 1):
             for perm in itertools.permutations(range(len(good)), k):
-                if len({good[i].robot_id for i in perm}) < k:
+                if len({who(good[i]) for i in perm}) < k:
                     continue
                 if flight_ok(d, [good[i] for i in perm]):
                     key = frozenset(perm)
                     best[key] = sum(good[i].score or 0.0 for i in perm)
         best_per_drone.append(best)
 
-    def robots(s: frozenset[int]) -> set[str]:
-        return {good[i].robot_id for i in s}
+    def robots(s: frozenset[int]) -> set[tuple[str, bool]]:
+        return {who(good[i]) for i in s}
 
     out = 0.0
     for combo in itertools.product(*(b.items() for b in best_per_drone)):
-        seen: set[str] = set()
+        seen: set[tuple[str, bool]] = set()
         ok = True
         for s, _ in combo:
             r = robots(s)
@@ -120,13 +132,13 @@ def brute_force(
                 ok = False
                 break
             seen |= r
-        if ok:
+        if ok and parents_planned([good[i] for s, _ in combo for i in s]):
             out = max(out, sum(v for _, v in combo))
     return out
 
 
 def assert_valid(res: PlanResult, drones: Sequence[Drone], threshold: float) -> None:
-    seen: set[str] = set()
+    seen: set[tuple[str, bool]] = set()
     for flights in (res.flights, res.greedy):
         assert [f.drone_id for f in flights] == [d.id for d in drones]
     for f, d in zip(res.flights, drones, strict=True):
@@ -137,10 +149,12 @@ def assert_valid(res: PlanResult, drones: Sequence[Drone], threshold: float) -> 
             assert c.score is not None and c.score > threshold
             assert v.arrive_s <= c.time_s + 1e-9
             assert v.depart_s == c.time_s + c.service_s
-            assert c.robot_id not in seen, "one assist per robot per plan"
-            seen.add(c.robot_id)
+            assert who(c) not in seen, "one first and one second assist per robot per plan"
+            seen.add(who(c))
         if f.visits:
             assert f.battery_used_s + d.reserve_s <= d.battery_s + 1e-9
+    for flights in (res.flights, res.greedy):
+        assert parents_planned([v.candidate for f in flights for v in f.visits])
     for f, d in zip(res.greedy, drones, strict=True):
         assert flight_ok(d, [v.candidate for v in f.visits])
     total = sum(v.candidate.score or 0.0 for f in res.flights for v in f.visits)
@@ -314,3 +328,72 @@ def test_a_drone_chains_assists_and_greedy_does_not() -> None:
     assert res.objective == pytest.approx(1.2)
     assert res.greedy_objective == pytest.approx(1.0)
     assert isinstance(res.flights[0], Flight)
+
+
+def with_second_assists(
+    seed: int, n: int = 4, drones: int = 2
+) -> tuple[list[Drone], list[Candidate], float]:
+    """:func:`small_instance` and, after some of its relocations, second assists of the same
+    robot later on (valued from the belief each relocation leaves: scores of their own)."""
+    fleet, cands, thr = small_instance(seed, n, drones)
+    rng = np.random.default_rng(1000 + seed)
+    firsts = {(c.robot_id, c.kind, c.step): c for c in cands}  # one per (robot, kind, step)
+    out = list(firsts.values())
+    for c in [c for c in out if c.kind == "relocation"]:
+        for _ in range(int(rng.integers(0, 3))):
+            if len(out) >= 7:  # brute force stays a fraction of a second
+                break
+            out.append(
+                Candidate(
+                    c.robot_id,
+                    KINDS[int(rng.integers(2))],
+                    c.step + int(rng.integers(1, 10)),
+                    float(np.round(rng.uniform(0, 1), 1)),
+                    float(rng.uniform(0, 5)),
+                    (float(rng.uniform(0, 100)), float(rng.uniform(0, 100))),
+                    c.time_s + float(rng.uniform(0, 60)),
+                    float(rng.choice([0.0, 5.0])),
+                    after=c.step,
+                )
+            )
+    return fleet, out, thr
+
+
+@pytest.mark.parametrize("seed", range(60))
+def test_second_assists_after_a_relocation_milp_equals_brute_force(seed: int) -> None:
+    drones, cands, thr = with_second_assists(seed)
+    res = plan(drones, cands, thr, solver="milp")
+    assert_valid(res, drones, thr)
+    assert res.optimal
+    assert res.objective == pytest.approx(brute_force(drones, cands, thr), abs=1e-9)
+
+
+@pytest.mark.parametrize("seed", range(60))
+def test_second_assists_the_heuristic_is_feasible_and_never_above_the_optimum(seed: int) -> None:
+    drones, cands, thr = with_second_assists(seed)
+    res = plan(drones, cands, thr, solver="heuristic", time_budget_s=0.02, seed=seed)
+    assert_valid(res, drones, thr)
+    assert res.objective <= brute_force(drones, cands, thr) + 1e-9
+
+
+def test_a_second_assist_comes_only_with_its_relocation() -> None:
+    """One drone: the robot's relocation at step 10 is worth little alone, its second assist
+    at step 20 (valued from the belief the relocation leaves) a lot — planned together; with
+    the relocation out of reach, the second assist is never planned alone; and a second
+    assist before its relocation is refused."""
+    drone = Drone("d1", (0.0, 0.0), (0.0, 0.0), 5.0, 1000.0, 0.0)
+    reloc = Candidate("r", "relocation", 10, 0.1, 0.1, (10.0, 0.0), 20.0)
+    second = Candidate("r", "localization", 20, 0.9, 0.9, (20.0, 0.0), 40.0, after=10)
+    # Another robot's, far away: no flight serves it together with either of r's.
+    other = Candidate("q", "relocation", 12, 0.5, 0.5, (-100.0, 0.0), 24.0)
+    for solver in ("milp", "heuristic"):
+        res = plan([drone], [reloc, second, other], 0.0, solver=solver)  # type: ignore[arg-type]
+        assert [v.candidate for v in res.flights[0].visits] == [reloc, second], solver
+        late = Candidate("r", "relocation", 10, 0.1, 0.1, (10.0, 0.0), 0.5)  # out of reach
+        res = plan([drone], [late, second, other], 0.0, solver=solver)  # type: ignore[arg-type]
+        assert [v.candidate for v in res.flights[0].visits] == [other], solver
+        orphan = Candidate("r", "relocation", 30, 0.9, 0.9, (30.0, 0.0), 60.0, after=4)
+        res = plan([drone], [orphan, other], 0.0, solver=solver)  # type: ignore[arg-type]
+        assert [v.candidate for v in res.flights[0].visits] == [other], solver
+    with pytest.raises(ValueError, match="must follow its relocation"):
+        plan([drone], [Candidate("r", "relocation", 5, 0.5, 0.5, (1.0, 0.0), 9.0, after=7)], 0.0)

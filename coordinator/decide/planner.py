@@ -26,9 +26,11 @@ directed acyclic graph and its battery depends only on its first and last assist
 **The objective** is the sum of the scores of the planned assists, each counted only when it
 is strictly above the policy's threshold (the others are dropped before planning: leaving an
 assist out of a feasible flight leaves it feasible, by the triangle inequality). **At most one
-assist per robot per plan** (over all drones): a second assist to the same robot would have
-to be valued from the belief the first leaves — exact after a relocation (the belief is reset
-to zero), a mixture after a localization — and this first piece does not recompute it.
+first assist per robot per plan** (over all drones), and at most one *second* assist: a
+candidate with ``after = l₁`` is valued from the belief the robot's relocation at step ``l₁``
+leaves (exact: that belief is zero at ``l₁``) and is planned only together with that
+relocation. After a localization the belief is a mixture over the corrective path's length,
+so no second assist follows one.
 
 **Solvers.** ``milp``: an exact mixed-integer programme on that graph (``scipy.optimize.milp``,
 HiGHS): binary start, arc and end variables per drone, flow conservation, at most one start
@@ -127,6 +129,10 @@ class Candidate:
     point: tuple[float, float]
     time_s: float
     service_s: float = 0.0
+    #: A second assist: the step of this robot's relocation it follows, its score and VOA
+    #: valued from the belief that relocation leaves (None: a first assist).  Planned only
+    #: together with that relocation (at most one second assist per robot).
+    after: int | None = None
 
     def scored(self) -> Scored:
         return Scored(self.robot_id, self.kind, self.step, self.voa, self.score)
@@ -190,6 +196,14 @@ class _Instance:
         for c in keep:
             if not (math.isfinite(c.time_s) and math.isfinite(c.service_s) and c.service_s >= 0):
                 raise ValueError(f"candidate {c.robot_id}/{c.kind}/{c.step}: bad time")
+            if c.after is not None and not c.after < c.step:
+                raise ValueError(
+                    f"candidate {c.robot_id}/{c.kind}/{c.step}: a second assist must follow "
+                    f"its relocation (after {c.after})"
+                )
+        # A second assist whose relocation is not among the candidates can never be planned.
+        firsts = {(c.robot_id, c.step) for c in keep if c.after is None and c.kind == "relocation"}
+        keep = [c for c in keep if c.after is None or (c.robot_id, c.after) in firsts]
         # Canonical order: the order of choose (score, robot id, step, kind) — input order never
         # matters, and ``prio`` ranks ties as choose does.
         keep.sort(key=lambda c: choice_key(c.scored()))
@@ -203,10 +217,30 @@ class _Instance:
         self.px, self.py = pts[:, 0].copy(), pts[:, 1].copy()
         self.t = np.array([c.time_s for c in keep], dtype=np.float64)
         self.dep = self.t + np.array([c.service_s for c in keep], dtype=np.float64)
-        robots = sorted({c.robot_id for c in keep})
+
+        # A robot's second assists count as another robot's in "at most one per robot": one
+        # first and one second each.
+        def who(c: Candidate) -> tuple[str, bool]:
+            return (c.robot_id, c.after is not None)
+
+        robots = sorted({who(c) for c in keep})
         code = {r: i for i, r in enumerate(robots)}
-        self.robot = np.array([code[c.robot_id] for c in keep], dtype=np.int64)
+        self.robot = np.array([code[who(c)] for c in keep], dtype=np.int64)
         self.n_robots = len(robots)
+        index = {
+            (c.robot_id, c.step): i
+            for i, c in enumerate(keep)
+            if c.after is None and c.kind == "relocation"
+        }
+        #: Each candidate's relocation it follows (index), −1 for a first assist.
+        self.parent = np.array(
+            [-1 if c.after is None else index[(c.robot_id, c.after)] for c in keep],
+            dtype=np.int64,
+        )
+        self.children: dict[int, list[int]] = {}
+        for j, p in enumerate(self.parent.tolist()):
+            if p >= 0:
+                self.children.setdefault(p, []).append(j)
         # Sequence order: by time, ties by the canonical order.
         order = np.lexsort((self.prio, self.t))
         self.rank = np.empty(n, dtype=np.int64)
@@ -306,7 +340,10 @@ def _objective(inst: _Instance, seqs: Sequence[Sequence[int]]) -> float:
 
 
 def _free(inst: _Instance, used_robots: NDArray[np.bool_], planned: NDArray[np.bool_]) -> IntArray:
-    return np.flatnonzero(~planned & ~used_robots[inst.robot])
+    """Candidates that may join the plan: not in it, their robot (first or second) not
+    served yet, and a second assist only once its relocation is planned."""
+    parent_in = (inst.parent < 0) | planned[np.maximum(inst.parent, 0)]
+    return np.flatnonzero(~planned & ~used_robots[inst.robot] & parent_in)
 
 
 def _greedy(inst: _Instance, max_assists: int | None) -> list[list[int]]:
@@ -381,9 +418,18 @@ class _Search:
         self.used[self.inst.robot[j]] = True
 
     def _drop(self, d: int, j: int) -> None:
+        """Take ``j`` out of drone ``d``'s flight, and the second assist that follows it."""
         self.seqs[d].remove(j)
         self.planned[j] = False
         self.used[self.inst.robot[j]] = False
+        for f in self.inst.children.get(j, []):
+            if self.planned[f]:
+                e = next(i for i, s in enumerate(self.seqs) if f in s)
+                self._drop(e, f)
+
+    def _followed(self, j: int) -> bool:
+        """A planned second assist depends on ``j``."""
+        return any(self.planned[f] for f in self.inst.children.get(j, []))
 
     def insertions(self, deadline: float) -> None:
         inst = self.inst
@@ -404,6 +450,8 @@ class _Search:
         best_gain, best_move = 1e-12, None
         for d in range(len(inst.drones)):
             for j in list(self.seqs[d]):
+                if self._followed(j):
+                    continue  # its second assist would be left without it
                 rest = [x for x in self.seqs[d] if x != j]
                 self.used[inst.robot[j]] = False
                 self.planned[j] = False
@@ -471,11 +519,15 @@ def _heuristic(
         a = int(rng.integers(len(s)))
         dropped = s[a : a + 1 + int(rng.integers(3))]
         for j in dropped:
-            trial._drop(d, j)
-        # Forbid the dropped ones for the first refill so the search goes elsewhere.
-        trial.planned[dropped] = True
+            if j in trial.seqs[d]:  # not already gone with the relocation it followed
+                trial._drop(d, j)
+        # Forbid the dropped ones for the first refill so the search goes elsewhere (and
+        # the second assists of dropped relocations, which would read them as planned).
+        banned = [*dropped, *(f for j in dropped for f in inst.children.get(j, []))]
+        banned = [j for j in banned if not trial.planned[j]]
+        trial.planned[banned] = True
         trial.insertions(deadline)
-        trial.planned[dropped] = False
+        trial.planned[banned] = False
         trial.run(deadline)
         obj = _objective(inst, trial.seqs)
         if obj > best_obj + 1e-12:
@@ -554,6 +606,16 @@ def _model(inst: _Instance, max_assists: int | None) -> _Model:
     for entries in by_robot.values():
         if len(entries) > 1:
             row(entries, -np.inf, 1.0)
+    # A second assist is visited only if its relocation is: visits(f) − visits(p) ≤ 0.
+    into: dict[int, list[int]] = {}
+    for v, _, j in starts:
+        into.setdefault(j, []).append(v)
+    for v, _, _, j in arcs:
+        into.setdefault(j, []).append(v)
+    for f in np.flatnonzero(inst.parent >= 0).tolist():
+        if into.get(f):
+            p = int(inst.parent[f])
+            row([(v, 1.0) for v in into[f]] + [(v, -1.0) for v in into.get(p, [])], -np.inf, 0.0)
     for d, dr in enumerate(inst.drones):
         st = [(v, 1.0) for v, dd, _ in starts if dd == d]
         if not st:
@@ -693,6 +755,11 @@ def plan(
         used = "none"
         optimal = True
     assert seqs is not None
+    best = _objective(inst, seqs)
+    if _objective(inst, greedy) >= best - TIE_RTOL * max(1.0, abs(best)):
+        # Tied with the plan of today's choice: take that one, whether or not the MILP's
+        # tie-breaking solve finished in the budget (one drone, one job is choose's pick).
+        seqs = greedy
     flights = tuple(inst.flight(d, s) for d, s in enumerate(seqs))
     return PlanResult(
         flights,
