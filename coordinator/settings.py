@@ -111,6 +111,12 @@ class CoordinatorSettings(BusOptions):
     flight_assists: Annotated[int, Field(ge=1, le=20), Metavar("N")] = Field(
         3, description="most assists the planner puts in one drone's flight"
     )
+    #: One more VOA table per robot (from the belief its best relocation candidate leaves),
+    #: computed while the pool is otherwise idle; only with drones and relocation.
+    second_assists: bool = Field(
+        True,
+        description="plan a second assist to a robot after a relocation (docs/model.md §13)",
+    )
     #: The exact MILP answers small instances within this; larger ones get the heuristic.
     planner_budget_s: Annotated[
         float, Field(gt=0, le=10, allow_inf_nan=False), Metavar("SECONDS")

@@ -43,6 +43,15 @@ from robots.wire.protocol import BeliefMsg, Kind, KindScores, VoaTableRef
 
 
 @dataclass(frozen=True)
+class FollowUp:
+    """A second assist's candidate (docs/model.md §13): ``scored`` valued from the belief the
+    robot's relocation at step ``after`` leaves — zero at ``after`` — by the policy."""
+
+    scored: Scored
+    after: int
+
+
+@dataclass(frozen=True)
 class RobotScores:
     """One robot's latest scores: the belief they answer, per kind its candidates, and the
     record fragment and table they came with."""
@@ -56,6 +65,8 @@ class RobotScores:
     fragment: bytes = b""
     #: The table the VOA values came from.
     table: VoaTableRef | None = None
+    #: Second assists after the robot's best relocation candidate (§13; empty: none).
+    followups: tuple[FollowUp, ...] = ()
 
     @cached_property
     def ranked(self) -> tuple[Scored, ...]:
@@ -128,6 +139,9 @@ class TableJob:
     #: The helper's fix covariance R_h in the map's frame, for approx_localization (§12;
     #: None: the settings', ``helper_fix_cov``).
     fix_cov: Cov | None = None
+    #: A table of second assists (§13): ``step`` is the relocation's and ``cov`` zero, the
+    #: belief that relocation leaves (None: a table of the robot's own belief).
+    after: int | None = None
 
 
 @dataclass(frozen=True)
@@ -219,6 +233,8 @@ class TableResult:
     #: or, with ``worker_died``, the process computing it died; None on success.
     error: str | None = None
     worker_died: bool = False
+    #: The job's ``after`` (a table of second assists, §13).
+    after: int | None = None
 
 
 def fill_job(
@@ -294,7 +310,14 @@ def compute_table(settings: CoordinatorSettings, cmap: CostMap, job: TableJob) -
         predicted = predicted_beliefs(plan, job.noise, job.step, belief.cov, job.fixes)
     except ValueError as exc:  # ModelError / MapError are ValueErrors
         return TableResult(
-            job.robot_id, job.plan_id, None, job.fill_of, job.piece, tuple(seconds), str(exc)
+            job.robot_id,
+            job.plan_id,
+            None,
+            job.fill_of,
+            job.piece,
+            tuple(seconds),
+            str(exc),
+            after=job.after,
         )
     now = time.time()
     tid = hashlib.sha256(
@@ -315,7 +338,9 @@ def compute_table(settings: CoordinatorSettings, cmap: CostMap, job: TableJob) -
         job.fixes,
         fix_cov,
     )
-    return TableResult(job.robot_id, job.plan_id, table, job.fill_of, job.piece, tuple(seconds))
+    return TableResult(
+        job.robot_id, job.plan_id, table, job.fill_of, job.piece, tuple(seconds), after=job.after
+    )
 
 
 def intercepts_of(
@@ -404,6 +429,53 @@ def score_table(
             }
         )
     return kinds
+
+
+def after_relocation_job(job: TableJob, l1: int, steps: Iterable[int]) -> TableJob:
+    """The job of a table of second assists (§13): ``job``'s plan, noise, policy and fixes,
+    from the belief a relocation at ``l1`` leaves — at step ``l1``, covariance zero — at the
+    ``steps`` after it."""
+    zero: Cov = ((0.0, 0.0), (0.0, 0.0))
+    return replace(
+        job,
+        step=l1,
+        cov=zero,
+        seq=0,
+        steps=tuple(l for l in steps if l > l1),
+        fill_of=None,
+        piece=True,
+        after=l1,
+    )
+
+
+def followup_scores(
+    settings: CoordinatorSettings, table: VoaTable, plan: Plan, speed: float
+) -> tuple[FollowUp, ...]:
+    """Second assists after the relocation at ``table.step`` (a table from
+    :func:`after_relocation_job`), scored by the policy: the path's length, the expected
+    remaining cost from that zero belief, or the flight from the relocation's intercept (the
+    drone is there), at the helper's ``speed``."""
+    l1 = table.step
+    steps = [l for l in range(l1 + 1, plan.m) if all(np.isfinite(v[l]) for v in table.voa.values())]
+    if not steps:
+        return ()
+    p1 = plan.points[l1]
+    flights = [float(np.hypot(*(plan.points[l] - p1))) / speed for l in steps]
+    out: list[FollowUp] = []
+    for kind in (k for k in settings.kinds if k in table.voa):
+        voa = [float(table.voa[kind][l]) for l in steps]
+        score = normalise(
+            settings.normalisation,
+            voa,
+            path_length=plan.length,
+            remaining_cost=table.expected_cost(l1),
+            flight_s=flights,
+        )
+        out += [
+            FollowUp(Scored(table.robot_id, kind, l, v, sc), l1)
+            for l, v, sc in zip(steps, voa, score, strict=True)
+        ]
+    return tuple(out)
 
 
 def best_candidate(scores: RobotScores, current_step: int, threshold: float) -> Scored | None:

@@ -14,7 +14,7 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from coordinator.decide.normalise import Scored
+from coordinator.decide.normalise import Scored, choice_key
 from coordinator.decide.planner import Candidate, Drone, Flight, PlanResult
 from coordinator.decide.scoring import RobotScores
 from coordinator.service.fleet import RobotView
@@ -111,7 +111,9 @@ def planner_candidates(
 ) -> list[Candidate]:
     """Each robot's scored candidates ahead of its latest belief and strictly above
     ``threshold``, one per step — the best-ranked kind there: a plan assists a robot at most
-    once, so the other kind at the same step and time could never be the better choice."""
+    once (and once more after a relocation), so the other kind at the same step and time
+    could never be the better choice — and its second assists after its best relocation
+    candidate (§13), one per step likewise."""
     out: list[Candidate] = []
     for scores, view in entries:
         assert view.plan is not None and view.belief is not None
@@ -128,13 +130,39 @@ def planner_candidates(
                     c.robot_id, c.kind, c.step, c.score, c.voa, (x, y), (c.step - step) * step_s
                 )
             )
+        seconds = sorted(
+            (f for f in scores.followups if f.after > step), key=lambda f: choice_key(f.scored)
+        )
+        taken: set[int] = set()
+        for f in seconds:
+            c = f.scored
+            if c.step in taken or c.score is None or not c.score > threshold:
+                continue
+            taken.add(c.step)
+            x, y = (float(v) for v in points[c.step])
+            out.append(
+                Candidate(
+                    c.robot_id,
+                    c.kind,
+                    c.step,
+                    c.score,
+                    c.voa,
+                    (x, y),
+                    (c.step - step) * step_s,
+                    after=f.after,
+                )
+            )
     return out
 
 
 def first_visits(result: PlanResult, sendable: dict[str, bool]) -> list[tuple[Flight, Scored]]:
-    """The first assist of each flight whose drone can be sent now, in drone order."""
+    """The first assist of each flight whose drone can be sent now, in drone order — not a
+    second assist: its robot's relocation has not happened yet (the plan after it will
+    send it, from the belief the robot then reports)."""
     out = []
     for flight in result.flights:
+        if flight.visits and flight.visits[0].candidate.after is not None:
+            continue
         if flight.visits and sendable.get(flight.drone_id, False):
             out.append((flight, flight.visits[0].candidate.scored()))
     return out
@@ -151,6 +179,7 @@ def flight_params(result: PlanResult, flight: Flight, drones: int) -> FlightPlan
                 voa=v.candidate.voa,
                 score=v.candidate.score,
                 time_s=v.candidate.time_s,
+                after=v.candidate.after,
             )
             for v in flight.visits
         ],

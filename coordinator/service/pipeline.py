@@ -25,12 +25,15 @@ from typing import Any
 from coordinator.decide.normalise import Intercept, candidate_lattice
 from coordinator.decide.scoring import (
     Cov,
+    FollowUp,
     RobotScores,
     TableJob,
     TableResult,
     VoaTable,
+    after_relocation_job,
     as_cov,
     fill_job,
+    followup_scores,
     intercepts_of,
     score_table,
 )
@@ -80,6 +83,11 @@ class VoaPipeline:
         self._filling: set[str] = set()
         self._fill_queue: deque[tuple[str, str]] = deque()
         self._fills_out = 0
+        #: Tables of second assists (§13), per robot: the (plan, relocation step) wanted, the
+        #: robots due for one (a fill-like piece), and those that came back (VOA thread).
+        self._after_wanted: dict[str, tuple[str, int]] = {}
+        self._after_queue: deque[str] = deque()
+        self._after_tables: dict[str, VoaTable] = {}
         self._chunks_out = 0
         self._max_chunks = 2 * max(1, settings.workers)
         #: Running mean of one job's engine seconds (None until the first comes back).
@@ -273,6 +281,9 @@ class VoaPipeline:
         for rid, why in stale.items():
             if self._tables.pop(rid, None) is not None:
                 self._why_new[rid] = why
+            if why != "assist":  # the belief a relocation leaves is the plan's, not the robot's
+                self._after_tables.pop(rid, None)
+                self._after_wanted.pop(rid, None)
         flies = self.shared.flies_a_drone()
         drones = self.shared.free_drones() if flies else None
         jobs: list[TableJob] = []
@@ -336,9 +347,21 @@ class VoaPipeline:
         return max(1, min(MAX_CHUNK, int(CHUNK_BUDGET_S / max(self._job_seconds, 1e-9))))
 
     def _submit_fills(self) -> None:
-        """Fill in the tables' other steps (those off the candidate lattice), a piece at a
-        time and only while the pool is otherwise idle: no belief waits for them."""
+        """Fill in the tables' other steps (those off the candidate lattice), and the tables
+        of second assists, a piece at a time and only while the pool is otherwise idle: no
+        belief waits for them."""
         workers = max(1, self.shared.settings.workers)
+        while (
+            self._after_queue
+            and not self._blocked
+            and self._fills_out < workers
+            and self._chunks_out == self._fills_out
+        ):
+            job = self._after_job(self._after_queue.popleft())
+            if job is not None:
+                self._fills_out += 1
+                self._chunks_out += 1
+                self._pool.submit([job], self._on_results)  # type: ignore[union-attr]
         while (
             self._fill_queue
             and not self._blocked
@@ -359,15 +382,76 @@ class VoaPipeline:
             job = fill_job(table, plan.plan, plan.noise, steps, piece=True)
             self._pool.submit([job], self._on_results)  # type: ignore[union-attr]
 
+    def _after_job(self, rid: str) -> TableJob | None:
+        """The job of ``rid``'s table of second assists, if it is still wanted."""
+        want = self._after_wanted.get(rid)
+        view = self.shared.fleet.robot(rid)
+        if want is None or view is None or view.plan is None or view.belief is None:
+            return None
+        plan_id, l1 = want
+        if view.plan.msg.plan_id != plan_id or view.belief.step >= l1:
+            return None
+        held = self._after_tables.get(rid)
+        if held is not None and (held.plan_id, held.step) == want:
+            return None
+        settings = self.shared.settings
+        lattice = candidate_lattice(view.plan.plan.m, settings.max_candidates)
+        job = job_of(view, lattice, settings, self.shared.fix_cov)
+        return None if job is None else after_relocation_job(job, l1, lattice)
+
+    def _want_after(self, scores: RobotScores) -> None:
+        """Ask for the table of second assists after ``scores``' best relocation candidate
+        ahead, unless it is there or asked for already (only with drones, relocation among
+        the kinds and ``second_assists``)."""
+        settings = self.shared.settings
+        if not (
+            settings.second_assists
+            and "relocation" in settings.kinds
+            and self.shared.flies_a_drone()
+        ):
+            return
+        step = scores.belief.step
+        best = next((c for c in scores.ranked if c.kind == "relocation" and c.step > step), None)
+        if best is None:
+            return
+        rid, want = scores.robot_id, (scores.plan_id, best.step)
+        if self._after_wanted.get(rid) == want:
+            return
+        self._after_wanted[rid] = want
+        if rid not in self._after_queue:
+            self._after_queue.append(rid)
+
+    def _take_after(self, result: TableResult) -> None:
+        """Keep a table of second assists that is still wanted."""
+        if result.table is None:
+            self.compute_errors += 1
+            log.warning("robot %s: VOA of second assists failed: %s", result.robot_id, result.error)
+            return
+        if self._after_wanted.get(result.robot_id) == (result.plan_id, result.after):
+            self._after_tables[result.robot_id] = result.table
+
     def _scored(self, view: RobotView, table: VoaTable, picks: list[Intercept]) -> RobotScores:
-        """``view``'s belief scored from ``table`` at ``picks`` (its candidates now)."""
+        """``view``'s belief scored from ``table`` at ``picks`` (its candidates now), with
+        its second assists when their table is there and still ahead."""
         assert view.plan is not None and view.belief is not None
         plan, b = view.plan, view.belief
-        kinds = score_table(self.shared.settings, table, plan.plan, b.step, picks)
+        settings = self.shared.settings
+        kinds = score_table(settings, table, plan.plan, b.step, picks)
         described = table.describe()
         fragment = fragment_of(view, kinds, described)
+        after = self._after_tables.get(view.robot_id)
+        followups: tuple[FollowUp, ...] = ()
+        if after is not None and after.plan_id == table.plan_id and after.step > b.step:
+            followups = followup_scores(settings, after, plan.plan, settings.helper_speed)
         return RobotScores(
-            view.robot_id, table.plan_id, b, self.shared.clock(), kinds, fragment, described
+            view.robot_id,
+            table.plan_id,
+            b,
+            self.shared.clock(),
+            kinds,
+            fragment,
+            described,
+            followups,
         )
 
     def _on_results(self, results: list[TableResult]) -> None:
@@ -442,6 +526,9 @@ class VoaPipeline:
 
     def _take_fill(self, result: TableResult) -> None:
         """Merge a fill piece into its table, and queue the next piece."""
+        if result.after is not None:
+            self._take_after(result)
+            return
         rid = result.robot_id
         held = self._tables.get(rid)
         if result.table is None:
@@ -467,6 +554,7 @@ class VoaPipeline:
         when it waited for the engine — also when a job of its robot was out as it arrived
         and the table that job brought back scored it)."""
         scores.best_ahead  # noqa: B018 -- rank now, not under the lock when deciding
+        self._want_after(scores)
         rid = scores.robot_id
         with self.shared.lock:
             current = self.shared.fleet.robot(rid)

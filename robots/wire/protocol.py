@@ -359,6 +359,9 @@ class PlannedVisit(_Msg):
     voa: float
     score: float | None
     time_s: float
+    #: A second assist: the step of the robot's relocation it follows (valued from the
+    #: belief that leaves); left out for a first assist.
+    after: int | None = Field(None, exclude_if=_absent)
 
 
 class FlightPlanParams(_Msg):
