@@ -39,7 +39,7 @@ const state = {
   mapImage: null,
   mapVersion: null,
   robots: new Map(), // id -> {summary, plan, geom, voa, colour, card}
-  drone: null,
+  drones: new Map(), // drone id → its state (GET /drones, then "drone" events)
   decisions: new Map(), // id -> summary
   decisionItems: new Map(), // id -> <li>
   dispatch: null,
@@ -201,7 +201,8 @@ function reset() {
   state.robots.clear();
   state.decisions.clear();
   state.decisionItems.clear();
-  state.drone = state.dispatch = state.policy = null;
+  state.drones.clear();
+  state.dispatch = state.policy = null;
   state.audit = [];
   state.lastEventId = null;
   state.recordOf = null;
@@ -264,7 +265,7 @@ async function load(session) {
     await setMap(map, session);
     const [robots, drone, decisions, dispatch, policy, audit] = await Promise.all([
       pages("/robots"),
-      held(api("/drone"), null),
+      held(api("/drones"), null),
       held(api(`/decisions?limit=${MAX_DECISIONS}`), { items: [], total: 0 }),
       held(api("/dispatch"), null),
       held(api("/policy"), null),
@@ -283,7 +284,8 @@ async function load(session) {
         showError(e); // one robot's plan missing: the others are still shown
       }
     });
-    state.drone = drone;
+    state.drones.clear();
+    for (const d of (drone && drone.items) || []) state.drones.set(d.id || "d1", d);
     state.decisions.clear();
     for (const d of decisions.items) state.decisions.set(d.id, summariseDecision(d));
     $("#decisions-total").textContent = `${decisions.total} in all`;
@@ -440,7 +442,7 @@ function apply(type, data, session) {
       onDecision(data);
       break;
     case "drone":
-      state.drone = data;
+      state.drones.set(data.id || "d1", data);
       dirty.map = dirty.drone = true;
       schedule();
       break;
@@ -524,7 +526,7 @@ function onDecision(data) {
   schedule();
 }
 
-// The service scores candidates only while the drone could fly them: while it is busy each
+// The service scores candidates only while a drone could fly them: while every one is busy each
 // robot's live scores are empty.  The charts then show the VOA every robot had when the
 // newest decision was taken, from that decision's record (read once per decision).
 async function fetchRecord(d, session) {
@@ -1020,21 +1022,23 @@ function renderAudit() {
 }
 
 function renderDrone() {
-  const d = state.drone;
   const info = $("#drone-info");
-  if (!d) {
-    info.textContent = "drone: unknown";
+  if (!state.drones.size) {
+    info.textContent = "drone: none attached";
     return;
   }
-  if (!d.link) {
-    info.textContent = `drone: no link${d.link_error ? ` (${d.link_error})` : ""}`;
-    return;
-  }
+  info.textContent = [...state.drones.values()].map(droneLine).join("\n");
+}
+
+function droneLine(d) {
+  const name = `drone ${d.id || "d1"}`;
+  if (!d.link) return `${name}: no link${d.link_error ? ` (${d.link_error})` : ""}`;
   const p = d.position;
   const where = p ? `at (${p.x.toFixed(1)}, ${p.y.toFixed(1)}) m, ${p.alt.toFixed(1)} m up` : "position unknown";
   const battery = d.battery_pct != null ? `, battery ${Math.round(d.battery_pct)}%` : "";
+  const charging = d.charging ? ", charging" : "";
   const job = d.job ? `; job ${d.job.decision_id}: ${d.job.kind} of ${d.job.robot_id} at step ${d.job.step} (${d.job.phase})` : "; idle";
-  info.textContent = `drone: ${d.mode || "?"}${d.armed ? ", armed" : ""}, ${where}${battery}${job}`;
+  return `${name}: ${d.mode || "?"}${d.armed ? ", armed" : ""}, ${where}${battery}${charging}${job}`;
 }
 
 function renderControls() {
@@ -1124,7 +1128,7 @@ function drawMap() {
     ctx.fill();
     label(ctx, id, X(mx) + 6, Y(my) - 6, r.colour);
   }
-  drawDrone(ctx, X, Y);
+  drawDrones(ctx, X, Y);
   scaleBar(ctx, scale, H);
 }
 
@@ -1154,9 +1158,12 @@ function label(ctx, text, x, y, colour) {
   ctx.fillText(text, x, y);
 }
 
-function drawDrone(ctx, X, Y) {
-  const d = state.drone;
-  if (!d || !d.position) return;
+function drawDrones(ctx, X, Y) {
+  for (const d of state.drones.values()) drawDrone(ctx, X, Y, d);
+}
+
+function drawDrone(ctx, X, Y, d) {
+  if (!d.position) return;
   const px = X(d.position.x);
   const py = Y(d.position.y);
   const job = d.job;
@@ -1188,7 +1195,7 @@ function drawDrone(ctx, X, Y) {
   ctx.closePath();
   ctx.fill();
   const battery = d.battery_pct != null ? ` ${Math.round(d.battery_pct)}%` : "";
-  label(ctx, `drone${battery}`, px + 9, py + 4, DRONE_COLOUR);
+  label(ctx, `${d.id || "drone"}${battery}`, px + 9, py + 4, DRONE_COLOUR);
 }
 
 function scaleBar(ctx, scale, H) {
@@ -1261,7 +1268,7 @@ function wire() {
     if (answer && typeof answer === "object" && "paused" in answer) state.dispatch = answer;
     renderControls();
   });
-  $("#drone-rtl").addEventListener("click", (ev) => act(ev.currentTarget, "/drone/rtl", {}, () => "drone told to return to launch"));
+  $("#drone-rtl").addEventListener("click", (ev) => act(ev.currentTarget, "/drones/rtl", {}, () => "every drone told to return to launch"));
   $("#assist-form").addEventListener("submit", (ev) => {
     ev.preventDefault();
     const robot = $("#assist-robot").value;
