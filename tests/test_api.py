@@ -80,8 +80,10 @@ def test_decisions_list_and_item(api: Api) -> None:
         and rec["map_version"]
         and rec["choice"]["step"] == d["step"]
     )
-    # A list item is the decision without its record: what it chose, its history.
-    assert d == {**full, "choice": rec["choice"], "outcome": None}
+    # A list item is the decision without its record: what it chose, its history, the drone
+    # its record names (none here).
+    assert d == {**full, "choice": rec["choice"], "outcome": None, "drone_id": None}
+    assert "drone_id" not in rec
     assert d["history"][0]["status"] == "proposed"
     assert (
         get(api, "/decisions", robot=d["robot_id"], status="proposed", kind=d["kind"]).json()[
@@ -165,7 +167,13 @@ def test_drone_without_a_drone_is_200_with_no_link(api: Api) -> None:
         "position": None,
         "battery_pct": None,
         "job": None,
+        "id": None,
+        "home": None,
+        "charging": None,
+        "available_in_s": None,
     }
+    assert get(api, "/drones").json() == {"items": [], "total": 0}
+    assert get(api, "/drones/d1").status_code == 404
 
 
 def test_openapi_and_docs(api: Api) -> None:

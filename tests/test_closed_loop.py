@@ -228,7 +228,12 @@ def test_the_robot_going_offline_en_route_cancels_the_decision(tmp_path: Path) -
         assert [h["status"] for h in done["history"]] == LIFECYCLE
 
 
-DRONE_KEYS = {"url", "link", "link_error", "mode", "armed", "position", "battery_pct", "job"}
+#: What GET /drone answers: the dispatcher's status and, from the planner's view, home, charging
+#: and when it is available.
+DRONE_KEYS = {
+    "id", "url", "link", "link_error", "mode", "armed", "position", "battery_pct", "job", "home",
+    "charging", "available_in_s",
+}  # fmt: skip
 
 
 @pytest.mark.timeout(60)
