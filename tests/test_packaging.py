@@ -205,7 +205,7 @@ def test_installed_wheel_runs_the_demo_from_any_directory(tmp_path: Path) -> Non
     with zipfile.ZipFile(wheel) as zf:
         shipped = {f: zf.read(f"coordinator/api/console/{f}") for f in CONSOLE}
     assert served == shipped, text[-3000:]
-    running = "VOA demo running on example:paper_map_seed0 (relocation)"
+    running = "VOA demo running on example:paper_map_seed0 (relocation) with 2 drones"
     assert f"{running}: API http://127.0.0.1:{port}" in out, out
     assert re.search(r"robots: 3 \(online \d\), decisions: [1-9]\d* ", out), out + text[-3000:]
     assert "map example:paper_map_seed0" in text  # the coordinator loaded the bundled map

@@ -21,6 +21,7 @@ from __future__ import annotations
 import datetime as dt
 import itertools
 import json
+import re
 import signal
 import socket
 import subprocess
@@ -107,9 +108,9 @@ class Loop:
         """When the current coordinator's dispatcher first reached the drone (epoch s)."""
         assert self.coordinator_log is not None
         for line in self.coordinator_log.read_text().splitlines():
-            if "drone link up" in line:
+            if re.search(r"drone \S+ link up", line):
                 return _log_time(line)
-        raise AssertionError("no 'drone link up' in the coordinator's log")
+        raise AssertionError("no 'drone … link up' in the coordinator's log")
 
 
 class Relay:
