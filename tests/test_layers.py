@@ -16,9 +16,12 @@ ROOT = Path(__file__).resolve().parents[1]
 FORBIDDEN: dict[str, tuple[str, ...]] = {
     "robots": ("coordinator", "drone"),
     "drone": ("coordinator",),
-    "robots.model": ("robots.wire", "robots.sim"),
-    "robots.wire": ("robots.sim",),
-    "robots.sim": (),  # robots' top layer: only ``coordinator`` and ``drone`` are off limits
+    "robots.model": ("robots.wire", "robots.sim", "robots.ros2"),
+    "robots.wire": ("robots.sim", "robots.ros2"),
+    "robots.sim": ("robots.ros2",),
+    # ROS 2 robots over rmw_zenoh: beside the simulated ones, on the same wire and model (the
+    # simulated Nav2 robot drives robots.sim's model).
+    "robots.ros2": (),
     "drone.vehicle": ("drone.client",),
     "drone.client": ("drone.vehicle",),
     "coordinator.voa": (

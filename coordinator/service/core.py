@@ -48,7 +48,7 @@ from coordinator.service.store import Decision, DecisionStatus, Store
 from coordinator.settings import CoordinatorSettings
 from robots.model.costmap import CostMap
 from robots.model.sensing import Landmarks
-from robots.wire.protocol import DECISION_SCHEMA, AssistMsg, BeliefMsg, Keys, PlanMsg
+from robots.wire.protocol import DECISION_SCHEMA, AssistMsg, BeliefMsg, Keys, PlanMsg, TruthMsg
 
 log = logging.getLogger("voa.coordinator")
 
@@ -209,6 +209,10 @@ class Service:
         with self.shared.lock:
             view = self.fleet.robot(robot_id)
             return view is not None and view.online
+
+    def truth_of(self, robot_id: str) -> TruthMsg | None:
+        with self.shared.lock:
+            return self.outcomes.latest(robot_id)
 
     def send_assist(self, msg: AssistMsg) -> None:
         from robots.wire.protocol import encode, encoding_of

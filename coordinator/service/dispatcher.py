@@ -647,7 +647,8 @@ class DroneDispatcher:
         the assist is sent first, as on arrival)."""
         c, d = self.config, job.decision
         held = fleet.belief_of(d.robot_id)  # its run: an assist replayed into another is refused
-        msg = assist_message(d, held.run_id if held is not None else None, c.fix_cov)
+        run_id = held.run_id if held is not None else None
+        msg = assist_message(d, run_id, c.fix_cov, _measured(fleet, d, plan))
         if reason is None:
             fleet.send_assist(msg)
             self._set_phase(job, "assisting", f"over p_{d.step}; assist sent")
@@ -671,6 +672,8 @@ class DroneDispatcher:
                 if b.step > d.step + 1 and not seen_correcting:
                     raise JobEnded("failed", f"robot passed step {d.step} without the reset")
             elif b is not None and time.monotonic() - sent_at >= 1.0:
+                if plan.measured_fix:  # the newest measurement of where the robot is
+                    msg = assist_message(d, run_id, c.fix_cov, _measured(fleet, d, plan))
                 fleet.send_assist(msg)  # the robot keeps one pending assist: resending is safe
                 sent_at = time.monotonic()
             time.sleep(c.poll_s)
@@ -802,14 +805,27 @@ def take_back(
     )
 
 
+def _measured(fleet: FleetLink, d: Decision, plan: PlanMsg) -> tuple[float, float] | None:
+    """Where the helper measures the robot to be, for a robot that takes a measured fix
+    (``PlanMsg.measured_fix``: a ROS 2 robot's initialpose): the simulated drone reads the
+    robot's reported truth.  None for our simulated robots (they draw their own fix) and
+    for relocation."""
+    if not plan.measured_fix or d.kind == "relocation":
+        return None
+    truth = fleet.truth_of(d.robot_id)
+    return None if truth is None else truth.position
+
+
 def assist_message(
     d: Decision,
     run_id: str | None,
     fix_cov: tuple[tuple[float, float], tuple[float, float]],
+    fix: tuple[float, float] | None = None,
 ) -> AssistMsg:
     """The assist of decision ``d`` for the robot's run ``run_id``: approx_localization's
     carries the helper's fix covariance ``fix_cov`` (the wire requires it there and refuses
-    it for the other kinds)."""
+    it for the other kinds), a localization of a robot that takes a measured fix the
+    position ``fix``."""
     return AssistMsg(
         schema="voa.assist/1",
         robot_id=d.robot_id,
@@ -819,7 +835,7 @@ def assist_message(
         plan_id=d.record.plan_id,
         run_id=run_id,
         fix_cov=fix_cov if d.kind == "approx_localization" else None,
-        fix=None,  # measured by a real helper; a simulated robot draws its own
+        fix=fix,  # None: a simulated robot draws its own
     )
 
 

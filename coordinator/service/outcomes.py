@@ -62,6 +62,10 @@ class Outcomes:
         #: the assist's belief, or the final one).
         self._awaiting: dict[str, list[PendingOutcome]] = {}
 
+    def latest(self, robot_id: str) -> TruthMsg | None:
+        """The robot's latest truth (caller holds the lock)."""
+        return self._truths.get(robot_id)
+
     def on_truth(self, sample: Any) -> None:
         """Zenoh's thread: keep the latest truth; complete the outcomes waiting for it."""
         try:

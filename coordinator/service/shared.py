@@ -24,7 +24,7 @@ from coordinator.service.store import Decision, DecisionStatus, Store
 from coordinator.settings import CoordinatorSettings
 from drone.feasibility import DroneState
 from robots.model.costmap import CostMap
-from robots.wire.protocol import AssistMsg, BeliefMsg, LandmarksParams, PlanMsg
+from robots.wire.protocol import AssistMsg, BeliefMsg, LandmarksParams, PlanMsg, TruthMsg
 
 #: ``report(decision_id, status, reason)``: a dispatcher's progress, from any thread.
 StatusReport = Callable[[str, DecisionStatus, str], None]
@@ -38,6 +38,10 @@ class FleetLink(Protocol):
     def plan_of(self, robot_id: str) -> PlanMsg | None: ...
 
     def is_online(self, robot_id: str) -> bool: ...
+
+    def truth_of(self, robot_id: str) -> TruthMsg | None:
+        """The robot's latest reported truth (what a simulated helper measures)."""
+        ...
 
     def send_assist(self, msg: AssistMsg) -> None: ...
 

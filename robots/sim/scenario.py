@@ -268,4 +268,5 @@ def plan_message(robot: SimRobot) -> PlanMsg:
         sensing=None
         if sensing is None
         else SensingMsg(range=sensing.range, cov=_matrix(sensing.cov)),
+        measured_fix=False,  # it draws its own fix (robots/sim/simulator.py)
     )
