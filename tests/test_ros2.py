@@ -43,7 +43,15 @@ def adapter_config(tmp: Path) -> Path:
                 "speed": 0.5,
                 "q": [0.2, 0.0, 0.2],
                 "progress_tolerance_m": 1.5,
-            }
+            },
+            {  # a Humble robot: its keys carry TypeHashNotSupported
+                "id": "nav2",
+                "namespace": "nav2",
+                "distro": "humble",
+                "step_length": 1.0,
+                "speed": 0.5,
+                "q": [0.2, 0.0, 0.2],
+            },
         ]
     }
     path = tmp / "ros2.yaml"
@@ -113,6 +121,14 @@ def test_a_nav2_robot_is_decided_for_assisted_and_seen_gone(tmp_path: Path) -> N
                 log=tmp_path / "nav2.log",
             )
             proc = nav.__enter__()
+            humble = voa(
+                "nav2-sim",
+                *("--robot-id", "nav2", "--namespace", "/nav2", "--distro", "humble"),
+                *("--waypoints", "30,80,90,80", "--time-scale", TIME_SCALE),
+                *("--connect", fleet.endpoint, "--fleet", fleet.fleet),
+                log=tmp_path / "nav2-humble.log",
+            )
+            humble.__enter__()
             try:
                 # The ROS robot is in the fleet: online, with the plan its Nav2 path gives.
                 robot = wait_for(
@@ -127,6 +143,15 @@ def test_a_nav2_robot_is_decided_for_assisted_and_seen_gone(tmp_path: Path) -> N
                 )
                 assert robot["plan"]["plan_id"].startswith("ros-")
                 assert robot["plan"]["step_length"] == 1.0
+                # The Humble robot too, its beliefs moving along its plan.
+                wait_for(
+                    lambda: (
+                        (r := api.get("/robots/nav2").json()).get("online")
+                        and (r.get("belief") or {}).get("step", 0) >= 2
+                    ),
+                    30,
+                    "nav2 (humble) online and moving",
+                )
                 # Decided for, beside the native robot; the localization flown and delivered.
                 done = wait_for(
                     lambda: [
@@ -178,4 +203,5 @@ def test_a_nav2_robot_is_decided_for_assisted_and_seen_gone(tmp_path: Path) -> N
                 wait_for(lambda: not api.get("/robots/nav1").json()["online"], 3.0, "offline")
                 assert time.monotonic() - t0 <= 3.0
             finally:
+                humble.__exit__(None, None, None)
                 nav.__exit__(None, None, None)
