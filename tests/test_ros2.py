@@ -172,7 +172,9 @@ def test_a_nav2_robot_is_decided_for_assisted_and_seen_gone(tmp_path: Path) -> N
                 assert np.isfinite([pose.x, pose.y]).all() and pose.frame_id == "map"
                 assert np.allclose(pose.cov_xy, 0.0)  # localization: an exact fix
                 assert "initialpose" in (tmp_path / "nav2.log").read_text()
-                assert api.get("/decisions", params={"robot": "r1"}).json()["total"] >= 0
+                # The native robot beside it is scored by the same service.
+                native = api.get("/robots/r1")
+                assert native.status_code == 200 and native.json()["online"], native.text
 
                 # Bad input on the robot's pose topic: each rejected and counted.
                 good = encode_pose(20.0, 25.0, 0.0, [[0.1, 0.0], [0.0, 0.1]], "map", 1, "jazzy")
