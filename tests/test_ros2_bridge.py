@@ -556,15 +556,6 @@ def test_a_non_psd_covariance_is_rejected(cov: Any) -> None:
     assert belief.seq == 0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "bridge.on_pose checks the x/y block with absolute tolerances (1e-9·max(1, |C|) for "
-        "symmetry, eigvalsh of the lower triangle ≥ −1e-12·max(1, |C|)) while BeliefMsg checks "
-        "the upper-triangle-symmetrised block relatively (PSD_TOLERANCE 1e-12 × scale): a block "
-        "the bridge admits raises pydantic ValidationError instead of Rejected('non_psd')"
-    ),
-)
 @pytest.mark.parametrize(
     "cov",
     [
@@ -752,16 +743,6 @@ def test_a_fix_close_to_the_plan_needs_no_correction() -> None:
     assert belief.correcting is False and belief.step == 4
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "RobotBridge.on_pose holds only the reported step at l while correcting: its Progress "
-        "is still updated from the off-plan poses, so a corrective pose within "
-        "progress_tolerance_m of a later plan point (3.5, 0.9 → p_14) moves it on, and when "
-        "the correction ends at (2.1, 0.6), near p_8, the step jumps from 8 to 14 (BeliefMsg: "
-        "'the step does not advance' while correcting)"
-    ),
-)
 def test_the_progress_does_not_advance_while_correcting() -> None:
     bridge, plan = _planned()
     _drive(bridge, range(3))

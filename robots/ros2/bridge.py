@@ -20,12 +20,14 @@ assists → AMCL's ``initialpose`` (pure: bytes and messages in, messages out, n
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import ValidationError
 
 from robots.ros2.config import Ros2Robot
 from robots.ros2.messages import MessageError, decode_path, decode_pose, encode_pose
@@ -165,38 +167,42 @@ class RobotBridge:
         cov = np.asarray(pose.cov_xy, dtype=np.float64)
         if not (np.isfinite(cov).all() and math.isfinite(pose.x) and math.isfinite(pose.y)):
             raise Rejected("non_finite", "the pose or its covariance is not finite")
-        if abs(cov[0, 1] - cov[1, 0]) > 1e-9 * max(1.0, float(np.abs(cov).max())):
-            raise Rejected("non_psd", "the covariance's x/y block is not symmetric")
-        if float(np.linalg.eigvalsh(cov).min()) < -1e-12 * max(1.0, float(np.abs(cov).max())):
-            raise Rejected("non_psd", "the covariance's x/y block is not positive semi-definite")
-        step = self._progress.update(pose.x, pose.y)
-        self._yaw = pose.yaw
         if self._t0_ns is None:
             self._t0_ns = pose.stamp_ns
         stamp = max(self._last_stamp, (pose.stamp_ns - self._t0_ns) / 1e9)
-        self._last_stamp = stamp
-        correcting = False
-        if self._correcting_at is not None:
-            target = self._points[min(self._correcting_at, len(self._points) - 1)]
+        # Worked out on copies, kept only once the belief is valid: a rejected pose changes
+        # nothing.
+        progress, correcting_at, correcting = copy.copy(self._progress), self._correcting_at, False
+        if correcting_at is not None:
+            # Back to the plan after a localization: the step stays where the fix was until
+            # the robot is near that point again (its progress is not moved by the detour).
+            target = self._points[min(correcting_at, len(self._points) - 1)]
             off = math.dist((pose.x, pose.y), (float(target[0]), float(target[1])))
             if off > self.config.progress_tolerance_m:
-                correcting, step = True, self._correcting_at
+                correcting = True
             else:
-                self._correcting_at = None
+                correcting_at = None
+        step = progress.step if correcting else progress.update(pose.x, pose.y)
         c = cov.tolist()
-        belief = BeliefMsg(
-            schema="voa.belief/1",
-            robot_id=self.config.id,
-            plan_id=self.plan.plan_id,
-            seq=self._seq,
-            stamp=stamp,
-            step=step,
-            mean=(pose.x, pose.y),
-            cov=((c[0][0], c[0][1]), (c[0][1], c[1][1])),
-            correcting=correcting,
-            fixed=False,
-            run_id=self.run_id,
-        )
+        try:
+            belief = BeliefMsg(
+                schema="voa.belief/1",
+                robot_id=self.config.id,
+                plan_id=self.plan.plan_id,
+                seq=self._seq,
+                stamp=stamp,
+                step=step,
+                mean=(pose.x, pose.y),
+                cov=((c[0][0], c[0][1]), (c[1][0], c[1][1])),
+                correcting=correcting,
+                fixed=False,
+                run_id=self.run_id,
+            )
+        except ValidationError as exc:  # the wire's own rule (symmetric PSD within tolerance)
+            raise Rejected("non_psd", exc.errors()[0]["msg"]) from None
+        self._progress, self._correcting_at = progress, correcting_at
+        self._last_stamp = stamp
+        self._yaw = pose.yaw
         self._seq += 1
         return belief, self._due(step, pose.stamp_ns, pose.frame_id)
 
