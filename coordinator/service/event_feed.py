@@ -9,13 +9,17 @@ them, so each robot's are bounded to ``events_robot_hz`` (the latest always goes
 bound are built only if they are sent, from immutable snapshots taken when they came.
 
 :class:`EventTicker` is the stream's own small thread: it sends those held payloads when due
-and, with a drone attached, the drone's state whenever it changes (checked at 2 Hz).
+and, with a drone attached, the drone's state whenever it changes (checked at 2 Hz).  At the
+same 2 Hz its :class:`DroneTelemetry` puts each drone's status on the bus
+(``<fleet>/drones/<id>``, :class:`~robots.wire.protocol.DroneMsg`); without a drone neither
+does anything.
 """
 
 from __future__ import annotations
 
 import logging
 import threading
+import time
 from functools import partial
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -25,7 +29,7 @@ from coordinator.decide.scoring import RobotScores
 from coordinator.service.events import EventHub, payload_json
 from coordinator.service.fleet import RobotView
 from coordinator.service.store import Decision, DecisionSummary
-from robots.wire.protocol import BeliefMsg, Kind, KindScores, VoaTableRef
+from robots.wire.protocol import BeliefMsg, DroneMsg, Kind, KindScores, VoaTableRef
 
 if TYPE_CHECKING:
     from coordinator.service.shared import Shared
@@ -37,6 +41,8 @@ RobotChange = Literal["online", "offline", "plan", "belief"]
 #: How often the ticker looks for due payloads and the drone's state.
 TICK_S = 0.1
 DRONE_EVERY = 5  # ticks: 2 Hz
+#: After a failure to open the telemetry's session, the next attempt waits this long.
+TELEMETRY_RETRY_S = 10.0
 
 
 def robot_payload(view: RobotView, change: RobotChange, active_id: str | None) -> dict[str, Any]:
@@ -126,6 +132,7 @@ class EventTicker:
         self._thread = threading.Thread(target=self._run, name="voa-events", daemon=True)
         #: The last state sent of each drone (by id).
         self._drone_body: dict[str, bytes] = {}
+        self.telemetry = DroneTelemetry(shared)
 
     def start(self) -> None:
         self._thread.start()
@@ -134,6 +141,7 @@ class EventTicker:
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout=5)
+        self.telemetry.close()
 
     def _run(self) -> None:
         hub = self.shared.events
@@ -144,6 +152,7 @@ class EventTicker:
                 n += 1
                 if n % DRONE_EVERY == 0:
                     self.drone()
+                    self.telemetry.publish()
             except Exception:  # a bad payload must not end the stream's thread
                 log.exception("event stream tick failed")
 
@@ -160,3 +169,103 @@ class EventTicker:
             if body != self._drone_body.get(key):
                 self._drone_body[key] = body
                 self.shared.events.publish_json("drone", body)
+
+
+def drone_documents(shared: Shared) -> list[dict[str, Any]]:
+    """Each drone's status (the dispatcher's) with, once its state is known, ``home``,
+    ``charging`` and ``available_in_s``: the documents of ``GET /drones``; empty without a
+    drone."""
+    from coordinator.service.flights import availability  # flights imports shared, shared us
+
+    d = shared.dispatcher
+    if d is None or not shared.flies_a_drone():
+        return []
+    statuses = getattr(d, "statuses", None)
+    docs = statuses() if statuses is not None else [d.status()]  # type: ignore[attr-defined]
+    views = {h.id: h for h in shared.helpers()}
+    for doc in docs:
+        view = views.get(doc.get("id", ""))
+        if view is not None and view.state is not None:
+            a = availability(view.state, shared.settings)
+            hx, hy = view.state.home
+            doc |= {
+                "home": {"x": hx, "y": hy},
+                "charging": a.charging,
+                "available_in_s": None if view.busy is not None else a.from_s,
+            }
+    return docs
+
+
+def drone_message(doc: dict[str, Any], stamp: float) -> DroneMsg:
+    """The bus's message for one of :func:`drone_documents`, read at ``stamp`` (unix s)."""
+    fields = ("id", "link", "mode", "armed", "position", "battery_pct", "job", "home", "charging")
+    return DroneMsg.model_validate({name: doc.get(name) for name in fields} | {"stamp": stamp})
+
+
+class DroneTelemetry:
+    """Each drone's status on ``<fleet>/drones/<id>`` (:class:`DroneMsg`), whenever the
+    ticker calls :meth:`publish` (2 Hz).
+
+    The ticker is not handed the service's session, so this opens a session of its own (the
+    coordinator's bus settings and identity) the first time there is a drone to report, and
+    :meth:`close` closes it: a coordinator without a drone opens none and pays nothing."""
+
+    def __init__(self, shared: Shared) -> None:
+        self.shared = shared
+        self._bus_cm: Any = None
+        self._bus: Any = None
+        self._publishers: dict[str, Any] = {}
+        self._retry_at = 0.0
+        #: Messages put, and documents the bus message refused (logged once each).
+        self.sent = 0
+        self.refused = 0
+
+    def publish(self) -> None:
+        docs = drone_documents(self.shared)
+        if not docs or self._open() is None:
+            return
+        from robots.wire.protocol import encode, encoding_of
+
+        stamp = self.shared.clock()
+        for doc in docs:
+            try:
+                msg = drone_message(doc, stamp)
+            except ValueError as exc:  # pydantic's ValidationError is one
+                self.refused += 1
+                if self.refused == 1:
+                    log.warning("drone telemetry: %s refused by voa.drone/1: %s", doc, exc)
+                continue
+            pub = self._publishers.get(msg.id)
+            if pub is None:
+                pub = self._bus.publisher(self._bus.keys.drone(msg.id), encoding_of(msg))
+                self._publishers[msg.id] = pub
+            pub.put(encode(msg))
+            self.sent += 1
+
+    def _open(self) -> Any:
+        """The session, opened now if it is not yet (None: it could not be, retried later)."""
+        if self._bus is not None:
+            return self._bus
+        now = time.monotonic()
+        if now < self._retry_at:
+            return None
+        from robots.wire.bus import open_session
+        from robots.wire.security import COORDINATOR
+
+        try:
+            cm = open_session(self.shared.settings.bus(identity=COORDINATOR))
+            self._bus = cm.__enter__()
+        except Exception as exc:  # a bus down now may be up later: keep the ticker going
+            self._retry_at = now + TELEMETRY_RETRY_S
+            log.warning(
+                "drone telemetry: no session (%s); retrying in %g s", exc, TELEMETRY_RETRY_S
+            )
+            return None
+        self._bus_cm = cm
+        return self._bus
+
+    def close(self) -> None:
+        if self._bus_cm is not None:
+            self._bus_cm.__exit__(None, None, None)
+        self._bus_cm = self._bus = None
+        self._publishers.clear()

@@ -12,6 +12,7 @@ key                             message              meaning
 ``robots/<id>/assist``          :class:`AssistMsg`   a decision's assistance (kind, step)
 ``robots/<id>/truth``           :class:`TruthMsg`    simulator ground truth, evaluation only
 ``decisions``                   :class:`DecisionMsg` each decision as made and as it changes
+``drones/<id>``                 :class:`DroneMsg`    a drone's status (the coordinator's, 2 Hz)
 ``alive/robots/<id>``           liveliness token     the robot process is up
 ``alive/coordinator``           liveliness token     the coordinator is up
 ==============================  ===================  ========================================
@@ -132,6 +133,10 @@ class PlanMsg(_Msg):
     #: The robot's own landmark sensing; absent: the fleet's (the coordinator's landmarks
     #: file).  Optional so that senders written before it still validate.
     sensing: SensingMsg | None = Field(None, exclude_if=_absent)
+    #: The robot takes a localization as the position the helper measured (the assist's
+    #: ``fix``) rather than drawing its own: a ROS 2 robot's AMCL takes an ``initialpose``
+    #: (docs/ros2.md).  Left out (false) for our simulated robots.
+    measured_fix: bool = Field(False, exclude_if=_false)
 
 
 class BeliefMsg(_Msg):
@@ -172,8 +177,9 @@ class AssistMsg(_Msg):
     #: an assist for another run (one replayed from before it restarted).  Optional as above.
     run_id: Label | None = Field(None, exclude_if=_absent)
     #: approx_localization (§12): the helper's fix covariance R, required for that kind and
-    #: refused for the others; ``fix`` the position it measured (absent in simulation, where
-    #: the robot draws ``z = x_l + v`` against its true position).
+    #: refused for the others; ``fix`` the position the helper measured, for either kind of
+    #: localization (absent for our simulated robots, which draw ``z = x_l + v`` against
+    #: their true position; sent to a robot whose plan has ``measured_fix``).
     fix_cov: Matrix | None = Field(None, exclude_if=_absent)
     fix: Point | None = Field(None, exclude_if=_absent)
 
@@ -186,8 +192,10 @@ class AssistMsg(_Msg):
     def _fix_for_kind(self) -> AssistMsg:
         if self.kind == "approx_localization" and self.fix_cov is None:
             raise ValueError("approx_localization needs fix_cov (the helper's fix covariance)")
-        if self.kind != "approx_localization" and (self.fix_cov, self.fix) != (None, None):
-            raise ValueError(f"fix_cov and fix are for approx_localization, not {self.kind}")
+        if self.kind != "approx_localization" and self.fix_cov is not None:
+            raise ValueError(f"fix_cov is for approx_localization, not {self.kind}")
+        if self.kind == "relocation" and self.fix is not None:
+            raise ValueError("fix is for localization, not relocation")
         return self
 
 
@@ -446,6 +454,58 @@ class DecisionMsg(Decision):
     schema_: Literal["voa.decision/1"] = Field(DECISION_SCHEMA, alias="schema")
 
 
+# --- drones ----------------------------------------------------------------------------------
+#
+# What the coordinator publishes on ``drones/<id>`` about each drone it flies: the body of
+# ``GET /drones/{id}`` less what only the REST API needs (url, link error, availability).
+
+
+class DronePosition(_Msg):
+    """Where the drone is: map metres, ``alt`` above home."""
+
+    x: Finite
+    y: Finite
+    alt: Finite
+
+
+class DroneHome(_Msg):
+    """Where it lands and charges, map metres (the vehicle's HOME_POSITION)."""
+
+    x: Finite
+    y: Finite
+
+
+class DroneJob(_Msg):
+    """The decision it flies and how far it is (the dispatcher's phase)."""
+
+    decision_id: Label
+    robot_id: RobotId
+    kind: Kind
+    step: int
+    phase: str
+
+
+class DroneMsg(_Msg):
+    """One drone's status on ``drones/<id>``, from the coordinator at about 2 Hz while it
+    flies one: its link, mode, arming, position, battery and job; ``home`` and ``charging``
+    once its home is known; fields the vehicle has not reported are null."""
+
+    schema_: Literal["voa.drone/1"] = Field("voa.drone/1", alias="schema")
+    #: ``d1``, ``d2``, … in ``--mavlink`` order.
+    id: RobotId
+    link: bool
+    mode: str | None = None
+    armed: bool | None = None
+    position: DronePosition | None = None
+    battery_pct: Finite | None = None
+    job: DroneJob | None = None
+    home: DroneHome | None = None
+    #: Landed at home below the recharge level: charging to full before its next job.
+    charging: bool | None = None
+    #: Unix seconds of the coordinator's clock when it was read.
+    stamp: Finite
+
+
 M = TypeVar("M", bound=_Msg)
 SCHEMAS: dict[str, type[_Msg]] = {
     "voa.plan/1": PlanMsg,
@@ -453,6 +513,7 @@ SCHEMAS: dict[str, type[_Msg]] = {
     "voa.assist/1": AssistMsg,
     "voa.truth/1": TruthMsg,
     DECISION_SCHEMA: DecisionMsg,
+    "voa.drone/1": DroneMsg,
 }
 
 
@@ -538,6 +599,12 @@ class Keys:
     @property
     def decisions(self) -> str:
         return f"{self.fleet}/decisions"
+
+    def drone(self, drone_id: str) -> str:
+        return f"{self.fleet}/drones/{drone_id}"
+
+    def all_drones(self) -> str:
+        return f"{self.fleet}/drones/*"
 
     def alive_robot(self, robot_id: str) -> str:
         return f"{self.fleet}/alive/robots/{robot_id}"
