@@ -104,9 +104,29 @@ COMMANDS: list[Command] = [
     Command("router", "a Zenoh router for the fleet (routing only)", "robots.wire.router"),
     Command("robot", "simulated ground robots publishing their beliefs", "robots.sim.process"),
     Command(
+        "ros2-adapter",
+        "ROS 2 / Nav2 robots over rmw_zenoh in the fleet (plans, beliefs, initialpose)",
+        "robots.ros2.adapter",
+    ),
+    Command("nav2-sim", "a simulated Nav2 robot speaking rmw_zenoh", "robots.ros2.nav2_sim"),
+    Command(
         "coordinator",
         "the coordinator service: ingest, VOA, decisions, store, REST",
         "coordinator.api.process",
+    ),
+    Command(
+        "record",
+        "the fleet's bus to an MCAP file (Foxglove opens it)",
+        "coordinator.cli.record",
+        "add_record_arguments",
+        "run_record",
+    ),
+    Command(
+        "replay",
+        "a recording's robots back onto the bus: plans, beliefs, truths, presence",
+        "coordinator.cli.record",
+        "add_replay_arguments",
+        "run_replay",
     ),
 ]
 
