@@ -197,6 +197,13 @@ def test_a_drone_status_as_the_bus_message() -> None:
     assert Keys("f").drone("d1") == "f/drones/d1" and Keys("f").all_drones() == "f/drones/*"
 
 
+def test_the_drone_message_of_docs_protocol_md_is_valid() -> None:
+    text = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
+    example = text.split("### `voa.drone/1`", 1)[1].split("```json", 1)[1].split("```", 1)[0]
+    msg = decode(example.strip(), DroneMsg)
+    assert msg.id == "d1" and msg.job is not None and msg.job.phase == "en_route"
+
+
 # --- processes ---------------------------------------------------------------------------------
 
 #: The fleet recorded: its robots' best assists lie between steps 16 and 36 of 71–78-step
