@@ -299,27 +299,32 @@ def test_the_recorder_stops_at_sigterm_with_a_whole_file_and_counts_what_it_skip
     out = tmp_path / "stop.mcap"
     log = tmp_path / "record.log"
     args = ("--connect", fleet.endpoint, "--fleet", fleet.fleet, "--out", str(out))
-    with fleet.router(), voa("record", *args, log=log) as rec, fleet.session() as bus:
-        wait_log(log, "recording fleet", 20)
-        time.sleep(0.5)  # its subscription reaches the router
-        b = belief("r1", 0, 1.0)
-        bus.session.put(fleet.keys.belief("r1"), encode(b), encoding=encoding_of(b))
-        bus.session.put(fleet.keys.belief("r2"), b"{not json")  # no schema at all
-        bus.session.put(fleet.keys.decisions, b'{"schema": "voa.decision/1"}')  # invalid
-        bus.session.put(f"{fleet.fleet}/other", b'{"schema": "x.unknown/9"}')
-        time.sleep(1.0)
-        rec.send_signal(signal.SIGTERM)
-        assert rec.wait(timeout=10) == 0
+    plan = encode(PLAN)
+    with fleet.router(), fleet.session() as bus:
+        # A robot up before the recorder: its plan comes from the plan queryable.
+        bus.queryable(fleet.keys.plan("r1"), lambda q: q.reply(fleet.keys.plan("r1"), plan))
+        with voa("record", *args, log=log) as rec:
+            wait_log(log, "recording fleet", 20)
+            time.sleep(0.5)  # its subscription reaches the router
+            b = belief("r1", 0, 1.0)
+            bus.session.put(fleet.keys.belief("r1"), encode(b), encoding=encoding_of(b))
+            bus.session.put(fleet.keys.belief("r2"), b"{not json")  # no schema at all
+            bus.session.put(fleet.keys.decisions, b'{"schema": "voa.decision/1"}')  # invalid
+            bus.session.put(f"{fleet.fleet}/other", b'{"schema": "x.unknown/9"}')
+            time.sleep(1.0)
+            rec.send_signal(signal.SIGTERM)
+            assert rec.wait(timeout=10) == 0
     text = log.read_text()
-    assert "record: done, 1 messages on 1 channels, 3 skipped (invalid 1, unknown_schema 2)" in text
+    assert "record: done, 2 messages on 2 channels, 3 skipped (invalid 1, unknown_schema 2)" in text
     got = list(read_recording(out))
     assert [(r.topic, r.schema, r.data) for r in got] == [
-        (fleet.keys.belief("r1"), "voa.belief/1", encode(b))
+        (fleet.keys.plan("r1"), "voa.plan/1", plan),
+        (fleet.keys.belief("r1"), "voa.belief/1", encode(b)),
     ]
     with out.open("rb") as f:
         summary = make_reader(f).get_summary()
     assert summary is not None and summary.statistics is not None
-    assert summary.statistics.message_count == 1
+    assert summary.statistics.message_count == 2
 
 
 @pytest.mark.process
@@ -349,7 +354,7 @@ def test_the_coordinator_puts_each_drones_status_on_the_bus_only_with_a_drone(
         bus.subscribe(fleet.keys.all_drones(), on_sample)
         try:
             telemetry.publish()  # no drone attached: nothing opened, nothing sent
-            assert telemetry.sent == 0 and telemetry._bus is None
+            assert telemetry.sent == 0 and not telemetry.has_session
             flies[0] = True
             for _ in range(3):
                 telemetry.publish()

@@ -186,7 +186,7 @@ class McapSink:
             self._schemas[schema] = sid
         cid = self._channels.get(topic)
         if cid is None:
-            cid = self._writer.register_channel(topic, "json", sid, {"schema": schema})
+            cid = self._writer.register_channel(topic, "json", sid)
             self._channels[topic] = cid
         self._writer.add_message(
             cid, log_ns, data, publish_ns, sequence=self._sequence[cid] & 0xFFFFFFFF
@@ -205,7 +205,7 @@ def read_recording(path: str | Path) -> Iterator[Recorded]:
 
     with open(path, "rb") as f:
         for schema, channel, message in make_reader(f).iter_messages(log_time_order=True):
-            name = schema.name if schema is not None else channel.metadata.get("schema", "")
+            name = schema.name if schema is not None else ""
             yield Recorded(message.log_time, channel.topic, name, message.data)
 
 
@@ -241,7 +241,7 @@ class _Sample:
     payload: bytes
 
 
-class Recorder:
+class BusRecorder:
     """Samples off the bus (zenoh's threads: only queued) into an MCAP file (one thread)."""
 
     def __init__(self, sink: McapSink, keys: Keys) -> None:
@@ -347,7 +347,7 @@ def run_record(args: argparse.Namespace) -> int:
         return 2
     with out:
         sink = McapSink(out, settings.fleet)
-        recorder = Recorder(sink, settings.keys)
+        recorder = BusRecorder(sink, settings.keys)
         try:
             with open_session(settings) as bus:
                 bus.subscribe(f"{settings.fleet}/**", recorder.on_sample)

@@ -220,6 +220,10 @@ class DroneTelemetry:
         self.sent = 0
         self.refused = 0
 
+    @property
+    def has_session(self) -> bool:
+        return self._bus is not None
+
     def publish(self) -> None:
         docs = drone_documents(self.shared)
         if not docs or self._open() is None:
