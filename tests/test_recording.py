@@ -350,11 +350,14 @@ def test_the_coordinator_puts_each_drones_status_on_the_bus_only_with_a_drone(
         clock=time.time,
     )
     telemetry = DroneTelemetry(shared)
-    with fleet.router(), fleet.session() as bus:
+    with fleet.router(), fleet.session() as bus, fleet.session() as service_bus:
         bus.subscribe(fleet.keys.all_drones(), on_sample)
         try:
-            telemetry.publish()  # no drone attached: nothing opened, nothing sent
+            telemetry.publish()  # before the service's session is open: nothing sent
             assert telemetry.sent == 0 and not telemetry.has_session
+            telemetry.bus = service_bus  # what the service does once its session is open
+            telemetry.publish()  # no drone attached: nothing sent
+            assert telemetry.sent == 0
             flies[0] = True
             for _ in range(3):
                 telemetry.publish()

@@ -164,7 +164,11 @@ def test_the_access_control_gives_each_identity_its_part_only() -> None:
         "f/alive/robots/r2",
     }
     assert allowed("robots-A", "reply", "ingress") == {"f/robots/r1/plan", "f/robots/r2/plan"}
-    assert allowed("coordinator", "put", "ingress") == {"f/robots/*/assist", "f/decisions"}
+    assert allowed("coordinator", "put", "ingress") == {
+        "f/robots/*/assist",
+        "f/decisions",
+        "f/drones/*",
+    }
     assert allowed("observer", "put", "ingress") == set()
     # Publishers learn of subscribers from their declarations; the observer publishes nothing.
     assert allowed("robots-A", "declare_subscriber", "egress") == {"f/**"}

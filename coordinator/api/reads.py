@@ -17,8 +17,8 @@ from pydantic import BaseModel
 
 from coordinator.api.errors import invalid
 from coordinator.service.core import Service
+from coordinator.service.event_feed import drone_documents
 from coordinator.service.fleet import RobotView
-from coordinator.service.flights import availability
 from coordinator.service.store import (
     Decision,
     DecisionQuery,
@@ -92,26 +92,7 @@ class Drone(BaseModel):
 
 def _drone_docs(service: Service) -> list[Drone]:
     """Every drone's state, in ``d1``, ``d2``, … order (empty without a drone)."""
-    d = service.dispatcher
-    if d is None or not d.has_drone:
-        return []
-    statuses = getattr(d, "statuses", None)
-    docs = statuses() if statuses is not None else [d.status()]  # type: ignore[attr-defined]
-    views = {h.id: h for h in service.shared.helpers()}
-    out = []
-    for doc in docs:
-        view = views.get(doc.get("id", ""))
-        if view is not None and view.state is not None:
-            a = availability(view.state, service.settings)
-            hx, hy = view.state.home
-            busy = view.busy is not None
-            doc |= {
-                "home": {"x": hx, "y": hy},
-                "charging": a.charging,
-                "available_in_s": None if busy else a.from_s,
-            }
-        out.append(Drone(**doc))
-    return out
+    return [Drone(**doc) for doc in drone_documents(service.shared)]
 
 
 def _service(request: Request) -> Service:

@@ -147,6 +147,7 @@ class Service:
 
         bus, keys, ingest = self._bus, self.keys, self.ingest
         ingest.bus = bus
+        self.ticker.telemetry.bus = bus  # each drone's status on <fleet>/drones/<id>
         self.shared.publisher = bus.publisher(keys.decisions, encoding_of(DECISION_SCHEMA))
         bus.subscribe(keys.all_plans(), lambda s: ingest.on_sample("plan", s))
         bus.subscribe(keys.all_beliefs(), lambda s: ingest.on_sample("belief", s))

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from functools import partial
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -41,8 +40,6 @@ RobotChange = Literal["online", "offline", "plan", "belief"]
 #: How often the ticker looks for due payloads and the drone's state.
 TICK_S = 0.1
 DRONE_EVERY = 5  # ticks: 2 Hz
-#: After a failure to open the telemetry's session, the next attempt waits this long.
-TELEMETRY_RETRY_S = 10.0
 
 
 def robot_payload(view: RobotView, change: RobotChange, active_id: str | None) -> dict[str, Any]:
@@ -204,29 +201,27 @@ def drone_message(doc: dict[str, Any], stamp: float) -> DroneMsg:
 
 class DroneTelemetry:
     """Each drone's status on ``<fleet>/drones/<id>`` (:class:`DroneMsg`), whenever the
-    ticker calls :meth:`publish` (2 Hz).
-
-    The ticker is not handed the service's session, so this opens a session of its own (the
-    coordinator's bus settings and identity) the first time there is a drone to report, and
-    :meth:`close` closes it: a coordinator without a drone opens none and pays nothing."""
+    ticker calls :meth:`publish` (2 Hz), over the service's session (``bus``, set by the
+    service once it is open; nothing is sent before)."""
 
     def __init__(self, shared: Shared) -> None:
         self.shared = shared
-        self._bus_cm: Any = None
-        self._bus: Any = None
+        self.bus: Any = None
         self._publishers: dict[str, Any] = {}
-        self._retry_at = 0.0
         #: Messages put, and documents the bus message refused (logged once each).
         self.sent = 0
         self.refused = 0
 
     @property
     def has_session(self) -> bool:
-        return self._bus is not None
+        return self.bus is not None
 
     def publish(self) -> None:
+        bus = self.bus
+        if bus is None:
+            return
         docs = drone_documents(self.shared)
-        if not docs or self._open() is None:
+        if not docs:
             return
         from robots.wire.protocol import encode, encoding_of
 
@@ -241,35 +236,12 @@ class DroneTelemetry:
                 continue
             pub = self._publishers.get(msg.id)
             if pub is None:
-                pub = self._bus.publisher(self._bus.keys.drone(msg.id), encoding_of(msg))
+                pub = bus.publisher(bus.keys.drone(msg.id), encoding_of(msg))
                 self._publishers[msg.id] = pub
             pub.put(encode(msg))
             self.sent += 1
 
-    def _open(self) -> Any:
-        """The session, opened now if it is not yet (None: it could not be, retried later)."""
-        if self._bus is not None:
-            return self._bus
-        now = time.monotonic()
-        if now < self._retry_at:
-            return None
-        from robots.wire.bus import open_session
-        from robots.wire.security import COORDINATOR
-
-        try:
-            cm = open_session(self.shared.settings.bus(identity=COORDINATOR))
-            self._bus = cm.__enter__()
-        except Exception as exc:  # a bus down now may be up later: keep the ticker going
-            self._retry_at = now + TELEMETRY_RETRY_S
-            log.warning(
-                "drone telemetry: no session (%s); retrying in %g s", exc, TELEMETRY_RETRY_S
-            )
-            return None
-        self._bus_cm = cm
-        return self._bus
-
     def close(self) -> None:
-        if self._bus_cm is not None:
-            self._bus_cm.__exit__(None, None, None)
-        self._bus_cm = self._bus = None
+        """Forget the publishers (the service's session undeclares them as it closes)."""
+        self.bus = None
         self._publishers.clear()

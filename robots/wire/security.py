@@ -10,7 +10,8 @@ identity, and the router's access control (Zenoh's own ``access_control``, subje
 - ``robots-NAME``: one robot process and its robots (``--robot-process NAME=r1,r2``): puts its
   robots' ``plan``, ``belief`` and ``truth``, answers plan queries on their ``plan`` keys,
   holds their liveliness tokens and takes their ``assist``;
-- ``coordinator``: puts ``assist`` and ``decisions``; subscribes to and queries the robots;
+- ``coordinator``: puts ``assist``, ``decisions`` and its drones' ``drones/<id>``; subscribes
+  to and queries the robots;
 - ``observer``: subscribes and queries anything of the fleet, puts nothing (health probes,
   recorders, benchmarks);
 - ``router``: the router's own (server) certificate.
@@ -217,7 +218,7 @@ def access_control(keys: Keys, processes: Sequence[RobotProcess]) -> dict[str, A
                 "coordinator-publish",
                 ["put"],
                 "ingress",
-                [f"{keys.fleet}/robots/*/assist", keys.decisions],
+                [f"{keys.fleet}/robots/*/assist", keys.decisions, keys.all_drones()],
             ),
             _rule("coordinator-subscribe", ["declare_subscriber"], "ingress", robot_data),
             _rule("coordinator-query", ["query"], "ingress", [keys.all_plans()]),
