@@ -48,7 +48,7 @@ from coordinator.service.store import Decision, DecisionStatus, Store
 from coordinator.settings import CoordinatorSettings
 from robots.model.costmap import CostMap
 from robots.model.sensing import Landmarks
-from robots.wire.protocol import DECISION_SCHEMA, AssistMsg, BeliefMsg, Keys, PlanMsg
+from robots.wire.protocol import DECISION_SCHEMA, AssistMsg, BeliefMsg, Keys, PlanMsg, TruthMsg
 
 log = logging.getLogger("voa.coordinator")
 
@@ -147,6 +147,7 @@ class Service:
 
         bus, keys, ingest = self._bus, self.keys, self.ingest
         ingest.bus = bus
+        self.ticker.telemetry.bus = bus  # each drone's status on <fleet>/drones/<id>
         self.shared.publisher = bus.publisher(keys.decisions, encoding_of(DECISION_SCHEMA))
         bus.subscribe(keys.all_plans(), lambda s: ingest.on_sample("plan", s))
         bus.subscribe(keys.all_beliefs(), lambda s: ingest.on_sample("belief", s))
@@ -209,6 +210,10 @@ class Service:
         with self.shared.lock:
             view = self.fleet.robot(robot_id)
             return view is not None and view.online
+
+    def truth_of(self, robot_id: str) -> TruthMsg | None:
+        with self.shared.lock:
+            return self.outcomes.latest(robot_id)
 
     def send_assist(self, msg: AssistMsg) -> None:
         from robots.wire.protocol import encode, encoding_of

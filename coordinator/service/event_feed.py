@@ -9,7 +9,10 @@ them, so each robot's are bounded to ``events_robot_hz`` (the latest always goes
 bound are built only if they are sent, from immutable snapshots taken when they came.
 
 :class:`EventTicker` is the stream's own small thread: it sends those held payloads when due
-and, with a drone attached, the drone's state whenever it changes (checked at 2 Hz).
+and, with a drone attached, the drone's state whenever it changes (checked at 2 Hz).  At the
+same 2 Hz its :class:`DroneTelemetry` puts each drone's status on the bus
+(``<fleet>/drones/<id>``, :class:`~robots.wire.protocol.DroneMsg`); without a drone neither
+does anything.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from coordinator.decide.scoring import RobotScores
 from coordinator.service.events import EventHub, payload_json
 from coordinator.service.fleet import RobotView
 from coordinator.service.store import Decision, DecisionSummary
-from robots.wire.protocol import BeliefMsg, Kind, KindScores, VoaTableRef
+from robots.wire.protocol import BeliefMsg, DroneMsg, Kind, KindScores, VoaTableRef
 
 if TYPE_CHECKING:
     from coordinator.service.shared import Shared
@@ -126,6 +129,7 @@ class EventTicker:
         self._thread = threading.Thread(target=self._run, name="voa-events", daemon=True)
         #: The last state sent of each drone (by id).
         self._drone_body: dict[str, bytes] = {}
+        self.telemetry = DroneTelemetry(shared)
 
     def start(self) -> None:
         self._thread.start()
@@ -134,6 +138,7 @@ class EventTicker:
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout=5)
+        self.telemetry.close()
 
     def _run(self) -> None:
         hub = self.shared.events
@@ -144,6 +149,7 @@ class EventTicker:
                 n += 1
                 if n % DRONE_EVERY == 0:
                     self.drone()
+                    self.telemetry.publish()
             except Exception:  # a bad payload must not end the stream's thread
                 log.exception("event stream tick failed")
 
@@ -160,3 +166,82 @@ class EventTicker:
             if body != self._drone_body.get(key):
                 self._drone_body[key] = body
                 self.shared.events.publish_json("drone", body)
+
+
+def drone_documents(shared: Shared) -> list[dict[str, Any]]:
+    """Each drone's status (the dispatcher's) with, once its state is known, ``home``,
+    ``charging`` and ``available_in_s``: the documents of ``GET /drones``; empty without a
+    drone."""
+    from coordinator.service.flights import availability  # flights imports shared, shared us
+
+    d = shared.dispatcher
+    if d is None or not shared.flies_a_drone():
+        return []
+    statuses = getattr(d, "statuses", None)
+    docs = statuses() if statuses is not None else [d.status()]  # type: ignore[attr-defined]
+    views = {h.id: h for h in shared.helpers()}
+    for doc in docs:
+        view = views.get(doc.get("id", ""))
+        if view is not None and view.state is not None:
+            a = availability(view.state, shared.settings)
+            hx, hy = view.state.home
+            doc |= {
+                "home": {"x": hx, "y": hy},
+                "charging": a.charging,
+                "available_in_s": None if view.busy is not None else a.from_s,
+            }
+    return docs
+
+
+def drone_message(doc: dict[str, Any], stamp: float) -> DroneMsg:
+    """The bus's message for one of :func:`drone_documents`, read at ``stamp`` (unix s)."""
+    fields = ("id", "link", "mode", "armed", "position", "battery_pct", "job", "home", "charging")
+    return DroneMsg.model_validate({name: doc.get(name) for name in fields} | {"stamp": stamp})
+
+
+class DroneTelemetry:
+    """Each drone's status on ``<fleet>/drones/<id>`` (:class:`DroneMsg`), whenever the
+    ticker calls :meth:`publish` (2 Hz), over the service's session (``bus``, set by the
+    service once it is open; nothing is sent before)."""
+
+    def __init__(self, shared: Shared) -> None:
+        self.shared = shared
+        self.bus: Any = None
+        self._publishers: dict[str, Any] = {}
+        #: Messages put, and documents the bus message refused (logged once each).
+        self.sent = 0
+        self.refused = 0
+
+    @property
+    def has_session(self) -> bool:
+        return self.bus is not None
+
+    def publish(self) -> None:
+        bus = self.bus
+        if bus is None:
+            return
+        docs = drone_documents(self.shared)
+        if not docs:
+            return
+        from robots.wire.protocol import encode, encoding_of
+
+        stamp = self.shared.clock()
+        for doc in docs:
+            try:
+                msg = drone_message(doc, stamp)
+            except ValueError as exc:  # pydantic's ValidationError is one
+                self.refused += 1
+                if self.refused == 1:
+                    log.warning("drone telemetry: %s refused by voa.drone/1: %s", doc, exc)
+                continue
+            pub = self._publishers.get(msg.id)
+            if pub is None:
+                pub = bus.publisher(bus.keys.drone(msg.id), encoding_of(msg))
+                self._publishers[msg.id] = pub
+            pub.put(encode(msg))
+            self.sent += 1
+
+    def close(self) -> None:
+        """Forget the publishers (the service's session undeclares them as it closes)."""
+        self.bus = None
+        self._publishers.clear()
