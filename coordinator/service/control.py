@@ -19,7 +19,7 @@ from typing import Any
 from coordinator.decide.normalise import Scored
 from coordinator.decide.scoring import compute_table, intercept_at, intercepts_of, score_table
 from coordinator.service.audit import AuditLog
-from coordinator.service.decisions import Decisions, decision_record
+from coordinator.service.decisions import Decisions
 from coordinator.service.flights import sendable_helpers, serving_drone
 from coordinator.service.pipeline import VoaPipeline, fragment_of, job_of
 from coordinator.service.policy import (
@@ -191,16 +191,8 @@ class Control:
             did = decision_id(
                 robot_id, b.plan_id, kind, best.step, b.seq, view.last_change, f"{actor}|{now}"
             )
-            record = decision_record(
-                settings,
-                sh.cmap.version,
-                b.plan_id,
-                choice,
-                sh.policy_version or None,
-                actor,
-                fix_cov=sh.fix_cov,
-                landmarks=sh.landmarks,
-                drone_id=flier,
+            record = self.decisions.record_of(
+                b.plan_id, choice, actor, drone_id=flier, settings=settings
             )
             if flier is not None and flier not in {h.id for h in self._free_helpers(flier)}:
                 raise Conflict(f"drone {flier} took another job meanwhile")

@@ -294,16 +294,7 @@ class Decisions:
                 if not sh.store.has_decision(did):
                     break
                 spent.add(choice.robot_id)
-            record = decision_record(
-                s,
-                sh.cmap.version,
-                chosen.plan_id,
-                choice,
-                sh.policy_version or None,
-                fix_cov=sh.fix_cov,
-                landmarks=sh.landmarks,
-            )
-            d = self.hold(did, choice, record, now, "")
+            d = self.hold(did, choice, self.record_of(chosen.plan_id, choice), now, "")
         self.to_record.put((d, inputs))
         return d
 
@@ -384,14 +375,9 @@ class Decisions:
                 if sh.store.has_decision(did):  # decided before from these very inputs
                     self._spent[rid] = seq
                     continue
-                record = decision_record(
-                    s,
-                    sh.cmap.version,
+                record = self.record_of(
                     chosen.plan_id,
                     choice,
-                    sh.policy_version or None,
-                    fix_cov=sh.fix_cov,
-                    landmarks=sh.landmarks,
                     drone_id=flight.drone_id,
                     flight=flight_params(result, flight, len(drones)),
                 )
@@ -403,6 +389,32 @@ class Decisions:
         for d in made:
             self.to_record.put((d, inputs))
         return made
+
+    def record_of(
+        self,
+        plan_id: str,
+        choice: Scored,
+        requested_by: str | None = None,
+        drone_id: str | None = None,
+        flight: FlightPlanParams | None = None,
+        settings: CoordinatorSettings | None = None,
+    ) -> DecisionRecord:
+        """The record of ``choice`` on ``plan_id`` under the policy in force (``settings``:
+        the one a request was scored under) with the map, R_h and landmarks the VOA used
+        (caller holds the lock)."""
+        sh = self.shared
+        return decision_record(
+            settings or sh.settings,
+            sh.cmap.version,
+            plan_id,
+            choice,
+            sh.policy_version or None,
+            requested_by,
+            fix_cov=sh.fix_cov,
+            landmarks=sh.landmarks,
+            drone_id=drone_id,
+            flight=flight,
+        )
 
     def hold(
         self, did: str, choice: Scored, record: DecisionRecord, now: float, by: str

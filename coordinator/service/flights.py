@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from coordinator.decide.normalise import Scored, choice_key
 from coordinator.decide.planner import Candidate, Drone, Flight, PlanResult
@@ -67,21 +67,15 @@ def planner_drone(
     state = helper.state
     if state is None:
         return None
+    drone = Drone.from_state(helper.id, state)
     if helper.busy is None:
         a = availability(state, settings)
-        position = state.home if a.charging else state.position
-        drone = Drone(
-            helper.id,
-            position,
-            state.home,
-            state.cruise_speed_mps,
-            a.battery_s,
-            state.reserve_s,
-            state.takeoff_overhead_s,
-            a.from_s,
-            state.wait_in_air,
-        )
-        return drone, not a.charging
+        if a.charging:  # at home, full once charged
+            charged = replace(
+                drone, position=state.home, battery_s=a.battery_s, available_from_s=a.from_s
+            )
+            return charged, False
+        return drone, True
     d = helper.busy
     if job_robot is None or job_robot.plan is None or job_robot.belief is None:
         return None
@@ -90,18 +84,13 @@ def planner_drone(
         return None
     wait = max(0, d.step - job_robot.belief.step) * step_seconds(job_robot)
     x, y = (float(v) for v in points[d.step])
-    to_target = math.dist(state.position, (x, y)) / state.cruise_speed_mps
-    battery = max(0.0, state.battery_left_s - max(wait, to_target))
-    drone = Drone(
-        helper.id,
-        (x, y),
-        state.home,
-        state.cruise_speed_mps,
-        battery,
-        state.reserve_s,
-        0.0,  # in the air already
-        max(wait, to_target),
-        state.wait_in_air,
+    free_at = max(wait, math.dist(state.position, (x, y)) / state.cruise_speed_mps)
+    drone = replace(
+        drone,
+        position=(x, y),
+        battery_s=max(0.0, state.battery_left_s - free_at),
+        takeoff_overhead_s=0.0,  # in the air already
+        available_from_s=free_at,
     )
     return drone, False
 

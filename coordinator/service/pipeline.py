@@ -44,6 +44,7 @@ from coordinator.service.records import robot_fragment
 from coordinator.service.shared import Shared
 from coordinator.service.voa_pool import MAX_CHUNK, VoaPool
 from coordinator.settings import CoordinatorSettings
+from drone.feasibility import DroneState
 from robots.wire.protocol import Kind, KindScores, RobotInputs, VoaTableRef
 
 log = logging.getLogger("voa.coordinator")
@@ -467,6 +468,8 @@ class VoaPipeline:
             except queue.Empty:
                 break
             self._chunks_out -= 1
+            flies = self.shared.flies_a_drone()
+            drones: list[DroneState] | None = None
             for result in batch:
                 for seconds in result.seconds:
                     self._observe(seconds)
@@ -508,14 +511,18 @@ class VoaPipeline:
                 if table.ahead_missing() and rid not in self._filling:
                     self._filling.add(rid)
                     self._fill_queue.append((rid, table.id))
-                flies = self.shared.flies_a_drone()
-                drones = self.shared.free_drones() if flies else None
+                if drones is None:  # once per batch: the drones' states, read from their links
+                    drones = self.shared.free_drones() if flies else []
                 if flies and not drones:
                     continue  # no drone to fly now: scored when one can
                 assert view.plan is not None and view.belief is not None
                 b = view.belief
                 picks = intercepts_of(
-                    self.shared.settings, view.plan.plan, b.step, view.plan.msg.speed, drones
+                    self.shared.settings,
+                    view.plan.plan,
+                    b.step,
+                    view.plan.msg.speed,
+                    drones if flies else None,
                 )
                 if table.missing(i.step for i in picks):  # a drone moved meanwhile
                     with self.shared.lock:

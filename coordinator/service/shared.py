@@ -171,11 +171,6 @@ class Shared:
         )
         self.fix_cov = helper_fix_cov(self.settings, self.cmap)
 
-    def drone_state(self) -> DroneState | None:
-        """The first drone's real state (None without a drone or while it cannot fly)."""
-        d = self.dispatcher
-        return d.helper_state() if d is not None and d.has_drone else None
-
     def helpers(self) -> list[HelperView]:
         """Every drone (empty without one)."""
         d = self.dispatcher
