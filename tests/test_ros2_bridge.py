@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from robots.ros2.bridge import InitialPose, Rejected, RobotBridge
+from robots.ros2.bridge import InitialPose, RobotBridge
 from robots.ros2.config import AdapterConfig, ConfigFileError, Ros2Robot, Topics, load_config
 from robots.ros2.distros import Distro, typestore
-from robots.ros2.messages import PoseEstimate, decode_pose, encode_path, encode_pose
+from robots.ros2.messages import MessageError, PoseEstimate, decode_pose, encode_path, encode_pose
 from robots.wire.protocol import AssistMsg, BeliefMsg, PlanMsg, decode, encode
 
 pytestmark = pytest.mark.unit
@@ -422,7 +422,7 @@ def test_a_new_plan_restarts_the_progress_and_drops_the_held_assist() -> None:
 )
 def test_a_malformed_path_is_rejected(raw: bytes) -> None:
     bridge = _bridge()
-    with pytest.raises(Rejected) as info:
+    with pytest.raises(MessageError) as info:
         bridge.on_path(raw)
     assert info.value.reason == "malformed"
     assert bridge.plan is None
@@ -430,13 +430,13 @@ def test_a_malformed_path_is_rejected(raw: bytes) -> None:
 
 def test_a_path_of_one_pose_or_none_is_rejected() -> None:
     bridge = _bridge()
-    with pytest.raises(Rejected) as info:
+    with pytest.raises(MessageError) as info:
         bridge.on_path(_path([(1.0, 2.0)]))
     assert info.value.reason == "short_path"
-    with pytest.raises(Rejected) as info:
+    with pytest.raises(MessageError) as info:
         bridge.on_path(_raw_path([]))
     assert info.value.reason == "empty_path"
-    with pytest.raises(Rejected) as info:  # poses, but no length
+    with pytest.raises(MessageError) as info:  # poses, but no length
         bridge.on_path(_path([(1.0, 2.0), (1.0, 2.0), (1.0, 2.0)]))
     assert info.value.reason == "short_path"
     assert bridge.plan is None
@@ -445,7 +445,7 @@ def test_a_path_of_one_pose_or_none_is_rejected() -> None:
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
 def test_a_non_finite_path_is_rejected(bad: float) -> None:
     bridge, plan = _planned()
-    with pytest.raises(Rejected) as info:
+    with pytest.raises(MessageError) as info:
         bridge.on_path(_raw_path([(0.0, 0.0), (1.0, bad), (2.0, 0.0)]))
     assert info.value.reason == "non_finite"
     assert bridge.plan is plan  # the plan held is kept
@@ -456,7 +456,7 @@ def test_a_non_finite_path_is_rejected(bad: float) -> None:
 
 def test_a_pose_before_any_path_is_rejected() -> None:
     bridge = _bridge()
-    with pytest.raises(Rejected) as info:
+    with pytest.raises(MessageError) as info:
         bridge.on_pose(_pose(0.0))
     assert info.value.reason == "no_plan"
 
@@ -464,7 +464,7 @@ def test_a_pose_before_any_path_is_rejected() -> None:
 def test_a_malformed_pose_is_rejected() -> None:
     bridge, _ = _planned()
     for raw in (b"", _pose(1.0)[:-9], b"\x00\x01\x00\x00" + b"\x01" * 5):
-        with pytest.raises(Rejected) as info:
+        with pytest.raises(MessageError) as info:
             bridge.on_pose(raw)
         assert info.value.reason == "malformed"
 
@@ -549,7 +549,7 @@ def test_far_from_the_plan_the_step_stays() -> None:
 )
 def test_a_non_psd_covariance_is_rejected(cov: Any) -> None:
     bridge, _ = _planned()
-    with pytest.raises(Rejected) as info:
+    with pytest.raises(MessageError) as info:
         bridge.on_pose(_pose(0.0, cov=cov))
     assert info.value.reason == "non_psd"
     belief, _ = bridge.on_pose(_pose(0.0))  # the rejected pose used no sequence number
@@ -568,7 +568,7 @@ def test_a_covariance_the_bridge_admits_makes_a_valid_belief(cov: Any) -> None:
     bridge, _ = _planned()
     try:
         belief, _ = bridge.on_pose(_pose(0.0, cov=cov))
-    except Rejected as exc:
+    except MessageError as exc:
         assert exc.reason == "non_psd"
     else:
         assert decode(encode(belief), BeliefMsg) == belief
@@ -582,7 +582,7 @@ def test_a_non_finite_pose_is_rejected(where: str) -> None:
     x = math.nan if where == "x" else 1.0
     if where == "cov":
         cov[1] = cov[6] = math.inf
-    with pytest.raises(Rejected) as info:
+    with pytest.raises(MessageError) as info:
         bridge.on_pose(_raw_pose(x, 0.0, cov))
     assert info.value.reason == "non_finite"
 

@@ -36,7 +36,7 @@ from typing import Annotated, Any
 from pydantic import Field
 
 from robots.ros2.attachment import AttachmentError, decode_attachment, encode_attachment, gid_of
-from robots.ros2.bridge import Rejected, RobotBridge
+from robots.ros2.bridge import RobotBridge
 from robots.ros2.config import AdapterConfig, ConfigFileError, Ros2Robot, load_config
 from robots.ros2.distros import type_hash
 from robots.ros2.keys import (
@@ -50,8 +50,10 @@ from robots.ros2.keys import (
     topic_key,
     topic_key_any_hash,
 )
+from robots.ros2.messages import MessageError
 from robots.wire.bus import BusOptions
 from robots.wire.config import Metavar, add_options, load
+from robots.wire.protocol import AssistMsg, ProtocolError, decode, encode, encoding_of
 
 log = logging.getLogger("voa.ros2")
 
@@ -97,8 +99,6 @@ class Adapter:
     """The imperative shell: zenoh callbacks in, our protocol and ROS topics out."""
 
     def __init__(self, bus: Any, config: AdapterConfig, name: str) -> None:
-        from robots.wire.protocol import encoding_of
-
         self.bus = bus
         self.keys = bus.keys
         self.name = name
@@ -199,16 +199,16 @@ class Adapter:
                 try:
                     got = parse_topic_key(str(sample.key_expr)).type_hash
                 except KeyFormatError as exc:
-                    raise Rejected("key", str(exc)) from None
+                    raise MessageError("key", str(exc)) from None
                 if got != want:
-                    raise Rejected("type_hash", f"{got}, {robot.config.distro} has {want}")
+                    raise MessageError("type_hash", f"{got}, {robot.config.distro} has {want}")
                 raw = sample.attachment
                 if raw is None:
-                    raise Rejected("attachment", "no rmw_zenoh attachment")
+                    raise MessageError("attachment", "no rmw_zenoh attachment")
                 try:
                     decode_attachment(raw.to_bytes())
                 except AttachmentError as exc:
-                    raise Rejected("attachment", str(exc)) from None
+                    raise MessageError("attachment", str(exc)) from None
                 payload = sample.payload.to_bytes()
                 if kind == "plan":
                     plan = robot.bridge.on_path(payload)
@@ -222,11 +222,11 @@ class Adapter:
                         )
                     return
                 belief, due = robot.bridge.on_pose(payload)
-            except Rejected as exc:
+            except MessageError as exc:
                 self._reject(rid, kind, exc)
                 return
             self.bus.session.put(
-                self.keys.belief(rid), _encode(belief), encoding=self._belief_encoding
+                self.keys.belief(rid), encode(belief), encoding=self._belief_encoding
             )
             if due is not None:
                 robot.seq += 1
@@ -243,7 +243,7 @@ class Adapter:
                     due.step,
                 )
 
-    def _reject(self, rid: str, kind: str, exc: Rejected) -> None:
+    def _reject(self, rid: str, kind: str, exc: MessageError) -> None:
         """Caller holds the lock."""
         key = (rid, kind, exc.reason)
         self.rejected[key] += 1
@@ -255,7 +255,7 @@ class Adapter:
         plan = robot.bridge.plan
         if plan is not None:
             self.bus.session.put(
-                self.keys.plan(robot.config.id), _encode(plan), encoding=self._plan_encoding
+                self.keys.plan(robot.config.id), encode(plan), encoding=self._plan_encoding
             )
 
     def _plan_replier(self, robot: _Robot) -> Any:
@@ -264,7 +264,7 @@ class Adapter:
                 plan = robot.bridge.plan
             if plan is not None:
                 query.reply(
-                    self.keys.plan(robot.config.id), _encode(plan), encoding=self._plan_encoding
+                    self.keys.plan(robot.config.id), encode(plan), encoding=self._plan_encoding
                 )
 
         return reply
@@ -273,8 +273,6 @@ class Adapter:
 
     def _assist_receiver(self, robot: _Robot) -> Any:
         def receive(sample: Any) -> None:
-            from robots.wire.protocol import AssistMsg, ProtocolError, decode
-
             rid = robot.config.id
             try:
                 msg = decode(sample.payload.to_bytes(), AssistMsg)
@@ -386,12 +384,6 @@ class Adapter:
                 if robot.token is not None:
                     robot.token.undeclare()
                     robot.token = None
-
-
-def _encode(msg: Any) -> bytes:
-    from robots.wire.protocol import encode
-
-    return encode(msg)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import ValidationError
 
+from robots.model.motion import Plan
 from robots.ros2.config import Ros2Robot
 from robots.ros2.messages import MessageError, decode_path, decode_pose, encode_pose
 from robots.ros2.progress import Progress
@@ -37,15 +38,6 @@ from robots.wire.protocol import AssistMsg, BeliefMsg, NoiseMsg, PlanMsg
 FloatArray = NDArray[np.float64]
 #: PlanMsg holds at most this many waypoints: a longer path is resampled more coarsely.
 MAX_WAYPOINTS = 1000
-
-
-class Rejected(ValueError):
-    """A message of the robot's that is not used: ``reason`` is the counter's label."""
-
-    def __init__(self, reason: str, detail: str) -> None:
-        super().__init__(f"{reason}: {detail}")
-        self.reason = reason
-        self.detail = detail
 
 
 @dataclass(frozen=True)
@@ -65,7 +57,7 @@ def resample(points: FloatArray, spacing: float) -> FloatArray:
     s = np.concatenate([[0.0], np.cumsum(seg)])
     total = float(s[-1])
     if not total > 0:
-        raise Rejected("short_path", "the path has no length")
+        raise MessageError("short_path", "the path has no length")
     spacing = max(spacing, total / (MAX_WAYPOINTS - 1))
     at = np.append(np.arange(0.0, total, spacing), total)
     if at.size >= 2 and at[-1] - at[-2] < 1e-9:
@@ -111,16 +103,12 @@ class RobotBridge:
     # --- plans -------------------------------------------------------------------------------
 
     def on_path(self, raw: bytes) -> PlanMsg | None:
-        """A Nav2 path: the new plan, or None when it keeps the current one.  Rejected."""
-        try:
-            path = decode_path(raw, self.config.distro)
-        except MessageError as exc:
-            raise Rejected(exc.reason, exc.detail) from None
+        """A Nav2 path: the new plan, or None when it keeps the current one.  MessageError
+        (its ``reason`` the counter's label) for one that is not used."""
+        path = decode_path(raw, self.config.distro)  # finite, at least one pose
         points = np.asarray(path.points, dtype=np.float64).reshape(-1, 2)
         if points.shape[0] < 2:
-            raise Rejected("short_path", f"{points.shape[0]} pose(s)")
-        if not np.isfinite(points).all():
-            raise Rejected("non_finite", "a pose of the path is not finite")
+            raise MessageError("short_path", f"{points.shape[0]} pose(s)")
         waypoints = resample(points, self.config.step_length)
         if self._points is not None and self._same_plan(waypoints):
             return None
@@ -138,8 +126,6 @@ class RobotBridge:
             sensing=None,
             measured_fix=True,
         )
-        from robots.model.motion import Plan
-
         plan = Plan.from_waypoints(self.plan.waypoints, c.step_length)
         self._points = np.asarray(plan.points, dtype=np.float64)
         self._progress = Progress(self._points, c.progress_tolerance_m, c.progress_window)
@@ -157,16 +143,12 @@ class RobotBridge:
 
     def on_pose(self, raw: bytes) -> tuple[BeliefMsg, InitialPose | None]:
         """A pose estimate: the belief it gives, and the initialpose due now (the robot
-        reached the step of the assist it holds), if any.  Rejected."""
-        try:
-            pose = decode_pose(raw, self.config.distro)
-        except MessageError as exc:
-            raise Rejected(exc.reason, exc.detail) from None
+        reached the step of the assist it holds), if any.  MessageError for one that is not
+        used."""
+        pose = decode_pose(raw, self.config.distro)  # finite position and x/y block
         if self.plan is None or self._progress is None or self._points is None:
-            raise Rejected("no_plan", "a pose before any path")
+            raise MessageError("no_plan", "a pose before any path")
         cov = np.asarray(pose.cov_xy, dtype=np.float64)
-        if not (np.isfinite(cov).all() and math.isfinite(pose.x) and math.isfinite(pose.y)):
-            raise Rejected("non_finite", "the pose or its covariance is not finite")
         if self._t0_ns is None:
             self._t0_ns = pose.stamp_ns
         stamp = max(self._last_stamp, (pose.stamp_ns - self._t0_ns) / 1e9)
@@ -199,7 +181,7 @@ class RobotBridge:
                 run_id=self.run_id,
             )
         except ValidationError as exc:  # the wire's own rule (symmetric PSD within tolerance)
-            raise Rejected("non_psd", exc.errors()[0]["msg"]) from None
+            raise MessageError("non_psd", exc.errors()[0]["msg"]) from None
         self._progress, self._correcting_at = progress, correcting_at
         self._last_stamp = stamp
         self._yaw = pose.yaw

@@ -28,7 +28,7 @@ import numpy as np
 from pydantic import Field
 
 from robots.ros2.attachment import decode_attachment, encode_attachment, gid_of
-from robots.ros2.distros import Distro
+from robots.ros2.distros import Distro, type_hash
 from robots.ros2.keys import endpoint_token, node_token, qos_string, topic_key
 from robots.ros2.messages import MessageError, decode_pose, encode_path, encode_pose
 from robots.wire.bus import BusOptions
@@ -94,8 +94,6 @@ class Nav2Sim:
         self.ns = "" if ns == "/" else ns
         d = s.domain
         qos = qos_string(depth=10)
-        from robots.ros2.distros import type_hash
-
         tokens = [node_token(d, zid, 0, "/", self.ns or "/", s.node)]
         self.gids: dict[str, bytes] = {}
         self.seqs: dict[str, int] = {}
