@@ -68,3 +68,7 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
             item.add_marker(pytest.mark.slow)
         if not any(item.get_closest_marker(name) for name in ("process", "slow")):
             item.add_marker(pytest.mark.unit)
+
+
+# A throwaway PostgreSQL server, for the store's tests on both databases and the standby's.
+from postgres import postgres_server, postgres_url  # noqa: E402, F401

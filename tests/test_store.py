@@ -1,4 +1,6 @@
-"""The SQLite repository: migrations, filters, pagination, idempotence, reopening after a kill."""
+"""The repository on both databases — SQLite and a real PostgreSQL server (tests/postgres.py)
+— migrations, filters, pagination, idempotence, reopening after a kill; and what is SQLite's
+own (its PRAGMAs, its old stores' migrations, its file's growth)."""
 
 from __future__ import annotations
 
@@ -13,8 +15,8 @@ import pytest
 
 from coordinator.decide.normalise import Scored
 from coordinator.service.decisions import decision_record
+from coordinator.service.migrations import POSTGRES, SQLITE
 from coordinator.service.store import (
-    MIGRATIONS,
     Decision,
     DecisionQuery,
     RobotEvent,
@@ -43,9 +45,17 @@ def decision(i: int, robot: str = "r1", kind: Kind = "relocation", at: float = 1
     )
 
 
+@pytest.fixture(params=["sqlite", pytest.param("postgresql", marks=pytest.mark.process)])
+def url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
+    """A new store's location: a SQLite file, or an empty database on a real server."""
+    if request.param == "sqlite":
+        return str(tmp_path / "voa.db")
+    return str(request.getfixturevalue("postgres_url"))
+
+
 @pytest.fixture
-def store(tmp_path: Path) -> Store:
-    with Store(tmp_path / "voa.db") as s:
+def store(url: str) -> Store:
+    with Store(url) as s:
         for i in range(10):
             s.add_decision(
                 decision(
@@ -59,12 +69,60 @@ def store(tmp_path: Path) -> Store:
 
 def test_schema_and_pragmas(tmp_path: Path) -> None:
     with Store(tmp_path / "a" / "voa.db") as s:
-        assert s.schema_version() == len(MIGRATIONS)
+        assert s.schema_version() == len(SQLITE)
         db = sqlite3.connect(s.path)
         assert db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
         db.close()
     with Store(tmp_path / "a" / "voa.db") as s:  # migrations are not applied twice
-        assert s.schema_version() == len(MIGRATIONS)
+        assert s.schema_version() == len(SQLITE)
+
+
+def _columns_sqlite(path: str) -> dict[str, list[str]]:
+    db = sqlite3.connect(path)
+    tables = [
+        r[0]
+        for r in db.execute(
+            "SELECT name FROM sqlite_master WHERE type = 'table' AND name NOT LIKE 'sqlite_%'"
+        )
+    ]
+    out = {t: sorted(r[1] for r in db.execute(f"PRAGMA table_info({t})")) for t in tables}
+    db.close()
+    return out
+
+
+@pytest.mark.process
+def test_both_dialects_make_the_same_schema(tmp_path: Path, postgres_url: str) -> None:
+    """Every table and column of SQLite's migrations, and no other, on PostgreSQL — and
+    timestamps stored there as doubles, not rounded to single precision."""
+    import psycopg
+
+    with Store(tmp_path / "voa.db"):
+        pass
+    with Store(postgres_url) as s:
+        assert s.is_postgres and s.schema_version() == len(POSTGRES) == len(SQLITE)
+        s.add_decision(decision(1, at=1_765_000_000.123))
+        assert s.get_decision("d-1").created_at == 1_765_000_001.123  # type: ignore[union-attr]
+    with psycopg.connect(postgres_url) as conn:
+        rows = conn.execute(
+            "SELECT table_name, column_name FROM information_schema.columns "
+            "WHERE table_schema = 'public'"
+        ).fetchall()
+    pg: dict[str, list[str]] = {}
+    for table, column in rows:
+        pg.setdefault(table, []).append(column)
+    assert {t: sorted(c) for t, c in pg.items()} == _columns_sqlite(str(tmp_path / "voa.db"))
+    with Store(postgres_url) as s:  # migrations are not applied twice
+        assert s.schema_version() == len(POSTGRES)
+
+
+@pytest.mark.process
+def test_a_postgres_store_names_an_unreachable_server(postgres_server: object) -> None:
+    from coordinator.service.databases import redact
+
+    url = "postgresql://voa:secret@127.0.0.1:1/nope"
+    with pytest.raises(Store(url).errors) as err:
+        Store(url).open()
+    assert "127.0.0.1" in str(err.value) and redact(url) == "postgresql://voa:***@127.0.0.1:1/nope"
 
 
 def test_filters_and_pagination(store: Store) -> None:
@@ -105,8 +163,8 @@ def test_events(store: Store) -> None:
     assert store.list_events(robot_id="r2").items[0].detail == {"plan_id": "p"}
 
 
-def test_reopen_after_a_killed_writer(tmp_path: Path) -> None:
-    path = tmp_path / "voa.db"
+def test_reopen_after_a_killed_writer(url: str) -> None:
+    path = url
     script = textwrap.dedent(f"""
         import os, signal
         from coordinator.service.store import Decision, Store
@@ -147,7 +205,7 @@ def test_migration_2_moves_history_choice_and_outcome_out_of_old_records(tmp_pat
     path = tmp_path / "old.db"
     db = sqlite3.connect(path, isolation_level=None)
     db.execute("CREATE TABLE schema_migrations (version INTEGER PRIMARY KEY, applied_at REAL)")
-    db.executescript(MIGRATIONS[0])
+    db.executescript(SQLITE[0])
     db.execute("INSERT INTO schema_migrations VALUES (1, 0)")
     history = [
         {"status": "proposed", "at": 1.0, "reason": ""},
@@ -161,7 +219,7 @@ def test_migration_2_moves_history_choice_and_outcome_out_of_old_records(tmp_pat
     )
     db.close()
     with Store(path) as s:
-        assert s.schema_version() == len(MIGRATIONS)
+        assert s.schema_version() == len(SQLITE)
         full = s.get_decision("d-old")
         assert full is not None and full.record == DecisionRecord.model_validate(old)
         assert full.record.outcome == Outcome(executed_cost=3.0)
@@ -221,7 +279,7 @@ def test_every_committed_decision_change_counts_as_a_write(store: Store) -> None
     assert store.decision_writes == before + 3
 
 
-def test_a_whole_decision_is_its_stored_record_spliced_into_its_header(tmp_path: Path) -> None:
+def test_a_whole_decision_is_its_stored_record_spliced_into_its_header(url: str) -> None:
     """Decisions read from the store carry their record's header (what the service works
     with); a whole one — every robot considered — comes as JSON straight from the stored text,
     and that JSON is the typed Decision, outcome and all."""
@@ -265,7 +323,7 @@ def test_a_whole_decision_is_its_stored_record_spliced_into_its_header(tmp_path:
     )
     frag = robot_fragment(inputs)
     raw = record_json(decision(1).record, robots_json([("r1", frag, 1), ("r2", frag, 0)]))
-    with Store(tmp_path / "voa.db") as s:
+    with Store(url) as s:
         with pytest.raises(ValueError, match="not this decision's record"):
             s.add_decision(decision(2), raw)
         assert s.add_decision(decision(1), raw)
@@ -290,14 +348,14 @@ def test_a_whole_decision_is_its_stored_record_spliced_into_its_header(tmp_path:
         assert s.decision_json("nope") is None and s.record_text("nope") is None
 
 
-def test_old_records_keep_their_header_only(tmp_path: Path) -> None:
+def test_old_records_keep_their_header_only(url: str) -> None:
     """``trim_records``: the newest N keep every robot considered, older ones their header
     (summary, history, choice and outcome untouched), each trimmed once; the file stops
     growing with the robots' part (SQLite reuses the freed pages)."""
     from coordinator.service.records import record_json
 
     robots = b'{"r1":{"bulk":"' + b"x" * 200_000 + b'"}}'
-    with Store(tmp_path / "voa.db") as s:
+    with Store(url) as s:
         for i in range(6):
             d = decision(i)
             s.add_decision(d, record_json(d.record, robots))
@@ -311,14 +369,16 @@ def test_old_records_keep_their_header_only(tmp_path: Path) -> None:
         assert trimmed["record"]["robots"] == {} and trimmed["record"]["choice"]["step"] == 10
         assert s.get_decision("d-0") == decision(0)
         assert s.list_decisions(limit=10).total == 6
-        size = _checkpointed_size(tmp_path / "voa.db")
+        if s.is_postgres:
+            return
+        size = _checkpointed_size(Path(url))
         for i in range(6, 30):
             d = decision(i)
             s.add_decision(d, record_json(d.record, robots))
             s.trim_records(4)
         s.trim_records(4)
         # 24 more records of 200 kB, all but 4 trimmed: the file grows by far less than them.
-        assert _checkpointed_size(tmp_path / "voa.db") < size + 8 * 210_000 < size + 24 * 200_000
+        assert _checkpointed_size(Path(url)) < size + 8 * 210_000 < size + 24 * 200_000
 
 
 def _checkpointed_size(path: Path) -> int:
@@ -326,3 +386,41 @@ def _checkpointed_size(path: Path) -> int:
     db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
     db.close()
     return path.stat().st_size
+
+
+def test_the_operating_records_on_either_database(url: str) -> None:
+    """Tokens, the audit trail and the policy versions — repositories of their own on the
+    store's connections — read back what they wrote, with keys and upserts as on SQLite."""
+    from coordinator.service.audit import AuditLog, AuditQuery
+    from coordinator.service.policy import Policy, PolicyVersions
+    from coordinator.service.tokens import TokenRepository
+
+    with Store(url) as s:
+        tokens = TokenRepository(s)
+        record, secret = tokens.create("operator", "ops", at=5.0)
+        assert tokens.lookup(secret) == record and tokens.list() == [record]
+        tokens.touch({record.id: 7.5})
+        assert tokens.get(record.id).last_used == 7.5  # type: ignore[union-attr]
+        assert tokens.revoke(record.id, at=9.0).revoked_at == 9.0 and tokens.lookup(secret) is None
+        audit = AuditLog(s, clock=lambda: 11.0)
+        first = audit.record("alice", "dispatch.pause", "fleet", reason="test")
+        second = audit.record("bob", "policy.put", "policy")
+        assert second.seq == first.seq + 1  # keys the database made, in order
+        page = audit.page(AuditQuery(actor="alice"))
+        assert page.total == 1 and page.items[0].detail == {"reason": "test"}
+        policies = PolicyVersions(s)
+        settings = CoordinatorSettings()
+        policy = Policy(**{f: getattr(settings, f) for f in Policy.model_fields})
+        assert policies.add(policy, "alice", 12.0).version == 1
+        assert policies.add(policy, "bob", 13.0).version == 2
+        latest = policies.latest()
+        assert latest is not None and latest.version == 2 and latest.actor == "bob"
+        with s.transaction() as db:  # the control upsert, twice: one row, the last value
+            for value in ("a", "b"):
+                db.execute(
+                    "INSERT INTO control (key, value) VALUES (?, ?) "
+                    "ON CONFLICT (key) DO UPDATE SET value = excluded.value",
+                    ("k", value),
+                )
+        with s.reading() as db:
+            assert db.execute("SELECT value FROM control WHERE key = 'k'").fetchall() == [("b",)]

@@ -57,11 +57,13 @@ class AuditLog:
         at = self.clock()
         text = json.dumps(detail, sort_keys=True, default=str)
         with self.store.transaction() as db:
-            cur = db.execute(
-                "INSERT INTO audit (at, actor, action, target, detail) VALUES (?, ?, ?, ?, ?)",
-                (at, actor, action, target, text),
+            seq = int(
+                db.execute(
+                    "INSERT INTO audit (at, actor, action, target, detail) "
+                    "VALUES (?, ?, ?, ?, ?) RETURNING seq",
+                    (at, actor, action, target, text),
+                ).fetchone()[0]
             )
-            seq = int(cur.lastrowid or 0)
         event = AuditEvent(
             seq=seq, at=at, actor=actor, action=action, target=target, detail=json.loads(text)
         )

@@ -107,7 +107,8 @@ class Control:
         state = DispatchState(paused=paused, since=now, by=actor, reason=reason)
         with sh.store.transaction() as db:
             db.execute(
-                "INSERT OR REPLACE INTO control (key, value) VALUES (?, ?)",
+                "INSERT INTO control (key, value) VALUES (?, ?) "
+                "ON CONFLICT (key) DO UPDATE SET value = excluded.value",
                 (_PAUSED_KEY, json.dumps(state.__dict__)),
             )
         with sh.lock:

@@ -1,4 +1,4 @@
-"""The coordinator's memory: decisions and robot events in one SQLite file.
+"""The coordinator's memory: decisions and robot events, in SQLite or PostgreSQL.
 
 A repository: callers see pydantic models, never SQL rows — a decision is the wire contract's
 :class:`~robots.wire.protocol.Decision`, its record a typed
@@ -6,18 +6,14 @@ A repository: callers see pydantic models, never SQL rows — a decision is the 
 decision or event id is written once; a replay is ignored), so a restarted coordinator can
 re-publish or re-record without duplicating anything.
 
-Durability: WAL journal with ``synchronous=FULL``.  WAL with ``NORMAL`` already survives a
-killed process, but may lose the last commits on a power cut or OS crash; decisions are an
-audit trail, written a few times per second at most, so the fsync per commit is cheap.
-
-The schema is created by numbered migrations recorded in ``schema_migrations``; a new
-schema change is a new entry at the end of ``MIGRATIONS``, never an edit of an old one.
+The SQL here is the same for both databases; what differs (connections, durability, the
+schema's migrations) is in :mod:`~coordinator.service.databases` and
+:mod:`~coordinator.service.migrations`.
 """
 
 from __future__ import annotations
 
 import json
-import sqlite3
 import threading
 import time
 from collections.abc import Iterator
@@ -25,10 +21,12 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Generic, Literal, TypeVar
+from typing import Any, Generic, Literal, TypeVar, cast
 
 from pydantic import BaseModel, Field
 
+from coordinator.service.databases import Connection, Database, PostgresDatabase, open_database
+from coordinator.service.migrations import SCHEMA_TABLE
 from coordinator.service.records import header_json, whole_json
 from robots.wire.protocol import (
     Choice,
@@ -70,109 +68,6 @@ class TransitionError(ValueError):
 
 
 EventKind = Literal["online", "offline", "plan"]
-
-MIGRATIONS: list[str] = [
-    """
-    CREATE TABLE decisions (
-        id TEXT PRIMARY KEY,
-        robot_id TEXT NOT NULL,
-        kind TEXT NOT NULL,
-        step INTEGER NOT NULL,
-        status TEXT NOT NULL,
-        created_at REAL NOT NULL,
-        updated_at REAL NOT NULL,
-        record TEXT NOT NULL
-    );
-    CREATE INDEX decisions_robot ON decisions (robot_id, created_at);
-    CREATE INDEX decisions_status ON decisions (status, created_at);
-    CREATE INDEX decisions_created ON decisions (created_at);
-    CREATE TABLE robot_events (
-        id TEXT PRIMARY KEY,
-        robot_id TEXT NOT NULL,
-        event TEXT NOT NULL,
-        at REAL NOT NULL,
-        detail TEXT NOT NULL
-    );
-    CREATE INDEX robot_events_robot ON robot_events (robot_id, at);
-    """,
-    # 2: the record in a table of its own, and history, choice and outcome in columns, so a
-    # status change or a list of decisions never reads or rewrites a record (a decision
-    # among a thousand robots records all of them: about a megabyte, which SQLite keeps in
-    # overflow pages that a query for any later column of the row would walk).
-    """
-    CREATE TABLE decision_records (id TEXT PRIMARY KEY, record TEXT NOT NULL);
-    INSERT INTO decision_records
-        SELECT id, json_remove(json_extract(record, '$.record'), '$.outcome') FROM decisions;
-    CREATE TABLE decisions_2 (
-        id TEXT PRIMARY KEY,
-        robot_id TEXT NOT NULL,
-        kind TEXT NOT NULL,
-        step INTEGER NOT NULL,
-        status TEXT NOT NULL,
-        created_at REAL NOT NULL,
-        updated_at REAL NOT NULL,
-        history TEXT NOT NULL,
-        choice TEXT NOT NULL,
-        outcome TEXT
-    );
-    INSERT INTO decisions_2
-        SELECT id, robot_id, kind, step, status, created_at, updated_at,
-               COALESCE(json_extract(record, '$.history'), '[]'),
-               COALESCE(json_extract(record, '$.record.choice'), '{}'),
-               json_extract(record, '$.record.outcome')
-        FROM decisions;
-    DROP TABLE decisions;
-    ALTER TABLE decisions_2 RENAME TO decisions;
-    CREATE INDEX decisions_robot ON decisions (robot_id, created_at);
-    CREATE INDEX decisions_status ON decisions (status, created_at);
-    CREATE INDEX decisions_created ON decisions (created_at)
-    """,
-    # 3: the record's header (all but the robots considered) in a column, so the service reads
-    # a decision — its plan, choice, model — without parsing the megabyte beside it.
-    """
-    ALTER TABLE decisions ADD COLUMN header TEXT;
-    UPDATE decisions SET header =
-        (SELECT json_remove(r.record, '$.robots') FROM decision_records r WHERE r.id = decisions.id)
-    """,
-    # 4: operating the fleet — API tokens (SHA-256 of the secret, never the secret), the audit
-    # trail of every change made through the API, the control state that survives a restart
-    # (dispatch paused or not) and every version of the decision policy.
-    """
-    CREATE TABLE api_tokens (
-        id TEXT PRIMARY KEY,
-        role TEXT NOT NULL,
-        sha256 TEXT NOT NULL UNIQUE,
-        created_at REAL NOT NULL,
-        last_used REAL,
-        revoked_at REAL,
-        label TEXT NOT NULL DEFAULT ''
-    );
-    CREATE TABLE audit (
-        seq INTEGER PRIMARY KEY AUTOINCREMENT,
-        at REAL NOT NULL,
-        actor TEXT NOT NULL,
-        action TEXT NOT NULL,
-        target TEXT NOT NULL,
-        detail TEXT NOT NULL
-    );
-    CREATE INDEX audit_at ON audit (at);
-    CREATE INDEX audit_action ON audit (action, at);
-    CREATE TABLE control (key TEXT PRIMARY KEY, value TEXT NOT NULL);
-    CREATE TABLE policies (
-        version INTEGER PRIMARY KEY,
-        at REAL NOT NULL,
-        actor TEXT NOT NULL,
-        policy TEXT NOT NULL
-    )
-    """,
-    # 5: a fleet of helpers (docs/model.md §13) — the drone flying each decision, from its
-    # record's header, so lists filter by drone without reading the header.
-    """
-    ALTER TABLE decisions ADD COLUMN drone_id TEXT;
-    UPDATE decisions SET drone_id = json_extract(header, '$.drone_id');
-    CREATE INDEX decisions_drone ON decisions (drone_id, created_at)
-    """,
-]
 
 _SUMMARY_COLUMNS = (
     "id, robot_id, kind, step, status, created_at, updated_at, history, choice, outcome, drone_id"
@@ -251,13 +146,17 @@ class Store:
     :meth:`reading`."""
 
     def __init__(self, path: str | Path) -> None:
+        """``path``: a SQLite file, ``:memory:``, or a ``postgresql://`` URL."""
         self.path = str(path)
-        self._db: sqlite3.Connection | None = None
+        self.database: Database = open_database(self.path)
+        #: What its driver raises (a query refused, the server gone), for callers to catch.
+        self.errors = self.database.errors
+        self._db: Any = None
         self._lock = threading.Lock()
-        # Readers get a connection per thread: in WAL mode they never wait for a writer,
-        # so a list request is not held up by a decision's fsync.
+        # Readers get a connection per thread: they never wait for the writer (WAL mode;
+        # PostgreSQL's snapshots), so a list request is not held up by a decision's fsync.
         self._local = threading.local()
-        self._readers: list[sqlite3.Connection] = []
+        self._readers: list[Any] = []
         #: Committed changes to decisions by this store (read it before a query: answers
         #: cached under an older count are stale).
         self.decision_writes = 0
@@ -265,13 +164,7 @@ class Store:
     # --- lifecycle ---------------------------------------------------------------------------
 
     def open(self) -> Store:
-        if self.path != ":memory:":
-            Path(self.path).parent.mkdir(parents=True, exist_ok=True)
-        db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
-        db.execute("PRAGMA journal_mode=WAL")
-        db.execute("PRAGMA synchronous=FULL")
-        db.execute("PRAGMA busy_timeout=5000")
-        self._db = db
+        self._db = self.database.writer()
         self._migrate()
         return self
 
@@ -297,61 +190,77 @@ class Store:
     def is_open(self) -> bool:
         return self._db is not None
 
-    def _conn(self) -> sqlite3.Connection:
+    @property
+    def is_postgres(self) -> bool:
+        return isinstance(self.database, PostgresDatabase)
+
+    def _conn(self) -> Connection:
         if self._db is None:
             raise RuntimeError("store is closed")
-        return self._db
+        return cast(Connection, self._db)
 
     @contextmanager
-    def reading(self) -> Iterator[sqlite3.Connection]:
+    def reading(self) -> Iterator[Connection]:
         """A connection for queries: this thread's own, or the writer's (under its lock) for
         an in-memory store, which other connections cannot see."""
-        if self.path == ":memory:":
+        if not self.database.shared:
             with self._lock:
                 yield self._conn()
             return
         db = getattr(self._local, "db", None)
         if db is None:
             self._conn()  # refuse when closed
-            db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
-            db.execute("PRAGMA query_only=ON")
-            db.execute("PRAGMA busy_timeout=5000")
+            db = self.database.reader()
             self._local.db = db
             with self._lock:
                 self._readers.append(db)
         yield db
 
     @contextmanager
-    def transaction(self) -> Iterator[sqlite3.Connection]:
+    def transaction(self) -> Iterator[Connection]:
         """One write transaction on the writer connection, under the writer lock: committed
         when the block ends (also by ``return``), rolled back if it raises.  A transaction
         that changed a row counts in ``decision_writes`` once committed (readers' caches key
         on it, so it must not move before the data it stands for is visible)."""
         with self._lock:
             db = self._conn()
-            before = db.total_changes
-            db.execute("BEGIN IMMEDIATE")
+            before = self.database.changes(db)
+            db.execute(self.database.begin)
             try:
                 yield db
             except BaseException:
-                db.execute("ROLLBACK")
+                self._rollback(db)
                 raise
             db.execute("COMMIT")
-            if db.total_changes != before:
+            if self.database.changes(db) != before:
                 self.decision_writes += 1
+
+    def _rollback(self, db: Connection) -> None:
+        try:
+            db.execute("ROLLBACK")
+        except self.errors:  # the connection is gone: so is the transaction
+            pass
+
+    def try_lead(self, fleet: str) -> bool:
+        """Whether this store's writer leads ``fleet`` (a PostgreSQL advisory lock, taken if
+        it is free; a SQLite store always leads): :mod:`coordinator.service.leadership`."""
+        with self._lock:
+            return self.database.try_lead(self._conn(), fleet)
+
+    def ping(self) -> None:
+        """A round trip on the writer's connection: raises ``self.errors`` if it is gone."""
+        with self._lock:
+            self._conn().execute("SELECT 1").fetchone()
 
     def _migrate(self) -> None:
         db = self._conn()
         with self._lock:
-            db.execute(
-                "CREATE TABLE IF NOT EXISTS schema_migrations "
-                "(version INTEGER PRIMARY KEY, applied_at REAL NOT NULL)"
-            )
+            db.execute(SCHEMA_TABLE)
             row = db.execute("SELECT COALESCE(MAX(version), 0) FROM schema_migrations").fetchone()
-            for version, script in enumerate(MIGRATIONS, start=1):
+            for version, script in enumerate(self.database.migrations(), start=1):
                 if version <= row[0]:
                     continue
-                db.execute("BEGIN IMMEDIATE")
+                db.execute(self.database.begin)
                 try:
                     for statement in script.split(";"):
                         if statement.strip():
@@ -361,7 +270,7 @@ class Store:
                     )
                     db.execute("COMMIT")
                 except BaseException:
-                    db.execute("ROLLBACK")
+                    self._rollback(db)
                     raise
 
     def schema_version(self) -> int:
@@ -382,8 +291,8 @@ class Store:
             raise ValueError(f"decision {d.id}: the record JSON is not this decision's record")
         with self.transaction() as db:
             cur = db.execute(
-                f"INSERT OR IGNORE INTO decisions ({_DECISION_COLUMNS}) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                f"INSERT INTO decisions ({_DECISION_COLUMNS}) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT DO NOTHING",
                 (
                     d.id,
                     d.robot_id,
@@ -423,14 +332,18 @@ class Store:
                 return 0
             since = -1e300 if row is None else float(row[0])
             cur = db.execute(
-                "UPDATE decision_records SET record = (SELECT json_set(d.header, '$.robots', "
-                "json('{}')) FROM decisions d WHERE d.id = decision_records.id) WHERE id IN "
+                # The header is a JSON object without robots: closed again after an empty
+                # one, as SQLite's json_set would (PostgreSQL has no such function on text).
+                "UPDATE decision_records SET record = (SELECT substr(d.header, 1, "
+                "length(d.header) - 1) || ',\"robots\":{}}' "
+                "FROM decisions d WHERE d.id = decision_records.id) WHERE id IN "
                 "(SELECT id FROM decisions WHERE created_at > ? AND created_at <= ? "
                 "AND header IS NOT NULL)",
                 (since, cutoff[0]),
             )
             db.execute(
-                "INSERT OR REPLACE INTO control (key, value) VALUES ('records_trimmed', ?)",
+                "INSERT INTO control (key, value) VALUES ('records_trimmed', ?) "
+                "ON CONFLICT (key) DO UPDATE SET value = excluded.value",
                 (repr(float(cutoff[0])),),
             )
             return cur.rowcount
@@ -503,7 +416,7 @@ class Store:
         with self.reading() as db:
             return self._get(decision_id, db)
 
-    def _get(self, decision_id: str, db: sqlite3.Connection | None = None) -> Decision | None:
+    def _get(self, decision_id: str, db: Connection | None = None) -> Decision | None:
         row = (
             (db or self._conn())
             .execute(f"SELECT {_DECISION_COLUMNS} FROM decisions WHERE id = ?", (decision_id,))
@@ -586,7 +499,7 @@ class Store:
     def add_event(self, e: RobotEvent) -> bool:
         with self._lock:
             cur = self._conn().execute(
-                "INSERT OR IGNORE INTO robot_events VALUES (?, ?, ?, ?, ?)",
+                "INSERT INTO robot_events VALUES (?, ?, ?, ?, ?) ON CONFLICT DO NOTHING",
                 (e.id, e.robot_id, e.event, e.at, json.dumps(e.detail)),
             )
         return cur.rowcount == 1
