@@ -36,8 +36,15 @@ class CoordinatorSettings(BusOptions):
     api_port: Annotated[int, Field(ge=0, le=65535), Metavar("PORT")] = Field(
         8080, description="REST port"
     )
-    db: Annotated[str, Metavar("FILE")] = Field(
-        "voa.db", description="SQLite file of decisions and events"
+    db: Annotated[str, Metavar("FILE|URL")] = Field(
+        "voa.db",
+        description="store of decisions and events: a SQLite file, or postgresql://… "
+        "(several coordinators on one: one active, the others standby)",
+    )
+    advertise_url: Annotated[str, Metavar("URL")] = Field(
+        "",
+        description="this coordinator's REST URL as clients reach it, which a standby names "
+        "when it refuses a write (default http://API_HOST:API_PORT)",
     )
     map: Annotated[str, Metavar("SPEC")] = Field(
         "paper:0",
@@ -213,6 +220,10 @@ class CoordinatorSettings(BusOptions):
 
         as_cov(value, "fix covariance R_h")  # a LandmarkError is a ValueError
         return value
+
+    def advertised_url(self) -> str:
+        """Where clients reach this coordinator's REST API (``advertise_url`` or the bind)."""
+        return self.advertise_url or f"http://{self.api_host}:{self.api_port}"
 
     @model_validator(mode="after")
     def _paper_has_no_approx(self) -> CoordinatorSettings:

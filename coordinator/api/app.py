@@ -11,7 +11,7 @@ role it needs (``auth.py``): ``/health`` is open, reads need a viewer token (or
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 
 from fastapi import Depends, FastAPI
@@ -41,9 +41,11 @@ def create_app(
     cmap: CostMap,
     dispatcher: Dispatcher | None = None,
     landmarks: Landmarks | None = None,
+    on_lead_lost: Callable[[], None] | None = None,
 ) -> FastAPI:
     """``landmarks``: the ``--landmarks`` file's (None: the service loads
-    ``settings.landmarks`` itself when it names one)."""
+    ``settings.landmarks`` itself when it names one).  ``on_lead_lost``: what to do when,
+    active on a shared store, the coordinator loses the lead (``voa coordinator`` stops)."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -51,7 +53,10 @@ def create_app(
             tokens = TokenRepository(store)
             if settings.tokens_file:  # before the service starts: a bad file stops it here
                 tokens.load_file(read_tokens_file(settings.tokens_file))
-            with Service(settings, store, cmap, dispatcher, landmarks=landmarks) as service:
+            service = Service(settings, store, cmap, dispatcher, landmarks=landmarks)
+            if on_lead_lost is not None:
+                service.on_lead_lost = on_lead_lost
+            with service:
                 app.state.store = store
                 app.state.service = service
                 app.state.metrics = metrics_registry(service, store)

@@ -92,8 +92,26 @@ def _conflicts(call: Callable[[], T]) -> T:
         raise HTTPException(409, str(exc)) from None
 
 
+def active_only(request: Request) -> None:
+    """A standby coordinator (another one leads the fleet on a shared store) serves reads
+    only: a write answers 503 naming the active one, where the client should send it."""
+    service = request.app.state.service
+    if not service.standby:
+        return
+    leader = service.leadership.leader()
+    where = f"{leader.name} at {leader.url}" if leader else "not known yet"
+    raise HTTPException(
+        503,
+        f"this coordinator is a standby and takes no writes; the active one is {where}",
+        headers={"Retry-After": "1", **({"X-VOA-Active": leader.url} if leader else {})},
+    )
+
+
 readers = APIRouter()
-writers = APIRouter(responses=_ERRORS)
+writers = APIRouter(
+    responses={**_ERRORS, 503: {"description": "a standby: the detail names the active one"}},
+    dependencies=[Depends(active_only)],
+)
 
 
 @readers.get("/dispatch")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from fastapi import APIRouter, Request, Response
 from pydantic import BaseModel
 
@@ -14,6 +16,10 @@ class Health(BaseModel):
     bus_connected: bool
     store_open: bool
     robots_online: int
+    #: ``standby``: another coordinator on the same store leads; this one serves reads.
+    role: Literal["active", "standby"] = "active"
+    #: The active coordinator's REST URL (this one's, when active; None: not known yet).
+    active_url: str | None = None
 
 
 router = APIRouter()
@@ -27,9 +33,12 @@ async def health(request: Request, response: Response) -> Health:
     ok = service.connected and store.is_open
     if not ok:
         response.status_code = 503
+    leader = service.leadership.leader() if store.is_postgres and store.is_open else None
     return Health(
         ok=ok,
         bus_connected=service.connected,
         store_open=store.is_open,
         robots_online=service.online_count(),
+        role="standby" if service.standby else "active",
+        active_url=leader.url if leader else None if service.standby else service.leadership.url,
     )

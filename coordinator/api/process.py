@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 from typing import TYPE_CHECKING, Any
@@ -88,10 +89,26 @@ def drone_dispatcher(
     )
 
 
+def reachable_store(url: str) -> None:
+    """Open the store once (making its schema) before anything starts: a server that does
+    not answer, or a file that is not a database, stops us with a ValueError naming it."""
+    from coordinator.service.databases import redact
+    from coordinator.service.store import Store
+
+    store = Store(url)
+    try:
+        store.open()
+    except store.errors as exc:
+        raise ValueError(f"cannot open the store {redact(url)}: {exc}") from None
+    finally:
+        store.close()
+
+
 def run(args: argparse.Namespace) -> int:
     import uvicorn
 
     from coordinator.api.app import create_app
+    from coordinator.service.databases import redact
     from coordinator.service.tokens import read_tokens_file
     from robots.model.costmap import MapError
     from robots.model.mapfiles import load_map
@@ -109,13 +126,19 @@ def run(args: argparse.Namespace) -> int:
         cmap = load_map(settings.map)
         landmarks = load_landmarks(settings.landmarks, cmap) if settings.landmarks else None
         signing_key = mavlink_signing_key(settings)
+        reachable_store(settings.db)
     except (MapError, ValueError, OSError) as exc:  # ConfigError, TokenError, SigningKeyError,
         # LandmarkError
         print(f"voa: error: {exc}", file=sys.stderr)
         return 2
     from coordinator.api.events import stop_streams
 
-    app = create_app(settings, cmap, drone_dispatcher(settings, cmap, signing_key), landmarks)
+    def stop_on_lost_lead() -> None:  # a supervisor starts it again, as a standby
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    app = create_app(
+        settings, cmap, drone_dispatcher(settings, cmap, signing_key), landmarks, stop_on_lost_lead
+    )
     config = uvicorn.Config(
         app,
         host=settings.api_host,
@@ -136,7 +159,9 @@ def run(args: argparse.Namespace) -> int:
 
     server = Server(config)
     logger = logging.getLogger("voa.coordinator")
-    logger.info("REST on http://%s:%d (db %s)", settings.api_host, settings.api_port, settings.db)
+    logger.info(
+        "REST on http://%s:%d (db %s)", settings.api_host, settings.api_port, redact(settings.db)
+    )
     if settings.mavlink:
         logger.info(
             "%d drone link(s), %s",

@@ -36,21 +36,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import sqlite3
     import time
     from pathlib import Path
 
     from coordinator.service.audit import AuditLog
+    from coordinator.service.databases import is_postgres, redact
     from coordinator.service.store import Store
     from coordinator.service.tokens import TokenRepository
 
     # create makes the database (a token may be made before the coordinator first runs); the
     # others only read or change one that exists.
-    if args.action != "create" and not Path(args.db).is_file():
+    if args.action != "create" and not is_postgres(args.db) and not Path(args.db).is_file():
         print(f"voa: error: {args.db}: no such database", file=sys.stderr)
         return 2
+    store = Store(args.db)
     try:
-        with Store(args.db) as store:
+        with store:
             tokens = TokenRepository(store)
             # Token changes are in the audit trail beside the API's own (actor: this command).
             audit = AuditLog(store, time.time)
@@ -68,8 +69,8 @@ def run(args: argparse.Namespace) -> int:
     except (TokenError, OSError) as exc:
         print(f"voa: error: {exc}", file=sys.stderr)
         return 2
-    except sqlite3.Error as exc:  # not a database, locked past the busy timeout
-        print(f"voa: error: {args.db}: {exc}", file=sys.stderr)
+    except store.errors as exc:  # not a database, locked past the busy timeout, no server
+        print(f"voa: error: {redact(args.db)}: {exc}", file=sys.stderr)
         return 2
     return 0
 

@@ -40,6 +40,7 @@ from coordinator.service.decisions import RELOAD_GRACE_S, Decisions, landmarks_p
 from coordinator.service.event_feed import EventTicker
 from coordinator.service.fleet import FleetState, MsgKind, RobotView
 from coordinator.service.ingest import Ingest
+from coordinator.service.leadership import Leadership
 from coordinator.service.outcomes import Outcomes
 from coordinator.service.pipeline import VoaPipeline
 from coordinator.service.recorder import Recorder
@@ -90,6 +91,11 @@ class Service:
         self._settle: threading.Timer | None = None
         self._bus_cm: Any = None
         self._stopping = False
+        self.leadership = Leadership(store, settings.fleet, settings.advertised_url())
+        #: What to do when, active, this coordinator loses the lead (its store connection):
+        #: ``voa coordinator`` stops the process (SIGTERM), so a supervisor restarts it as a
+        #: standby; it can no longer write in any case.
+        self.on_lead_lost: Callable[[], None] = lambda: log.critical("the lead is lost")
 
     # --- lifecycle ---------------------------------------------------------------------------
 
@@ -97,8 +103,12 @@ class Service:
         from robots.wire.bus import open_session
         from robots.wire.security import COORDINATOR
 
-        reloaded = self.decisions.reload()
-        self.control.load()
+        # On a shared (PostgreSQL) store another coordinator may be the active one: then
+        # this one joins the bus as a standby — it sees the fleet and serves reads — and
+        # takes charge when the lead comes free (coordinator/service/leadership.py).
+        leads = self.leadership.try_lead()
+        self.shared.standby = not leads
+        reloaded = self._reload() if leads else []
         self._bus_cm = open_session(self.settings.bus(identity=COORDINATOR))
         self._bus = self._bus_cm.__enter__()
         try:
@@ -106,22 +116,18 @@ class Service:
         except BaseException:
             self._bus_cm.__exit__(None, None, None)
             raise
-        self.pipeline.start()
-        self.recorder.start()
-        # The liveliness history has come in by then: robots gone while we were down are
-        # recorded offline (their offline event was nobody's to see).
-        self._settle = threading.Timer(RELOAD_GRACE_S, self.ingest.settle_presence)
-        self._settle.daemon = True
-        self._settle.start()
         self.ticker.start()
-        if self.dispatcher is not None:
-            # A drone dispatcher flies through this service's view of the fleet; reloaded
-            # decisions go back to it before any new one: it resumes or ends each from the
-            # vehicle's real state, so none holds the helper forever.
-            self.dispatcher.bind(self)
-            for d in reloaded:
-                self.dispatcher.resume(d, self.report)
-            self.dispatcher.start()
+        if leads:
+            self._take_charge(reloaded)
+        else:
+            leader = self.leadership.leader()
+            log.info(
+                "standby for fleet %s: %s leads (%s); taking over when it stops",
+                self.settings.fleet,
+                leader.name if leader else "another coordinator",
+                leader.url if leader else "?",
+            )
+        self.leadership.start(self._promote, self.on_lead_lost)
         log.info(
             "coordinator up: fleet %s via %s, map %s (%s), normalisation %s",
             self.settings.fleet,
@@ -142,6 +148,49 @@ class Service:
             )
         return self
 
+    def _reload(self) -> list[Decision]:
+        with self.shared.lock:
+            reloaded = self.decisions.reload()
+        self.control.load()
+        return reloaded
+
+    def _take_charge(self, reloaded: list[Decision]) -> None:
+        """Decide, record and fly: at start-up, or when a standby takes over."""
+        self.shared.standby = False
+        self.pipeline.start()
+        self.recorder.start()
+        # The liveliness history has come in by then: robots gone while we were down are
+        # recorded offline (their offline event was nobody's to see).
+        self._settle = threading.Timer(RELOAD_GRACE_S, self.ingest.settle_presence)
+        self._settle.daemon = True
+        self._settle.start()
+        if self.dispatcher is not None:
+            # A drone dispatcher flies through this service's view of the fleet; reloaded
+            # decisions go back to it before any new one: it resumes or ends each from the
+            # vehicle's real state, so none holds the helper forever.
+            self.dispatcher.bind(self)
+            for d in reloaded:
+                self.dispatcher.resume(d, self.report)
+            self.dispatcher.start()
+
+    def _promote(self) -> None:
+        """The lead came free and this standby took it: what the active one left in flight
+        is reloaded and resumed (or ended) as after a restart."""
+        if self._stopping:
+            return
+        reloaded = self._reload()
+        log.warning(
+            "taking over fleet %s as the active coordinator: %d decision(s) in flight",
+            self.settings.fleet,
+            len(reloaded),
+        )
+        self._take_charge(reloaded)
+
+    @property
+    def standby(self) -> bool:
+        """Another coordinator leads: this one serves reads only."""
+        return self.shared.standby
+
     def _declare(self) -> None:
         from robots.wire.protocol import encoding_of
 
@@ -160,6 +209,7 @@ class Service:
         self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
     ) -> None:
         self._stopping = True
+        self.leadership.stop()
         if self._settle is not None:
             self._settle.cancel()
         self.pipeline.stop()

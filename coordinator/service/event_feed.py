@@ -218,7 +218,7 @@ class DroneTelemetry:
 
     def publish(self) -> None:
         bus = self.bus
-        if bus is None:
+        if bus is None or self.shared.standby:  # the active coordinator flies the drones
             return
         docs = drone_documents(self.shared)
         if not docs:

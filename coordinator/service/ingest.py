@@ -145,6 +145,8 @@ class Ingest:
         coordinator sees the robot's plan again), a presence only when it changes what the
         store last said (a restarted coordinator sees every robot come online again)."""
         store = self.shared.store
+        if self.shared.standby:  # the active coordinator records them; this one catches up
+            return  # on what it saw when it takes over (settle_presence)
         if event == "plan":
             eid = f"{rid}:plan:{detail['plan_id']}"
         else:
@@ -157,11 +159,15 @@ class Ingest:
 
     def settle_presence(self) -> None:
         """After a restart, once the liveliness history has come in: a robot the store last
-        saw online that is not online now left while the coordinator was down."""
+        saw online that is not online now left while the coordinator was down; and, after
+        a standby took over, one online now that the store last saw offline came back
+        while nobody recorded it."""
         sh = self.shared
         now = sh.clock()
-        for rid in sh.store.robots_last_online():
-            with sh.lock:
-                online = sh.fleet.is_online(rid)
-            if not online:
-                self._event(rid, "offline", now, {"seen": "after a coordinator restart"})
+        last_online = set(sh.store.robots_last_online())
+        with sh.lock:
+            online_now = {rid for rid in sh.fleet.robot_ids() if sh.fleet.is_online(rid)}
+        for rid in sorted(last_online - online_now):
+            self._event(rid, "offline", now, {"seen": "after a coordinator restart"})
+        for rid in sorted(online_now - last_online):
+            self._event(rid, "online", now, {"seen": "when this coordinator took over"})

@@ -154,6 +154,9 @@ class Shared:
     published: Counter[str] = field(default_factory=Counter)
     #: No new decision while paused (``POST /dispatch/pause``; kept in the store).
     paused: bool = False
+    #: Another coordinator leads this fleet (a shared store): nothing is decided, written
+    #: or flown here until it takes over (``coordinator/service/leadership.py``).
+    standby: bool = False
     #: The version of the decision policy in force (``coordinator/service/policy.py``).
     policy_version: int = 0
     #: The live event stream (``GET /events``): every part publishes to it, from any thread.
