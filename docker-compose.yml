@@ -24,6 +24,26 @@ services:
       timeout: 3s
       retries: 5
 
+  # A second router peered with the first (`docker compose --profile mesh up`): a site runs
+  # one per building or network segment, each process connecting to its nearest; the routers
+  # route between them (README: "A mesh of routers").  A process joins through it by
+  # connecting to tcp/zenoh2:7447; more routers are added the same way, each connecting (-e)
+  # to one already there.
+  zenoh2:
+    image: eclipse/zenoh:1.10.2
+    profiles: ["mesh"]
+    command: ["--no-multicast-scouting", "-l", "tcp/0.0.0.0:7447", "-e", "tcp/zenoh:7447",
+              "--rest-http-port", "8000"]
+    restart: unless-stopped
+    depends_on:
+      zenoh:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD-SHELL", "wget -q -O- http://127.0.0.1:8000/@/local/router || exit 1"]
+      interval: 10s
+      timeout: 3s
+      retries: 5
+
   drone:
     <<: *voa
     command: ["drone-sim"]

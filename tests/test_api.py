@@ -24,7 +24,14 @@ def get(api: Api, path: str, **params: Any) -> httpx.Response:
 
 def test_health(api: Api) -> None:
     body = get(api, "/health").json()
-    assert body == {"ok": True, "bus_connected": True, "store_open": True, "robots_online": 2}
+    assert body == {
+        "ok": True,
+        "bus_connected": True,
+        "store_open": True,
+        "robots_online": 2,
+        "role": "active",  # alone on its SQLite store
+        "active_url": api.url,
+    }
 
 
 def test_robots(api: Api) -> None:

@@ -202,3 +202,34 @@ def test_the_commented_landmarks_example_uncommented_is_a_working_configuration(
         0.0,
         0.01,
     )
+
+
+def test_the_mesh_profile_adds_a_router_peered_with_the_first() -> None:
+    services = compose()["services"]
+    second = services["zenoh2"]
+    assert second["profiles"] == ["mesh"] and second["image"] == services["zenoh"]["image"]
+    command = second["command"]
+    assert command[command.index("-e") + 1] == "tcp/zenoh:7447"
+    assert "ports" not in second  # reached on compose's network, as the first is by services
+
+
+def test_the_standby_override_puts_both_coordinators_on_one_postgresql_store() -> None:
+    """docker-compose.standby.yml: a PostgreSQL service, the coordinator moved onto it and a
+    second one beside it — real commands and options, variables the code reads, its own
+    advertised URL and loopback port."""
+    over = yaml.safe_load((ROOT / "docker-compose.standby.yml").read_text())["services"]
+    base = compose()["services"]
+    assert over["postgres"]["image"].startswith("postgres:") and "healthcheck" in over["postgres"]
+    standby = over["coordinator-standby"]
+    env = standby["environment"]
+    assert env["VOA_DB"] == over["coordinator"]["environment"]["VOA_DB"]
+    assert env["VOA_DB"].startswith("postgresql://")
+    assert env["VOA_ADVERTISE_URL"] != over["coordinator"]["environment"]["VOA_ADVERTISE_URL"]
+    assert env["VOA_MAVLINK"] == base["coordinator"]["environment"]["VOA_MAVLINK"]
+    known = known_variables()
+    for service in (standby, over["coordinator"]):
+        assert set(service["environment"]) <= known
+    for argv in (standby["command"], standby["healthcheck"]["test"][2:]):
+        build_parser(argv).parse_args(argv)
+    assert all(p.startswith("127.0.0.1:") for p in standby["ports"])
+    assert standby["restart"] == "unless-stopped"
