@@ -37,6 +37,8 @@ def no_voa_environment(monkeypatch: pytest.MonkeyPatch) -> None:
 
 #: Modules whose tests start real processes (router, robots, drone-sim, coordinator, workers).
 PROCESS_MODULES = {
+    "test_leadership",
+    "test_standby",
     "test_api",
     "test_closed_loop",
     "test_coordinator_process",

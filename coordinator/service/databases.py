@@ -63,6 +63,8 @@ class Database(Protocol):
 
     def changes(self, conn: Any) -> int: ...
 
+    def broken(self, conn: Any) -> bool: ...
+
     def migrations(self) -> list[str]: ...
 
     def try_lead(self, conn: Any, fleet: str) -> bool: ...
@@ -98,6 +100,9 @@ class SqliteDatabase:
 
     def changes(self, conn: Any) -> int:
         return conn.total_changes
+
+    def broken(self, conn: Any) -> bool:
+        return False  # a file does not go away under an open connection
 
     def migrations(self) -> list[str]:
         from coordinator.service.migrations import SQLITE
@@ -169,6 +174,10 @@ class PostgresDatabase:
 
     def changes(self, conn: Any) -> int:
         return conn.total_changes
+
+    def broken(self, conn: Any) -> bool:
+        """The server closed or lost this session (restarted, or it was terminated)."""
+        return bool(conn.raw.broken or conn.raw.closed)
 
     def migrations(self) -> list[str]:
         from coordinator.service.migrations import POSTGRES

@@ -123,6 +123,8 @@ class Leadership:
                 except self.store.errors as exc:
                     self._unreachable(exc)
                     continue
+                except RuntimeError:  # the store closed under us: the service is stopping
+                    return
             if not was_active:
                 was_active = True
                 try:
@@ -152,6 +154,11 @@ class Leadership:
         self.store_errors += 1
         if self.store_errors == 1 or self.store_errors % 20 == 0:
             log.warning("standby: the store does not answer (%d times): %s", self.store_errors, exc)
+        try:
+            if self.store.reconnect():
+                log.info("standby: reconnected to the store")
+        except self.store.errors:
+            pass  # still down: tried again at the next poll
 
     def stop(self) -> None:
         self._stop.set()

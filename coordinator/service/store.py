@@ -208,6 +208,11 @@ class Store:
                 yield self._conn()
             return
         db = getattr(self._local, "db", None)
+        if db is not None and self.database.broken(db):  # a server that restarted: a new
+            with self._lock:  # session, so one lost connection is one failed query at most
+                if db in self._readers:
+                    self._readers.remove(db)
+            db = None
         if db is None:
             self._conn()  # refuse when closed
             db = self.database.reader()
@@ -246,6 +251,16 @@ class Store:
         it is free; a SQLite store always leads): :mod:`coordinator.service.leadership`."""
         with self._lock:
             return self.database.try_lead(self._conn(), fleet)
+
+    def reconnect(self) -> bool:
+        """A new writer connection if the server lost the old one (True then).  Only for a
+        coordinator that does not lead: a new session does not hold the old one's lock."""
+        with self._lock:
+            if self._db is None or not self.database.broken(self._db):
+                return False
+            self._db.close()
+            self._db = self.database.writer()
+            return True
 
     def ping(self) -> None:
         """A round trip on the writer's connection: raises ``self.errors`` if it is gone."""
