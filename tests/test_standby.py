@@ -145,6 +145,10 @@ def test_the_standby_takes_over_a_flight_when_the_active_coordinator_is_killed(
         assert a.api.url in refused.json()["detail"] and "standby" in refused.json()["detail"]
         assert refused.headers["x-voa-active"] == a.api.url
         assert not a.api.get("/dispatch", timeout=1).json()["paused"]  # nothing happened
+        # Reads of the operating state come from the store the active one writes.
+        assert b.api.get("/policy", timeout=1).json() == a.api.get("/policy", timeout=1).json()
+        assert b.api.get("/dispatch", timeout=1).json() == a.api.get("/dispatch", timeout=1).json()
+        assert b.api.get("/audit", timeout=1).status_code == 200
         assert not b.api.get("/drone", timeout=1).json()["link"]  # the drone is a's alone
 
         killed_at = time.monotonic()

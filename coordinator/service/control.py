@@ -72,10 +72,7 @@ class Control:
         saying so; until an operator sets one, the start-up options are the policy (stored as
         a new version, by ``settings``, whenever they differ from the latest)."""
         sh = self.shared
-        with sh.store.reading() as db:
-            row = db.execute("SELECT value FROM control WHERE key = ?", (_PAUSED_KEY,)).fetchone()
-        if row is not None:
-            self._dispatch = DispatchState(**json.loads(row[0]))
+        self._dispatch = self._stored_dispatch()
         stored = self.policies.latest()
         started = policy_of(sh.settings)
         if stored is None or (stored.actor == "settings" and stored.policy() != started):
@@ -96,8 +93,14 @@ class Control:
 
     # --- dispatch ------------------------------------------------------------------------------
 
+    def _stored_dispatch(self) -> DispatchState:
+        with self.shared.store.reading() as db:
+            row = db.execute("SELECT value FROM control WHERE key = ?", (_PAUSED_KEY,)).fetchone()
+        return DispatchState(paused=False) if row is None else DispatchState(**json.loads(row[0]))
+
     def dispatch_state(self) -> DispatchState:
-        return self._dispatch
+        """Paused or not; a standby reads what the active coordinator last stored."""
+        return self._stored_dispatch() if self.shared.standby else self._dispatch
 
     def set_paused(self, paused: bool, actor: str, reason: str = "") -> DispatchState:
         """Pause (no new decision; the active one goes on) or resume; idempotent, but each
@@ -310,6 +313,14 @@ class Control:
     # --- policy --------------------------------------------------------------------------------
 
     def policy(self) -> VersionedPolicy:
+        """The policy in force; a standby reads the latest version stored (its start-up
+        options' policy, version 0, before any was)."""
+        if self.shared.standby:
+            stored = self.policies.latest()
+            if stored is not None:
+                return stored
+            started = policy_of(self.shared.settings).model_dump()
+            return VersionedPolicy(**started, version=0, at=0.0, actor="settings")
         assert self._policy is not None, "Control.load() was not called"
         return self._policy
 
