@@ -204,3 +204,57 @@ def test_a_coordinator_that_cannot_reach_its_postgresql_store_says_so(tmp_path: 
     assert "voa: error: cannot open the store postgresql://voa:***@127.0.0.1" in done.stderr
     assert f"port {port}" in done.stderr and "hunter2" not in done.stderr
     assert "Traceback" not in done.stderr
+
+
+@pytest.mark.timeout(90)
+def test_an_active_coordinator_that_loses_its_store_session_stops(
+    tmp_path: Path, postgres_url: str
+) -> None:
+    """Its lock went with the session, and so did its writes: it stops (SIGTERM's path, exit
+    status 0) rather than decide blind, for its supervisor to start it again as a standby.
+    Its tokens were made with ``voa token create`` on the same database."""
+    import psycopg
+
+    made = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "coordinator.cli.main",
+            "token",
+            "create",
+            "--role",
+            "viewer",
+            "--db",
+            postgres_url,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        cwd=ROOT,
+        env=clean_env(),
+    )
+    assert made.returncode == 0, made.stderr
+    token = made.stdout.strip().splitlines()[-1]
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    port = free_port()
+    with ExitStack() as stack:
+        stack.enter_context(voa("router", "--listen", endpoint, log=tmp_path / "router.log"))
+        proc = stack.enter_context(
+            voa(
+                "coordinator",
+                *("--connect", endpoint, "--fleet", "test/lost"),
+                *("--api-port", str(port), "--db", postgres_url),
+                log=tmp_path / "coordinator.log",
+            )
+        )
+        api = Api(f"http://127.0.0.1:{port}", token)
+        wait_for(lambda: api.get("/health", timeout=1).json()["role"] == "active", 30, "active")
+        assert api.get("/decisions", timeout=2).status_code == 200  # the CLI's token works
+        with psycopg.connect(postgres_url, autocommit=True) as conn:
+            conn.execute(
+                "SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
+                "WHERE datname = current_database() AND pid <> pg_backend_pid()"
+            )
+        assert proc.wait(timeout=20) == 0
+    log = (tmp_path / "coordinator.log").read_text()
+    assert "lost the store connection that holds the lead of fleet test/lost" in log
