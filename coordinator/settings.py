@@ -91,6 +91,13 @@ class CoordinatorSettings(BusOptions):
     workers: Annotated[int, Field(ge=0, le=64), Metavar("N")] = Field(
         1, description="processes computing VOA, 0 = in this process"
     )
+    #: The engine on a cluster's workers instead (coordinator/service/voa_dask.py): each
+    #: needs the project installed; ``workers`` is then unused.
+    dask_scheduler: Annotated[str, Metavar("URL")] = Field(
+        "",
+        description="Dask scheduler computing VOA on its workers, e.g. tcp://host:8786 "
+        "(empty: the local worker processes of --workers)",
+    )
     helper_speed: Annotated[float, Field(gt=0, allow_inf_nan=False), Metavar("M/S")] = Field(
         5.0, description="helper ground speed, m/s"
     )

@@ -103,10 +103,10 @@ class Service:
         self._bus = self._bus_cm.__enter__()
         try:
             self._declare()
+            self.pipeline.start()  # a Dask scheduler that does not answer stops us here
         except BaseException:
             self._bus_cm.__exit__(None, None, None)
             raise
-        self.pipeline.start()
         self.recorder.start()
         # The liveliness history has come in by then: robots gone while we were down are
         # recorded offline (their offline event was nobody's to see).

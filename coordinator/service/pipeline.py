@@ -2,10 +2,11 @@
 
 The VOA thread hands robots whose inputs changed (``debounce_s`` after they first did, so a
 burst of beliefs costs one computation) to the worker processes of
-:class:`~coordinator.service.voa_pool.VoaPool` as a pipeline, scores beliefs from each
-robot's VOA table where the table still holds (spec §5–6: its values stay exact while the
-beliefs follow the model's prediction), stores the scores in :class:`Shared` and runs the
-decision cycle (``decide``) at most every ``DECIDE_INTERVAL_S`` while scores change.
+:class:`~coordinator.service.voa_pool.VoaPool` (or a Dask cluster's workers, ``voa_dask.py``)
+as a pipeline, scores beliefs from each robot's VOA table where the table still holds
+(spec §5–6: its values stay exact while the beliefs follow the model's prediction), stores
+the scores in :class:`Shared` and runs the decision cycle (``decide``) at most every
+``DECIDE_INTERVAL_S`` while scores change.
 
 It also keeps the pipeline's figures: engine time, belief → VOA and belief → decision
 latency, table hits and computations, superseded beliefs.  Zenoh's callbacks tell it what
@@ -42,7 +43,7 @@ from coordinator.service.fleet import RobotView
 from coordinator.service.metrics import Histogram, LatencyWindow
 from coordinator.service.records import robot_fragment
 from coordinator.service.shared import Shared
-from coordinator.service.voa_pool import MAX_CHUNK, VoaPool
+from coordinator.service.voa_pool import MAX_CHUNK, Pool, make_pool
 from coordinator.settings import CoordinatorSettings
 from drone.feasibility import DroneState
 from robots.wire.protocol import Kind, KindScores, RobotInputs, VoaTableRef
@@ -71,7 +72,6 @@ class VoaPipeline:
     def __init__(self, shared: Shared, decide: Callable[[float], Any]) -> None:
         self.shared = shared
         self.decide = decide
-        settings = shared.settings
         #: Robots whose VOA inputs changed → when they first did (monotonic s), oldest first.
         self._dirty: dict[str, float] = {}
         #: Robots with a job in the pool → the view it was made from (VOA thread only).
@@ -90,7 +90,6 @@ class VoaPipeline:
         self._after_queue: deque[str] = deque()
         self._after_tables: dict[str, VoaTable] = {}
         self._chunks_out = 0
-        self._max_chunks = 2 * max(1, settings.workers)
         #: Running mean of one job's engine seconds (None until the first comes back).
         self._job_seconds: float | None = None
         self._results: queue.SimpleQueue[list[TableResult]] = queue.SimpleQueue()
@@ -107,7 +106,7 @@ class VoaPipeline:
         self._pending: dict[str, tuple[int, float]] = {}
         #: Beliefs scored since the last decision cycle: (received, path); under the lock.
         self._to_decide: list[tuple[float, str]] = []
-        self._pool: VoaPool | None = None
+        self._pool: Pool | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.voa_seconds = Histogram()
@@ -128,7 +127,7 @@ class VoaPipeline:
 
     def start(self) -> None:
         sh = self.shared
-        self._pool = VoaPool(sh.settings, sh.cmap, sh.settings.workers)
+        self._pool = make_pool(sh.settings, sh.cmap)
         self._thread = threading.Thread(target=self._run, name="voa-worker", daemon=True)
         self._thread.start()
 
@@ -249,7 +248,7 @@ class VoaPipeline:
         stay due, their jobs not built until there is room, and are built then from their
         latest beliefs."""
         chunk = self._chunk_size()
-        room = (self._max_chunks - self._chunks_out) * chunk
+        room = (2 * self._workers() - self._chunks_out) * chunk
         due_before = time.monotonic() - self.shared.settings.debounce_s
         with self.shared.lock:
             if room > 0 and self._blocked:  # waiting for room, which there is now
@@ -336,6 +335,10 @@ class VoaPipeline:
             self._pool.submit(jobs[i : i + chunk], self._on_results)
         self._submit_fills()
 
+    def _workers(self) -> int:
+        """The pool's workers now (a Dask cluster's may come and go), at least one."""
+        return max(1, self._pool.workers if self._pool is not None else 1)
+
     def _block(self, rid: str, since: float) -> None:
         """``rid`` waits for room in the pool; a new belief meanwhile keeps its place."""
         self._blocked[rid] = min(since, self._blocked.get(rid, since))
@@ -351,7 +354,7 @@ class VoaPipeline:
         """Fill in the tables' other steps (those off the candidate lattice), and the tables
         of second assists, a piece at a time and only while the pool is otherwise idle: no
         belief waits for them."""
-        workers = max(1, self.shared.settings.workers)
+        workers = self._workers()
         while (
             self._after_queue
             and not self._blocked

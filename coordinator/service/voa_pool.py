@@ -21,6 +21,7 @@ import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from typing import Protocol
 
 from coordinator.decide.scoring import TableJob, TableResult, compute_table
 from coordinator.settings import CoordinatorSettings
@@ -71,6 +72,35 @@ def _table_chunk(jobs: Sequence[TableJob]) -> list[TableResult]:
     return [compute_table(_settings, _cmap, job) for job in jobs]
 
 
+class Pool(Protocol):
+    """What the pipeline needs of a pool: this module's processes or a Dask cluster's
+    workers (``coordinator/service/voa_dask.py``)."""
+
+    #: Engine processes (or threads) the pipeline keeps busy: two chunks out per worker.
+    @property
+    def workers(self) -> int: ...
+
+    restarts: int
+
+    def submit(
+        self, jobs: Sequence[TableJob], done: Callable[[list[TableResult]], None]
+    ) -> None: ...
+
+    def pids(self) -> list[int]: ...
+
+    def close(self) -> None: ...
+
+
+def make_pool(settings: CoordinatorSettings, cmap: CostMap) -> Pool:
+    """The service's pool: a Dask cluster's workers with ``dask_scheduler``, else
+    ``workers`` processes of its own (the embedded default)."""
+    if settings.dask_scheduler:
+        from coordinator.service.voa_dask import DaskPool
+
+        return DaskPool(settings, cmap, settings.dask_scheduler)
+    return VoaPool(settings, cmap, settings.workers)
+
+
 class VoaPool:
     """``submit(chunk, done)`` tabulates a chunk of jobs; ``done`` gets one
     :class:`TableResult` per job."""
@@ -112,7 +142,7 @@ class VoaPool:
             future = self._pool.submit(_table_chunk, chunk)
         except BrokenProcessPool:
             self._broken = True
-            done([_failed(j, "VOA worker process died") for j in chunk])
+            done(failed(chunk, "VOA worker process died"))
             return
 
         def finished(f: Future[list[TableResult]]) -> None:
@@ -120,9 +150,9 @@ class VoaPool:
                 results = f.result()
             except BrokenProcessPool:
                 self._broken = True  # rebuilt by the next submit, not from the pool's thread
-                results = [_failed(j, "VOA worker process died") for j in chunk]
+                results = failed(chunk, "VOA worker process died")
             except Exception as exc:  # e.g. a result that could not be pickled: not retried
-                results = [_failed(j, f"VOA worker failed: {exc}", died=False) for j in chunk]
+                results = failed(chunk, f"VOA worker failed: {exc}", died=False)
             done(results)
 
         future.add_done_callback(finished)
@@ -146,7 +176,10 @@ class VoaPool:
             self._pool = None
 
 
-def _failed(job: TableJob, reason: str, died: bool = True) -> TableResult:
-    return TableResult(
-        job.robot_id, job.plan_id, None, job.fill_of, job.piece, (), reason, worker_died=died
-    )
+def failed(jobs: Sequence[TableJob], reason: str, died: bool = True) -> list[TableResult]:
+    """``jobs`` come back without tables: with ``died`` their worker was lost (the pipeline
+    scores their robots again), else the engine's answer could not be had (not retried)."""
+    return [
+        TableResult(j.robot_id, j.plan_id, None, j.fill_of, j.piece, (), reason, worker_died=died)
+        for j in jobs
+    ]
