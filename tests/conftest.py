@@ -48,6 +48,7 @@ PROCESS_MODULES = {
     "test_pilot",
     "test_restart_in_flight",
     "test_robot_process",
+    "test_voa_dask",
     "test_voa_pool",
 }
 #: Modules of long statistical or whole-program runs (tens of seconds to minutes each).

@@ -1,0 +1,213 @@
+"""VOA on a Dask cluster (real ``distributed`` processes on 127.0.0.1): the same tables as
+in-process, the map on the workers once per map version and not in any task, a worker killed
+mid-chunk costing a rescheduling and no decision, a scheduler that does not answer refused
+at start-up within a bounded time, and a coordinator deciding for robots through ``dask
+scheduler`` and ``dask worker`` processes — and living on when the scheduler dies."""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from processes import (
+    ROOT,
+    Fleet,
+    belief_bytes,
+    clean_env,
+    coordinator_args,
+    fake_robot,
+    free_port,
+    online,
+    plan_bytes,
+    voa,
+    wait_for,
+)
+from table_jobs import CMAP, SETTINGS, job, score
+
+from coordinator.decide.scoring import TableJob, TableResult, compute_table
+from coordinator.service.voa_dask import DaskPool, DaskUnavailable, EngineInputs
+from robots.model.costmap import CostMap
+
+
+@pytest.fixture(scope="module")
+def cluster() -> Iterator[Any]:
+    from distributed import LocalCluster
+
+    with LocalCluster(
+        n_workers=2,
+        processes=True,
+        threads_per_worker=1,
+        host="127.0.0.1",
+        dashboard_address=None,
+    ) as local:
+        yield local
+
+
+@pytest.fixture
+def pool(cluster: Any) -> Iterator[DaskPool]:
+    dask_pool = DaskPool(SETTINGS, CMAP, cluster.scheduler_address)
+    yield dask_pool
+    dask_pool.close()
+
+
+def check_equal(results: list[TableResult], jobs: list[TableJob], cmap: CostMap) -> None:
+    """One result per job, each the table compute_table gives in this process."""
+    assert sorted(r.robot_id for r in results) == sorted(j.robot_id for j in jobs)
+    by_id = {j.robot_id: j for j in jobs}
+    for r in results:
+        want = compute_table(SETTINGS, cmap, by_id[r.robot_id])
+        assert r.error is None and not r.worker_died, r.error
+        assert r.table is not None and want.table is not None
+        assert set(r.table.voa) == {"relocation", "localization"}
+        for kind, values in r.table.voa.items():
+            np.testing.assert_allclose(values, want.table.voa[kind], rtol=1e-13, atol=1e-15)
+
+
+@pytest.mark.timeout(60)
+def test_the_cluster_scores_exactly_what_the_service_would_in_process(pool: DaskPool) -> None:
+    jobs = [job(i, step=1 + i % 4) for i in range(20)]
+    check_equal(score(pool, jobs), jobs, CMAP)
+    assert pool.workers == 2 and len(pool.pids()) == 2
+
+
+@pytest.mark.timeout(60)
+def test_the_map_goes_to_every_worker_once_per_version_and_never_with_a_job(
+    pool: DaskPool, cluster: Any
+) -> None:
+    client = pool._client
+    sent: list[tuple[Any, ...]] = []
+    submit = client.submit
+
+    def recording(*args: Any, **kwargs: Any) -> Any:
+        sent.append(args)
+        return submit(*args, **kwargs)
+
+    client.submit = recording
+    jobs = [job(i) for i in range(12)]
+    for _ in range(3):
+        check_equal(score(pool, jobs), jobs, CMAP)
+    assert pool.scatters == 1 and len(sent) == 3  # 12 jobs: a chunk of MAX_CHUNK each time
+    (inputs,) = {args[1] for args in sent}  # every task names the one scattered future
+    assert inputs.key == pool._inputs[1].key  # type: ignore[index]
+    for args in sent:  # neither the map nor the settings travel with a task
+        assert not any(isinstance(a, CostMap | EngineInputs) for a in args[2])
+        assert all(isinstance(j, TableJob) for j in args[2])
+    assert len(client.who_has([inputs])[inputs.key]) == 2  # broadcast: on both workers
+
+    other = CostMap(np.random.default_rng(4).random((20, 20)))
+    assert other.version != CMAP.version
+    pool.cmap = other  # a new map version: scattered again, once
+    for _ in range(2):
+        check_equal(score(pool, jobs), jobs, other)
+    assert pool.scatters == 2
+
+
+@pytest.mark.timeout(60)
+def test_a_worker_killed_while_it_holds_a_chunk_costs_a_rescheduling_not_a_result(
+    pool: DaskPool,
+) -> None:
+    client = pool._client
+    jobs = [job(i, step=1) for i in range(48)]  # one chunk of ~2 s on one worker
+    got: queue.Queue[list[TableResult]] = queue.Queue()
+    pool.submit(jobs, got.put)
+
+    def holder() -> str | None:
+        return next((w for w, keys in client.processing().items() if keys), None)
+
+    address = wait_for(holder, 20, "a worker computing the chunk")
+    pid = client.run(os.getpid, workers=[address])[address]
+    os.kill(pid, signal.SIGKILL)
+    results = got.get(timeout=45)
+    check_equal(results, jobs, CMAP)
+    assert pid not in pool.pids()
+
+
+@pytest.mark.timeout(30)
+def test_a_scheduler_that_does_not_answer_is_a_clear_error_at_start() -> None:
+    address = f"tcp://127.0.0.1:{free_port()}"
+    t0 = time.monotonic()
+    with pytest.raises(DaskUnavailable, match=f"no Dask scheduler answered at {address}"):
+        DaskPool(SETTINGS, CMAP, address, connect_timeout=2.0)
+    assert time.monotonic() - t0 < 15
+
+
+def dask(*args: str, log: Path) -> subprocess.Popen[bytes]:
+    """``dask <args>`` (the CLI of the installed ``distributed``), its output in ``log``."""
+    with log.open("ab") as out:
+        return subprocess.Popen(
+            [sys.executable, "-m", "dask", *args],
+            cwd=ROOT,
+            env=clean_env(),
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
+
+
+def stop(proc: subprocess.Popen[bytes]) -> None:
+    if proc.poll() is None:
+        proc.kill()
+    proc.wait(timeout=10)
+
+
+@pytest.mark.timeout(90)
+def test_a_coordinator_decides_through_dask_processes_and_outlives_its_scheduler(
+    tmp_path: Path,
+) -> None:
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    scheduler = dask(
+        "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard",
+        log=tmp_path / "scheduler.log",
+    )  # fmt: skip
+    worker = None
+    try:
+        wait_for(lambda: "Scheduler at" in (tmp_path / "scheduler.log").read_text(), 30, "it")
+        worker = dask(
+            "worker", address, "--nthreads", "1", "--no-nanny", "--host", "127.0.0.1",
+            "--no-dashboard", log=tmp_path / "worker.log",
+        )  # fmt: skip
+        fleet = Fleet(tmp_path, "test/dask")
+        log = tmp_path / "coordinator.log"
+        with (
+            fleet.router(),
+            fleet.coordinator(
+                tmp_path / "voa.db", VOA_MAX_CANDIDATES="4", VOA_DASK_SCHEDULER=address
+            ) as (coord, api),
+            fleet.session() as bus,
+        ):
+            assert f"VOA on the Dask cluster at {address}: 1 worker threads" in log.read_text()
+            fake_robot(bus, "a1", steps=3, known=online(api, "a1"))
+            fake_robot(bus, "b2", steps=2, known=online(api, "b2"))
+            wait_for(lambda: api.get("/decisions").json()["total"], 30, "a decision")
+            stop(scheduler)
+            # A new plan needs a new table: its chunk finds the scheduler gone.
+            bus.session.put(fleet.keys.plan("a1"), plan_bytes("a1", plan_id="p2"))
+            time.sleep(0.3)
+            bus.session.put(fleet.keys.belief("a1"), belief_bytes("a1", 3, 0, plan_id="p2"))
+            wait_for(lambda: "Dask scheduler at" in log.read_text(), 30, "the loss logged")
+            assert "lost" in log.read_text()
+            assert coord.poll() is None and api.get("/health").json()["ok"]
+    finally:
+        for proc in (worker, scheduler):
+            if proc is not None:
+                stop(proc)
+
+
+@pytest.mark.timeout(60)
+def test_a_coordinator_without_its_scheduler_stops_with_the_reason(tmp_path: Path) -> None:
+    address = f"tcp://127.0.0.1:{free_port()}"
+    fleet = Fleet(tmp_path, "test/dask-down")
+    log = tmp_path / "coordinator.log"
+    args = coordinator_args(fleet.endpoint, fleet.fleet, free_port(), tmp_path / "voa.db")
+    with fleet.router(), voa(*args, log=log, env={"VOA_DASK_SCHEDULER": address}) as proc:
+        assert proc.wait(timeout=45) != 0
+    assert f"no Dask scheduler answered at {address}" in log.read_text()
