@@ -58,6 +58,42 @@ def test_load_bench_small_scale_loses_nothing_and_reports_every_field() -> None:
     assert doc["sse_clients"] == 0 and "sse_lag_p99_ms" not in doc
 
 
+@pytest.mark.timeout(120)
+def test_load_bench_on_a_dask_local_cluster_loses_nothing_and_counts_its_workers() -> None:
+    """``--dask-workers 2``: the coordinator computes on a LocalCluster the bench started
+    (VOA_DASK_SCHEDULER), whose worker processes' CPU is counted as the VOA workers'."""
+    argv = ["load-bench", "--robots", "20", "--duration", "3", "--rest-rps", "50"]
+    done = subprocess.run(
+        [sys.executable, "-m", "coordinator.cli.main", *argv, "--dask-workers", "2", "--json"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=100,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    doc = json.loads(done.stdout)
+    assert doc["dask_workers"] == 2 and "LocalCluster of 2 workers" in doc["setting"]
+    assert doc["lost"] == 0 and doc["untimed"] == 0 and doc["voa_compute_errors"] == 0
+    assert doc["voa_computations"] > 0 and doc["cpu_cores"]["voa_workers"] > 0
+    assert doc["targets"]["no_lost_beliefs"]
+
+
+@pytest.mark.timeout(60)
+def test_the_overhead_bench_times_both_pools_on_the_same_chunks(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """``--dask-overhead``'s measurement on its small chunk, a few repeats: both pools give
+    engine times and round trips, each round trip above its engine time."""
+    from coordinator.bench import dask_bench
+
+    monkeypatch.setattr(dask_bench, "REPEATS", dict.fromkeys(dask_bench.REPEATS, 3))
+    small = [c for c in dask_bench.cases() if c.name == "small"]
+    figures = dask_bench.measure(1, small)["small"]
+    assert set(figures) == {"local", "dask"}
+    for timing in figures.values():
+        assert 0 < timing.engine_s < timing.round_trip_s < 5 and timing.overhead_s > 0
+
+
 def test_load_bench_real_setting_tiny_both_kinds_tables_and_targets() -> None:
     """A floor plan at 0.05 m, free-space paths, both kinds, 15 candidates: every belief
     reaches a decision (most from the robots' VOA tables, since the beliefs follow the

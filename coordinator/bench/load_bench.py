@@ -94,6 +94,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     import numpy as np
 
+    from coordinator.bench.dask_bench import Cluster
     from robots.model.costmap import CostMap
     from robots.model.motion import MotionNoise, Plan
     from robots.model.sensing import Landmarks
@@ -146,6 +147,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--debounce", type=float, default=0.02, help="VOA_DEBOUNCE_S (0.02, the service default)"
     )
     p.add_argument("--workers", type=int, default=1, help="VOA_WORKERS (1, the service default)")
+    p.add_argument(
+        "--dask-workers",
+        type=int,
+        default=0,
+        metavar="N",
+        help="VOA on a Dask LocalCluster of N worker processes (VOA_DASK_SCHEDULER) instead "
+        "of VOA_WORKERS (0: the local pool)",
+    )
+    p.add_argument(
+        "--dask-overhead",
+        action="store_true",
+        help="no fleet: time chunks through the local pool and a LocalCluster of "
+        "--dask-workers (else --workers) workers each (coordinator/bench/dask_bench.py)",
+    )
     p.add_argument("--probes", type=int, default=5, help="robots probed end to end (5)")
     p.add_argument(
         "--sse-clients",
@@ -513,19 +528,32 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    if args.sse_clients < 0:
-        print("voa: error: --sse-clients must not be negative", file=sys.stderr)
+    if args.sse_clients < 0 or args.dask_workers < 0:
+        print("voa: error: --sse-clients and --dask-workers must not be negative", file=sys.stderr)
         return 2
+    if args.dask_overhead:
+        from coordinator.bench.dask_bench import overhead
+
+        return overhead(args)
     try:
         setting = build_setting(args, log)
     except BenchError as exc:
         print(f"voa: error: {exc}", file=sys.stderr)
         return 2
-    with tempfile.TemporaryDirectory(prefix="voa-loadbench-") as tmp:
-        return _run(args, setting, Path(tmp), log)
+    with contextlib.ExitStack() as stack:
+        tmp = stack.enter_context(tempfile.TemporaryDirectory(prefix="voa-loadbench-"))
+        cluster = None
+        if args.dask_workers:
+            from coordinator.bench.dask_bench import local_cluster
+
+            log(f"Dask LocalCluster of {args.dask_workers} workers")
+            cluster = stack.enter_context(local_cluster(args.dask_workers))
+        return _run(args, setting, Path(tmp), log, cluster)
 
 
-def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int:
+def _run(
+    args: argparse.Namespace, setting: Setting, tmp: Path, log: Any, cluster: Cluster | None
+) -> int:
     import httpx
     import numpy as np
 
@@ -570,12 +598,15 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
     }
     if getattr(args, "fix_cov", None):
         env["VOA_FIX_COV"] = args.fix_cov
+    pool = f"VOA_WORKERS={args.workers}"
+    if cluster is not None:
+        env["VOA_DASK_SCHEDULER"] = cluster.address
+        pool = f"VOA_DASK_SCHEDULER=LocalCluster of {args.dask_workers} workers"
     m = setting.plans[0][0].m
     described = (
         f"{n} robots at {rate:g} Hz for {args.duration:g} s; {setting.description}, "
         f"{_noise_text(setting.noise)}, VOA_KINDS={kinds}, VOA_MAX_CANDIDATES={args.candidates}"
-        f", VOA_DEBOUNCE_S={args.debounce:g}, VOA_WORKERS={args.workers}; REST {args.rest_rps:g}"
-        " rps"
+        f", VOA_DEBOUNCE_S={args.debounce:g}, {pool}; REST {args.rest_rps:g} rps"
         + (
             f"; {len(setting.landmarks.points)} landmarks ({setting.landmarks_path})"
             if setting.landmarks is not None
@@ -632,6 +663,7 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
         "max_candidates": args.candidates,
         "debounce_s": args.debounce,
         "workers": args.workers,
+        "dask_workers": args.dask_workers,
         "sse_clients": args.sse_clients,
     }
     token = viewer_token(tmp / "voa.db")
@@ -751,7 +783,8 @@ def _run(args: argparse.Namespace, setting: Setting, tmp: Path, log: Any) -> int
                         if rid in probes:
                             rest.probe(rid, seq, t_sent)
 
-                workers = _children(coord.proc.pid)
+                # The local pool's workers are the coordinator's children; a cluster's, ours.
+                workers = _children(coord.proc.pid) if cluster is None else cluster.pids
 
                 def cpu() -> dict[str, float]:
                     return {
