@@ -117,6 +117,54 @@ services:
       timeout: 10s
       retries: 3
 
+  # VOA on a Dask cluster (README, "VOA on a Dask cluster"): a scheduler and two workers run
+  # from the coordinator's image (the workers import the engine), only with the profile `dask`;
+  # docker-compose.dask.yml points the coordinator at the scheduler:
+  #   docker compose -f docker-compose.yml -f docker-compose.dask.yml --profile dask up
+  # Each probe asks the process's own HTTP server for /health (no dashboard is installed).
+  dask-scheduler:
+    build: .
+    image: voa-fleet
+    restart: unless-stopped
+    profiles: ["dask"]
+    entrypoint: ["dask"]
+    command: ["scheduler", "--port", "8786", "--dashboard-address", "127.0.0.1:8787"]
+    # Workers on other hosts dial this port: publish it on the site's network to add them
+    # (the scheduler runs whatever its clients send: a trusted network only, or Dask's TLS).
+    ports:
+      - "127.0.0.1:8786:8786"
+    healthcheck:
+      test: ["CMD", "voa", "healthcheck", "--http", "http://127.0.0.1:8787/health"]
+      interval: 10s
+      timeout: 5s
+      retries: 5
+
+  # One thread each: the engine is single-threaded numpy, and a second thread would only
+  # share the core.  More workers: --scale dask-worker=N, or `dask worker` on other hosts.
+  dask-worker:
+    build: .
+    image: voa-fleet
+    restart: unless-stopped
+    profiles: ["dask"]
+    deploy:
+      replicas: 2
+    entrypoint: ["dask"]
+    command:
+      - "worker"
+      - "tcp://dask-scheduler:8786"
+      - "--nthreads"
+      - "1"
+      - "--dashboard-address"
+      - "127.0.0.1:8789"
+    depends_on:
+      dask-scheduler:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "voa", "healthcheck", "--http", "http://127.0.0.1:8789/health"]
+      interval: 10s
+      timeout: 5s
+      retries: 5
+
 volumes:
   voa-data:
 

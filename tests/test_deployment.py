@@ -76,7 +76,7 @@ def test_commands_exist_and_parse(name: str) -> None:
 def test_every_variable_is_read_by_the_code() -> None:
     known = known_variables()
     for name, service in voa_services().items():
-        for var in service["environment"]:
+        for var in service.get("environment", {}):  # the Dask services set none
             assert var in known, f"{name} sets {var}, which no module reads"
 
 
@@ -202,3 +202,70 @@ def test_the_commented_landmarks_example_uncommented_is_a_working_configuration(
         0.0,
         0.01,
     )
+
+
+def test_the_dask_profile_runs_a_cluster_from_the_image_and_the_override_points_at_it() -> None:
+    """The profile ``dask``: a scheduler and two single-threaded workers from the
+    coordinator's image, dialling the scheduler's port; docker-compose.dask.yml gives the
+    coordinator that scheduler and waits for it; without both the fleet is unchanged."""
+    doc = compose()
+    services = doc["services"]
+    dask = {n: s for n, s in services.items() if "dask" in s.get("profiles", [])}
+    assert set(dask) == {"dask-scheduler", "dask-worker"}
+    assert all(not s.get("profiles") for n, s in services.items() if n not in dask)
+    for service in dask.values():
+        assert service["image"] == services["coordinator"]["image"] == "voa-fleet"
+        assert service["build"] == "." and service["entrypoint"] == ["dask"]
+    scheduler, worker = dask["dask-scheduler"]["command"], dask["dask-worker"]["command"]
+    assert scheduler[:3] == ["scheduler", "--port", "8786"]
+    assert worker[:2] == ["worker", "tcp://dask-scheduler:8786"]
+    assert worker[worker.index("--nthreads") + 1] == "1"
+    assert dask["dask-worker"]["deploy"]["replicas"] == 2
+    for service in dask.values():  # each probe asks the process's own HTTP server
+        command = service["command"]
+        http = command[command.index("--dashboard-address") + 1]
+        assert service["healthcheck"]["test"][-1] == f"http://{http}/health"
+    assert "VOA_DASK_SCHEDULER" not in services["coordinator"]["environment"]
+    over = yaml.safe_load((ROOT / "docker-compose.dask.yml").read_text())
+    assert set(over["services"]) == {"coordinator"}
+    coordinator = over["services"]["coordinator"]
+    assert coordinator["environment"] == {"VOA_DASK_SCHEDULER": worker[1]}
+    assert "VOA_DASK_SCHEDULER" in known_variables()
+    assert coordinator["depends_on"]["dask-scheduler"]["condition"] == "service_healthy"
+    assert "--profile dask" in (ROOT / "docker-compose.dask.yml").read_text()
+
+
+def test_the_dask_services_commands_and_probes_work_against_live_processes() -> None:
+    """The profile's commands, run here as they are (on 127.0.0.1 and free ports instead of
+    the containers' names and fixed ones), start a scheduler and a worker whose health
+    probes answer where the services' probes ask."""
+    services = compose()["services"]
+    port, scheduler_http, worker_http = free_port(), free_port(), free_port()
+
+    def local(argv: list[str], http: int) -> list[str]:
+        at = argv.index("--dashboard-address") + 1
+        argv = [*argv[:at], f"127.0.0.1:{http}", *argv[at + 1 :]]
+        argv = [a.replace("dask-scheduler:8786", f"127.0.0.1:{port}") for a in argv]
+        return [sys.executable, "-m", "dask", *argv]
+
+    scheduler = local(services["dask-scheduler"]["command"], scheduler_http)
+    scheduler[scheduler.index("--port") + 1] = str(port)
+    worker = local(services["dask-worker"]["command"], worker_http)
+    procs = [subprocess.Popen([*scheduler, "--host", "127.0.0.1"], stderr=subprocess.DEVNULL)]
+    try:
+        assert wait_for_port(port, 30)
+        procs.append(subprocess.Popen([*worker, "--host", "127.0.0.1"], stderr=subprocess.DEVNULL))
+        for name, http in (("dask-scheduler", scheduler_http), ("dask-worker", worker_http)):
+            test = services[name]["healthcheck"]["test"]
+            assert test[:4] == ["CMD", "voa", "healthcheck", "--http"]
+            assert test[4].startswith("http://127.0.0.1:") and test[4].endswith("/health")
+            url = f"http://127.0.0.1:{http}/health"
+            assert wait_until(lambda url=url: probe("--http", url, "--timeout", "2") == 0, 30)
+    finally:
+        for proc in reversed(procs):
+            proc.terminate()
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5)
