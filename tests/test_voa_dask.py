@@ -26,6 +26,7 @@ from processes import (
     coordinator_args,
     fake_robot,
     free_port,
+    metrics,
     online,
     plan_bytes,
     voa,
@@ -195,6 +196,10 @@ def test_a_coordinator_decides_through_dask_processes_and_outlives_its_scheduler
             bus.session.put(fleet.keys.belief("a1"), belief_bytes("a1", 3, 0, plan_id="p2"))
             wait_for(lambda: "Dask scheduler at" in log.read_text(), 30, "the loss logged")
             assert "lost" in log.read_text()
+            losses = wait_for(
+                lambda: metrics(api).get("voa_dask_scheduler_losses_total"), 10, "the count"
+            )
+            assert losses == 1
             assert coord.poll() is None and api.get("/health").json()["ok"]
     finally:
         for proc in (worker, scheduler):

@@ -126,6 +126,18 @@ class _VoaCollector:
             "VOA computations that failed.",
             value=service.pipeline.compute_errors,
         )
+        pool = service.pipeline.pool
+        yield CounterMetricFamily(
+            "voa_pool_restarts_total",
+            "VOA pools rebuilt after a worker died, or Dask clients made after a lost scheduler.",
+            value=pool.restarts if pool is not None else 0,
+        )
+        if pool is not None and hasattr(pool, "scheduler_losses"):
+            yield CounterMetricFamily(
+                "voa_dask_scheduler_losses_total",
+                "Times the Dask scheduler computing VOA was lost (VOA_DASK_SCHEDULER).",
+                value=pool.scheduler_losses,
+            )
         yield CounterMetricFamily(
             "voa_refused_transitions_total",
             "Decision status changes the lifecycle does not allow, refused (store.TRANSITIONS).",

@@ -131,6 +131,11 @@ class VoaPipeline:
         self._thread = threading.Thread(target=self._run, name="voa-worker", daemon=True)
         self._thread.start()
 
+    @property
+    def pool(self) -> Pool | None:
+        """The pool computing VOA (None before ``start``)."""
+        return self._pool
+
     def stop(self, timeout: float = 15.0) -> None:
         self._stop.set()
         self.shared.wake.set()

@@ -4,7 +4,8 @@
 The jobs are the same pure :class:`~coordinator.decide.scoring.TableJob` chunks.  The map and
 the settings are what every job needs and what is large (a 400×400 map is 1.3 MB, a job a
 few kB), so they go to every worker once per map version — scattered with ``broadcast`` and
-kept as a future — and each task names that future rather than carrying them.  A worker
+kept as a future — and each task names that future rather than carrying them (the
+scheduler's Active Memory Manager, which would drop the copies, is stopped).  A worker
 keeps the scattered map object between tasks, and with it the engine's per-map caches.
 
 What is lost costs a retry, not a decision:
@@ -107,12 +108,18 @@ class DaskPool:
         from distributed import Client
 
         try:
-            return Client(self.address, timeout=self.connect_timeout, set_as_default=False)
+            client = Client(self.address, timeout=self.connect_timeout, set_as_default=False)
         except (OSError, TimeoutError) as exc:
             raise DaskUnavailable(
                 f"no Dask scheduler answered at {self.address} within "
                 f"{self.connect_timeout:g} s: {exc}"
             ) from None
+        # The scheduler's Active Memory Manager drops every copy but one of a key no waiting
+        # task needs: the map's copies on the other workers, and with them the engine's
+        # per-map caches, so each worker would fetch it again and start cold.  The VOA
+        # cluster is the coordinator's own: the manager is stopped (the map stays broadcast).
+        client.amm.stop()
+        return client
 
     @property
     def workers(self) -> int:
