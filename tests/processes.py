@@ -111,19 +111,38 @@ class DroneSim:
             time.sleep(0.02)
 
     def stop(self) -> float:
-        """SIGTERM (after SIGCONT, in case a test froze it), SIGKILL if it is not gone within
-        5 s; how long it took to exit, in seconds."""
+        """:func:`stop` it; how long it took to exit, in seconds."""
         t = time.monotonic()
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGCONT)
-            self.proc.terminate()
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
+        stop(self.proc)
         self._log.close()
         return time.monotonic() - t
+
+
+def stop(proc: subprocess.Popen[Any], timeout: float = 5.0) -> None:
+    """SIGTERM (after SIGCONT, in case a test froze it), SIGKILL if it is not gone within
+    ``timeout`` s."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGCONT)
+        proc.terminate()
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout)
+
+
+@contextmanager
+def program(argv: list[str], log: Path) -> Iterator[subprocess.Popen[bytes]]:
+    """Run ``argv`` (any program: e.g. ``dask scheduler``), its output in ``log``; :func:`stop`
+    it on the way out whatever happened (SIGTERM first: it may have children to end)."""
+    with log.open("ab") as out:
+        proc = subprocess.Popen(
+            argv, cwd=ROOT, env=clean_env(), stdout=out, stderr=subprocess.STDOUT
+        )
+        try:
+            yield proc
+        finally:
+            stop(proc, timeout=10.0)
 
 
 def coordinator_args(endpoint: str, fleet: str, api_port: int, db: Path) -> tuple[str, ...]:

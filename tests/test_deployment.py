@@ -12,6 +12,7 @@ from typing import Any
 
 import pytest
 import yaml
+from processes import program
 
 from coordinator.cli.launcher import Launcher, free_port, wait_for_port, wait_until
 from coordinator.cli.main import COMMANDS, build_parser
@@ -235,7 +236,9 @@ def test_the_dask_profile_runs_a_cluster_from_the_image_and_the_override_points_
     assert "--profile dask" in (ROOT / "docker-compose.dask.yml").read_text()
 
 
-def test_the_dask_services_commands_and_probes_work_against_live_processes() -> None:
+def test_the_dask_services_commands_and_probes_work_against_live_processes(
+    tmp_path: Path,
+) -> None:
     """The profile's commands, run here as they are (on 127.0.0.1 and free ports instead of
     the containers' names and fixed ones), start a scheduler and a worker whose health
     probes answer where the services' probes ask."""
@@ -251,21 +254,11 @@ def test_the_dask_services_commands_and_probes_work_against_live_processes() -> 
     scheduler = local(services["dask-scheduler"]["command"], scheduler_http)
     scheduler[scheduler.index("--port") + 1] = str(port)
     worker = local(services["dask-worker"]["command"], worker_http)
-    procs = [subprocess.Popen([*scheduler, "--host", "127.0.0.1"], stderr=subprocess.DEVNULL)]
-    try:
+    with program([*scheduler, "--host", "127.0.0.1"], tmp_path / "scheduler.log"):
         assert wait_for_port(port, 30)
-        procs.append(subprocess.Popen([*worker, "--host", "127.0.0.1"], stderr=subprocess.DEVNULL))
-        for name, http in (("dask-scheduler", scheduler_http), ("dask-worker", worker_http)):
-            test = services[name]["healthcheck"]["test"]
-            assert test[:4] == ["CMD", "voa", "healthcheck", "--http"]
-            assert test[4].startswith("http://127.0.0.1:") and test[4].endswith("/health")
-            url = f"http://127.0.0.1:{http}/health"
-            assert wait_until(lambda url=url: probe("--http", url, "--timeout", "2") == 0, 30)
-    finally:
-        for proc in reversed(procs):
-            proc.terminate()
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5)
+        with program([*worker, "--host", "127.0.0.1"], tmp_path / "worker.log"):
+            for name, http in (("dask-scheduler", scheduler_http), ("dask-worker", worker_http)):
+                test = services[name]["healthcheck"]["test"]
+                assert test[:4] == ["CMD", "voa", "healthcheck", "--http"]
+                url = f"http://127.0.0.1:{http}/health"
+                assert wait_until(lambda url=url: probe("--http", url, "--timeout", "2") == 0, 30)

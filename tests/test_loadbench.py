@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -29,19 +30,27 @@ from robots.model.motion import MotionNoise, Plan, belief_covariances
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_load_bench_small_scale_loses_nothing_and_reports_every_field() -> None:
-    t0 = time.monotonic()
-    argv = ["load-bench", "--robots", "20", "--duration", "3", "--rest-rps", "50"]
+#: The small default setting, briefly.
+SMALL = ("--robots", "20", "--duration", "3", "--rest-rps", "50")
+
+
+def load_bench(*argv: str, timeout: float) -> dict[str, Any]:
+    """``voa load-bench <argv> --json``, which must succeed: its figures."""
     done = subprocess.run(
-        [sys.executable, "-m", "coordinator.cli.main", *argv, "--probes", "2", "--json"],
+        [sys.executable, "-m", "coordinator.cli.main", "load-bench", *argv, "--json"],
         cwd=ROOT,
         capture_output=True,
         text=True,
-        timeout=60,
+        timeout=timeout,
     )
     assert done.returncode == 0, done.stderr[-2000:]
+    return dict(json.loads(done.stdout))
+
+
+def test_load_bench_small_scale_loses_nothing_and_reports_every_field() -> None:
+    t0 = time.monotonic()
+    doc = load_bench(*SMALL, "--probes", "2", timeout=60)
     assert time.monotonic() - t0 < 40
-    doc = json.loads(done.stdout)
     for name in (
         "robots rate sent accounted lost latency_p50_ms latency_p99_ms rest_robots_p99_ms "
         "rest_decisions_p99_ms rest_health_p99_ms baseline_bus_p99_ms ratios machine targets"
@@ -62,16 +71,7 @@ def test_load_bench_small_scale_loses_nothing_and_reports_every_field() -> None:
 def test_load_bench_on_a_dask_local_cluster_loses_nothing_and_counts_its_workers() -> None:
     """``--dask-workers 2``: the coordinator computes on a LocalCluster the bench started
     (VOA_DASK_SCHEDULER), whose worker processes' CPU is counted as the VOA workers'."""
-    argv = ["load-bench", "--robots", "20", "--duration", "3", "--rest-rps", "50"]
-    done = subprocess.run(
-        [sys.executable, "-m", "coordinator.cli.main", *argv, "--dask-workers", "2", "--json"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=100,
-    )
-    assert done.returncode == 0, done.stderr[-2000:]
-    doc = json.loads(done.stdout)
+    doc = load_bench(*SMALL, "--dask-workers", "2", timeout=100)
     assert doc["dask_workers"] == 2 and "LocalCluster of 2 workers" in doc["setting"]
     assert doc["lost"] == 0 and doc["untimed"] == 0 and doc["voa_compute_errors"] == 0
     assert doc["voa_computations"] > 0 and doc["cpu_cores"]["voa_workers"] > 0

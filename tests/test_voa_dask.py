@@ -9,7 +9,6 @@ from __future__ import annotations
 import os
 import queue
 import signal
-import subprocess
 import sys
 import time
 from collections.abc import Iterator
@@ -19,21 +18,22 @@ from typing import Any
 import numpy as np
 import pytest
 from processes import (
-    ROOT,
     Fleet,
     belief_bytes,
-    clean_env,
     coordinator_args,
     fake_robot,
     free_port,
     metrics,
     online,
     plan_bytes,
+    program,
+    stop,
     voa,
     wait_for,
 )
 from table_jobs import CMAP, SETTINGS, job, score
 
+from coordinator.cli.launcher import wait_for_port
 from coordinator.decide.scoring import TableJob, TableResult, compute_table
 from coordinator.service.voa_dask import DaskPool, DaskUnavailable, EngineInputs
 from robots.model.costmap import CostMap
@@ -141,22 +141,9 @@ def test_a_scheduler_that_does_not_answer_is_a_clear_error_at_start() -> None:
     assert time.monotonic() - t0 < 15
 
 
-def dask(*args: str, log: Path) -> subprocess.Popen[bytes]:
+def dask(*args: str, log: Path) -> Any:
     """``dask <args>`` (the CLI of the installed ``distributed``), its output in ``log``."""
-    with log.open("ab") as out:
-        return subprocess.Popen(
-            [sys.executable, "-m", "dask", *args],
-            cwd=ROOT,
-            env=clean_env(),
-            stdout=out,
-            stderr=subprocess.STDOUT,
-        )
-
-
-def stop(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        proc.kill()
-    proc.wait(timeout=10)
+    return program([sys.executable, "-m", "dask", *args], log)
 
 
 @pytest.mark.timeout(90)
@@ -165,20 +152,14 @@ def test_a_coordinator_decides_through_dask_processes_and_outlives_its_scheduler
 ) -> None:
     port = free_port()
     address = f"tcp://127.0.0.1:{port}"
-    scheduler = dask(
-        "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard",
-        log=tmp_path / "scheduler.log",
-    )  # fmt: skip
-    worker = None
-    try:
-        wait_for(lambda: "Scheduler at" in (tmp_path / "scheduler.log").read_text(), 30, "it")
-        worker = dask(
-            "worker", address, "--nthreads", "1", "--no-nanny", "--host", "127.0.0.1",
-            "--no-dashboard", log=tmp_path / "worker.log",
-        )  # fmt: skip
-        fleet = Fleet(tmp_path, "test/dask")
-        log = tmp_path / "coordinator.log"
+    fleet = Fleet(tmp_path, "test/dask")
+    log = tmp_path / "coordinator.log"
+    scheduler_args = ("scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard")
+    worker_args = ("worker", address, "--nthreads", "1", "--host", "127.0.0.1", "--no-dashboard")
+    with dask(*scheduler_args, log=tmp_path / "scheduler.log") as scheduler:
+        assert wait_for_port(port, 30)
         with (
+            dask(*worker_args, "--no-nanny", log=tmp_path / "worker.log"),
             fleet.router(),
             fleet.coordinator(
                 tmp_path / "voa.db", VOA_MAX_CANDIDATES="4", VOA_DASK_SCHEDULER=address
@@ -201,10 +182,6 @@ def test_a_coordinator_decides_through_dask_processes_and_outlives_its_scheduler
             )
             assert losses == 1
             assert coord.poll() is None and api.get("/health").json()["ok"]
-    finally:
-        for proc in (worker, scheduler):
-            if proc is not None:
-                stop(proc)
 
 
 @pytest.mark.timeout(60)
