@@ -28,7 +28,12 @@ def compose() -> dict[str, Any]:
 
 
 def voa_services() -> dict[str, dict[str, Any]]:
-    return {n: s for n, s in compose()["services"].items() if s.get("image") == "voa-fleet"}
+    """The services that run a ``voa`` sub-command (the Dask profile's run ``dask``)."""
+    return {
+        n: s
+        for n, s in compose()["services"].items()
+        if s.get("image") == "voa-fleet" and "entrypoint" not in s
+    }
 
 
 def known_variables() -> set[str]:
@@ -77,7 +82,7 @@ def test_commands_exist_and_parse(name: str) -> None:
 def test_every_variable_is_read_by_the_code() -> None:
     known = known_variables()
     for name, service in voa_services().items():
-        for var in service.get("environment", {}):  # the Dask services set none
+        for var in service["environment"]:
             assert var in known, f"{name} sets {var}, which no module reads"
 
 

@@ -764,8 +764,8 @@ def test_the_secure_compose_variant_gives_each_service_its_own_files_only(
     assert "--robots" in services["robots"]["command"] and "3" in services["robots"]["command"]
     names = alternative_names((folder / "router.crt").read_bytes())
     for name, service in services.items():
-        if service.get("image") != "voa-fleet":
-            continue
+        if service.get("image") != "voa-fleet" or "entrypoint" in service:
+            continue  # the Dask profile's services run `dask`, off the bus
         env = service["environment"]
         for var in env:
             assert var in known, f"{name} sets {var}, which no module reads"

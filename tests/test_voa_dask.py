@@ -175,8 +175,8 @@ def test_a_coordinator_decides_through_dask_processes_and_outlives_its_scheduler
             bus.session.put(fleet.keys.plan("a1"), plan_bytes("a1", plan_id="p2"))
             time.sleep(0.3)
             bus.session.put(fleet.keys.belief("a1"), belief_bytes("a1", 3, 0, plan_id="p2"))
-            wait_for(lambda: "Dask scheduler at" in log.read_text(), 30, "the loss logged")
-            assert "lost" in log.read_text()
+            lost = f"Dask cluster at {address} lost"
+            wait_for(lambda: lost in log.read_text(), 30, "the loss logged")
             losses = wait_for(
                 lambda: metrics(api).get("voa_dask_scheduler_losses_total"), 10, "the count"
             )

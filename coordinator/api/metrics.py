@@ -135,7 +135,7 @@ class _VoaCollector:
         if pool is not None and hasattr(pool, "scheduler_losses"):
             yield CounterMetricFamily(
                 "voa_dask_scheduler_losses_total",
-                "Times the Dask scheduler computing VOA was lost (VOA_DASK_SCHEDULER).",
+                "Times the Dask cluster computing VOA was lost: its scheduler, or every worker.",
                 value=pool.scheduler_losses,
             )
         yield CounterMetricFamily(

@@ -164,7 +164,7 @@ class DaskPool:
             return
         if self._down:
             self._down = False
-            log.warning("Dask scheduler at %s reachable again", self.address)
+            log.warning("Dask cluster at %s usable again", self.address)
 
         def finished(f: Any) -> None:
             results = self._results(f, chunk)
@@ -190,14 +190,14 @@ class DaskPool:
             return failed(chunk, f"VOA worker failed: {exc}", died=False)
 
     def _lost(self, why: str) -> None:
-        """Count a lost scheduler once per outage, and look for a new one when the client
-        has given up."""
+        """Count a lost cluster (its scheduler gone, or every worker) once per outage, and
+        look for a new scheduler when the client has given up on the old one."""
         with self._lock:
             if not self._down:
                 self._down = True
                 self.scheduler_losses += 1
                 log.error(
-                    "Dask scheduler at %s lost (%s): VOA jobs fail until it is back (loss %d)",
+                    "Dask cluster at %s lost (%s): VOA jobs fail until it is back (loss %d)",
                     self.address,
                     why,
                     self.scheduler_losses,
