@@ -12,6 +12,7 @@ import signal
 import sys
 import time
 from collections.abc import Iterator
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
@@ -182,6 +183,52 @@ def test_a_coordinator_decides_through_dask_processes_and_outlives_its_scheduler
             )
             assert losses == 1
             assert coord.poll() is None and api.get("/health").json()["ok"]
+
+
+@pytest.mark.timeout(90)
+def test_a_scheduler_lost_and_back_costs_failed_chunks_then_a_new_client_and_scatter(
+    tmp_path: Path,
+) -> None:
+    """While the scheduler is away a chunk comes back ``worker_died`` (a second later, not at
+    once); once the client has given up on it and a scheduler answers at the address again,
+    the pool makes a new client, scatters the map to the new cluster and its chunks are
+    scored again."""
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    scheduler_args = ("scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard")
+    worker_args = ("worker", address, "--nthreads", "1", "--host", "127.0.0.1", "--no-dashboard")
+
+    def cluster(n: int) -> Any:
+        log = tmp_path / f"cluster{n}.log"
+        stack = ExitStack()
+        stack.enter_context(dask(*scheduler_args, log=log))
+        assert wait_for_port(port, 30)
+        stack.enter_context(dask(*worker_args, "--no-nanny", log=log))
+        return stack
+
+    jobs = [job(i) for i in range(3)]
+    with cluster(1) as first:
+        pool = DaskPool(SETTINGS, CMAP, address, connect_timeout=2.0)
+        try:
+            check_equal(score(pool, jobs), jobs, CMAP)
+            first.close()  # scheduler and worker gone
+            t0 = time.monotonic()
+            lost = score(pool, jobs)
+            assert all(r.worker_died and r.table is None for r in lost)
+            assert time.monotonic() - t0 >= 0.9 and pool.scheduler_losses == 1
+            # The client gives up after its 2 s: from then on the pool tries new ones.
+            wait_for(lambda: pool._client.status == "closed", 20, "the client to give up")
+            score(pool, jobs)  # finds it closed: a new client is looked for
+            with cluster(2):
+
+                def scored() -> list[TableResult] | None:
+                    results = score(pool, jobs)
+                    return None if any(r.table is None for r in results) else results
+
+                check_equal(wait_for(scored, 60, "chunks scored again"), jobs, CMAP)
+                assert pool.scatters == 2 and pool.scheduler_losses == 1 and pool.restarts == 1
+        finally:
+            pool.close()
 
 
 @pytest.mark.timeout(60)
