@@ -113,13 +113,12 @@ class Service:
         self._bus = self._bus_cm.__enter__()
         try:
             self._declare()
+            if leads:
+                self._take_charge(reloaded)  # a Dask scheduler that does not answer stops us
         except BaseException:
             self._bus_cm.__exit__(None, None, None)
             raise
-        self.ticker.start()
-        if leads:
-            self._take_charge(reloaded)
-        else:
+        if not leads:
             leader = self.leadership.leader()
             log.info(
                 "standby for fleet %s: %s leads (%s); taking over when it stops",
@@ -127,6 +126,7 @@ class Service:
                 leader.name if leader else "another coordinator",
                 leader.url if leader else "?",
             )
+        self.ticker.start()
         self.leadership.start(self._promote, self.on_lead_lost)
         log.info(
             "coordinator up: fleet %s via %s, map %s (%s), normalisation %s",
