@@ -251,7 +251,7 @@ def test_the_dask_profile_runs_a_cluster_from_the_image_and_the_override_points_
     assert set(dask) == {"dask-scheduler", "dask-worker"}
     optional = {"dask", "mesh"}  # the profiles; without them the fleet is unchanged
     assert all(set(s.get("profiles", [])) <= optional for s in services.values())
-    assert all(not s.get("profiles") for n, s in services.items() if n not in dask | {"zenoh2"})
+    assert all(not s.get("profiles") for n, s in services.items() if n not in {*dask, "zenoh2"})
     for service in dask.values():
         assert service["image"] == services["coordinator"]["image"] == "voa-fleet"
         assert service["build"] == "." and service["entrypoint"] == ["dask"]
