@@ -240,3 +240,36 @@ def test_a_coordinator_without_its_scheduler_stops_with_the_reason(tmp_path: Pat
     with fleet.router(), voa(*args, log=log, env={"VOA_DASK_SCHEDULER": address}) as proc:
         assert proc.wait(timeout=45) != 0
     assert f"no Dask scheduler answered at {address}" in log.read_text()
+
+
+@pytest.mark.timeout(90)
+def test_background_chunks_wait_for_the_urgent_ones(pool: DaskPool) -> None:
+    """Tables filled in ahead go out two per worker (``fills_per_worker``) at a lower task
+    priority: a chunk a belief waits for, submitted after them, runs as soon as a worker is
+    free — not behind every background chunk, as first-in first-out would have it."""
+    import threading
+
+    assert pool.fills_per_worker == 2
+    order: list[str] = []
+    lock = threading.Lock()
+    finished = threading.Event()
+
+    def done(label: str) -> Any:
+        def record(results: list[TableResult]) -> None:
+            assert all(r.error is None for r in results), results[0].error
+            with lock:
+                order.append(label)
+                if len(order) == 7:
+                    finished.set()
+
+        return record
+
+    heavy = [job(i) for i in range(25)]  # about a second a chunk on one worker
+    for b in range(6):  # three per worker: two running or sent, the rest queued
+        pool.submit(heavy, done(f"background-{b}"), background=True)
+    time.sleep(0.05)
+    pool.submit([job(0)], done("urgent"))
+    assert finished.wait(60), order
+    # Behind at most the two a worker holds (running, and sent ahead), so ahead of the two
+    # still queued when it came; first in, first out would put it last.
+    assert order.index("urgent") <= 4, order

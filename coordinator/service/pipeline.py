@@ -253,7 +253,11 @@ class VoaPipeline:
         stay due, their jobs not built until there is room, and are built then from their
         latest beliefs."""
         chunk = self._chunk_size()
-        room = (2 * self._workers() - self._chunks_out) * chunk
+        workers = self._workers()
+        # Background chunks count one per worker at most: beyond that (a pool that runs
+        # urgent chunks first, ``fills_per_worker``) they never hold up a job of ours.
+        counted = self._chunks_out - self._fills_out + min(self._fills_out, workers)
+        room = (2 * workers - counted) * chunk
         due_before = time.monotonic() - self.shared.settings.debounce_s
         with self.shared.lock:
             if room > 0 and self._blocked:  # waiting for room, which there is now
@@ -359,22 +363,22 @@ class VoaPipeline:
         """Fill in the tables' other steps (those off the candidate lattice), and the tables
         of second assists, a piece at a time and only while the pool is otherwise idle: no
         belief waits for them."""
-        workers = self._workers()
+        out = self._workers() * (self._pool.fills_per_worker if self._pool is not None else 1)
         while (
             self._after_queue
             and not self._blocked
-            and self._fills_out < workers
+            and self._fills_out < out
             and self._chunks_out == self._fills_out
         ):
             job = self._after_job(self._after_queue.popleft())
             if job is not None:
                 self._fills_out += 1
                 self._chunks_out += 1
-                self._pool.submit([job], self._on_results)  # type: ignore[union-attr]
+                self._pool.submit([job], self._on_results, background=True)  # type: ignore[union-attr]
         while (
             self._fill_queue
             and not self._blocked
-            and self._fills_out < workers
+            and self._fills_out < out
             and self._chunks_out == self._fills_out
         ):
             rid, tid = self._fill_queue.popleft()
@@ -389,7 +393,7 @@ class VoaPipeline:
             self._fills_out += 1
             self._chunks_out += 1
             job = fill_job(table, plan.plan, plan.noise, steps, piece=True)
-            self._pool.submit([job], self._on_results)  # type: ignore[union-attr]
+            self._pool.submit([job], self._on_results, background=True)  # type: ignore[union-attr]
 
     def _after_job(self, rid: str) -> TableJob | None:
         """The job of ``rid``'s table of second assists, if it is still wanted."""

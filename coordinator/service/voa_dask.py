@@ -49,6 +49,12 @@ START_WORKERS_S = 60.0
 RETRIES = 2
 #: While the scheduler is away: chunks come back failed this late, new clients this often.
 RETRY_AFTER_S = 1.0
+#: Background chunks out per worker: the scheduler and the workers run urgent chunks first
+#: (task priority), so a second one keeps a worker busy through the first's round trip —
+#: 12–19 ms a chunk here, which one at a time left idle (README: fill pieces 392 → 69).
+FILLS_PER_WORKER = 2
+#: Dask task priority of a background chunk (urgent chunks have the default, 0).
+BACKGROUND_PRIORITY = -1
 
 
 class DaskUnavailable(ConnectionError):
@@ -88,6 +94,7 @@ class DaskPool:
         self.scheduler_losses = 0
         #: Broadcasts of the map and settings (one per map version and connection).
         self.scatters = 0
+        self.fills_per_worker = FILLS_PER_WORKER
         self._lock = threading.Lock()
         self._down = False
         self._closed = False
@@ -146,9 +153,15 @@ class DaskPool:
         self.scatters += 1
         return future
 
-    def submit(self, jobs: Sequence[TableJob], done: Callable[[list[TableResult]], None]) -> None:
+    def submit(
+        self,
+        jobs: Sequence[TableJob],
+        done: Callable[[list[TableResult]], None],
+        background: bool = False,
+    ) -> None:
         """Tabulate ``jobs`` (one chunk) without waiting; ``done`` receives their results
-        from distributed's callback thread (or a timer's, while the scheduler is away)."""
+        from distributed's callback thread (or a timer's, while the scheduler is away).
+        A ``background`` chunk runs after every urgent one the cluster holds."""
         chunk = list(jobs)
         client = self._client
         if client.status != "running" or not self.workers:
@@ -157,7 +170,14 @@ class DaskPool:
             return
         try:
             inputs = self._inputs_future()
-            future = client.submit(table_chunk, inputs, chunk, retries=RETRIES, pure=False)
+            future = client.submit(
+                table_chunk,
+                inputs,
+                chunk,
+                retries=RETRIES,
+                pure=False,
+                priority=BACKGROUND_PRIORITY if background else 0,
+            )
         except Exception as exc:  # it went away between the check and the call
             self._lost(str(exc))
             self._fail_later(chunk, done, f"Dask scheduler unreachable: {exc}")

@@ -81,9 +81,16 @@ class Pool(Protocol):
     def workers(self) -> int: ...
 
     restarts: int
+    #: Background chunks (tables filled in ahead) out per worker at once: one where they
+    #: queue in order with the urgent ones; more where the pool runs urgent chunks first
+    #: (``background``), so a worker need not idle through a background chunk's round trip.
+    fills_per_worker: int
 
     def submit(
-        self, jobs: Sequence[TableJob], done: Callable[[list[TableResult]], None]
+        self,
+        jobs: Sequence[TableJob],
+        done: Callable[[list[TableResult]], None],
+        background: bool = False,
     ) -> None: ...
 
     def pids(self) -> list[int]: ...
@@ -110,6 +117,9 @@ class VoaPool:
             raise ValueError(f"workers must be >= 0, got {workers}")
         self.settings, self.cmap, self.workers = settings, cmap, workers
         self.restarts = 0
+        #: The executor's queue is first in, first out: a second background chunk per
+        #: worker would hold up the urgent chunk submitted after it.
+        self.fills_per_worker = 1
         self._broken = False
         self._pool: ProcessPoolExecutor | None = None
         if workers:
@@ -127,10 +137,16 @@ class VoaPool:
                 pool.submit(_warm)
         return pool
 
-    def submit(self, jobs: Sequence[TableJob], done: Callable[[list[TableResult]], None]) -> None:
+    def submit(
+        self,
+        jobs: Sequence[TableJob],
+        done: Callable[[list[TableResult]], None],
+        background: bool = False,
+    ) -> None:
         """Tabulate ``jobs`` (one chunk) without waiting; ``done`` receives their results, from
         the pool's own thread (or at once, in-process).  A broken pool is rebuilt at the next
-        submission: the jobs it held come back as ``worker_died``."""
+        submission: the jobs it held come back as ``worker_died``.  ``background`` changes
+        nothing here (chunks run in the order they came)."""
         if self._pool is None:
             done([compute_table(self.settings, self.cmap, job) for job in jobs])
             return
