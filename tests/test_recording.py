@@ -348,6 +348,7 @@ def test_the_coordinator_puts_each_drones_status_on_the_bus_only_with_a_drone(
         flies_a_drone=lambda: flies[0],
         helpers=lambda: [],
         clock=time.time,
+        standby=False,
     )
     telemetry = DroneTelemetry(shared)
     with fleet.router(), fleet.session() as bus, fleet.session() as service_bus:
@@ -358,7 +359,10 @@ def test_the_coordinator_puts_each_drones_status_on_the_bus_only_with_a_drone(
             telemetry.bus = service_bus  # what the service does once its session is open
             telemetry.publish()  # no drone attached: nothing sent
             assert telemetry.sent == 0
-            flies[0] = True
+            flies[0] = shared.standby = True
+            telemetry.publish()  # a standby: the active coordinator flies (and reports) them
+            assert telemetry.sent == 0
+            shared.standby = False
             for _ in range(3):
                 telemetry.publish()
             wait_for(lambda: len(heard) >= 6, 10, "six drone messages")
