@@ -273,3 +273,15 @@ def test_background_chunks_wait_for_the_urgent_ones(pool: DaskPool) -> None:
     # Behind at most the two a worker holds (running, and sent ahead), so ahead of the two
     # still queued when it came; first in, first out would put it last.
     assert order.index("urgent") <= 4, order
+
+
+@pytest.mark.timeout(60)
+def test_every_worker_gets_the_malloc_settings_the_engine_needs(pool: DaskPool) -> None:
+    """distributed's nanny fixes glibc's trim and mmap thresholds low (``MALLOC_TRIM_THRESHOLD_``),
+    which more than doubled a table's engine time; the pool's worker plugin raises them on
+    every worker before it runs a chunk."""
+    from coordinator.service.voa_dask import KeepFreedMemory
+
+    plugins = pool._client.run(lambda dask_worker: sorted(dask_worker.plugins))
+    assert len(plugins) == 2
+    assert all(KeepFreedMemory.name in names for names in plugins.values()), plugins

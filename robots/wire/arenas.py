@@ -1,4 +1,5 @@
-"""Fewer glibc malloc arenas in a long-running Zenoh process.
+"""glibc malloc settings for long-running processes: fewer arenas in a Zenoh process, and
+freed memory kept for reuse in a numpy-heavy one.
 
 glibc gives each thread that allocates under contention an arena of its own, up to eight
 per core, and an arena's freed pages stay mapped between its live blocks.  The router's
@@ -15,8 +16,11 @@ import ctypes
 import ctypes.util
 import os
 
-#: ``mallopt``'s parameter number for the arena limit (glibc's ``M_ARENA_MAX``).
+#: ``mallopt``'s parameter numbers (glibc's ``M_ARENA_MAX``, ``M_TRIM_THRESHOLD``,
+#: ``M_MMAP_THRESHOLD``).
 M_ARENA_MAX = -8
+M_TRIM_THRESHOLD = -1
+M_MMAP_THRESHOLD = -3
 #: Arenas a router keeps (the environment's ``MALLOC_ARENA_MAX`` wins when set).
 ROUTER_ARENAS = 2
 
@@ -29,11 +33,17 @@ def limit_arenas(n: int = ROUTER_ARENAS) -> bool:
         raise ValueError("at least one malloc arena")
     if "MALLOC_ARENA_MAX" in os.environ:
         return False
+    return mallopt(M_ARENA_MAX, n)
+
+
+def mallopt(param: int, value: int) -> bool:
+    """glibc's ``mallopt(param, value)``; False when it refused or the C library is not
+    glibc (nothing to do)."""
     name = ctypes.util.find_library("c")
     if name is None:
         return False
-    mallopt = getattr(ctypes.CDLL(name), "mallopt", None)
-    if mallopt is None:
+    call = getattr(ctypes.CDLL(name), "mallopt", None)
+    if call is None:
         return False
-    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
-    return bool(mallopt(M_ARENA_MAX, n))
+    call.argtypes, call.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
+    return bool(call(param, value))
