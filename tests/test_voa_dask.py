@@ -280,8 +280,8 @@ def test_every_worker_gets_the_malloc_settings_the_engine_needs(pool: DaskPool) 
     """distributed's nanny fixes glibc's trim and mmap thresholds low (``MALLOC_TRIM_THRESHOLD_``),
     which more than doubled a table's engine time; the pool's worker plugin raises them on
     every worker before it runs a chunk."""
-    from coordinator.service.voa_dask import KeepFreedMemory
+    from coordinator.service.voa_dask import EngineMalloc
 
     plugins = pool._client.run(lambda dask_worker: sorted(dask_worker.plugins))
     assert len(plugins) == 2
-    assert all(KeepFreedMemory.name in names for names in plugins.values()), plugins
+    assert all(EngineMalloc.name in names for names in plugins.values()), plugins

@@ -37,7 +37,7 @@ from typing import Any
 from distributed import WorkerPlugin
 
 from coordinator.decide.scoring import TableJob, TableResult, compute_table
-from coordinator.service.voa_pool import failed
+from coordinator.service.voa_pool import engine_malloc, failed
 from coordinator.settings import CoordinatorSettings
 from robots.model.costmap import CostMap
 
@@ -57,10 +57,6 @@ RETRY_AFTER_S = 1.0
 FILLS_PER_WORKER = 2
 #: Dask task priority of a background chunk (urgent chunks have the default, 0).
 BACKGROUND_PRIORITY = -1
-#: malloc on the workers: arrays up to this size come from the heap, and the heap keeps
-#: this much free memory before giving it back (see ``KeepFreedMemory``).
-MMAP_THRESHOLD = 64 << 20
-TRIM_THRESHOLD = 256 << 20
 
 
 class DaskUnavailable(ConnectionError):
@@ -75,23 +71,15 @@ class EngineInputs:
     cmap: CostMap
 
 
-class KeepFreedMemory(WorkerPlugin):
-    """A worker plugin: glibc malloc settings under which the engine runs at full speed.
+class EngineMalloc(WorkerPlugin):
+    """A worker plugin: the engine processes' malloc settings (``engine_malloc``) on every
+    worker — distributed's nanny starts them with ``MALLOC_TRIM_THRESHOLD_=65536``, under
+    which a floor-plan table took 265 ms against 115 ms."""
 
-    distributed's nanny starts each worker with ``MALLOC_TRIM_THRESHOLD_=65536``, which
-    also fixes glibc's mmap threshold at 128 kB: every array the engine allocates above that
-    is mapped and unmapped anew, and its pages faulted in each time.  Measured here on the
-    floor-plan setting's first tables: 115 ms a table in a plain process, 265 ms with that
-    variable, 110 ms with both thresholds raised again at run time (``mallopt``).  A worker
-    keeps at most ``TRIM_THRESHOLD`` free beyond what it uses."""
-
-    name = "voa-keep-freed-memory"
+    name = "voa-engine-malloc"
 
     def setup(self, worker: Any) -> None:
-        from robots.wire.arenas import M_MMAP_THRESHOLD, M_TRIM_THRESHOLD, mallopt
-
-        mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD)
-        mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD)
+        engine_malloc()
 
 
 def table_chunk(inputs: EngineInputs, jobs: Sequence[TableJob]) -> list[TableResult]:
@@ -152,7 +140,7 @@ class DaskPool:
         # cluster is the coordinator's own: the manager is stopped (the map stays broadcast).
         client.amm.stop()
         # Every worker, and each one that joins later, before it runs a chunk.
-        client.register_plugin(KeepFreedMemory())
+        client.register_plugin(EngineMalloc())
         return client
 
     @property

@@ -36,15 +36,32 @@ MAX_CHUNK = 16
 
 #: How often a worker checks that the service that started it is still there.
 PARENT_POLL_S = 0.5
+#: malloc in an engine process: arrays up to this size come from the heap, which keeps up
+#: to ``TRIM_THRESHOLD`` free before giving memory back (glibc's own dynamic limits, fixed).
+MMAP_THRESHOLD = 32 << 20
+TRIM_THRESHOLD = 64 << 20
 
 _settings: CoordinatorSettings | None = None
 _cmap: CostMap | None = None
+
+
+def engine_malloc() -> None:
+    """glibc malloc settings under which the engine runs at full speed, whatever the
+    environment says.  ``MALLOC_TRIM_THRESHOLD_`` (which distributed sets for the workers it
+    starts, and so for processes started after it) also pins the mmap threshold at 128 kB,
+    and then every array the engine makes is mapped and faulted in anew: a floor-plan table
+    took 265 ms under it against 115 ms without, and 103 ms with these thresholds."""
+    from robots.wire.arenas import M_MMAP_THRESHOLD, M_TRIM_THRESHOLD, mallopt
+
+    mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD)
+    mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD)
 
 
 def _init(settings: CoordinatorSettings, cmap: CostMap, parent: int) -> None:
     import signal
     import threading
 
+    engine_malloc()
     # Ctrl-C reaches the whole process group; the service, not its workers, shuts down.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     global _settings, _cmap
