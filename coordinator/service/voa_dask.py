@@ -53,7 +53,7 @@ RETRIES = 2
 RETRY_AFTER_S = 1.0
 #: Background chunks out per worker: the scheduler and the workers run urgent chunks first
 #: (task priority), so a second one keeps a worker busy through the first's round trip —
-#: 12–19 ms a chunk here, which one at a time left idle (README: fill pieces 392 → 69).
+#: 8–14 ms a chunk here, which one at a time would leave idle.
 FILLS_PER_WORKER = 2
 #: Dask task priority of a background chunk (urgent chunks have the default, 0).
 BACKGROUND_PRIORITY = -1
