@@ -8,6 +8,7 @@ would: with an operator token made in its database (:func:`operator_token`), thr
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import signal
@@ -23,7 +24,7 @@ from typing import Any
 
 import httpx
 
-from coordinator.service.store import Store
+from coordinator.service.store import ACTIVE, Store
 from coordinator.service.tokens import TokenRepository
 from robots.wire.bus import Bus, BusSettings, open_session
 from robots.wire.protocol import Keys
@@ -314,3 +315,26 @@ def two_robots_decided(tmp: Path, fleet_name: str) -> Iterator[Api]:
         fake_robot(bus, "b2", steps=2, known=online(api, "b2"))
         wait_for(lambda: api.get("/decisions").json()["total"], 30, "a decision")
         yield api
+
+
+def one_active_at_a_time(decisions: list[dict[str, Any]]) -> None:
+    """No decision twice with one helper: distinct ids, at most one active (the store's
+    ``ACTIVE`` statuses), and each made only after the one before it had ended."""
+    assert len({d["id"] for d in decisions}) == len(decisions)
+    assert sum(d["status"] in ACTIVE for d in decisions) <= 1
+    ordered = sorted(decisions, key=lambda d: d["created_at"])
+    for before, after in itertools.pairwise(ordered):
+        ended = [h["at"] for h in before["history"] if h["status"] not in ACTIVE]
+        assert ended and ended[0] <= after["created_at"], (before, after)
+
+
+def round_trip_scenario(tmp: Path, routes: dict[str, list[list[float]]]) -> Path:
+    """A scenario file on ``paper:0``: each robot drives its route there and back three
+    times (so the fleet keeps moving through a test)."""
+    robots = [
+        {"id": rid, "waypoints": (w + w[::-1]) * 3, "noise": {"delta_sigma": 0.2}}
+        for rid, w in routes.items()
+    ]
+    path = tmp / "robots.json"
+    path.write_text(json.dumps({"map": "paper:0", "robots": robots}))
+    return path

@@ -18,6 +18,7 @@ from typing import Any
 import httpx
 import pytest
 from processes import (
+    ACTIVE,
     Api,
     DroneSim,
     Fleet,
@@ -33,8 +34,6 @@ from coordinator.service.store import Store
 from coordinator.service.tokens import TokenRepository
 
 pytestmark = pytest.mark.process
-
-ACTIVE = {"proposed", "dispatched", "en_route", "assisting"}
 
 
 def put(api: Api, path: str, body: Any) -> httpx.Response:

@@ -10,7 +10,6 @@ map origin, d2 at map point (90, 90)), relocation only, time scale 10.
 
 from __future__ import annotations
 
-import json
 import signal
 import subprocess
 import time
@@ -21,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from processes import Api, Fleet, free_port, voa, wait_for
+from processes import Api, Fleet, free_port, round_trip_scenario, voa, wait_for
 
 from coordinator.cli.demo import map_origin, map_to_geodetic
 
@@ -35,16 +34,6 @@ ROBOTS = {
     "b2": [[75.0, 90.0], [75.0, 40.0]],
 }
 D2_HOME = (90.0, 90.0)
-
-
-def scenario(tmp: Path) -> Path:
-    robots = [
-        {"id": rid, "waypoints": (w + w[::-1]) * 3, "noise": {"delta_sigma": 0.2}}
-        for rid, w in ROBOTS.items()
-    ]
-    path = tmp / "robots.json"
-    path.write_text(json.dumps({"map": "paper:0", "robots": robots}))
-    return path
 
 
 @dataclass
@@ -104,7 +93,7 @@ def two_drones(
         stack.enter_context(
             voa(
                 "robot",
-                *("--scenario", str(scenario(tmp))),
+                *("--scenario", str(round_trip_scenario(tmp, ROBOTS))),
                 *("--time-scale", TIME_SCALE),
                 *("--connect", fleet.endpoint, "--fleet", fleet.fleet),
                 log=tmp / "robots.log",

@@ -19,7 +19,6 @@ process is killed on the way out.
 from __future__ import annotations
 
 import datetime as dt
-import itertools
 import json
 import re
 import signal
@@ -34,10 +33,17 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from processes import Api, coordinator_args, free_port, operator_token, voa, wait_for
+from processes import (
+    ACTIVE,
+    Api,
+    coordinator_args,
+    free_port,
+    one_active_at_a_time,
+    operator_token,
+    voa,
+    wait_for,
+)
 
-#: Statuses in which a decision holds the helper (coordinator/service/store.py's ACTIVE).
-ACTIVE = {"proposed", "dispatched", "en_route", "assisting"}
 #: The drone-sim's home, which is also the coordinator's default map origin.
 ORIGIN = (-35.363261, 149.165230, 584.0)
 
@@ -231,17 +237,6 @@ def _en_route(loop: Loop) -> dict[str, Any]:
     return dict(found[0])
 
 
-def _one_active_at_a_time(decisions: list[dict[str, Any]]) -> None:
-    """No duplicate decisions: distinct ids, at most one active, and each one made only
-    after the one before it had ended (one helper)."""
-    assert len({d["id"] for d in decisions}) == len(decisions)
-    assert sum(d["status"] in ACTIVE for d in decisions) <= 1
-    ordered = sorted(decisions, key=lambda d: d["created_at"])
-    for before, after in itertools.pairwise(ordered):
-        ended = [h["at"] for h in before["history"] if h["status"] not in ACTIVE]
-        assert ended and ended[0] <= after["created_at"], (before, after)
-
-
 @pytest.mark.timeout(150)
 def test_a_decision_en_route_is_resumed_after_a_coordinator_restart(tmp_path: Path) -> None:
     with fleet_loop(tmp_path, "resume", [("r1", 30.0)]) as loop:
@@ -272,7 +267,7 @@ def test_a_decision_en_route_is_resumed_after_a_coordinator_restart(tmp_path: Pa
         log = (tmp_path / "coordinator-2.log").read_text()
         head = log.split("resumed after coordinator restart")[0]
         assert "no job: returning home" not in head
-        _one_active_at_a_time(loop.decisions())
+        one_active_at_a_time(loop.decisions())
         assert "Traceback" not in log
 
 
@@ -314,7 +309,7 @@ def test_a_decision_whose_drone_left_the_job_fails_and_the_next_one_follows(
             "the next decision",
         )
         assert nxt[0]["id"] != flying["id"]
-        _one_active_at_a_time(loop.decisions())
+        one_active_at_a_time(loop.decisions())
         assert "Traceback" not in (tmp_path / "coordinator-2.log").read_text()
 
 
@@ -342,6 +337,6 @@ def test_a_decision_en_route_is_taken_back_when_the_drone_link_drops_and_returns
             "the taken-back decision to end",
         )
         assert done["status"] == "completed", done["history"]
-        _one_active_at_a_time(loop.decisions())
+        one_active_at_a_time(loop.decisions())
         log = (tmp_path / "coordinator-1.log").read_text()
         assert "drone link lost" in log and "Traceback" not in log

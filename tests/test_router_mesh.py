@@ -6,7 +6,6 @@ session stays open, the chain heals, and the fleet decides again across it."""
 
 from __future__ import annotations
 
-import json
 import signal
 import threading
 import time
@@ -14,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from processes import Fleet, free_port, voa, wait_for
+from processes import Fleet, free_port, round_trip_scenario, voa, wait_for
 
 from robots.wire.bus import BusSettings, open_session
 
@@ -25,16 +24,6 @@ ROBOTS = {
     "a2": [[25.0, 10.0], [25.0, 60.0]],
     "a3": [[15.0, 40.0], [65.0, 40.0]],
 }
-
-
-def scenario(tmp: Path) -> Path:
-    robots = [
-        {"id": rid, "waypoints": (w + w[::-1]) * 3, "noise": {"delta_sigma": 0.2}}
-        for rid, w in ROBOTS.items()
-    ]
-    path = tmp / "robots.json"
-    path.write_text(json.dumps({"map": "paper:0", "robots": robots}))
-    return path
 
 
 @pytest.mark.slow
@@ -85,7 +74,12 @@ def test_three_routers_in_a_chain_decide_end_to_end_and_survive_the_middle_resta
                     ) as (_, api),
                     voa(
                         "robot",
-                        *("--scenario", str(scenario(tmp_path)), "--time-scale", TIME_SCALE),
+                        *(
+                            "--scenario",
+                            str(round_trip_scenario(tmp_path, ROBOTS)),
+                            "--time-scale",
+                            TIME_SCALE,
+                        ),
                         *("--connect", fleet.endpoint, "--fleet", fleet.fleet),
                         log=tmp_path / "robots.log",
                     ),

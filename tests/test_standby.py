@@ -11,7 +11,6 @@ twice, and the new active one takes writes.
 
 from __future__ import annotations
 
-import itertools
 import json
 import signal
 import subprocess
@@ -24,12 +23,9 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from processes import ROOT, Api, clean_env, free_port, voa, wait_for
+from processes import ACTIVE, ROOT, Api, clean_env, free_port, one_active_at_a_time, voa, wait_for
 
 pytestmark = pytest.mark.process
-
-#: Statuses in which a decision holds the helper (coordinator/service/store.py's ACTIVE).
-ACTIVE = {"proposed", "dispatched", "en_route", "assisting"}
 
 
 @dataclass
@@ -110,17 +106,6 @@ def _robots(s: Site) -> None:
     )
 
 
-def _one_active_at_a_time(decisions: list[dict[str, Any]]) -> None:
-    """No decision twice: distinct ids, at most one active, each made only after the one
-    before it had ended (one helper)."""
-    assert len({d["id"] for d in decisions}) == len(decisions)
-    assert sum(d["status"] in ACTIVE for d in decisions) <= 1
-    ordered = sorted(decisions, key=lambda d: d["created_at"])
-    for before, after in itertools.pairwise(ordered):
-        ended = [h["at"] for h in before["history"] if h["status"] not in ACTIVE]
-        assert ended and ended[0] <= after["created_at"], (before, after)
-
-
 @pytest.mark.timeout(180)
 def test_the_standby_takes_over_a_flight_when_the_active_coordinator_is_killed(
     tmp_path: Path, postgres_url: str
@@ -174,7 +159,7 @@ def test_the_standby_takes_over_a_flight_when_the_active_coordinator_is_killed(
         assert b.api.get("/drone", timeout=1).json()["link"]
         decisions = b.decisions()
         assert [d["id"] for d in decisions].count(flying["id"]) == 1
-        _one_active_at_a_time(decisions)
+        one_active_at_a_time(decisions)
 
         # The new active coordinator takes writes.
         paused = b.api.post("/dispatch/pause", json={"reason": "after takeover"}, timeout=2)

@@ -33,12 +33,14 @@ async def health(request: Request, response: Response) -> Health:
     ok = service.connected and store.is_open
     if not ok:
         response.status_code = 503
-    leader = service.leadership.leader() if store.is_postgres and store.is_open else None
+    # Only a standby asks the store who leads: the active one is this process.
+    leader = service.leadership.leader() if service.standby else None
+    active_url = service.leadership.url if not service.standby else leader.url if leader else None
     return Health(
         ok=ok,
         bus_connected=service.connected,
         store_open=store.is_open,
         robots_online=service.online_count(),
         role="standby" if service.standby else "active",
-        active_url=leader.url if leader else None if service.standby else service.leadership.url,
+        active_url=active_url,
     )
