@@ -363,9 +363,15 @@ def test_the_coordinator_puts_each_drones_status_on_the_bus_only_with_a_drone(
             telemetry.publish()  # a standby: the active coordinator flies (and reports) them
             assert telemetry.sent == 0
             shared.standby = False
-            for _ in range(3):
+
+            def heard_six() -> bool:
+                # Published again at each poll, as the ticker does at 2 Hz: a put made before
+                # the subscription reached the router is not delivered.
                 telemetry.publish()
-            wait_for(lambda: len(heard) >= 6, 10, "six drone messages")
+                with lock:
+                    return len(heard) >= 6
+
+            wait_for(heard_six, 10, "six drone messages")
         finally:
             telemetry.close()
     with lock:
